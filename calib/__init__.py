@@ -1,0 +1,1 @@
+"""Stereo calibration workflow: checkerboard captures -> mrcal camera models + a report."""

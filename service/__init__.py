@@ -1,0 +1,1 @@
+"""Frame sources, the suture-strain command line, and Zenoh publishing."""

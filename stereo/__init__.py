@@ -1,0 +1,1 @@
+"""Stereo correspondence, triangulation, 3D suture geometry, total strain and its uncertainty."""
