@@ -1,0 +1,305 @@
+"""A small client for other processes: subscribe to strain, get the latest sample, send tare.
+
+Example (a running ``suture-strain serve --rig-id rig1`` on this machine)::
+
+    from service.client import StrainClient
+
+    with StrainClient(rig_id="rig1", connect=["tcp/127.0.0.1:7447"]) as client:
+        print(client.alive_rigs())                 # ['rig1']
+        print(client.latest())                     # the last sample (dict) or None
+        for sample in client.samples(timeout_s=5.0):
+            if sample["status"] == "ok":
+                print(f"{sample['frame']}: strain {100 * sample['strain']:.3f} %")
+
+Samples are the ``suture_strain/v1`` records (strain is a *fraction*; ``None`` unless
+``status == "ok"``) plus ``seq``, ``t_capture_ns``, ``t_publish_ns``; the client adds ``rig_id``
+(from the key) and ``t_receive_ns``. See ``docs/zenoh.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from mono_core.errors import InputError, SutureStrainError
+from service.publisher import _RIG_ID_RE
+from service.zenoh_config import DEFAULT_CONNECT, build_config
+
+log = logging.getLogger(__name__)
+
+Sample = dict[str, Any]
+
+
+class ClientError(SutureStrainError):
+    """A request to a rig failed (no reply, or the rig replied with an error)."""
+
+
+def _rig_from_key(key: str, root: str) -> str | None:
+    """``suture_strain/<rig>/v1/...`` -> ``<rig>`` (``None`` for custom prefixes)."""
+    parts = key.split("/")
+    if root == "suture_strain" and len(parts) >= 3 and parts[0] == "suture_strain" and parts[2] == "v1":
+        return parts[1]
+    return None
+
+
+class StrainClient:
+    """Connect to one rig (or all: ``rig_id='*'``) of the suture-strain service.
+
+    Parameters
+    ----------
+    rig_id : str
+        The rig name, or ``'*'`` for every rig under ``suture_strain/*/v1``.
+    connect : sequence of str
+        Endpoints of a router or a ``serve`` peer (default ``tcp/127.0.0.1:7447``).
+    key_prefix : str, optional
+        A custom prefix used by ``serve --key-prefix`` (then ``rig_id`` is informative only).
+    mode : {"peer", "client"}
+        Session mode; ``peer`` (default) keeps retrying when the endpoint is not up yet,
+        ``client`` fails at once if it cannot connect.
+    zenoh_config : str or Path, optional
+        A full Zenoh configuration (e.g. TLS ``root_ca_certificate``), options layered on top.
+    queue_size : int
+        Samples buffered for :meth:`samples`; when full, the oldest are dropped.
+    """
+
+    def __init__(
+        self,
+        rig_id: str = "*",
+        connect: Sequence[str] = DEFAULT_CONNECT,
+        *,
+        key_prefix: str | None = None,
+        mode: str = "peer",
+        zenoh_config: str | Path | None = None,
+        queue_size: int = 4096,
+    ) -> None:
+        if rig_id != "*" and not _RIG_ID_RE.match(rig_id):
+            raise InputError(f"rig_id: expected a rig name or '*', got {rig_id!r}")
+        self.rig_id = rig_id
+        self.prefix = key_prefix.strip("/") if key_prefix else f"suture_strain/{rig_id}/v1"
+        self._root = "custom" if key_prefix else "suture_strain"
+        self._conf = build_config(mode=mode, connect=list(connect), config_file=zenoh_config)
+        self._session: zenoh.Session | None = None
+        self._subs: list[Any] = []
+        self._queue: queue.Queue[Sample] = queue.Queue(maxsize=queue_size)
+        self._iter_sub: Any = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifetime
+    def open(self) -> StrainClient:
+        """Open the Zenoh session (done by ``with``)."""
+        if self._session is None:
+            try:
+                self._session = zenoh.open(self._conf)
+            except zenoh.ZError as exc:
+                raise ClientError(f"cannot open a Zenoh session: {exc}") from exc
+        return self
+
+    def close(self) -> None:
+        """Undeclare subscribers and close the session. Idempotent."""
+        with self._lock:
+            subs, self._subs, self._iter_sub = self._subs, [], None
+        for sub in subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                pass
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> StrainClient:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The open session."""
+        if self._session is None:
+            raise ClientError("the client is not open (use 'with StrainClient(...) as c:')")
+        return self._session
+
+    # ------------------------------------------------------------------ decoding
+    def _decode(self, sample: zenoh.Sample) -> Sample | None:
+        key = str(sample.key_expr)
+        try:
+            data = json.loads(sample.payload.to_bytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            log.warning("undecodable sample on %s: %s", key, exc)
+            return None
+        if not isinstance(data, dict):
+            log.warning("sample on %s is not a JSON object", key)
+            return None
+        data["t_receive_ns"] = time.time_ns()
+        data.setdefault("rig_id", _rig_from_key(key, self._root))
+        return data
+
+    # ------------------------------------------------------------------ subscribe
+    def subscribe(self, callback: Callable[[Sample], None], *, topic: str = "strain") -> None:
+        """Call ``callback(sample)`` for every sample on ``<prefix>/<topic>`` (from a Zenoh thread).
+
+        Parameters
+        ----------
+        callback : callable
+            Receives a dict; must return quickly (it runs on a Zenoh thread).
+        topic : {"strain", "status"}
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = self._decode(sample)
+            if data is not None:
+                try:
+                    callback(data)
+                except Exception:  # a user bug must not kill the Zenoh thread silently
+                    log.exception("strain callback raised")
+
+        sub = self.session.declare_subscriber(f"{self.prefix}/{topic}", on_sample)
+        with self._lock:
+            self._subs.append(sub)
+
+    def _enqueue(self, data: Sample) -> None:
+        while True:
+            try:
+                self._queue.put_nowait(data)
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                except queue.Empty:
+                    pass
+
+    def samples(self, *, timeout_s: float | None = None, topic: str = "strain") -> Iterator[Sample]:
+        """Iterate over arriving samples; stops when none arrives for ``timeout_s`` seconds.
+
+        The subscription starts on the first call and stays for the client's lifetime, so
+        a second call resumes where the first one stopped.
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            ``None``: wait forever.
+        topic : {"strain", "status"}
+            Only on the first call.
+        """
+        with self._lock:
+            need = self._iter_sub is None
+        if need:
+            sub = self.session.declare_subscriber(
+                f"{self.prefix}/{topic}",
+                lambda s: (d := self._decode(s)) is not None and self._enqueue(d),
+            )
+            with self._lock:
+                self._iter_sub = sub
+                self._subs.append(sub)
+        while True:
+            try:
+                yield self._queue.get(timeout=timeout_s)
+            except queue.Empty:
+                return
+
+    # ------------------------------------------------------------------ queries
+    def _get(self, suffix: str, *, timeout_s: float) -> list[Sample]:
+        replies = self.session.get(f"{self.prefix}/{suffix}", timeout=timeout_s)
+        out, errors = [], []
+        for reply in replies:
+            if reply.ok is not None:
+                data = self._decode(reply.ok)
+                if data is not None:
+                    out.append(data)
+            else:
+                try:
+                    errors.append(reply.err.payload.to_string())
+                except Exception:  # noqa: BLE001 - keep what we can
+                    errors.append("error")
+        if not out and errors:
+            raise ClientError(f"{self.prefix}/{suffix}: {'; '.join(errors)}")
+        return out
+
+    def latest(self, *, timeout_s: float = 2.0) -> Sample | None:
+        """The last sample of the rig (the newest ``t_publish_ns`` when several rigs answer).
+
+        Returns ``None`` when no rig answers or none has published yet.
+        """
+        try:
+            got = self._get("latest", timeout_s=timeout_s)
+        except ClientError:
+            return None
+        return max(got, key=lambda d: d.get("t_publish_ns") or 0) if got else None
+
+    def latest_all(self, *, timeout_s: float = 2.0) -> list[Sample]:
+        """The last sample of every answering rig."""
+        try:
+            return self._get("latest", timeout_s=timeout_s)
+        except ClientError:
+            return []
+
+    def calibration(self, *, timeout_s: float = 2.0) -> dict[str, Any]:
+        """The rig summary (from its ``calibration.json``).
+
+        Raises
+        ------
+        ClientError
+            If no rig answers or it has no summary.
+        """
+        got = self._get("calibration", timeout_s=timeout_s)
+        if not got:
+            raise ClientError(f"{self.prefix}/calibration: no rig answered within {timeout_s} s")
+        return got[0]
+
+    def tare(self, *, timeout_s: float = 5.0) -> dict[str, Any]:
+        """Re-zero the reference of the rig (a surgeon's "zero" button).
+
+        Returns
+        -------
+        dict
+            ``reference_length_mm`` (mm; ``None`` while the reference is collected from the next
+            frames) and ``state`` (``done`` or ``collecting``).
+
+        Raises
+        ------
+        ClientError
+            If ``rig_id`` is ``'*'`` (tare one rig at a time), no rig answers, or the rig failed.
+        """
+        if self.rig_id == "*" and self._root == "suture_strain":
+            raise ClientError("tare: choose one rig (rig_id='*' would re-zero every rig)")
+        got = self._get("control/tare", timeout_s=timeout_s)
+        if not got:
+            raise ClientError(f"{self.prefix}/control/tare: no rig answered within {timeout_s} s")
+        return got[0]
+
+    def alive_rigs(self, *, timeout_s: float = 1.0) -> list[str]:
+        """Names of the rigs whose liveliness token is present (sorted)."""
+        replies = self.session.liveliness().get(f"{self.prefix}/alive", timeout=timeout_s)
+        rigs = set()
+        for reply in replies:
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                rigs.add(_rig_from_key(key, self._root) or key.removesuffix("/alive"))
+        return sorted(rigs)
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """Call ``callback(rig, alive)`` when a rig appears (``True``) or disappears (``False``).
+
+        Rigs present at the time of the call are reported at once.
+        """
+
+        def on_token(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            rig = _rig_from_key(key, self._root) or key.removesuffix("/alive")
+            try:
+                callback(rig, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness callback raised")
+
+        sub = self.session.liveliness().declare_subscriber(f"{self.prefix}/alive", on_token, history=True)
+        with self._lock:
+            self._subs.append(sub)

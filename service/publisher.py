@@ -1,0 +1,413 @@
+"""Publish strain records over Zenoh without ever blocking the frame loop.
+
+Key layout (v1), under a prefix (default ``suture_strain/<rig_id>/v1``, see :func:`key_prefix_for`):
+
+``<prefix>/strain``
+    One sample per processed frame: the ``suture_strain/v1`` record plus ``seq`` (0, 1, 2, ...
+    per publisher: a gap means a dropped sample), ``t_capture_ns`` (wall clock, ns, when the frame
+    was captured) and ``t_publish_ns`` (wall clock, ns, just before it was handed to Zenoh).
+    UTF-8 JSON, ``Encoding.APPLICATION_JSON``; reliable.
+``<prefix>/status``
+    Events (schema ``suture_strain/status/v1``): ``started``, ``tracking_acquired``,
+    ``tracking_lost``, ``tare_done``, ``frame_error``, ``source_stalled``, ``source_ended``,
+    ``error``, ``dropped``, ``stopped``; each with ``dropped_samples`` and ``published_samples``
+    so far. Reliable, congestion control BLOCK.
+``<prefix>/latest`` (queryable)
+    The last published strain sample (late joiners get it at once).
+``<prefix>/calibration`` (queryable)
+    The rig summary (from ``calibration.json``).
+``<prefix>/control/tare`` (queryable)
+    Calls the tare callback (re-zeros the reference) and replies with the new reference length.
+``<prefix>/alive`` (liveliness token)
+    Present while the service runs; subscribers discover rigs and notice a dead one.
+
+The frame loop calls :meth:`StrainPublisher.publish`, which only appends to a bounded queue;
+a worker thread serialises and puts. When the queue is full the *oldest* pending strain sample is
+dropped (the newest is the one a surgeon needs) and counted; the count appears in status events.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import re
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from mono_core.errors import InputError
+
+log = logging.getLogger(__name__)
+
+STRAIN_SCHEMA = "suture_strain/v1"
+STATUS_SCHEMA = "suture_strain/status/v1"
+TARE_SCHEMA = "suture_strain/tare/v1"
+DEFAULT_QUEUE_SIZE = 256
+_RIG_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+#: Status events the service emits (others may be added; consumers must ignore unknown ones).
+STATUS_EVENTS = (
+    "started",
+    "tracking_acquired",
+    "tracking_lost",
+    "tare_done",
+    "frame_error",
+    "source_stalled",
+    "source_ended",
+    "error",
+    "dropped",
+    "stopped",
+)
+
+
+def key_prefix_for(rig_id: str, key_prefix: str | None = None) -> str:
+    """The key prefix of a rig.
+
+    Parameters
+    ----------
+    rig_id : str
+        Rig name: letters, digits, ``_ . -`` (no ``/`` or wildcards).
+    key_prefix : str, optional
+        An explicit prefix; it replaces the default ``suture_strain/<rig_id>/v1``.
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    InputError
+        If ``rig_id`` or ``key_prefix`` is not a valid concrete key.
+    """
+    if not isinstance(rig_id, str) or not _RIG_ID_RE.match(rig_id):
+        raise InputError(f"rig_id: expected letters, digits, '_', '.', '-' (no '/', '*'), got {rig_id!r}")
+    if key_prefix is None:
+        return f"suture_strain/{rig_id}/v1"
+    prefix = key_prefix.strip("/")
+    if not prefix or any(c in prefix for c in "*$?#") or "//" in prefix:
+        raise InputError(f"key_prefix: expected a concrete key like 'lab/rig1', got {key_prefix!r}")
+    return prefix
+
+
+def _json_default(obj: Any) -> Any:
+    """JSON fallback for numpy scalars/arrays (records may carry them)."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _clean(value: Any) -> Any:
+    """Replace non-finite floats by ``None`` (JSON has no NaN; a NaN is 'no value')."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    return value
+
+
+def encode_json(obj: Mapping[str, Any]) -> bytes:
+    """UTF-8 strict JSON (NaN/inf become ``null``) of a mapping."""
+    data = json.loads(json.dumps(obj, default=_json_default))  # numpy -> python first
+    return json.dumps(_clean(data), allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+
+@dataclass(frozen=True)
+class PublisherStats:
+    """Counts of a :class:`StrainPublisher` (samples of the ``strain`` key)."""
+
+    submitted: int
+    published: int
+    dropped: int
+    pending: int
+    status_events: int
+
+
+class StrainPublisher:
+    """Publisher of one rig's strain samples, status events, queryables and liveliness token.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session (the caller owns it and closes it after :meth:`close`).
+    key_prefix : str
+        E.g. ``suture_strain/rig1/v1`` (see :func:`key_prefix_for`).
+    rig_id : str, optional
+        Copied into status events.
+    calibration : mapping, optional
+        The rig summary served on ``<prefix>/calibration``; ``None`` replies with an error.
+    tare_callback : callable, optional
+        ``() -> float | None``: re-zeros the reference and returns the new reference length (mm),
+        or ``None`` when the reference will be collected from the next frames. May raise
+        (the error is sent to the querier). ``None``: the tare control replies with an error.
+    queue_size : int
+        Bound of the hand-off queue of strain samples.
+
+    Notes
+    -----
+    Thread-safe: :meth:`publish` and :meth:`status` may be called from any thread.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_prefix: str,
+        *,
+        rig_id: str | None = None,
+        calibration: Mapping[str, Any] | None = None,
+        tare_callback: Callable[[], float | None] | None = None,
+        queue_size: int = DEFAULT_QUEUE_SIZE,
+    ) -> None:
+        if queue_size < 1:
+            raise InputError(f"queue_size: expected >= 1, got {queue_size!r}")
+        self.key_prefix = key_prefix.strip("/")
+        self.rig_id = rig_id
+        self._session = session
+        self._calibration = dict(calibration) if calibration is not None else None
+        self._tare_callback = tare_callback
+        self._queue_size = int(queue_size)
+
+        self._cond = threading.Condition()
+        self._strain: collections.deque[tuple[dict[str, Any], int]] = collections.deque()
+        self._status: collections.deque[dict[str, Any]] = collections.deque()
+        self._closing = False
+        self._closed = False
+        self._seq = 0
+        self._status_seq = 0
+        self._published = 0
+        self._dropped = 0
+        self._in_flight = 0
+        self._latest: bytes | None = None
+        self._latest_lock = threading.Lock()
+
+        k = self.key_prefix
+        self._pub_strain = session.declare_publisher(
+            f"{k}/strain",
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=True,
+        )
+        self._pub_status = session.declare_publisher(
+            f"{k}/status",
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=True,
+        )
+        self._q_latest = session.declare_queryable(f"{k}/latest", self._on_latest)
+        self._q_calibration = session.declare_queryable(f"{k}/calibration", self._on_calibration)
+        self._q_tare = session.declare_queryable(f"{k}/control/tare", self._on_tare)
+        self._token = session.liveliness().declare_token(f"{k}/alive")
+        self._thread = threading.Thread(target=self._run, name=f"zenoh-pub:{k}", daemon=True)
+        self._thread.start()
+
+    # ----------------------------------------------------------------- frame-loop side
+    def publish(self, record: Mapping[str, Any], *, t_capture_ns: int) -> int:
+        """Hand a record to the publishing thread; never blocks.
+
+        Parameters
+        ----------
+        record : mapping
+            A ``suture_strain/v1`` record (e.g. ``StrainRecord.to_dict()``).
+        t_capture_ns : int
+            Wall-clock capture time of the frame (``time.time_ns()`` clock), ns.
+
+        Returns
+        -------
+        int
+            The ``seq`` given to the sample.
+        """
+        sample = dict(record)
+        sample.setdefault("schema", STRAIN_SCHEMA)
+        with self._cond:
+            if self._closing:
+                raise InputError("publish: the publisher is closed")
+            seq = self._seq
+            self._seq += 1
+            sample["seq"] = seq
+            sample["t_capture_ns"] = int(t_capture_ns)
+            if len(self._strain) >= self._queue_size:
+                self._strain.popleft()
+                self._dropped += 1
+            self._strain.append((sample, seq))
+            self._cond.notify()
+        return seq
+
+    def status(self, event: str, **fields: Any) -> None:
+        """Queue a status event (never dropped, never blocks).
+
+        Parameters
+        ----------
+        event : str
+            One of :data:`STATUS_EVENTS` (others are allowed and logged).
+        **fields
+            Extra JSON-serialisable fields (``reason``, ``frame``, ...).
+        """
+        if event not in STATUS_EVENTS:
+            log.debug("status event %r is not a standard event", event)
+        with self._cond:
+            if self._closed:
+                raise InputError("status: the publisher is closed")
+            msg = {
+                "schema": STATUS_SCHEMA,
+                "event": event,
+                "rig_id": self.rig_id,
+                "status_seq": self._status_seq,
+                "t_ns": time.time_ns(),
+                **fields,
+            }
+            self._status_seq += 1
+            self._status.append(msg)
+            self._cond.notify()
+
+    @property
+    def stats(self) -> PublisherStats:
+        """Current counts."""
+        with self._cond:
+            return PublisherStats(
+                submitted=self._seq,
+                published=self._published,
+                dropped=self._dropped,
+                pending=len(self._strain) + self._in_flight,
+                status_events=self._status_seq,
+            )
+
+    def latest(self) -> dict[str, Any] | None:
+        """The last published strain sample (as sent), or ``None``."""
+        with self._latest_lock:
+            return None if self._latest is None else json.loads(self._latest)
+
+    def flush(self, timeout_s: float = 2.0) -> bool:
+        """Wait until everything queued so far has been put; ``True`` if it was within the timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._strain or self._status or self._in_flight:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._thread.is_alive():
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return True
+
+    def close(self, *, timeout_s: float = 2.0) -> PublisherStats:
+        """Flush (up to ``timeout_s``), stop the thread, undeclare everything. Idempotent.
+
+        Returns
+        -------
+        PublisherStats
+            The final counts (``pending`` > 0 means samples were left unsent at the deadline).
+        """
+        if self._closed:
+            return self.stats
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        self.flush(timeout_s)
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout=max(timeout_s, 0.1))
+        for obj in (self._token, self._q_tare, self._q_calibration, self._q_latest, self._pub_status, self._pub_strain):
+            try:
+                obj.undeclare()
+            except zenoh.ZError as exc:  # session already closed: nothing left to undeclare
+                log.debug("undeclare: %s", exc)
+        stats = self.stats
+        log.info(
+            "publisher %s closed: %d published, %d dropped, %d unsent",
+            self.key_prefix,
+            stats.published,
+            stats.dropped,
+            stats.pending,
+        )
+        return stats
+
+    def __enter__(self) -> StrainPublisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- worker side
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not (self._strain or self._status or self._closed):
+                    self._cond.wait()
+                if self._closed and not (self._strain or self._status):
+                    return
+                if self._status:
+                    kind, item = "status", self._status.popleft()
+                    item["dropped_samples"] = self._dropped
+                    item["published_samples"] = self._published
+                else:
+                    kind, item = "strain", self._strain.popleft()[0]
+                self._in_flight = 1
+            try:
+                if kind == "status":
+                    self._pub_status.put(encode_json(item))
+                else:
+                    item["t_publish_ns"] = time.time_ns()
+                    payload = encode_json(item)
+                    self._pub_strain.put(payload)
+                    with self._latest_lock:
+                        self._latest = payload
+            except Exception as exc:  # a failed put must not kill the thread (and the service)
+                log.warning("zenoh put on %s/%s failed: %s", self.key_prefix, kind, exc)
+                ok = False
+            else:
+                ok = True
+            with self._cond:
+                self._in_flight = 0
+                if kind == "strain":
+                    if ok:
+                        self._published += 1
+                    else:
+                        self._dropped += 1
+                self._cond.notify_all()
+
+    # ----------------------------------------------------------------- queryables
+    def _on_latest(self, query: zenoh.Query) -> None:
+        with self._latest_lock:
+            payload = self._latest
+        if payload is None:
+            query.reply_err(encode_json({"error": "no sample published yet"}), encoding=zenoh.Encoding.APPLICATION_JSON)
+        else:
+            query.reply(f"{self.key_prefix}/latest", payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def _on_calibration(self, query: zenoh.Query) -> None:
+        if self._calibration is None:
+            query.reply_err(encode_json({"error": "no calibration summary"}), encoding=zenoh.Encoding.APPLICATION_JSON)
+        else:
+            query.reply(
+                f"{self.key_prefix}/calibration",
+                encode_json(self._calibration),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
+
+    def _on_tare(self, query: zenoh.Query) -> None:
+        if self._tare_callback is None:
+            query.reply_err(encode_json({"error": "tare is not available"}), encoding=zenoh.Encoding.APPLICATION_JSON)
+            return
+        try:
+            ref = self._tare_callback()
+        except Exception as exc:  # report to the querier, keep serving
+            log.warning("tare failed: %s", exc)
+            query.reply_err(encode_json({"error": f"tare failed: {exc}"}), encoding=zenoh.Encoding.APPLICATION_JSON)
+            return
+        reply = {
+            "schema": TARE_SCHEMA,
+            "reference_length_mm": None if ref is None else float(ref),
+            "state": "collecting" if ref is None else "done",
+            "t_ns": time.time_ns(),
+        }
+        query.reply(f"{self.key_prefix}/control/tare", encode_json(reply), encoding=zenoh.Encoding.APPLICATION_JSON)

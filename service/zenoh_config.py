@@ -1,0 +1,237 @@
+"""Build a :class:`zenoh.Config` for the suture-strain service and its clients.
+
+Secure by default: a session built here listens on **loopback only**
+(:data:`DEFAULT_LISTEN`), with multicast and gossip scouting **off**, so nothing is exposed on
+a network interface unless the operator asks for it (``--listen tcp/0.0.0.0:7447``) or passes a
+full Zenoh configuration file (``--zenoh-config FILE.json5``: TLS endpoints, access control, ...).
+
+Layering: the configuration file (if any) is read first; then the command-line options are
+applied on top of it (``--mode``, ``--listen``, ``--connect`` replace the file's values when
+given). The secure defaults (loopback listen, scouting off) only fill in what neither the file
+nor the command line set.
+
+See ``docs/zenoh.md`` for the key layout and a deployment with ``zenohd`` routers and TLS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from mono_core.errors import InputError
+
+log = logging.getLogger(__name__)
+
+#: Default endpoint a ``serve`` peer listens on: loopback only.
+DEFAULT_LISTEN: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+#: Default endpoint ``listen`` and :class:`service.client.StrainClient` connect to.
+DEFAULT_CONNECT: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+MODES: tuple[str, ...] = ("peer", "client", "router")
+_PROTOCOLS: tuple[str, ...] = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
+
+#: How often a lost connection is retried (ms): a restarted router is found again within ~2 s.
+RETRY_PERIOD_INIT_MS = 200
+RETRY_PERIOD_MAX_MS = 2000
+
+
+def endpoint(value: str) -> str:
+    """Validate a Zenoh endpoint string for argparse (``tcp/127.0.0.1:7447``, ``tls/host:port``).
+
+    Parameters
+    ----------
+    value : str
+        ``<protocol>/<address>[#<config>]``.
+
+    Returns
+    -------
+    str
+        The endpoint, unchanged.
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        If the protocol or the address part is missing or unknown.
+    """
+    proto, sep, addr = value.partition("/")
+    if not sep or not addr or proto not in _PROTOCOLS:
+        raise argparse.ArgumentTypeError(
+            f"bad Zenoh endpoint {value!r}: expected <protocol>/<address>, protocol one of {_PROTOCOLS}"
+        )
+    return value
+
+
+def _get(conf: zenoh.Config, key: str) -> Any:
+    """The value at ``key`` as a Python object (``None`` when unset)."""
+    raw = conf.get_json(key)
+    return json.loads(raw) if isinstance(raw, str) else raw
+
+
+def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def build_config(
+    *,
+    mode: str | None = None,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | Path | None = None,
+    default_listen: Sequence[str] = (),
+    default_mode: str = "peer",
+) -> zenoh.Config:
+    """Build a Zenoh configuration: file first, then explicit options, then secure defaults.
+
+    Parameters
+    ----------
+    mode : {"peer", "client", "router"}, optional
+        Session mode; overrides the file's. When neither sets it, ``default_mode``.
+    listen : sequence of str, optional
+        Endpoints to listen on; replaces the file's. When neither sets any, ``default_listen``
+        (``serve`` passes :data:`DEFAULT_LISTEN`, loopback only; clients listen on nothing).
+    connect : sequence of str, optional
+        Endpoints to connect to (routers or peers); replaces the file's.
+    config_file : str or Path, optional
+        A full Zenoh configuration (JSON5), e.g. with TLS certificates and access control.
+    default_listen : sequence of str
+        See ``listen``.
+    default_mode : str
+        See ``mode``.
+
+    Returns
+    -------
+    zenoh.Config
+
+    Raises
+    ------
+    InputError
+        If the file cannot be read or parsed, or ``mode`` / an endpoint is invalid.
+    """
+    if config_file is not None:
+        path = Path(config_file)
+        if not path.is_file():
+            raise InputError(f"--zenoh-config: no such file: {str(path)!r}")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise InputError(f"--zenoh-config {str(path)!r}: invalid Zenoh configuration: {exc}") from exc
+    else:
+        conf = zenoh.Config()
+
+    for value in [*(listen or ()), *(connect or ()), *default_listen]:
+        try:
+            endpoint(value)
+        except argparse.ArgumentTypeError as exc:
+            raise InputError(str(exc)) from exc
+
+    chosen_mode = mode if mode is not None else (_get(conf, "mode") or default_mode)
+    if chosen_mode not in MODES:
+        raise InputError(f"mode: expected one of {MODES}, got {chosen_mode!r}")
+    _insert(conf, "mode", chosen_mode)
+
+    if listen:
+        _insert(conf, "listen/endpoints", list(listen))
+    elif _get(conf, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
+        # Zenoh's own default listens on *all* interfaces (tcp/[::]:0 for peers): never keep it.
+        _insert(conf, "listen/endpoints", list(default_listen))
+    if connect:
+        _insert(conf, "connect/endpoints", list(connect))
+
+    # Secure defaults: no multicast announcement, no gossip, unless the file asks for them.
+    if _get(conf, "scouting/multicast/enabled") is None:
+        _insert(conf, "scouting/multicast/enabled", False)
+    if _get(conf, "scouting/gossip/enabled") is None:
+        _insert(conf, "scouting/gossip/enabled", False)
+    if _get(conf, "scouting/delay") is None:
+        # Without multicast there is nothing to wait for when opening a session.
+        _insert(conf, "scouting/delay", 0)
+    # Keep measuring when a router is missing or restarts: never exit on a failed connect
+    # (peers and routers), retry quickly.
+    if chosen_mode != "client" and _get(conf, "connect/exit_on_failure") is None:
+        _insert(conf, "connect/exit_on_failure", False)
+    retry = _get(conf, "connect/retry")
+    if not retry or all(v is None for v in retry.values()):
+        _insert(
+            conf,
+            "connect/retry",
+            {
+                "period_init_ms": RETRY_PERIOD_INIT_MS,
+                "period_max_ms": RETRY_PERIOD_MAX_MS,
+                "period_increase_factor": 2,
+            },
+        )
+    log.debug(
+        "zenoh config: mode=%s listen=%s connect=%s",
+        chosen_mode,
+        _get(conf, "listen/endpoints"),
+        _get(conf, "connect/endpoints"),
+    )
+    return conf
+
+
+def add_zenoh_arguments(
+    p: argparse.ArgumentParser, *, listen_help_default: Sequence[str] = DEFAULT_LISTEN, with_listen: bool = True
+) -> None:
+    """Add ``--mode``, ``--listen``, ``--connect``, ``--zenoh-config`` to a parser.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    listen_help_default : sequence of str
+        The listen default shown in the help text.
+    with_listen : bool
+        Whether to add ``--listen`` (clients normally do not listen).
+    """
+    g = p.add_argument_group("Zenoh")
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="Zenoh session mode (default: peer; 'client' needs a router or peer to connect to)",
+    )
+    if with_listen:
+        g.add_argument(
+            "--listen",
+            action="append",
+            type=endpoint,
+            default=None,
+            metavar="ENDPOINT",
+            help=(
+                "endpoint to listen on, repeatable (default: "
+                + ", ".join(listen_help_default)
+                + ", loopback only; exposing on a network is explicit, e.g. tcp/0.0.0.0:7447)"
+            ),
+        )
+    g.add_argument(
+        "--connect",
+        action="append",
+        type=endpoint,
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint of a router or peer to connect to, repeatable (e.g. tcp/10.0.0.2:7447, tls/host:7447)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE.json5",
+        help="a full Zenoh configuration file (TLS, access control); the options above are applied on top",
+    )
+
+
+def config_from_args(
+    args: argparse.Namespace, *, default_listen: Sequence[str] = (), default_mode: str = "peer"
+) -> zenoh.Config:
+    """:func:`build_config` from the options added by :func:`add_zenoh_arguments`."""
+    return build_config(
+        mode=getattr(args, "mode", None),
+        listen=getattr(args, "listen", None),
+        connect=getattr(args, "connect", None),
+        config_file=getattr(args, "zenoh_config", None),
+        default_listen=default_listen,
+        default_mode=default_mode,
+    )
