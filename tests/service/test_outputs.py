@@ -1,0 +1,79 @@
+"""JSONL/CSV/plot/overlay writers."""
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from mono_core.errors import InputError
+from service.outputs import CSV_COLUMNS, Outputs
+from service.schema import StrainRecord
+from service.sources import Frame
+
+
+def _records(n):
+    rng = np.random.default_rng(5)
+    for i in range(n):
+        if i < 3:
+            yield StrainRecord(frame=i, t_s=i / 30, status="tare", reason="collecting reference")
+        elif i == 6:
+            yield StrainRecord(frame=i, t_s=i / 30, status="lost", reason="no line")
+        else:
+            q = np.column_stack([np.linspace(100, 500, 5), 240 + rng.normal(0, 0.1, 5)])
+            yield StrainRecord(frame=i, t_s=i / 30, status="ok", strain=0.001 * i, strain_sigma=0.0002,
+                               markers_px=q, visible_strain=0.001 * i)
+
+
+def test_jsonl_is_flushed_per_record_and_csv(tmp_path):
+    out, cs = tmp_path / "o.jsonl", tmp_path / "o.csv"
+    outs = Outputs(out=str(out), csv_path=str(cs))
+    recs = list(_records(8))
+    for k, r in enumerate(recs):
+        outs.write(None, r)
+        # readable from another handle before close: nothing is lost if the process dies now
+        lines = out.read_text().splitlines()
+        assert len(lines) == k + 1
+        assert StrainRecord.from_json(lines[-1]) == r
+    outs.close()
+    with cs.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0].keys()) == CSV_COLUMNS
+    assert [int(r["frame"]) for r in rows] == list(range(8))
+    assert rows[0]["strain"] == "" and float(rows[5]["strain"]) == pytest.approx(0.005)
+    assert rows[5]["n_markers"] == "5"
+    assert json.loads(out.read_text().splitlines()[6])["status"] == "lost"
+
+
+def test_plot_and_overlay(tmp_path):
+    plot, ov = tmp_path / "p.png", tmp_path / "o.avi"
+    with Outputs(plot=str(plot), overlay=str(ov), fps=30.0) as outs:
+        for r in _records(8):
+            img = np.full((480, 640, 3), 90, np.uint8)
+            outs.write(Frame(index=r.frame, t_s=r.t_s, t_capture_ns=0, left=img), r)
+    png = cv2.imread(str(plot))
+    assert png is not None and png.shape[1] == 900
+    cap = cv2.VideoCapture(str(ov))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    assert len(frames) == 8 and frames[0].shape == (480, 640, 3)
+    # marker circles are drawn in yellow (B low, G and R high) on ok frames near the marker positions
+    f5 = frames[5].astype(int)
+    yellow = (f5[..., 1] > 200) & (f5[..., 2] > 200) & (f5[..., 0] < 100)
+    ys, xs = np.nonzero(yellow[200:280, 80:520])
+    assert len(xs) > 20
+
+
+def test_unwritable_paths_are_named(tmp_path):
+    with pytest.raises(InputError, match="nodir"):
+        Outputs(plot=str(tmp_path / "nodir" / "p.png"))
+    with pytest.raises(InputError, match=r"\.png"):
+        Outputs(plot=str(tmp_path / "p.jpg"))
+    with pytest.raises(InputError, match="output file"):
+        Outputs(out=str(tmp_path))  # a directory
