@@ -1,0 +1,267 @@
+"""Rendering the synthetic scene: tissue background, the marked suture, optics blur, noise, gain flicker.
+
+The suture is rendered analytically, not rasterised: for every pixel near the projected thread the foot point on
+the projected centre line gives the distance ``d`` across and the arc length ``a`` along the thread; the thread's
+box profile across (its projected diameter) and each marker's box profile along (the projections of its exact 3D
+ends) are convolved in closed form with a Gaussian of variance ``blur_sigma_px**2 + 1/12`` (the optics blur and
+the pixel's area). Every kernel is symmetric, so a marker's intensity centroid lands on the projection of its
+centre exactly (to the perspective asymmetry of the marker itself, ~1e-3 px for a fronto-parallel one).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import weakref
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import ndtr
+from scipy.spatial import cKDTree
+
+from mono_core.errors import InputError
+
+from .camera import Camera, transform
+from .scene import Scenario
+
+log = logging.getLogger(__name__)
+
+VIEWS = ("left", "right")
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """Ground truth of one frame (left camera frame, mm; pixels per view, px).
+
+    Attributes
+    ----------
+    frame : int
+    t_s : float
+    strain : float
+        Applied strain, a fraction.
+    markers_mm : (N, 3) float
+    markers_px_left, markers_px_right : (N, 2) float
+        Projections of the marker centres (NaN behind a camera).
+    angle_deg : float
+        Angle between the suture and the left image plane.
+    length_mm : float
+        3D distance between the outermost marker centres.
+    """
+
+    frame: int
+    t_s: float
+    strain: float
+    markers_mm: NDArray[np.float64]
+    markers_px_left: NDArray[np.float64]
+    markers_px_right: NDArray[np.float64]
+    angle_deg: float
+    length_mm: float
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (schema ``suture_strain/truth/v1``)."""
+        def rows(a: NDArray[np.float64]) -> list:
+            return [[None if not np.isfinite(v) else round(float(v), 6) for v in r] for r in a]
+        return {
+            "schema": "suture_strain/truth/v1",
+            "frame": self.frame,
+            "t_s": round(self.t_s, 9),
+            "strain": float(self.strain),
+            "markers_mm": rows(self.markers_mm),
+            "markers_px_left": rows(self.markers_px_left),
+            "markers_px_right": rows(self.markers_px_right),
+            "angle_deg": float(self.angle_deg),
+            "length_mm": float(self.length_mm),
+        }
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One rendered stereo frame: ``left``/``right`` (H, W, 3) uint8 BGR (``right`` None if not rendered)."""
+
+    left: NDArray[np.uint8]
+    right: NDArray[np.uint8] | None
+    truth: FrameTruth
+
+
+def frame_truth(sc: Scenario, frame: int) -> FrameTruth:
+    """The ground truth of ``frame`` without rendering any image."""
+    m = sc.markers_mm(frame)
+    ql, qr = sc.rig.project(m)
+    return FrameTruth(frame, sc.t_s(frame), float(sc.strain[frame]), m, ql, qr, sc.angle_deg(frame),
+                      float(np.linalg.norm(m[-1] - m[0])))
+
+
+# ------------------------------------------------------------------------------------------------ background
+
+_bg_cache: dict[tuple[int, str], NDArray[np.float32]] = {}
+
+
+def _forget(key_id: int) -> None:
+    for view in VIEWS:
+        _bg_cache.pop((key_id, view), None)
+
+
+def _texture(sc: Scenario, height: int, width: int) -> NDArray[np.float32]:
+    """A tissue texture (H, W, 3) float32 BGR: smooth colour variation, vessels, specular highlights."""
+    rng = np.random.default_rng([sc.seed, 7919])
+    base = np.array([118.0, 132.0, 200.0], dtype=np.float32)  # pink tissue, BGR
+    img = np.empty((height, width, 3), np.float32)
+    low = cv2.resize(rng.standard_normal((max(height // 64, 2), max(width // 64, 2), 3)).astype(np.float32),
+                     (width, height), interpolation=cv2.INTER_CUBIC)
+    mid = cv2.GaussianBlur(rng.standard_normal((height, width)).astype(np.float32), (0, 0), 3.0)
+    img[:] = base + 10.0 * low + (40.0 * mid)[..., None] * np.array([0.5, 0.6, 0.8], np.float32)
+    canvas = np.zeros((height, width), np.uint8)
+    for _ in range(sc.vessels):  # dark red vessels: smooth curves, some long and straight-ish
+        p0 = rng.uniform([0, 0], [width, height])
+        ang = rng.uniform(0, math.pi)
+        length = rng.uniform(0.3, 1.0) * max(width, height)
+        bend = rng.normal(0, 0.15) * length
+        t = np.linspace(-0.5, 0.5, 60)[:, None]
+        dirv = np.array([math.cos(ang), math.sin(ang)])
+        nrm = np.array([-dirv[1], dirv[0]])
+        pts = p0 + t * length * dirv + (1 - 4 * t * t) * bend * nrm
+        cv2.polylines(canvas, [np.round(pts * 16).astype(np.int32)], False, 255,
+                      int(rng.integers(2, 6)), cv2.LINE_AA, shift=4)
+    v = canvas.astype(np.float32) / 255.0
+    img = img * (1 - v[..., None]) + v[..., None] * np.array([70.0, 60.0, 150.0], np.float32)
+    yy, xx = np.mgrid[0:height, 0:width]
+    for _ in range(sc.highlights):  # specular highlights
+        cx, cy = rng.uniform([0, 0], [width, height])
+        s = rng.uniform(1.5, 5.0)
+        x0, x1 = int(max(cx - 4 * s, 0)), int(min(cx + 4 * s + 1, width))
+        y0, y1 = int(max(cy - 4 * s, 0)), int(min(cy + 4 * s + 1, height))
+        g = np.exp(-((xx[y0:y1, x0:x1] - cx) ** 2 + (yy[y0:y1, x0:x1] - cy) ** 2) / (2 * s * s))
+        img[y0:y1, x0:x1] += (255.0 - img[y0:y1, x0:x1]) * (0.9 * g)[..., None]
+    return img
+
+
+def _background(sc: Scenario, view: str) -> NDArray[np.float32]:
+    key = (id(sc), view)
+    if key not in _bg_cache:
+        cam = sc.rig.left
+        disparity = int(round(cam.fx_px * sc.rig.baseline_mm / sc.background_depth_mm))
+        tex = _texture(sc, cam.height_px, cam.width_px + disparity)
+        for v, off in (("left", 0), ("right", disparity)):
+            c = getattr(sc.rig, v)
+            crop = np.ascontiguousarray(tex[: c.height_px, off: off + c.width_px])
+            if crop.shape[:2] != (c.height_px, c.width_px):
+                crop = cv2.resize(crop, (c.width_px, c.height_px))
+            _bg_cache[(id(sc), v)] = cv2.GaussianBlur(crop, (0, 0), sc.blur_sigma_px)
+        weakref.finalize(sc, _forget, id(sc))
+    return _bg_cache[key]
+
+
+# ------------------------------------------------------------------------------------------------ the suture
+
+
+def _render_suture(img: NDArray[np.float32], cam: Camera, T_cam_left: NDArray[np.float64], sc: Scenario,
+                   frame: int) -> None:
+    """Composite the suture into ``img`` (H, W, 3) float32 in place."""
+    spec = sc.spec
+    u0, u1 = spec.u_range_mm
+    du = 0.02
+    u = np.arange(u0, u1 + du / 2, du)
+    p_cam = transform(T_cam_left, sc.material_points_mm(frame, u))
+    q = cam.project(p_cam)
+    H, W = img.shape[:2]
+    ok = np.isfinite(q).all(axis=1) & (q[:, 0] > -60) & (q[:, 0] < W + 60) & (q[:, 1] > -60) & (q[:, 1] < H + 60)
+    if ok.sum() < 2:
+        return
+    # keep the longest run of valid points (the thread may leave the image at either end)
+    idx = np.flatnonzero(ok)
+    q, u, z = q[idx], u[idx], p_cam[idx, 2]
+    seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    r_px = 0.5 * spec.diameter_mm * cam.fx_px / z
+    sigma = math.sqrt(sc.blur_sigma_px ** 2 + 1.0 / 12.0)
+    reach = float(r_px.max()) + 5.0 * sigma + 1.5
+
+    mask = np.zeros((H, W), np.uint8)
+    cv2.polylines(mask, [np.round(q * 16).astype(np.int32)], False, 255, int(math.ceil(2 * reach)) + 2,
+                  cv2.LINE_8, shift=4)
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return
+    pix = np.stack([xs, ys], axis=1).astype(np.float64)
+    _, j = cKDTree(q).query(pix)
+    # exact foot point on the two segments around the nearest vertex
+    best_d = np.full(len(pix), np.inf)
+    best_a = np.zeros(len(pix))
+    best_r = np.zeros(len(pix))
+    for j0 in (np.maximum(j - 1, 0), np.minimum(j, len(q) - 2)):
+        a, b = q[j0], q[j0 + 1]
+        ab = b - a
+        L2 = np.maximum((ab * ab).sum(1), 1e-18)
+        t = np.clip(((pix - a) * ab).sum(1) / L2, 0.0, 1.0)
+        foot = a + t[:, None] * ab
+        d = np.linalg.norm(pix - foot, axis=1)
+        better = d < best_d
+        best_d = np.where(better, d, best_d)
+        best_a = np.where(better, arc[j0] + t * np.sqrt(L2), best_a)
+        best_r = np.where(better, r_px[j0] + t * (r_px[j0 + 1] - r_px[j0]), best_r)
+    near = best_d < reach
+    xs, ys, d, a, r = xs[near], ys[near], best_d[near], best_a[near], best_r[near]
+
+    def box(x: NDArray[np.float64], lo: float | NDArray[np.float64], hi: float | NDArray[np.float64]):
+        return ndtr((x - lo) / sigma) - ndtr((x - hi) / sigma)
+
+    cross = box(d, -r, r)
+    a_end0 = np.interp(u0, u, arc, left=-1e9)  # thread ends (far outside if the end left the image)
+    a_end1 = np.interp(u1, u, arc, right=1e9)
+    cover = cross * box(a, a_end0, a_end1)
+    half = spec.marker_length_mm / 2.0
+    m = np.zeros_like(a)
+    for uk in spec.u_markers_mm:
+        if uk + half < u[0] or uk - half > u[-1]:
+            continue
+        m += box(a, np.interp(uk - half, u, arc, left=-1e9), np.interp(uk + half, u, arc, right=1e9))
+    m = np.clip(m, 0.0, 1.0)
+    col = (np.asarray(spec.thread_bgr, np.float32)[None, :] * (1 - m)[:, None]
+           + np.asarray(spec.marker_bgr, np.float32)[None, :] * m[:, None])
+    c = cover[:, None].astype(np.float32)
+    img[ys, xs] = img[ys, xs] * (1 - c) + c * col
+
+
+def _render_occluders(img: NDArray[np.float32], sc: Scenario, frame: int, view: str) -> None:
+    H, W = img.shape[:2]
+    for oc in sc.occluders:
+        if not (oc.first_frame <= frame <= oc.last_frame) or view not in oc.views:
+            continue
+        cx, cy = oc.center_px
+        x0, x1 = int(max(cx - oc.radius_px - 2, 0)), int(min(cx + oc.radius_px + 3, W))
+        y0, y1 = int(max(cy - oc.radius_px - 2, 0)), int(min(cy + oc.radius_px + 3, H))
+        if x0 >= x1 or y0 >= y1:
+            continue
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        cov = np.clip(oc.radius_px - np.hypot(xx - cx, yy - cy) + 0.5, 0.0, 1.0)[..., None].astype(np.float32)
+        img[y0:y1, x0:x1] = img[y0:y1, x0:x1] * (1 - cov) + cov * np.asarray(oc.bgr, np.float32)
+
+
+def render_view(sc: Scenario, frame: int, view: str, *, quantize: bool = True) -> NDArray[np.uint8]:
+    """Render one view (``"left"`` or ``"right"``) of ``frame``: (H, W, 3) uint8 BGR
+    (float32 without rounding when ``quantize`` is False: for checking the geometry itself)."""
+    if view not in VIEWS:
+        raise InputError(f"view must be 'left' or 'right', got {view!r}")
+    if not 0 <= frame < sc.n_frames:
+        raise InputError(f"frame {frame} outside the scenario's 0..{sc.n_frames - 1}")
+    cam = getattr(sc.rig, view)
+    T_cam_left = np.eye(4) if view == "left" else sc.rig.T_right_left
+    img = _background(sc, view).copy()
+    _render_suture(img, cam, T_cam_left, sc, frame)
+    _render_occluders(img, sc, frame, view)
+    rng = np.random.default_rng([sc.seed, frame, VIEWS.index(view)])
+    if sc.flicker:
+        img *= np.float32(1.0 + sc.flicker * rng.standard_normal())
+    if sc.noise_grey:
+        img += np.float32(sc.noise_grey) * rng.standard_normal(img.shape, dtype=np.float32)
+    np.clip(img, 0, 255, out=img)
+    return np.rint(img).astype(np.uint8) if quantize else img
+
+
+def render_frame(sc: Scenario, frame: int, *, views: tuple[str, ...] = VIEWS) -> RenderedFrame:
+    """Render ``frame`` of a scenario (both views by default; ``views=("left",)`` for mono work)."""
+    left = render_view(sc, frame, "left")
+    right = render_view(sc, frame, "right") if "right" in views else None
+    return RenderedFrame(left, right, frame_truth(sc, frame))
