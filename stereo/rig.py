@@ -1,0 +1,175 @@
+"""A calibrated stereo rig: two mrcal camera models, the left camera being the reference frame.
+
+Frames, units and names: ``docs/conventions.md``. ``T_left_right`` maps a point from the right
+camera frame into the left camera frame (``p_left = T_left_right @ p_right``); lengths in mm.
+
+There are no default intrinsics, ever: a rig comes from files written by ``calib`` (or by the
+synthetic renderer, ``SyntheticRig.write_cameramodels``) or from two explicit models.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mrcal
+import numpy as np
+from numpy.typing import NDArray
+
+from mono_core.errors import InputError
+
+log = logging.getLogger(__name__)
+
+LEFT_FILE = "left.cameramodel"
+RIGHT_FILE = "right.cameramodel"
+CALIBRATION_FILE = "calibration.json"
+
+#: tolerance on the left model's extrinsics: rotation (rad) and translation (mm) from identity
+_IDENTITY_TOL = 1e-9
+
+
+def _Rt_to_T(Rt: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(4, 3) mrcal Rt -> (4, 4) homogeneous transform."""
+    T = np.eye(4)
+    T[:3, :3] = Rt[:3, :]
+    T[:3, 3] = Rt[3, :]
+    return T
+
+
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """A calibrated stereo pair; the left camera is the reference frame.
+
+    Attributes
+    ----------
+    left, right : mrcal.cameramodel
+        The two models. ``left`` has identity extrinsics; ``right`` stores ``rt_cam_ref`` =
+        ``T_right_left``.
+    imagersize : tuple of int
+        ``(width_px, height_px)`` of each view (both views have the same size).
+    T_left_right : (4, 4) float64
+        Pose of the right camera in the left camera frame: ``p_left = T_left_right @ p_right``
+        (homogeneous, mm).
+    baseline_mm : float
+        Distance between the two camera centres (mm).
+    calibration : dict or None
+        The contents of ``calibration.json`` when present (free-form report from ``calib``).
+    source : str or None
+        Directory the rig was loaded from (for messages), or None.
+    """
+
+    left: Any
+    right: Any
+    imagersize: tuple[int, int]
+    T_left_right: NDArray[np.float64]
+    baseline_mm: float
+    calibration: dict | None = None
+    source: str | None = None
+    T_right_left: NDArray[np.float64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_left_right, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise InputError(f"T_left_right must be a finite (4, 4) array, got shape {T.shape}")
+        R = T[:3, :3]
+        if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6:
+            raise InputError("T_left_right: the rotation part is not orthonormal")
+        Ti = np.eye(4)
+        Ti[:3, :3] = R.T
+        Ti[:3, 3] = -R.T @ T[:3, 3]
+        T.setflags(write=False)
+        Ti.setflags(write=False)
+        object.__setattr__(self, "T_left_right", T)
+        object.__setattr__(self, "T_right_left", Ti)
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_models(cls, left: Any, right: Any, *, calibration: dict | None = None,
+                    source: str | None = None) -> "Rig":
+        """Build a rig from two ``mrcal.cameramodel`` objects (validated).
+
+        Raises
+        ------
+        InputError
+            When the left model's extrinsics are not identity, the image sizes differ, or the
+            baseline is zero.
+        """
+        where = f" in {source}" if source else ""
+        rt_left = np.asarray(left.extrinsics_rt_fromref(), dtype=np.float64)
+        if np.max(np.abs(rt_left)) > _IDENTITY_TOL:
+            raise InputError(f"{LEFT_FILE}{where}: the left camera must be the reference frame "
+                             f"(identity extrinsics), got rt_cam_ref={rt_left.tolist()}")
+        size_l = tuple(int(v) for v in left.imagersize())
+        size_r = tuple(int(v) for v in right.imagersize())
+        if size_l != size_r:
+            raise InputError(f"rig{where}: image sizes differ: left {size_l}, right {size_r}")
+        T_left_right = _Rt_to_T(np.asarray(right.extrinsics_Rt_toref(), dtype=np.float64))
+        baseline_mm = float(np.linalg.norm(T_left_right[:3, 3]))
+        if not baseline_mm > 0.0:
+            raise InputError(f"{RIGHT_FILE}{where}: zero baseline (right camera at the left camera centre)")
+        return cls(left=left, right=right, imagersize=(size_l[0], size_l[1]), T_left_right=T_left_right,
+                   baseline_mm=baseline_mm, calibration=calibration, source=source)
+
+    @classmethod
+    def load(cls, dirpath: str | Path) -> "Rig":
+        """Read ``left.cameramodel``, ``right.cameramodel`` and, if present, ``calibration.json``.
+
+        Parameters
+        ----------
+        dirpath : str or Path
+            The rig directory (as written by ``calib`` or ``SyntheticRig.write_cameramodels``).
+
+        Raises
+        ------
+        InputError
+            Naming the file when it is missing or invalid, or when the models are inconsistent.
+        """
+        d = Path(dirpath)
+        if not d.is_dir():
+            raise InputError(f"rig directory {str(d)!r} does not exist or is not a directory")
+        models = []
+        for name in (LEFT_FILE, RIGHT_FILE):
+            path = d / name
+            if not path.is_file():
+                raise InputError(f"rig: missing camera model file {str(path)!r}")
+            try:
+                models.append(mrcal.cameramodel(str(path)))
+            except Exception as exc:  # mrcal raises bare Exception on parse errors
+                raise InputError(f"rig: cannot read camera model {str(path)!r}: {exc}") from exc
+        calibration = None
+        cpath = d / CALIBRATION_FILE
+        if cpath.exists():
+            try:
+                calibration = json.loads(cpath.read_text())
+            except (OSError, ValueError) as exc:
+                raise InputError(f"rig: cannot read {str(cpath)!r}: {exc}") from exc
+            if not isinstance(calibration, dict):
+                raise InputError(f"rig: {str(cpath)!r} must hold a JSON object, got {type(calibration).__name__}")
+        rig = cls.from_models(models[0], models[1], calibration=calibration, source=str(d))
+        log.info("loaded rig %s: %dx%d px, baseline %.3f mm, lens %s", d, *rig.imagersize, rig.baseline_mm,
+                 rig.left.intrinsics()[0])
+        return rig
+
+    # ------------------------------------------------------------------ checks
+    def check_image_size(self, width_px: int, height_px: int, *, source: str) -> None:
+        """Raise ``InputError`` unless a view of ``source`` is ``width_px`` x ``height_px``.
+
+        Parameters
+        ----------
+        width_px, height_px : int
+            Size of ONE view (for a side-by-side frame: half its width).
+        source : str
+            Name of the video/camera, used in the message.
+        """
+        if (int(width_px), int(height_px)) != tuple(self.imagersize):
+            raise InputError(f"{source}: view size {int(width_px)}x{int(height_px)} px does not match the rig "
+                             f"({self.imagersize[0]}x{self.imagersize[1]} px"
+                             f"{', ' + self.source if self.source else ''})")
+
+    @property
+    def has_optimization_inputs(self) -> bool:
+        """True when both models carry mrcal optimisation inputs (projection uncertainty available)."""
+        return self.left.optimization_inputs() is not None and self.right.optimization_inputs() is not None
