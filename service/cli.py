@@ -1,0 +1,350 @@
+"""The ``suture-strain`` command line: ``measure``, ``calibrate``, ``serve``, ``listen``, ``demo``, ``render``.
+
+A thin layer over the library. Units and frames (``docs/conventions.md``): lengths in mm (``_mm``) or px
+(``_px``), time in s, strain a dimensionless fraction in files (0.002 = 0.2 %) and percent only in
+human displays (progress, summary, plot, overlay); marker pixels are (x, y) in each view's own
+coordinates with (0, 0) the centre of the top-left pixel; 3D points in the left camera frame.
+
+Exit codes: 0 success, 2 bad input (argparse errors and every ``SutureStrainError``, reported as one line
+on stderr naming the problem), 130 interrupted (everything measured so far is in the output files).
+Only this module configures logging (``-v`` / ``-q``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+from mono_core.errors import InputError, SutureStrainError
+
+__all__ = ["build_parser", "main"]
+
+log = logging.getLogger("suture_strain")
+
+PROG = "suture-strain"
+EPILOG = ("Units: lengths in mm (or px where named), time in s; strain is a fraction in files "
+          "(0.002 = 0.2 %%) and percent on screen. Pixels are (x, y), (0, 0) = centre of the top-left pixel; "
+          "3D points are in the left camera frame (x right, y down, z forward). See docs/conventions.md.")
+
+# name -> (module, add_arguments, run, one-line help) of the delegated subcommands
+_DELEGATED = {
+    "calibrate": ("calib.cli", "add_arguments", "run",
+                  "calibrate a stereo rig from chessboard captures (writes left/right.cameramodel)"),
+    "serve": ("service.serve", "add_serve_arguments", "run_serve",
+              "measure a live or recorded source and publish suture_strain/v1 over Zenoh"),
+    "listen": ("service.listen", "add_listen_arguments", "run_listen",
+               "subscribe to strain samples over Zenoh and print them"),
+    "demo": ("service.demo", "add_demo_arguments", "run_demo",
+             "offline end-to-end demo on synthetic data (render, calibrate, serve, listen, summary)"),
+}
+
+
+# ---------------------------------------------------------------------------------------- types
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def _marker_pair(text: str) -> tuple[int, int]:
+    parts = text.split(",")
+    try:
+        i, j = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two marker indices I,J (0-based, along the suture), "
+                                         f"got {text!r}") from None
+    if i < 0 or j < 0 or i == j:
+        raise argparse.ArgumentTypeError(f"expected two different marker indices >= 0, got {text!r}")
+    return (min(i, j), max(i, j))
+
+
+def _suffix(*suffixes: str):
+    def check(text: str) -> str:
+        if not text.lower().endswith(suffixes):
+            raise argparse.ArgumentTypeError(f"expected a file name ending in {' or '.join(suffixes)}, got {text!r}")
+        return text
+    check.__name__ = "file" + "/".join(suffixes)
+    return check
+
+
+# ---------------------------------------------------------------------------------------- parser
+def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_argument_group("source (SRC: a video file, an image glob in quotes such as 'dir/*.png', "
+                               "or a camera index)")
+    src.add_argument("--left", metavar="SRC", help="left (or only) view")
+    src.add_argument("--right", metavar="SRC", help="right view (stereo; needs --left and --rig)")
+    src.add_argument("--sbs", metavar="SRC", help="side-by-side stereo: left view in the left half, right view "
+                                                    "in the right half (even width; needs --rig)")
+    src.add_argument("--fps", type=_positive_float, metavar="F",
+                     help="frame rate of image globs and of videos that state none (frames/s, default 30)")
+    src.add_argument("--max-frames", type=_positive_int, metavar="N", help="stop after N frames")
+    p.add_argument("--rig", metavar="DIR",
+                   help="calibrated rig directory (left.cameramodel, right.cameramodel); required for stereo, "
+                        "its image size must match each view")
+    p.add_argument("--out", required=True, metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson"),
+                   help="per-frame records, schema suture_strain/v1, one JSON object per line, flushed per frame")
+    ref = p.add_argument_group("reference (zero strain)")
+    ref.add_argument("--tare-frames", type=_positive_int, default=10, metavar="N",
+                     help="take the reference length from the first N frames with status ok (default 10)")
+    ref.add_argument("--reference-length-mm", type=_positive_float, metavar="L",
+                     help="reference length between the outermost tracked markers (mm; stereo), instead of tare "
+                          "frames, e.g. marker spacing x intervals")
+    ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
+                     help="mono only: reference visible length between the tracked markers (px)")
+    trk = p.add_argument_group("tracking")
+    trk.add_argument("--markers", type=_marker_pair, metavar="I,J",
+                     help="track between markers I and J (0-based along the suture; default: the outermost)")
+    trk.add_argument("--one-point", action="store_true",
+                     help="mono: one end of the suture is fixed; measure from the fixed point (Martell et al. "
+                          "one-point tracking) instead of between two tracked markers")
+    out = p.add_argument_group("more outputs")
+    out.add_argument("--csv", metavar="FILE.csv", type=_suffix(".csv"), help="scalar fields, one row per frame")
+    out.add_argument("--plot", metavar="FILE.png", type=_suffix(".png"),
+                     help="strain (%%) vs time (s) with the +-1 sigma band")
+    out.add_argument("--overlay", metavar="FILE.avi", type=_suffix(".avi"),
+                     help="MJPG video with the line, numbered markers and the live strain (%%)")
+
+
+def _add_render_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", required=True, metavar="NAME",
+                   help="scenario: paper, oblique, rigid or still (see service.synthetic)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
+    p.add_argument("--frames", type=_positive_int, metavar="N", help="number of frames (default: the preset's)")
+    p.add_argument("--layout", choices=("sbs", "pair", "png"), default="sbs",
+                   help="sbs: one side-by-side video; pair: left and right videos; png: PNG sequences")
+    p.add_argument("--codec", choices=("FFV1", "MJPG"), default="FFV1", help="video codec (FFV1 is lossless)")
+    p.add_argument("--mono", action="store_true", help="left view only (with --layout pair or png)")
+    p.add_argument("--fps", type=_positive_float, default=30.0, metavar="F", help="frames/s (default 30)")
+    p.add_argument("--noise-grey", type=_non_negative_float, metavar="G",
+                   help="sensor noise, 1-sigma grey levels (0-255 scale)")
+    p.add_argument("--seed", type=int, metavar="S", help="random seed of the scene")
+
+
+def _delegated(name: str):
+    """(add_arguments, run) of a delegated subcommand, or a str saying why it is not available."""
+    module, add, run, _ = _DELEGATED[name]
+    try:
+        mod = importlib.import_module(module)
+        return getattr(mod, add), getattr(mod, run)
+    except (ImportError, AttributeError) as exc:
+        log.debug("subcommand %s unavailable: %r", name, exc)
+        return f"the '{name}' subcommand is not available yet ({module}: {exc})"
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; a delegated subcommand's own arguments are only loaded when it is ``command``."""
+    p = argparse.ArgumentParser(prog=PROG, description="Strain of a marked surgical suture from a (stereo) "
+                                "endoscope video, measured in real time.", epilog=EPILOG)
+    verb = p.add_mutually_exclusive_group()
+    verb.add_argument("-v", "--verbose", action="count", default=0, help="more log output (debug)")
+    verb.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only, no progress")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    m = sub.add_parser("measure", help="measure strain from a video/image sequence/camera into JSONL",
+                       description="Measure the strain of a marked suture, frame by frame. Mono (--left only): "
+                                   "visible (in-image) strain. Stereo (--rig with --right or --sbs): total 3D "
+                                   "strain.", epilog=EPILOG)
+    _add_measure_arguments(m)
+    m.set_defaults(func=run_measure)
+    for name, (_, _, _, help_) in _DELEGATED.items():
+        sp = sub.add_parser(name, help=help_, description=help_, epilog=EPILOG)
+        if name == command:
+            got = _delegated(name)
+            if isinstance(got, str):
+                sp.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+                sp.set_defaults(func=_unavailable(got))
+            else:
+                got[0](sp)
+                sp.set_defaults(func=got[1])
+    r = sub.add_parser("render", help="write a synthetic scenario (video + truth.jsonl + rig/) to disk",
+                       description="Render a synthetic scenario of service.synthetic: video(s), ground truth "
+                                   "JSONL (strain as a fraction, markers in mm and px) and the true rig.",
+                       epilog=EPILOG)
+    _add_render_arguments(r)
+    r.set_defaults(func=run_render)
+    return p
+
+
+def _unavailable(message: str):
+    def run(args: argparse.Namespace) -> int:
+        print(f"{PROG}: {message}", file=sys.stderr)
+        return 2
+    return run
+
+
+# ---------------------------------------------------------------------------------------- commands
+class _Progress:
+    """Frames done and rate on stderr, at most every ``every_s`` seconds."""
+
+    def __init__(self, total: int | None, *, enabled: bool, every_s: float = 2.0) -> None:
+        self.total, self.enabled, self.every_s = total, enabled, every_s
+        self.t0 = self.last = time.monotonic()
+
+    def update(self, done: int, summary) -> None:
+        now = time.monotonic()
+        if not self.enabled or now - self.last < self.every_s:
+            return
+        self.last = now
+        rate = done / max(now - self.t0, 1e-9)
+        of = f"/{self.total}" if self.total else ""
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(summary.counts.items()))
+        print(f"{PROG}: {done}{of} frames, {rate:.1f} frames/s ({counts})", file=sys.stderr, flush=True)
+
+
+def run_measure(args: argparse.Namespace) -> int:
+    """The ``measure`` subcommand (see ``suture-strain measure --help``)."""
+    from service.outputs import Outputs
+    from service.pipeline import Pipeline
+    from service.sources import open_source
+
+    stereo = args.right is not None or args.sbs is not None
+    if args.sbs is not None and (args.left is not None or args.right is not None):
+        raise InputError("--sbs excludes --left/--right")
+    if args.right is not None and args.left is None:
+        raise InputError("--right needs --left")
+    if args.sbs is None and args.left is None:
+        raise InputError("no source: give --left SRC (mono), --left SRC --right SRC or --sbs SRC (stereo)")
+    if stereo and args.rig is None:
+        raise InputError("stereo measurement (--right or --sbs) needs a calibrated rig: --rig DIR")
+    if not stereo and args.rig is not None:
+        raise InputError("--rig is for stereo: give --right SRC or --sbs SRC as well (mono needs no rig)")
+    if args.reference_length_mm is not None and args.reference_length_px is not None:
+        raise InputError("give --reference-length-mm (stereo) or --reference-length-px (mono), not both")
+    if stereo and args.reference_length_px is not None:
+        raise InputError("--reference-length-px is for mono; in stereo give --reference-length-mm")
+    if stereo and args.one_point:
+        raise InputError("--one-point is a mono tracking mode; stereo measures between tracked markers")
+
+    with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps) as src:
+        name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
+        rig = None
+        if stereo:
+            from stereo.rig import Rig
+            rig = Rig.load(args.rig)
+            rig.check_image_size(*src.frame_size, source=name)
+        with Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
+                     title=f"suture strain: {name}") as outs:
+            pipe = Pipeline(rig=rig, tare_frames=args.tare_frames,
+                            reference_length_mm=args.reference_length_mm,
+                            reference_length_px=args.reference_length_px,
+                            one_point=args.one_point, markers=args.markers, fps=src.fps)
+            total = src.frame_count
+            if args.max_frames is not None:
+                total = args.max_frames if total is None else min(total, args.max_frames)
+            progress = _Progress(total, enabled=not args.quiet)
+            interrupted = False
+            try:
+                for frame in src:
+                    outs.write(frame, pipe.process(frame))
+                    done = frame.index + 1
+                    progress.update(done, pipe.summary())
+                    if args.max_frames is not None and done >= args.max_frames:
+                        break
+            except KeyboardInterrupt:
+                interrupted = True
+        summary = pipe.summary()
+        ended = src.end_reason
+    if not args.quiet:
+        print(f"{PROG}: {summary.describe()}", file=sys.stderr)
+        print(f"{PROG}: wrote {args.out}", file=sys.stderr)
+    if ended:
+        print(f"{PROG}: warning: {ended}; every frame before it was measured and written", file=sys.stderr)
+    if interrupted:
+        print(f"{PROG}: interrupted; {summary.frames} frames written to {args.out}", file=sys.stderr)
+        return 130
+    return 0
+
+
+def run_render(args: argparse.Namespace) -> int:
+    """The ``render`` subcommand: ``service.synthetic.write_scenario``."""
+    from service.synthetic import preset, write_scenario
+
+    overrides = {}
+    if args.noise_grey is not None:
+        overrides["noise_grey"] = args.noise_grey
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    sc = preset(args.preset, fps=args.fps, n_frames=args.frames, **overrides)
+    if args.mono and args.layout == "sbs":
+        raise InputError("--mono needs --layout pair or png (a side-by-side video has two views)")
+    t0 = time.monotonic()
+    paths = write_scenario(sc, args.out, layout=args.layout, codec=args.codec,
+                           views=("left",) if args.mono else ("left", "right"))
+    if not args.quiet:
+        for key, path in sorted(paths.items()):
+            print(f"{PROG}: {key}: {path}", file=sys.stderr)
+        print(f"{PROG}: rendered {sc.n_frames} frames of preset {args.preset!r} in "
+              f"{time.monotonic() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- main
+def _command_of(argv: Sequence[str]) -> str | None:
+    for a in argv:
+        if not a.startswith("-"):
+            return a
+    return None
+
+
+def _configure_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        if getattr(h, "_suture_strain", False):
+            root.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(name)s: %(levelname)s: %(message)s"))
+    handler._suture_strain = True  # type: ignore[attr-defined]
+    root.addHandler(handler)
+    root.setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``suture-strain`` console script; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_of(argv))
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code or 0)
+    _configure_logging(args.verbose, args.quiet)
+    try:
+        return int(args.func(args) or 0)
+    except SutureStrainError as exc:
+        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""The command line on bad input: exit code 2 and one message naming the problem; help states units."""
+
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from service.cli import main
+
+
+def _run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_help_states_units(capsys):
+    code, out, _ = _run(capsys, "--help")
+    assert code == 0
+    for cmd in ("measure", "calibrate", "serve", "listen", "demo", "render"):
+        assert cmd in out
+    code, out, _ = _run(capsys, "measure", "--help")
+    assert code == 0
+    flat = " ".join(out.split())
+    assert "(mm" in flat and "(px)" in flat and "frames/s" in flat and "left camera frame" in flat
+
+
+@pytest.mark.parametrize(("argv", "match"), [
+    (["measure", "--left", "x.avi"], "--out"),                                   # missing required
+    (["measure", "--left", "x.avi", "--out", "o.txt"], "--out.*jsonl"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--tare-frames", "0"], "--tare-frames.*positive"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--tare-frames", "ten"], "--tare-frames.*'ten'"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--reference-length-mm", "-3"],
+     "--reference-length-mm.*'-3'"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--reference-length-mm", "nan"],
+     "--reference-length-mm.*'nan'"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--markers", "3"], "--markers.*'3'"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--markers", "2,2"], "--markers.*'2,2'"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--plot", "p.jpg"], "--plot.*png"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--overlay", "o.mp4"], "--overlay.*avi"),
+    (["render", "--preset", "paper", "--out", "d", "--layout", "mkv"], "--layout"),
+    (["nonsense"], "invalid choice"),
+    (["-v", "-q", "measure"], "not allowed with"),
+])
+def test_argparse_errors_exit_2_naming_the_option(capsys, argv, match):
+    code, _, err = _run(capsys, *argv)
+    assert code == 2
+    assert re.search(match, err), err
+
+
+def _pngs(d, n, w=64, h=48):
+    d.mkdir()
+    for i in range(n):
+        cv2.imwrite(str(d / f"{i:03d}.png"), np.full((h, w, 3), 100, np.uint8))
+    return str(d / "*.png")
+
+
+def test_source_and_option_errors_exit_2_naming_the_problem(capsys, tmp_path):
+    out = str(tmp_path / "o.jsonl")
+    cases = [
+        (["--left", str(tmp_path / "missing.avi")], "missing.avi.*no such file"),
+        (["--left", str(tmp_path / "none" / "*.png")], r"none/\*\.png.*matches no file"),
+        (["--sbs", _pngs(tmp_path / "odd", 2, w=65), "--rig", str(tmp_path)], "width 65 px is odd"),
+        (["--left", _pngs(tmp_path / "a", 2), "--right", _pngs(tmp_path / "b", 2)], "needs a calibrated rig"),
+        (["--left", _pngs(tmp_path / "c", 2), "--rig", str(tmp_path)], "--rig is for stereo"),
+        (["--sbs", "x.avi", "--left", "y.avi"], "--sbs excludes"),
+        (["--right", "y.avi"], "--right needs --left"),
+        (["--sbs", _pngs(tmp_path / "d", 2), "--rig", str(tmp_path / "norig")], "norig"),
+        (["--sbs", _pngs(tmp_path / "e", 2), "--rig", str(tmp_path), "--one-point"], "--one-point"),
+    ]
+    for argv, match in cases:
+        code, _, err = _run(capsys, "measure", *argv, "--out", out)
+        assert code == 2, (argv, err)
+        lines = [ln for ln in err.splitlines() if ln.startswith("suture-strain measure: error:")]
+        assert len(lines) == 1 and re.search(match, lines[0]), (argv, err)
+        assert "Traceback" not in err
+
+
+def test_unwritable_output_is_named(capsys, tmp_path):
+    pytest.importorskip("mono_core.tracker")
+    code, _, err = _run(capsys, "measure", "--left", _pngs(tmp_path / "a", 2), "--out",
+                        str(tmp_path / "no" / "such" / "dir" / "o.jsonl"), "--plot", str(tmp_path / "x" / "p.png"))
+    assert code == 2 and "p.png" in err
