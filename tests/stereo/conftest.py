@@ -71,3 +71,11 @@ def rig(synth_rig: SyntheticRig, tmp_path_factory: pytest.TempPathFactory) -> Ri
     d = tmp_path_factory.mktemp("rig")
     synth_rig.write_cameramodels(d)
     return Rig.load(d)
+
+
+@pytest.fixture(scope="session")
+def h():
+    """The helpers above, for the test modules (tests/ is not a package)."""
+    import types
+
+    return types.SimpleNamespace(Obs=Obs, make_obs=make_obs, lost_obs=lost_obs, suture_points=suture_points)

@@ -1,0 +1,200 @@
+"""stereo.estimator / geometry / correspondence on synthetic markers projected through the renderer's rig.
+
+Ground truth: straight sutures 15-55 degrees out of the image plane at 55-70 mm depth, projected with
+``SyntheticRig.project`` (distorting lenses), plus Gaussian pixel noise of known sigma.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from mono_core.errors import InputError
+from stereo import geometry as geo
+from stereo.estimator import StereoStrainEstimator
+
+F_PX, B_MM = 1100.0, 5.5
+
+
+def noisy(q, rng, sigma_along, sigma_perp):
+    d = q[-1] - q[0]
+    d = d / np.linalg.norm(d)
+    n = np.array([-d[1], d[0]])
+    return q + rng.normal(0, sigma_along, (len(q), 1)) * d + rng.normal(0, sigma_perp, (len(q), 1)) * n
+
+
+def pair(h, synth_rig, P, rng, sigma, sigma_perp=None):
+    sp = sigma if sigma_perp is None else sigma_perp
+    ql, qr = synth_rig.project(P)
+    return h.make_obs(noisy(ql, rng, sigma, sp), sigma), h.make_obs(noisy(qr, rng, sigma, sp), sigma)
+
+
+@pytest.mark.parametrize("angle_deg", [15.0, 35.0, 55.0])
+@pytest.mark.parametrize("depth_mm", [55.0, 70.0])
+def test_triangulated_markers_3d_error(h, rig, synth_rig, angle_deg, depth_mm):
+    rng = np.random.default_rng(1)
+    sigma = 0.1
+    P = h.suture_points(angle_deg=angle_deg, depth_mm=depth_mm, azimuth_deg=60.0)
+    est = StereoStrainEstimator(rig, reference_length_mm=40.0, method="points")
+    errs = []
+    for i in range(20):
+        m = est.update(*pair(h, synth_rig, P, rng, sigma), t_s=i)
+        assert m.status == "ok", m.reason
+        errs.append(np.linalg.norm(m.markers_mm - P, axis=-1))
+    # depth dominates: sigma_z = z^2 / (f b) * sqrt(2) sigma (markers are up to ~16 mm deeper than the centre)
+    z = depth_mm + 20.0 * math.sin(math.radians(angle_deg))
+    sigma_z = z**2 / (F_PX * B_MM) * math.sqrt(2) * sigma
+    rms = float(np.sqrt(np.mean(np.square(errs))))
+    assert rms < 1.5 * sigma_z
+    assert m.angle_deg == pytest.approx(angle_deg, abs=2.0)
+    assert m.residual_px < 3 * sigma
+
+
+def test_strain_error_within_noise(h, rig, synth_rig):
+    rng = np.random.default_rng(2)
+    est = StereoStrainEstimator(rig, reference_length_mm=40.0, perp_sigma_px=0.02)
+    errs, sigmas = [], []
+    for i in range(60):
+        strain = 0.01 * (i % 3)
+        P = h.suture_points(angle_deg=40.0, depth_mm=62.0, azimuth_deg=70.0, strain=strain)
+        m = est.update(*pair(h, synth_rig, P, rng, 0.1, 0.02), t_s=i)
+        assert m.status == "ok", m.reason
+        errs.append(m.strain - strain)
+        sigmas.append(m.strain_sigma)
+        assert len(m.segment_strains) == 4
+    errs, sig = np.array(errs), float(np.mean(sigmas))
+    assert sig < 0.0005  # 0.05 % strain at 0.1 px along-line noise
+    assert np.sqrt(np.mean(errs**2)) < 1.5 * sig
+    assert abs(errs.mean()) < 4 * sig / math.sqrt(len(errs))
+
+
+@pytest.mark.parametrize("motion", ["translate", "rotate", "depth"])
+def test_rigid_motion_gives_zero_strain(h, rig, synth_rig, motion):
+    """Noise-free: exact; the suture moves 10 mm / rotates 30 deg out of plane / goes 20 mm deeper."""
+    est = StereoStrainEstimator(rig, tare_frames=1)
+    for k in range(6):
+        f = k / 5
+        if motion == "translate":
+            P = h.suture_points(angle_deg=30.0, depth_mm=60.0, centre_xy_mm=(10.0 * f - 5.0, 0.0), azimuth_deg=70.0)
+        elif motion == "rotate":
+            P = h.suture_points(angle_deg=15.0 + 30.0 * f, depth_mm=62.0, azimuth_deg=70.0)
+        else:
+            P = h.suture_points(angle_deg=30.0, depth_mm=55.0 + 20.0 * f, azimuth_deg=70.0)
+        ql, qr = synth_rig.project(P)
+        m = est.update(h.make_obs(ql, 0.05), h.make_obs(qr, 0.05), t_s=k)
+        assert m.status == ("tare" if k == 0 else "ok"), m.reason
+        if k:
+            assert abs(m.strain) < 1e-6
+            assert m.length_mm == pytest.approx(40.0, abs=1e-4)
+
+
+def test_uncertainty_coverage_monte_carlo(h, rig, synth_rig):
+    """|error| < 2 sigma in 90-98 % of frames over random poses (independent frames: exact reference)."""
+    rng = np.random.default_rng(3)
+    est = StereoStrainEstimator(rig, reference_length_mm=40.0)
+    inside = []
+    for i in range(300):
+        strain = rng.uniform(0.0, 0.02)
+        P = h.suture_points(angle_deg=rng.uniform(15, 55), depth_mm=rng.uniform(55, 70), strain=strain,
+                          azimuth_deg=rng.uniform(0, 180), centre_xy_mm=tuple(rng.uniform(-4, 4, 2)))
+        sigma = rng.uniform(0.05, 0.3)
+        m = est.update(*pair(h, synth_rig, P, rng, sigma, sigma * rng.uniform(0.1, 1.0)), t_s=i)
+        if m.status == "ok":
+            inside.append(abs(m.strain - strain) < 2 * m.strain_sigma)
+    assert len(inside) > 250
+    assert 0.90 <= np.mean(inside) <= 0.98
+
+
+def test_points_versus_line_constraint(h, rig, synth_rig):
+    """Which 3D solver is more accurate, and by how much: each method's error matches its predicted sigma,
+    and the per-frame choice (auto) is at least as good as the better one."""
+    rms, pred = {}, {}
+    for method in ("points", "line", "auto"):
+        rng = np.random.default_rng(4)
+        est = StereoStrainEstimator(rig, reference_length_mm=40.0, method=method, perp_sigma_px=0.02)
+        e, s = [], []
+        for i in range(150):
+            P = h.suture_points(angle_deg=35.0, depth_mm=60.0, azimuth_deg=80.0)
+            m = est.update(*pair(h, synth_rig, P, rng, 0.2, 0.02), t_s=i)
+            assert m.status == "ok"
+            assert m.method == ("points" if method == "points" else "line")
+            e.append(m.strain)
+            s.append(m.strain_sigma)
+        rms[method], pred[method] = float(np.sqrt(np.mean(np.square(e)))), float(np.mean(s))
+        assert rms[method] == pytest.approx(pred[method], rel=0.25)
+    assert pred["line"] < pred["points"]
+    assert rms["auto"] <= 1.1 * min(rms["points"], rms["line"])
+
+
+def test_statuses(h, rig, synth_rig):
+    rng = np.random.default_rng(5)
+    P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0)
+    est = StereoStrainEstimator(rig, tare_frames=2)
+    ol, orr = pair(h, synth_rig, P, rng, 0.1)
+    assert est.update(ol, h.lost_obs(), 0.0).status == "one_view"
+    assert est.update(h.lost_obs(), h.lost_obs(), 0.0).status == "lost"
+    slack = h.make_obs(orr.markers_px, 0.1, status="slack", reason="curved")
+    m = est.update(ol, slack, 0.0)
+    assert m.status == "slack" and m.strain is None
+    assert [est.update(*pair(h, synth_rig, P, rng, 0.1), t_s=i).status for i in range(3)] == ["tare", "tare", "ok"]
+    # right view shifted off the epipolar lines by 15 px: mismatch, no strain
+    bad = h.make_obs(orr.markers_px + [0.0, 15.0], 0.1)
+    m = est.update(ol, bad, 1.0)
+    assert m.status == "mismatch" and m.strain is None and "epipolar" in m.reason
+
+
+def test_reversed_order_and_marker_in_one_view(h, rig, synth_rig):
+    rng = np.random.default_rng(6)
+    P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0, strain=0.01)
+    est = StereoStrainEstimator(rig, reference_length_mm=40.0 * 1.0)
+    ol, orr = pair(h, synth_rig, P, rng, 0.05)
+    ref = est.update(ol, orr, 0.0)
+    rev = h.make_obs(orr.markers_px[::-1], 0.05, ids=np.arange(10, 15))
+    m = est.update(ol, rev, 1.0)
+    assert m.status == "ok"
+    np.testing.assert_allclose(m.markers_mm, ref.markers_mm, atol=1e-9)
+    np.testing.assert_allclose(m.markers_px_right, orr.markers_px, atol=0)
+    # the last marker hidden in the right view: reported, and strain from the remaining span
+    m = est.update(ol, h.make_obs(orr.markers_px[:-1], 0.05), 2.0)
+    assert m.status == "ok" and "one view only" in m.reason and "left [4]" in m.reason
+    assert len(m.markers_mm) == 4
+    assert m.strain == pytest.approx(0.01, abs=4 * m.strain_sigma)
+
+
+def test_retare(h, rig, synth_rig):
+    est = StereoStrainEstimator(rig, tare_frames=1)
+    px_len = []
+    for k, strain in enumerate([0.0, 0.01]):
+        ql, qr = synth_rig.project(h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0, strain=strain))
+        m = est.update(h.make_obs(ql, 0.05), h.make_obs(qr, 0.05), t_s=k)
+        px_len.append(np.linalg.norm(ql[-1] - ql[0]))
+    assert m.strain == pytest.approx(0.01, abs=1e-6)
+    assert m.visible_strain_left == pytest.approx(px_len[1] / px_len[0] - 1.0, abs=1e-12)
+    est.tare()
+    assert est.update(h.make_obs(ql, 0.05), h.make_obs(qr, 0.05), t_s=2).status == "tare"
+    m = est.update(h.make_obs(ql, 0.05), h.make_obs(qr, 0.05), t_s=3)
+    assert abs(m.strain) < 1e-6
+
+
+def test_bad_input(h, rig, synth_rig):
+    with pytest.raises(InputError, match="method"):
+        StereoStrainEstimator(rig, method="magic")
+    with pytest.raises(InputError, match="reference_length_mm"):
+        StereoStrainEstimator(rig, reference_length_mm=-1.0)
+    est = StereoStrainEstimator(rig)
+    ql, qr = synth_rig.project(h.suture_points(angle_deg=30.0, depth_mm=60.0))
+    with pytest.raises(InputError, match="sigma_px"):
+        est.update(h.make_obs(ql, 0.0), h.make_obs(qr, 0.1), 0.0)
+    with pytest.raises(InputError, match=r"markers_px must have shape"):
+        est.update(h.make_obs(ql, 0.1), h.Obs("ok", "", qr[:, 0], np.arange(5), np.full(5, 0.1), np.zeros(3),
+                                               np.array([1.0, 0.0])), 0.0)
+
+
+def test_epipolar_distance_is_pixels(h, rig, synth_rig):
+    P = h.suture_points(angle_deg=30.0, depth_mm=60.0)
+    ql, qr = synth_rig.project(P)
+    xyl = geo.unproject_xy(rig.left, ql)
+    d0 = geo.epipolar_distance_px(rig, xyl, geo.unproject_xy(rig.right, qr))
+    d5 = geo.epipolar_distance_px(rig, xyl, geo.unproject_xy(rig.right, qr + [0.0, 5.0]))
+    assert np.max(d0) < 1e-6
+    np.testing.assert_allclose(d5, 5.0, atol=0.3)  # first order through the distorting lens
