@@ -61,9 +61,10 @@ class StrainClient:
         Endpoints of a router or a ``serve`` peer (default ``tcp/127.0.0.1:7447``).
     key_prefix : str, optional
         A custom prefix used by ``serve --key-prefix`` (then ``rig_id`` is informative only).
-    mode : {"peer", "client"}
-        Session mode; ``peer`` (default) keeps retrying when the endpoint is not up yet,
-        ``client`` fails at once if it cannot connect.
+    mode : {"client", "peer"}
+        Session mode; ``client`` (default) works with a router or a ``serve`` peer in between.
+    connect_timeout_s : float
+        How long :meth:`open` waits for the endpoint (s); then :class:`ClientError`.
     zenoh_config : str or Path, optional
         A full Zenoh configuration (e.g. TLS ``root_ca_certificate``), options layered on top.
     queue_size : int
@@ -76,16 +77,18 @@ class StrainClient:
         connect: Sequence[str] = DEFAULT_CONNECT,
         *,
         key_prefix: str | None = None,
-        mode: str = "peer",
+        mode: str = "client",
         zenoh_config: str | Path | None = None,
         queue_size: int = 4096,
+        connect_timeout_s: float = 5.0,
     ) -> None:
         if rig_id != "*" and not _RIG_ID_RE.match(rig_id):
             raise InputError(f"rig_id: expected a rig name or '*', got {rig_id!r}")
         self.rig_id = rig_id
         self.prefix = key_prefix.strip("/") if key_prefix else f"suture_strain/{rig_id}/v1"
         self._root = "custom" if key_prefix else "suture_strain"
-        self._conf = build_config(mode=mode, connect=list(connect), config_file=zenoh_config)
+        self._conf = build_config(mode=mode, connect=list(connect), config_file=zenoh_config,
+                                  connect_timeout_s=connect_timeout_s)
         self._session: zenoh.Session | None = None
         self._subs: list[Any] = []
         self._queue: queue.Queue[Sample] = queue.Queue(maxsize=queue_size)
@@ -180,8 +183,8 @@ class StrainClient:
     def samples(self, *, timeout_s: float | None = None, topic: str = "strain") -> Iterator[Sample]:
         """Iterate over arriving samples; stops when none arrives for ``timeout_s`` seconds.
 
-        The subscription starts on the first call and stays for the client's lifetime, so
-        a second call resumes where the first one stopped.
+        The subscription is declared by the (first) call itself, not by the first ``next``, and
+        stays for the client's lifetime, so a second call resumes where the first one stopped.
 
         Parameters
         ----------
@@ -200,6 +203,9 @@ class StrainClient:
             with self._lock:
                 self._iter_sub = sub
                 self._subs.append(sub)
+        return self._drain(timeout_s)
+
+    def _drain(self, timeout_s: float | None) -> Iterator[Sample]:
         while True:
             try:
                 yield self._queue.get(timeout=timeout_s)

@@ -84,6 +84,7 @@ def build_config(
     config_file: str | Path | None = None,
     default_listen: Sequence[str] = (),
     default_mode: str = "peer",
+    connect_timeout_s: float | None = None,
 ) -> zenoh.Config:
     """Build a Zenoh configuration: file first, then explicit options, then secure defaults.
 
@@ -101,7 +102,11 @@ def build_config(
     default_listen : sequence of str
         See ``listen``.
     default_mode : str
-        See ``mode``.
+        See ``mode``. When ``connect`` is given and ``mode`` is not, the default is ``client``:
+        a Zenoh router does not forward between *peers* that are not meshed (and gossip is off),
+        so sessions that connect to a router must be clients.
+    connect_timeout_s : float, optional
+        Client mode: how long opening waits for a connection (``-1``: forever) before failing.
 
     Returns
     -------
@@ -129,6 +134,8 @@ def build_config(
         except argparse.ArgumentTypeError as exc:
             raise InputError(str(exc)) from exc
 
+    if mode is None and connect and _get(conf, "mode") is None:
+        default_mode = "client"
     chosen_mode = mode if mode is not None else (_get(conf, "mode") or default_mode)
     if chosen_mode not in MODES:
         raise InputError(f"mode: expected one of {MODES}, got {chosen_mode!r}")
@@ -147,13 +154,12 @@ def build_config(
         _insert(conf, "scouting/multicast/enabled", False)
     if _get(conf, "scouting/gossip/enabled") is None:
         _insert(conf, "scouting/gossip/enabled", False)
-    if _get(conf, "scouting/delay") is None:
-        # Without multicast there is nothing to wait for when opening a session.
-        _insert(conf, "scouting/delay", 0)
     # Keep measuring when a router is missing or restarts: never exit on a failed connect
     # (peers and routers), retry quickly.
     if chosen_mode != "client" and _get(conf, "connect/exit_on_failure") is None:
         _insert(conf, "connect/exit_on_failure", False)
+    if chosen_mode == "client" and connect_timeout_s is not None:
+        _insert(conf, "connect/timeout_ms", -1 if connect_timeout_s < 0 else int(round(1000 * connect_timeout_s)))
     retry = _get(conf, "connect/retry")
     if not retry or all(v is None for v in retry.values()):
         _insert(
@@ -192,7 +198,8 @@ def add_zenoh_arguments(
         "--mode",
         choices=("peer", "client"),
         default=None,
-        help="Zenoh session mode (default: peer; 'client' needs a router or peer to connect to)",
+        help="Zenoh session mode (default: peer, or client when --connect is given: "
+        "connect to a zenohd router as a client)",
     )
     if with_listen:
         g.add_argument(
@@ -224,10 +231,15 @@ def add_zenoh_arguments(
 
 
 def config_from_args(
-    args: argparse.Namespace, *, default_listen: Sequence[str] = (), default_mode: str = "peer"
+    args: argparse.Namespace,
+    *,
+    default_listen: Sequence[str] = (),
+    default_mode: str = "peer",
+    connect_timeout_s: float | None = None,
 ) -> zenoh.Config:
     """:func:`build_config` from the options added by :func:`add_zenoh_arguments`."""
     return build_config(
+        connect_timeout_s=connect_timeout_s,
         mode=getattr(args, "mode", None),
         listen=getattr(args, "listen", None),
         connect=getattr(args, "connect", None),

@@ -1,0 +1,532 @@
+"""``suture-strain serve``: measure from a stereo source and publish over Zenoh, surviving faults.
+
+The frame loop (:func:`serve_frames`) runs in the calling thread; frames are read by a reader thread
+(so a camera that hangs cannot freeze the loop or the shutdown), records go to ``--record`` (flushed per
+frame: measured samples are never lost) and to a :class:`service.publisher.StrainPublisher` (a bounded
+hand-off to a publishing thread: the loop never waits on the network).
+
+Status events (``<prefix>/status``): ``started``, ``tracking_acquired`` / ``tracking_lost`` (the record
+status enters / leaves ``ok``), ``tare_done`` (a reference length is set), ``frame_error`` (first corrupt
+or wrong-size frame of a run), ``source_stalled`` (no frame for ``--stall-timeout-s``), ``source_ended``
+(with the source's reason), ``error`` (the pipeline raised on a frame: the frame is recorded as
+``error``, the loop goes on), ``dropped`` (samples dropped by the hand-off so far), ``stopped``.
+
+SIGINT / SIGTERM stop the loop after the current frame: the status ``stopped`` is published, files are
+flushed and closed, the session is closed, exit code 0. A second signal aborts waiting for the reader.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import Future, TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from mono_core.errors import InputError, SutureStrainError
+from service.publisher import StrainPublisher, key_prefix_for
+from service.zenoh_config import DEFAULT_LISTEN, add_zenoh_arguments, config_from_args
+
+log = logging.getLogger(__name__)
+
+#: Seconds without a frame after which ``source_stalled`` is published.
+DEFAULT_STALL_TIMEOUT_S = 2.0
+#: Seconds a tare request waits for the frame loop.
+TARE_TIMEOUT_S = 3.0
+_DROPPED_REPORT_PERIOD_S = 1.0
+
+
+@dataclass(frozen=True)
+class ServeSummary:
+    """What a :func:`serve_frames` run did."""
+
+    frames: int
+    frames_ok: int
+    frames_error: int
+    published: int
+    dropped: int
+    recorded: int
+    end: str  # "source_ended" | "stopped"
+    end_reason: str | None
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``suture-strain serve`` (see the module docstring)."""
+    p.add_argument("--rig", required=True, metavar="RIGDIR",
+                   help="calibrated rig directory (left.cameramodel, right.cameramodel, calibration.json)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--sbs", metavar="SRC", help="side-by-side stereo source: video file, image glob or camera index")
+    src.add_argument("--left", metavar="SRC", help="left view source (with --right)")
+    src.add_argument("--camera", type=int, metavar="N", help="camera index of the left (or side-by-side) camera")
+    p.add_argument("--right", metavar="SRC", help="right view source (with --left)")
+    p.add_argument("--camera-right", type=int, metavar="M", help="camera index of the right camera")
+    p.add_argument("--rig-id", required=True, metavar="NAME",
+                   help="rig name in the keys suture_strain/<NAME>/v1/... (letters, digits, _ . -)")
+    p.add_argument("--key-prefix", metavar="P", help="replace the key prefix suture_strain/<NAME>/v1")
+    add_zenoh_arguments(p)
+    p.add_argument("--realtime", action="store_true", help="pace file sources at their frame rate")
+    p.add_argument("--fps", type=_positive_float, default=None,
+                   help="frame rate of image globs / videos without one (frames/s)")
+    p.add_argument("--record", metavar="FILE.jsonl", help="also write every record here (flushed per frame)")
+    p.add_argument("--tare-frames", type=_positive_int, default=None,
+                   help="number of ok frames averaged for the reference length")
+    p.add_argument("--reference-length-mm", type=_positive_float, default=None,
+                   help="a known unstrained length between the outermost markers (mm) instead of a tare")
+    p.add_argument("--stall-timeout-s", type=_positive_float, default=DEFAULT_STALL_TIMEOUT_S,
+                   help="seconds without a frame before the status 'source_stalled' (s)")
+    p.add_argument("--queue-size", type=_positive_int, default=256,
+                   help="bound of the publishing hand-off queue (samples); the oldest is dropped when full")
+
+
+# ------------------------------------------------------------------------------------- helpers
+def _as_dict(record: Any) -> dict[str, Any]:
+    return dict(record.to_dict()) if hasattr(record, "to_dict") else dict(record)
+
+
+def _error_record(frame: Any, reason: str) -> Any:
+    """A ``status: error`` record for a frame (a :class:`service.schema.StrainRecord`)."""
+    from service.schema import StrainRecord
+
+    return StrainRecord(frame=int(frame.index), t_s=float(frame.t_s), status="error", reason=reason)
+
+
+class _JsonlRecorder:
+    """One JSON object per line, flushed per record (accepts records or dicts)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        try:
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise InputError(f"--record {self.path!r}: cannot be written ({exc.strerror})") from None
+        self.count = 0
+
+    def write(self, data: Mapping[str, Any]) -> None:
+        from service.publisher import encode_json
+
+        self._f.write(encode_json(data).decode("utf-8") + "\n")
+        self._f.flush()
+        self.count += 1
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._f.close()
+
+
+class _TareBridge:
+    """Runs tare requests (from a Zenoh thread) on the frame-loop thread."""
+
+    def __init__(self, pipeline: Any) -> None:
+        self._pipeline = pipeline
+        self._requests: queue.SimpleQueue[Future] = queue.SimpleQueue()
+        self.active = True
+
+    def request(self) -> float | None:  # called on a Zenoh thread
+        if not self.active:
+            raise SutureStrainError("the service is not measuring")
+        fut: Future = Future()
+        self._requests.put(fut)
+        try:
+            return fut.result(timeout=TARE_TIMEOUT_S)
+        except FutureTimeout:
+            raise SutureStrainError(f"the frame loop did not answer within {TARE_TIMEOUT_S} s") from None
+
+    def service(self) -> list[float | None]:  # called on the frame-loop thread
+        done = []
+        while True:
+            try:
+                fut = self._requests.get_nowait()
+            except queue.Empty:
+                return done
+            try:
+                ref = self._pipeline.tare()
+                ref = None if ref is None else float(ref)
+                fut.set_result(ref)
+                done.append(ref)
+            except Exception as exc:
+                fut.set_exception(exc)
+
+    def fail_pending(self, why: str) -> None:
+        self.active = False
+        while True:
+            try:
+                self._requests.get_nowait().set_exception(SutureStrainError(why))
+            except queue.Empty:
+                return
+
+
+_END = object()
+
+
+def _put(out: queue.Queue, item: Any, stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            out.put(item, timeout=0.1)
+            return
+        except queue.Full:
+            pass
+
+
+def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live: bool) -> None:
+    """Feed frames into ``out`` (drop the oldest when ``live`` and full); ``_END`` at the end."""
+    try:
+        for frame in frames:
+            while not stop.is_set():
+                try:
+                    out.put(frame, timeout=0.1)
+                    break
+                except queue.Full:
+                    if live:  # a live camera: the newest frame matters, skip the oldest
+                        try:
+                            out.get_nowait()
+                        except queue.Empty:
+                            pass
+            if stop.is_set():
+                break
+    except Exception as exc:  # a source failing mid-way: end the run with a reason
+        log.warning("source failed: %s", exc)
+        _put(out, ("__source_failed__", f"{type(exc).__name__}: {exc}"), stop)
+    _put(out, _END, stop)
+
+
+# ------------------------------------------------------------------------------------- the loop
+def serve_frames(
+    frames: Iterable[Any],
+    pipeline: Any,
+    publisher: StrainPublisher,
+    *,
+    recorder: _JsonlRecorder | None = None,
+    stop: threading.Event | None = None,
+    stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S,
+    live: bool = False,
+    source_end_reason: Callable[[], str | None] | None = None,
+    started_info: Mapping[str, Any] | None = None,
+) -> ServeSummary:
+    """Process frames, record and publish each record, publish status events.
+
+    Parameters
+    ----------
+    frames : iterable of Frame
+        ``service.sources.Frame``-like objects (``index``, ``t_s``, ``t_capture_ns``, ``left``,
+        ``right``, ``error``).
+    pipeline : object
+        ``process(frame) -> StrainRecord`` (or dict with the schema fields) and ``tare() -> float | None``.
+    publisher : StrainPublisher
+        Its tare callback should be :meth:`tare_callback` of the bridge this function installs; pass
+        a publisher created with ``tare_callback=None`` and this function wires it.
+    recorder : optional
+        Every record is written (and flushed) with the ``seq`` of its sample.
+    stop : threading.Event, optional
+        Set it (e.g. from a signal handler) to end the run after the current frame.
+    stall_timeout_s : float
+        Seconds without a frame before ``source_stalled`` (s).
+    live : bool
+        A live camera: when the loop is slower than the camera, the oldest unread frame is skipped.
+    source_end_reason : callable, optional
+        Returns why the source ended (``Source.end_reason``), read at the end.
+    started_info : mapping, optional
+        Extra fields of the ``started`` event (source description, ...).
+
+    Returns
+    -------
+    ServeSummary
+    """
+    stop = stop or threading.Event()
+    bridge = _TareBridge(pipeline)
+    publisher._tare_callback = bridge.request  # noqa: SLF001 - the loop owns the pipeline
+    inbox: queue.Queue = queue.Queue(maxsize=2)
+    reader_stop = threading.Event()
+    reader = threading.Thread(target=_reader, args=(frames, inbox, reader_stop, live), name="frame-reader", daemon=True)
+
+    n = n_ok = n_err = 0
+    was_ok: bool | None = None
+    in_error_run = False
+    ref_seen: float | None = None
+    stalled = False
+    last_frame_t = time.monotonic()
+    last_drop_report = (time.monotonic(), 0)
+    end, end_reason = "stopped", None
+
+    publisher.status("started", **dict(started_info or {}))
+    reader.start()
+    try:
+        while True:
+            if stop.is_set():
+                break
+            for ref in bridge.service():
+                publisher.status("tare_requested", reference_length_mm=ref)
+            try:
+                item = inbox.get(timeout=0.05)
+            except queue.Empty:
+                if not stalled and time.monotonic() - last_frame_t > stall_timeout_s:
+                    stalled = True
+                    publisher.status("source_stalled", reason=f"no frame for {stall_timeout_s:g} s", frames=n)
+                continue
+            if item is _END:
+                end = "source_ended"
+                end_reason = source_end_reason() if source_end_reason else None
+                break
+            if isinstance(item, tuple) and item and item[0] == "__source_failed__":
+                end_reason = item[1]
+                continue
+            frame = item
+            last_frame_t = time.monotonic()
+            if stalled:
+                stalled = False
+                publisher.status("source_resumed", frame=int(frame.index))
+            n += 1
+            if getattr(frame, "error", None):
+                record = _error_record(frame, str(frame.error))
+            else:
+                try:
+                    record = pipeline.process(frame)
+                except Exception as exc:  # a bug or a bad frame must not stop the service
+                    log.exception("pipeline failed on frame %s", frame.index)
+                    publisher.status("error", frame=int(frame.index), reason=f"{type(exc).__name__}: {exc}")
+                    record = _error_record(frame, f"processing failed: {type(exc).__name__}: {exc}")
+            data = _as_dict(record)
+            status = data.get("status")
+            if status == "error":
+                n_err += 1
+                if not in_error_run:
+                    publisher.status("frame_error", frame=int(frame.index), reason=data.get("reason", ""),
+                                     frames_error=n_err)
+                in_error_run = True
+            else:
+                in_error_run = False
+            is_ok = status == "ok"
+            n_ok += is_ok
+            if is_ok and was_ok is not True:
+                publisher.status("tracking_acquired", frame=int(frame.index))
+            elif not is_ok and was_ok is True and status != "error":
+                publisher.status("tracking_lost", frame=int(frame.index), status=status, reason=data.get("reason", ""))
+            if status != "error":
+                was_ok = is_ok
+            ref = data.get("reference_length_mm")
+            if ref is not None and ref != ref_seen:
+                publisher.status("tare_done", frame=int(frame.index), reference_length_mm=ref)
+            ref_seen = ref if ref is not None else ref_seen
+            seq = publisher.publish(data, t_capture_ns=int(frame.t_capture_ns))
+            if recorder is not None:
+                recorder.write({**data, "seq": seq, "t_capture_ns": int(frame.t_capture_ns)})
+            now = time.monotonic()
+            if now - last_drop_report[0] > _DROPPED_REPORT_PERIOD_S:
+                dropped = publisher.stats.dropped
+                if dropped > last_drop_report[1]:
+                    publisher.status("dropped", dropped_samples=dropped)
+                last_drop_report = (now, dropped)
+    finally:
+        reader_stop.set()
+        bridge.fail_pending("the service is stopping")
+        while True:  # unblock a reader waiting on a full inbox
+            try:
+                inbox.get_nowait()
+            except queue.Empty:
+                break
+        reader.join(timeout=1.0)
+        if reader.is_alive():
+            log.warning("frame reader did not stop within 1 s (blocked in the source); leaving it")
+    if end == "source_ended":
+        publisher.status("source_ended", reason=end_reason or "end of source", frames=n)
+    stats = publisher.stats
+    summary = ServeSummary(frames=n, frames_ok=n_ok, frames_error=n_err, published=stats.published,
+                           dropped=stats.dropped, recorded=recorder.count if recorder else 0, end=end,
+                           end_reason=end_reason)
+    return summary
+
+
+def install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
+    """SIGINT/SIGTERM set ``stop``; a second one raises ``KeyboardInterrupt``. Returns a restorer."""
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, _frame: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    for s in old:
+        signal.signal(s, handler)
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+def run_service(
+    frames: Iterable[Any],
+    pipeline: Any,
+    *,
+    conf: zenoh.Config,
+    key_prefix: str,
+    rig_id: str,
+    calibration: Mapping[str, Any] | None = None,
+    record_path: str | Path | None = None,
+    stop: threading.Event | None = None,
+    queue_size: int = 256,
+    **loop_options: Any,
+) -> ServeSummary:
+    """Open the session, publish, run :func:`serve_frames`, then shut everything down cleanly.
+
+    Status ``stopped`` is always published last (with the summary), the record file is closed and
+    the session is closed, also when the loop raises.
+
+    Raises
+    ------
+    InputError
+        When the Zenoh session cannot be opened (e.g. the listen port is taken).
+    """
+    recorder = _JsonlRecorder(record_path) if record_path else None
+    try:
+        session = _open_session(conf, stop)
+        if session is None:  # stopped while waiting for a router
+            return ServeSummary(0, 0, 0, 0, 0, 0, "stopped", "stopped before the Zenoh session was open")
+        try:
+            publisher = StrainPublisher(session, key_prefix, rig_id=rig_id, calibration=calibration,
+                                        queue_size=queue_size)
+            summary = None
+            try:
+                summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop, **loop_options)
+            finally:
+                fields = {} if summary is None else {
+                    "frames": summary.frames, "frames_ok": summary.frames_ok, "frames_error": summary.frames_error,
+                    "end": summary.end}
+                publisher.status("stopped", **fields)
+                publisher.close(timeout_s=2.0)
+        finally:
+            session.close()
+    finally:
+        if recorder is not None:
+            recorder.close()
+    stats = publisher.stats
+    return ServeSummary(**{**summary.__dict__, "published": stats.published, "dropped": stats.dropped})
+
+
+def _open_session(conf: zenoh.Config, stop: threading.Event | None) -> zenoh.Session | None:
+    """Open a session in a helper thread so that a signal can interrupt waiting for a router.
+
+    Returns ``None`` when ``stop`` was set first.
+
+    Raises
+    ------
+    InputError
+        When Zenoh refuses the configuration (e.g. the listen port is taken).
+    """
+    box: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            box["session"] = zenoh.open(conf)
+        except Exception as exc:  # reported below
+            box["error"] = exc
+
+    th = threading.Thread(target=target, name="zenoh-open", daemon=True)
+    th.start()
+    warned = False
+    t_start = time.monotonic()
+    while th.is_alive():
+        th.join(timeout=0.1)
+        if stop is not None and stop.is_set() and th.is_alive():
+            return None
+        if th.is_alive() and not warned and time.monotonic() - t_start > 1.0:
+            warned = True
+            log.info("waiting for the Zenoh router (connect endpoints)...")
+    if "error" in box:
+        raise InputError(f"cannot open the Zenoh session (listen/connect endpoints): {box['error']}") from None
+    return box["session"]
+
+
+def load_calibration_summary(rigdir: str | Path) -> dict[str, Any] | None:
+    """The rig summary for ``<prefix>/calibration``: ``calibration.json`` if present, else ``None``."""
+    path = Path(rigdir) / "calibration.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"--rig: {str(path)!r} is not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"--rig: {str(path)!r} must hold a JSON object")
+    return data
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Run ``suture-strain serve`` from parsed arguments; returns the exit code (0 on a clean stop)."""
+    from service.pipeline import Pipeline
+    from service.sources import open_source
+    from stereo.rig import Rig
+
+    key_prefix = key_prefix_for(args.rig_id, args.key_prefix)
+    # as a client of a router: wait for it (interruptible, see _open_session), then reconnect on restarts
+    conf = config_from_args(args, default_listen=DEFAULT_LISTEN, connect_timeout_s=-1)
+    if (args.right is not None) != (args.left is not None):
+        raise InputError("--left and --right go together")
+    rig = Rig.load(args.rig)
+    calibration = load_calibration_summary(args.rig) or {}
+    calibration.setdefault("rig_id", args.rig_id)
+    calibration.setdefault("baseline_mm", getattr(rig, "baseline_mm", None))
+    calibration.setdefault("imagersize", list(getattr(rig, "imagersize", ()) or ()))
+    source = open_source(left=args.left, right=args.right, sbs=args.sbs, camera=args.camera,
+                         camera_right=args.camera_right, realtime=args.realtime, fps=args.fps)
+    w, h = source.frame_size
+    rig.check_image_size(w, h, source=source.describe())
+    kwargs: dict[str, Any] = {"rig": rig}
+    if args.tare_frames is not None:
+        kwargs["tare_frames"] = args.tare_frames
+    if args.reference_length_mm is not None:
+        kwargs["reference_length_mm"] = args.reference_length_mm
+    pipeline = Pipeline(**kwargs)
+    stop = threading.Event()
+    restore = install_signal_handlers(stop)
+    log.info("serving %s as %s", source.describe(), key_prefix)
+    try:
+        with source:
+            summary = run_service(
+                source, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id,
+                calibration=calibration, record_path=args.record, stop=stop, queue_size=args.queue_size,
+                stall_timeout_s=args.stall_timeout_s, live=source.live,
+                source_end_reason=lambda: source.end_reason,
+                started_info={"source": source.describe(), "key_prefix": key_prefix})
+    except KeyboardInterrupt:
+        log.warning("interrupted twice: exiting")
+        return 0
+    finally:
+        restore()
+    log.info("%s: %d frames (%d ok, %d error), %d published, %d dropped%s", summary.end, summary.frames,
+             summary.frames_ok, summary.frames_error, summary.published, summary.dropped,
+             f"; {summary.end_reason}" if summary.end_reason else "")
+    return 0
