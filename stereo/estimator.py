@@ -112,7 +112,11 @@ class StereoStrainEstimator:
     method : {"auto", "points", "line"}
         3D marker solver; ``auto`` picks per frame the one with the smaller strain sigma.
     perp_sigma_px : float, optional
-        1-sigma marker localisation across the suture (px); None = the observation's ``sigma_px``.
+        1-sigma marker localisation across the suture (px); None = the along-line sigma (conservative).
+    sigma_floor_px : float
+        Lower bound of the along-line sigma (px). The tracker's ``sigma_px`` comes from the profile
+        noise only; on rendered sequences its actual along-line error is several times larger
+        (blur, vessels, highlights), so the default does not trust values below 0.05 px.
     calibration_sigma_px : float
         Extra isotropic pixel sigma for calibration error, added in quadrature (px).
     epipolar_n_sigma, epipolar_floor_px : float
@@ -125,8 +129,9 @@ class StereoStrainEstimator:
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
-                 method: str = "auto", perp_sigma_px: float | None = None, calibration_sigma_px: float = 0.0,
-                 epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.05,
+                 method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.05,
+                 calibration_sigma_px: float = 0.0,
+                 epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, n_iter: int = 3) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
@@ -145,6 +150,9 @@ class StereoStrainEstimator:
         self.reference_length_mm = None if reference_length_mm is None else float(reference_length_mm)
         self.method = method
         self.perp_sigma_px = perp_sigma_px
+        if not sigma_floor_px >= 0:
+            raise InputError(f"sigma_floor_px must be >= 0, got {sigma_floor_px!r}")
+        self.sigma_floor_px = float(sigma_floor_px)
         self.calibration_sigma_px = float(calibration_sigma_px)
         self.epipolar_n_sigma = float(epipolar_n_sigma)
         self.epipolar_floor_px = float(epipolar_floor_px)
@@ -153,6 +161,8 @@ class StereoStrainEstimator:
         self.n_iter = int(n_iter)
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: set[tuple[int, int]] | None = None
+        self._epochs: tuple[int, int] | None = None
+        self._given_intervals: int | None = None
         self.tare()
         self._use_given = self.reference_length_mm is not None
 
@@ -160,6 +170,9 @@ class StereoStrainEstimator:
     def tare(self) -> None:
         """Re-zero: collect a new reference from the next ``tare_frames`` usable frames."""
         self._use_given = False
+        self._clear_reference()
+
+    def _clear_reference(self) -> None:
         self._n_ref = 0
         self._ref3d: dict[tuple[int, int], float] = {}
         self._ref_l: dict[tuple[int, int], float] = {}
@@ -195,6 +208,7 @@ class StereoStrainEstimator:
 
     # ------------------------------------------------------------------ solvers
     def _infos(self, obs_sig: NDArray[np.float64], d: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
+        obs_sig = np.maximum(obs_sig, self.sigma_floor_px)
         sa = np.hypot(obs_sig, self.calibration_sigma_px)
         sp = np.hypot(obs_sig if self.perp_sigma_px is None else np.full_like(obs_sig, self.perp_sigma_px),
                       self.calibration_sigma_px)
@@ -216,7 +230,8 @@ class StereoStrainEstimator:
         return P0[:, None, :] + s[..., None] * D[:, None, :], sin_a, D
 
     def _solution(self, method: str, ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr,
-                  X_seed) -> _Solution | None:
+                  X_seed, Jl_xy, Jr_xy) -> _Solution | None:
+        """Solve with ``method`` and propagate the chord's sigma (``J*_xy``: (M, 2, 2) d(xy)/d(q))."""
         rig = self.rig
         m = len(ql)
         # perturbation batch: for the points method only the outermost markers move the chord
@@ -224,8 +239,6 @@ class StereoStrainEstimator:
         h = 1e-3
         nl_ = np.array([-dl[1], dl[0]])
         nr_ = np.array([-dr[1], dr[0]])
-        Jl_xy = self._J_xy_left
-        Jr_xy = self._J_xy_right
         pert = [(None, None, None, 0.0)]
         for i in movers:
             pert += [("l", i, dl, sal[i]), ("l", i, nl_, spl[i]), ("r", i, dr, sar[i]), ("r", i, nr_, spr[i])]
@@ -280,6 +293,16 @@ class StereoStrainEstimator:
         StereoMeasurement
         """
         t_s = float(t_s)
+        epochs = (int(getattr(obs_left, "epoch", 0)), int(getattr(obs_right, "epoch", 0)))
+        note = ""
+        if self._epochs is not None and epochs != self._epochs:
+            self._prior_pairs = None  # identities were reassigned
+            if epochs[0] != self._epochs[0] and (self._n_ref or self._given_span is not None):
+                # the reference is keyed by left identities: collect it again (a given length is kept)
+                self._clear_reference()
+                note = "left tracker re-acquired the markers: reference restarted"
+                log.info("left tracker epoch %d -> %d: %s", self._epochs[0], epochs[0], note)
+        self._epochs = epochs
         st_l, st_r = obs_left.status, obs_right.status
         if st_l != "ok" or st_r != "ok":
             if "slack" in (st_l, st_r):
@@ -325,10 +348,11 @@ class StereoStrainEstimator:
         infl, sal, spl = self._infos(sig_l[il], dl)
         infr, sar, spr = self._infos(sig_r[ir], dr)
         # Jacobians d(xy)/d(q) for first-order undistortion of perturbations
-        self._J_xy_left = np.linalg.inv(geo.project(self.rig.left, np.concatenate([xyl, np.ones((len(xyl), 1))], 1))[1][..., :2])
-        self._J_xy_right = np.linalg.inv(geo.project(self.rig.right, np.concatenate([xyr, np.ones((len(xyr), 1))], 1))[1][..., :2])
+        one = np.ones((len(xyl), 1))
+        jl = np.linalg.inv(geo.project(self.rig.left, np.concatenate([xyl, one], 1))[1][..., :2])
+        jr = np.linalg.inv(geo.project(self.rig.right, np.concatenate([xyr, one], 1))[1][..., :2])
 
-        sol_pts = self._solution("points", ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr, None)
+        sol_pts = self._solution("points", ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr, None, jl, jr)
         if sol_pts is None:
             return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
         sol = sol_pts
@@ -338,7 +362,7 @@ class StereoStrainEstimator:
             _, _, sin_a = geo.suture_line_3d(self.rig, nl, nr)
             if float(sin_a) > self.min_line_sin:
                 sol_line = self._solution("line", ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr,
-                                          sol_pts.X)
+                                          sol_pts.X, jl, jr)
                 if sol_line is not None and (self.method == "line" or sol_line.length_sigma_mm < sol_pts.length_sigma_mm):
                     sol = sol_line
             elif self.method == "line":
@@ -353,14 +377,19 @@ class StereoStrainEstimator:
                       markers_px_right=qr, residual_px=sol.residual_px, method=sol.method, marker_ids=ids,
                       polyline_length_mm=poly, segment_lengths_mm=seg, line_sin_angle=sol.sin_angle,
                       length_sigma_mm=sol.length_sigma_mm)
-        reason = corr.reason
+        reason = "; ".join(r for r in (note, corr.reason) if r)
 
         # reference collection (tare frames; also the visible-strain references)
         collecting = self._n_ref < self.tare_frames
         if collecting:
             self._accumulate(ids, X, ql, qr)
         if self._use_given and self._given_span is None:
-            self._given_span = (int(ids[0]), int(ids[-1]))
+            span = (int(ids[0]), int(ids[-1]))
+            if self._given_intervals is not None and span[1] - span[0] != self._given_intervals:
+                return StereoMeasurement("lost", f"reference_length_mm spans {self._given_intervals} marker intervals "
+                                         f"but the re-acquired markers span {span[1] - span[0]}; re-tare", **common)
+            self._given_span = span
+            self._given_intervals = span[1] - span[0]
         key = (int(ids[0]), int(ids[-1]))
         vis_l = vis_r = None
         if not collecting and self._ref_count.get(key, 0):
@@ -368,7 +397,8 @@ class StereoStrainEstimator:
             vis_r = float(np.linalg.norm(qr[-1] - qr[0]) / self._ref(self._ref_r, key) - 1.0)
         common.update(visible_strain_left=vis_l, visible_strain_right=vis_r)
         if collecting and not self._use_given:
-            return StereoMeasurement("tare", f"collecting reference {self._n_ref}/{self.tare_frames}", **common)
+            return StereoMeasurement("tare", "; ".join(r for r in (f"collecting reference {self._n_ref}/"
+                                                                   f"{self.tare_frames}", note) if r), **common)
 
         L0, n0 = self._ref_length(key)
         if L0 is None:

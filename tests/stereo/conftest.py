@@ -25,6 +25,7 @@ class Obs:
     line_px: NDArray[np.float64]
     direction_px: NDArray[np.float64]
     straightness_px: float = 0.0
+    epoch: int = 0
 
 
 def make_obs(q_px: NDArray[np.float64], sigma_px: float, *, ids: NDArray[np.int64] | None = None,

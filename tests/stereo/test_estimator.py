@@ -198,3 +198,17 @@ def test_epipolar_distance_is_pixels(h, rig, synth_rig):
     d5 = geo.epipolar_distance_px(rig, xyl, geo.unproject_xy(rig.right, qr + [0.0, 5.0]))
     assert np.max(d0) < 1e-6
     np.testing.assert_allclose(d5, 5.0, atol=0.3)  # first order through the distorting lens
+
+
+def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
+    """A new left epoch (identities reassigned) must not reuse the old reference."""
+    import dataclasses
+
+    est = StereoStrainEstimator(rig, tare_frames=1)
+    ql, qr = synth_rig.project(h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0))
+    ol, orr = h.make_obs(ql, 0.05), h.make_obs(qr, 0.05)
+    assert [est.update(ol, orr, t).status for t in (0, 1)] == ["tare", "ok"]
+    ol2 = dataclasses.replace(ol, epoch=1)
+    m = est.update(ol2, orr, 2)
+    assert m.status == "tare" and "re-acquired" in m.reason and m.strain is None
+    assert est.update(ol2, orr, 3).status == "ok"
