@@ -1,0 +1,180 @@
+"""The serve loop with a fake pipeline: status events, faults, tare, record file, SIGINT of a subprocess."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.client import StrainClient
+from service.publisher import key_prefix_for
+from service.schema import StrainRecord
+from service.serve import run_service
+from service.zenoh_config import build_config
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class FakeFrame:
+    index: int
+    t_s: float
+    t_capture_ns: int
+    left: np.ndarray | None
+    right: np.ndarray | None
+    error: str | None = None
+
+
+class FakePipeline:
+    """Strain from a 1-pixel code in the image: status lost when the pixel is 0; raises on 255."""
+
+    def __init__(self, reference_length_mm: float = 20.0) -> None:
+        self.ref = reference_length_mm
+        self.tares = 0
+
+    def process(self, frame):
+        code = int(frame.left[0, 0, 0])
+        if code == 255:
+            raise RuntimeError("boom")
+        if code == 0:
+            return StrainRecord(frame=frame.index, t_s=frame.t_s, status="lost", reason="no line")
+        strain = code * 1e-4
+        return StrainRecord(frame=frame.index, t_s=frame.t_s, status="ok", strain=strain,
+                            length_mm=self.ref * (1 + strain), reference_length_mm=self.ref)
+
+    def tare(self):
+        self.tares += 1
+        self.ref = 21.0
+        return self.ref
+
+
+def frames(codes, *, sleep_s=0.0, stall_at=None, stall_s=0.0):
+    for i, c in enumerate(codes):
+        if stall_at is not None and i == stall_at:
+            time.sleep(stall_s)
+        if sleep_s:
+            time.sleep(sleep_s)
+        if c is None:
+            yield FakeFrame(i, i / 30, time.time_ns(), None, None, error="corrupt frame")
+        else:
+            img = np.full((2, 2, 3), c, np.uint8)
+            yield FakeFrame(i, i / 30, time.time_ns(), img, img)
+
+
+def test_serve_events_faults_record_and_tare(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    codes = [10] * 5 + [0] * 3 + [None] * 2 + [255] + [20] * 30
+    pipeline = FakePipeline()
+    status, samples, tare_reply = [], [], {}
+    ready = threading.Event()
+
+    def gen():
+        ready.wait(10)
+        yield from frames(codes, sleep_s=0.005, stall_at=20, stall_s=0.4)
+
+    def listener():
+        with StrainClient("rig1", [ep], connect_timeout_s=10) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(samples.append)
+            deadline = time.monotonic() + 10
+            while c.alive_rigs() != ["rig1"] and time.monotonic() < deadline:
+                time.sleep(0.02)
+            ready.set()
+            while len(samples) < 25 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            tare_reply.update(c.tare())
+            while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+    th = threading.Thread(target=listener)
+    th.start()
+    summary = run_service(gen(), pipeline, conf=build_config(listen=[ep]), key_prefix=key_prefix_for("rig1"),
+                          rig_id="rig1", calibration={"baseline_mm": 5.5}, record_path=tmp_path / "r.jsonl",
+                          stall_timeout_s=0.2)
+    th.join(15)
+    assert not th.is_alive()
+    n = len(codes)
+    assert summary.frames == n and summary.recorded == n and summary.end == "source_ended"
+    assert summary.frames_error == 3 and summary.frames_ok == 35 and summary.dropped == 0
+    lines = [json.loads(x) for x in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert [x["frame"] for x in lines] == list(range(n)) and [x["seq"] for x in lines] == list(range(n))
+    assert [x["status"] for x in lines[8:11]] == ["error"] * 3
+    assert "processing failed: RuntimeError: boom" in lines[10]["reason"]
+    assert all(x["strain"] is None for x in lines if x["status"] != "ok")
+    assert [s["seq"] for s in samples] == list(range(n))
+    events = [s["event"] for s in status]
+    assert events[-1] == "stopped"
+    for ev in ("tracking_acquired", "tracking_lost", "frame_error", "error", "source_stalled", "source_resumed",
+               "tare_requested", "tare_done", "source_ended"):
+        assert ev in events, ev
+    assert events.count("tracking_acquired") == 2 and events.count("frame_error") == 1
+    assert tare_reply["reference_length_mm"] == 21.0 and pipeline.tares == 1
+    assert status[-1]["frames"] == n and status[-1]["dropped_samples"] == 0
+
+
+SERVE_SCRIPT = textwrap.dedent("""
+    import logging, sys, threading, time
+    import numpy as np
+    sys.path.insert(0, {root!r})
+    sys.path.insert(0, {here!r})
+    from test_serve_loop import FakePipeline, frames
+    from service.publisher import key_prefix_for
+    from service.serve import install_signal_handlers, run_service
+    from service.zenoh_config import build_config
+    logging.basicConfig(level=logging.INFO)
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    summary = run_service(frames([10] * 100000, sleep_s=1 / 100), FakePipeline(), conf=build_config(listen=[{ep!r}]),
+                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", record_path={rec!r}, stop=stop)
+    print("SUMMARY", summary.frames, summary.recorded, summary.end, flush=True)
+""")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_stops_serve_subprocess_cleanly(tmp_path, sig):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rec = tmp_path / "r.jsonl"
+    script = tmp_path / "serve_fake.py"
+    script.write_text(SERVE_SCRIPT.format(root=str(ROOT), here=str(Path(__file__).parent), ep=ep, rec=str(rec)))
+    status = []
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        deadline = time.monotonic() + 15
+        while not (rec.exists() and len(rec.read_text().splitlines()) >= 20) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with StrainClient("rig1", [ep]) as c:
+            c.subscribe(status.append, topic="status")
+            while c.alive_rigs() != ["rig1"] and time.monotonic() < deadline:
+                time.sleep(0.05)
+            proc.send_signal(sig)
+            out, err = proc.communicate(timeout=10)
+            while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
+                time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    _, frames_n, recorded, end = next(x for x in out.splitlines() if x.startswith("SUMMARY")).split()
+    lines = rec.read_text().splitlines()
+    assert end == "stopped" and int(recorded) == int(frames_n) == len(lines) >= 20
+    assert [json.loads(x)["seq"] for x in lines] == list(range(len(lines)))  # complete, every line whole
+    assert [s["event"] for s in status][-1] == "stopped"
