@@ -1,0 +1,334 @@
+"""Markers in a suture intensity profile: template, normalised cross-correlation (paper eq. 2), sub-pixel
+centres: the paper's eq. 3 ``quadratic5``; ``fit`` (the default), a least-squares fit of the template's shift,
+gain and offset to the profile (a matched filter: only the marker edges carry weight); ``centroid``, a
+background-subtracted centroid.
+
+The profile is the multi-line mean along the suture with the suture made *light*; a marker is a dark dip.
+Positions are sample indices of the profile (floats; multiply by the sample spacing to get px).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import erf
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+SUBPIXEL_METHODS = ("fit", "centroid", "quadratic5")
+
+
+def dip_template(length_px: float, *, blur_sigma_px: float = 1.0, margin_px: float | None = None,
+                 ) -> NDArray[np.float64]:
+    """A marker template: a dark box of ``length_px`` blurred by a Gaussian, on a light plateau.
+
+    Returns
+    -------
+    template : (T,) float64, T odd, values in [0, 1] (1 = thread, 0 = marker), centred on index T // 2.
+    """
+    if not length_px > 0:
+        raise InputError(f"length_px must be > 0, got {length_px!r}")
+    m = max(3.0, 0.5 * length_px) if margin_px is None else margin_px
+    half = int(np.ceil(length_px / 2.0 + m))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    sg = max(blur_sigma_px, 0.3) * np.sqrt(2.0)
+    box = 0.5 * (erf((x + length_px / 2.0) / sg) - erf((x - length_px / 2.0) / sg))
+    return 1.0 - box
+
+
+def ncc(profile: NDArray[np.float64], template: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Normalised cross-correlation (paper eq. 2) of a template slid along a profile.
+
+    Parameters
+    ----------
+    profile : (M,) float
+    template : (T,) float, T <= M
+
+    Returns
+    -------
+    r : (M - T + 1,) float64
+        ``r[k]`` correlates ``profile[k:k+T]`` with the template, in [-1, 1]; 0 where the window is flat,
+        NaN where it contains NaN. The template centre is at profile index ``k + T // 2``.
+    """
+    p = np.asarray(profile, dtype=np.float64)
+    t = np.asarray(template, dtype=np.float64)
+    T = t.size
+    if p.size < T:
+        return np.empty(0)
+    tz = t - t.mean()
+    tn = np.sqrt(tz @ tz)
+    win = np.lib.stride_tricks.sliding_window_view(p, T)
+    num = win @ tz  # sum (p - pbar)(t - tbar) = sum p (t - tbar)
+    c1 = np.concatenate(([0.0], np.cumsum(p)))
+    c2 = np.concatenate(([0.0], np.cumsum(p * p)))
+    s1 = c1[T:] - c1[:-T]
+    s2 = c2[T:] - c2[:-T]
+    var = np.maximum(s2 - s1 * s1 / T, 0.0)
+    den = np.sqrt(var) * tn
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(den > 1e-9 * T, num / den, 0.0)
+    return r
+
+
+def local_maxima(r: NDArray[np.float64], *, min_value: float, min_separation: int) -> NDArray[np.intp]:
+    """Indices of local maxima of ``r`` >= ``min_value``, greedy non-maximum suppression, sorted ascending."""
+    r = np.where(np.isfinite(r), r, -np.inf)
+    if r.size < 3:
+        return np.empty(0, dtype=np.intp)
+    cand = np.flatnonzero((r[1:-1] >= r[:-2]) & (r[1:-1] > r[2:]) & (r[1:-1] >= min_value)) + 1
+    cand = cand[np.argsort(-r[cand], kind="stable")]
+    keep: list[int] = []
+    for c in cand:
+        if all(abs(int(c) - k) >= min_separation for k in keep):
+            keep.append(int(c))
+    return np.sort(np.asarray(keep, dtype=np.intp))
+
+
+def subpixel_quadratic5(r: NDArray[np.float64], peaks: NDArray[np.intp]) -> NDArray[np.float64]:
+    """The paper's eq. 3: vertex of the least-squares parabola through the 5 correlation values around each
+    integer peak. Returns the refined positions (indices of ``r``, float); NaN when not a maximum or when the
+    vertex falls more than 1 sample from the peak."""
+    peaks = np.asarray(peaks, dtype=np.intp)
+    out = np.full(peaks.shape, np.nan)
+    ok = (peaks >= 2) & (peaks <= r.size - 3)
+    if not ok.any():
+        return out
+    k = peaks[ok]
+    y = np.stack([r[k + i] for i in range(-2, 3)], axis=-1)  # (n, 5)
+    x = np.arange(-2, 3, dtype=np.float64)
+    b = (y @ x) / 10.0
+    a = (y @ (x * x) - 2.0 * y.sum(axis=-1)) / 14.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = np.where(a < 0, -b / (2.0 * a), np.nan)
+    d = np.where(np.abs(d) <= 1.0, d, np.nan)
+    out[ok] = k + d
+    return out
+
+
+def subpixel_centroid(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px: float,
+                      edge_px: float = 2.5, plateau_px: int = 4, iterations: int = 3,
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Background-subtracted centroid of each marker dip (the default sub-pixel estimator).
+
+    For each marker the light plateau on both sides (``plateau_px`` samples just outside the window) gives a
+    linear baseline; the centroid of ``baseline - profile`` over a window of half-width
+    ``length_px / 2 + edge_px`` (with fractional end weights, so the estimate is continuous) is iterated
+    ``iterations`` times from the integer start. Gain and offset changes cancel.
+
+    Parameters
+    ----------
+    profile : (M,) float
+        Suture made light; samples 1 px apart.
+    centres : (n,) float
+        Start positions (profile indices).
+    length_px : float
+        Marker length along the profile.
+
+    Returns
+    -------
+    centre : (n,) float64
+        Refined positions (profile indices); NaN when the window leaves the profile or the dip is not dark.
+    depth : (n,) float64
+        Dip depth (baseline minus the window's minimum), grey levels.
+    weight_sum : (n,) float64
+        ``sum(a_i w_i)``, needed for the uncertainty (:func:`centroid_sigma`).
+    """
+    p = np.asarray(profile, dtype=np.float64)
+    c = np.asarray(centres, dtype=np.float64).copy()
+    n = c.size
+    h = length_px / 2.0 + edge_px
+    hw = int(np.ceil(h + 1.0))
+    offs = np.arange(-hw, hw + 1)
+    depth = np.full(n, np.nan)
+    wsum = np.full(n, np.nan)
+    bad = np.zeros(n, dtype=bool)
+    for _ in range(max(1, iterations)):
+        ci = np.rint(c).astype(np.intp)
+        lo = ci - hw - plateau_px
+        hi = ci + hw + plateau_px
+        bad |= (lo < 0) | (hi >= p.size) | ~np.isfinite(c)
+        ci = np.where(bad, hw + plateau_px, ci)
+        idx = ci[:, None] + offs[None, :]  # (n, W)
+        idx = np.clip(idx, 0, p.size - 1)
+        left = ci[:, None] - hw - 1 - np.arange(plateau_px)[None, :]
+        right = ci[:, None] + hw + 1 + np.arange(plateau_px)[None, :]
+        left = np.clip(left, 0, p.size - 1)
+        right = np.clip(right, 0, p.size - 1)
+        bl, br = p[left].mean(axis=1), p[right].mean(axis=1)
+        xl = ci - hw - 1 - (plateau_px - 1) / 2.0
+        xr = ci + hw + 1 + (plateau_px - 1) / 2.0
+        slope = (br - bl) / (xr - xl)
+        base = bl[:, None] + slope[:, None] * (idx - xl[:, None])
+        w = base - p[idx]
+        a = np.clip(h + 0.5 - np.abs(idx - c[:, None]), 0.0, 1.0)
+        aw = a * w
+        sw = aw.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c_new = (aw * idx).sum(axis=1) / sw
+        depth = (base - p[idx]).max(axis=1)
+        wsum = sw
+        bad |= ~(sw > 0) | ~np.isfinite(c_new) | (np.abs(c_new - c) > h)
+        c = np.where(bad, np.nan, c_new)
+    return c, np.where(bad, np.nan, depth), np.where(bad, np.nan, wsum)
+
+
+def centroid_sigma(centre: NDArray[np.float64], weight_sum: NDArray[np.float64], *, length_px: float,
+                   noise: float, edge_px: float = 2.5) -> NDArray[np.float64]:
+    """1-sigma of :func:`subpixel_centroid` from the profile noise (grey levels per sample).
+
+    First-order propagation of independent sample noise through ``c = sum(a_i w_i x_i) / sum(a_i w_i)``:
+    ``sigma^2 = noise^2 sum(a_i^2 (x_i - c)^2) / (sum a_i w_i)^2`` (the window sum is symmetric about ``c``).
+    """
+    h = length_px / 2.0 + edge_px
+    hw = int(np.ceil(h + 1.0))
+    x = np.arange(-hw, hw + 1, dtype=np.float64)
+    frac = np.asarray(centre) - np.floor(np.asarray(centre))
+    # window relative to the (rounded) centre; average over the fractional position is accurate enough
+    d = x[None, :] - (frac[:, None] - np.rint(frac)[:, None])
+    a = np.clip(h + 0.5 - np.abs(d), 0.0, 1.0)
+    s2 = (a * a * d * d).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return noise * np.sqrt(s2) / np.abs(weight_sum)
+
+
+def profile_noise(profile: NDArray[np.float64], *, exclude: NDArray[np.bool_] | None = None,
+                  block: int = 4) -> float:
+    """Robust noise of a profile for estimators that sum smooth weights over many samples (grey levels).
+
+    Interpolated samples are correlated (bilinear sampling of a tilted line mixes neighbouring pixels), so the
+    per-sample scatter understates what a smooth weighted sum sees. This returns the *long-run* standard
+    deviation per sample, ``sqrt(sum_k autocov(k))``: from the MAD of differences of adjacent sums of
+    ``block`` samples (``var(B_{j+1} - B_j) = 2 block sigma^2``), which also removes slow trends.
+    ``exclude`` (M,) marks samples (markers, ends) to ignore.
+    """
+    p = np.asarray(profile, dtype=np.float64)
+    nb = p.size // block
+    if nb < 6:
+        return float("nan")
+    ok = np.isfinite(p)
+    if exclude is not None:
+        ok &= ~np.asarray(exclude, dtype=bool)
+    P = p[: nb * block].reshape(nb, block)
+    okb = ok[: nb * block].reshape(nb, block).all(axis=1)
+    B = P.sum(axis=1)
+    d = B[1:] - B[:-1]
+    okd = okb[1:] & okb[:-1]
+    if okd.sum() < 5:
+        return float("nan")
+    v = d[okd]
+    return float(1.4826 * np.median(np.abs(v - np.median(v))) / np.sqrt(2.0 * block))
+
+
+def dark_runs(profile: NDArray[np.float64], lo: int, hi: int) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+    """Dark runs of a light profile between indices ``lo`` and ``hi`` (exclusive), by the mid-level threshold.
+
+    Returns
+    -------
+    centres, lengths : (k,) float64
+        Run centres (profile indices) and lengths (samples, with linear sub-sample edges); runs touching
+        ``lo`` or ``hi`` are dropped.
+    light, dark : float
+        The thread (80th percentile) and marker (3rd percentile) levels used.
+    """
+    seg = np.asarray(profile[lo:hi], dtype=np.float64)
+    if seg.size < 8 or not np.isfinite(seg).all():
+        return np.empty(0), np.empty(0), float("nan"), float("nan")
+    light = float(np.percentile(seg, 80))
+    dark = float(np.percentile(seg, 3))
+    thr = 0.5 * (light + dark)
+    below = seg < thr
+    edges = np.flatnonzero(np.diff(below.astype(np.int8)))
+    starts = edges[~below[edges]] + 1 if edges.size else np.empty(0, np.intp)  # light->dark at edges[i]+1
+    ends = edges[below[edges]] + 1 if edges.size else np.empty(0, np.intp)  # dark->light: first light index
+    cs, ls = [], []
+    for a in starts:
+        later = ends[ends > a]
+        if later.size == 0:
+            break
+        b = later[0]
+        # fractional crossings
+        fa = (seg[a - 1] - thr) / (seg[a - 1] - seg[a])
+        fb = (thr - seg[b - 1]) / (seg[b] - seg[b - 1])
+        xa, xb = a - 1 + fa, b - 1 + fb
+        cs.append(lo + 0.5 * (xa + xb))
+        ls.append(xb - xa)
+    return np.asarray(cs), np.asarray(ls), light, dark
+
+
+def _template_and_slope(x: NDArray[np.float64], length_px: float, blur_px: float,
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Dip model ``m(x) = box(x) * Gaussian`` (1 inside the marker) and ``dm/dx`` at offsets ``x`` (px)."""
+    sg = max(blur_px, 0.3)
+    a = (x + length_px / 2.0) / (sg * np.sqrt(2.0))
+    b = (x - length_px / 2.0) / (sg * np.sqrt(2.0))
+    m = 0.5 * (erf(a) - erf(b))
+    g = (np.exp(-a * a) - np.exp(-b * b)) / (sg * np.sqrt(2.0 * np.pi))
+    return m, g
+
+
+def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px: float,
+                 blur_px: float = 1.0, iterations: int = 3,
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Least-squares shift of a blurred-box dip model: ``p(x) ~ B - A m(x - c)`` (the default estimator).
+
+    Gauss-Newton on ``c`` with ``B`` (light level) and ``A`` (dip depth) free, over a window of
+    ``length_px / 2 + 3 blur_px + 2`` around the current centre, iterated from the integer start. Only the edges
+    of the dip carry weight for ``c`` (``dm/dx`` vanishes on the plateaus), so the estimate approaches the
+    Cramer-Rao bound; a symmetric window keeps it unbiased when the true length or blur differ from the model.
+
+    Parameters
+    ----------
+    profile : (M,) float
+        Light thread with dark markers, samples 1 px apart.
+    centres : (n,) float
+        Start positions (profile indices).
+    length_px, blur_px : float
+        Marker length and edge blur (Gaussian sigma) of the model, px.
+
+    Returns
+    -------
+    centre : (n,) float64
+        Refined positions (profile indices); NaN when the window leaves the profile, the fit is singular,
+        the dip is not dark, or the shift diverges.
+    depth : (n,) float64
+        Fitted dip depth ``A``, grey levels.
+    crlb_unit : (n,) float64
+        ``sqrt([(J^T J)^-1]_cc)``: the 1-sigma of ``c`` per grey level of profile noise (multiply by the noise).
+    """
+    p = np.asarray(profile, dtype=np.float64)
+    c = np.asarray(centres, dtype=np.float64).copy()
+    n = c.size
+    h = length_px / 2.0 + 3.0 * blur_px + 2.0
+    hw = int(np.ceil(h))
+    offs = np.arange(-hw, hw + 1)
+    bad = ~np.isfinite(c)
+    depth = np.full(n, np.nan)
+    unit = np.full(n, np.nan)
+    for _ in range(max(1, iterations)):
+        ci = np.where(bad, hw, np.rint(np.where(bad, 0.0, c))).astype(np.intp)
+        bad |= (ci - hw < 0) | (ci + hw >= p.size)
+        ci = np.clip(ci, hw, p.size - 1 - hw)
+        idx = ci[:, None] + offs[None, :]
+        x = idx - np.where(bad, ci, c)[:, None]
+        y = p[idx]
+        m, g = _template_and_slope(x, length_px, blur_px)
+        # y = B - A m(x - c - d) ~ B - A m + (A d) g  ->  linear in (B, A, A d)
+        J = np.stack([np.ones_like(m), -m, g], axis=-1)  # (n, W, 3)
+        JtJ = np.einsum("nwi,nwj->nij", J, J)
+        Jty = np.einsum("nwi,nw->ni", J, y)
+        det = np.linalg.det(JtJ)
+        sing = ~(np.abs(det) > 1e-9)
+        JtJ[sing] = np.eye(3)
+        sol = np.linalg.solve(JtJ, Jty[..., None])[..., 0]
+        A = sol[:, 1]
+        d = np.where(A > 0, sol[:, 2] / np.where(A > 0, A, 1.0), np.nan)
+        inv = np.linalg.inv(JtJ)
+        unit = np.sqrt(np.maximum(inv[:, 2, 2], 0.0)) / np.where(A > 0, A, np.nan)
+        depth = A
+        bad |= sing | ~(A > 0) | ~np.isfinite(d) | (np.abs(d) > 0.5 * length_px)
+        c = np.where(bad, np.nan, c + np.clip(np.nan_to_num(d), -2.0, 2.0))
+    return c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit)

@@ -1,0 +1,168 @@
+"""Sub-pixel sampling of an image along a (slightly curved) suture centreline.
+
+Geometry (see ``docs/conventions.md``): pixel (0, 0) is the centre of the top-left pixel; points are (x, y).
+A centreline is described by an origin ``origin_px`` (2,), a unit direction ``u`` (2,), its left normal
+``n = (-u_y, u_x)`` and a quadratic offset ``d(s) = q0 + q1 s + q2 s^2`` along ``n``: the point at arc
+parameter ``s`` (px) and cross offset ``t`` (px) is ``origin + s u + (d(s) + t) n``.
+
+Only the requested samples are read (a vectorised bilinear gather on a flat *view* of the image): the whole
+image is never copied or converted, which keeps tracking cost proportional to the strip, not the frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Centreline:
+    """A suture centreline in one image (px, image frame of ``docs/conventions.md``).
+
+    Attributes
+    ----------
+    origin_px : (2,) float64
+        A point of the reference line.
+    direction : (2,) float64
+        Unit vector along the suture (the marker order).
+    quad : (3,) float64
+        ``(q0, q1, q2)`` of the offset ``d(s) = q0 + q1 s + q2 s^2`` along the normal, px.
+    """
+
+    origin_px: NDArray[np.float64]
+    direction: NDArray[np.float64]
+    quad: NDArray[np.float64]
+
+    @property
+    def normal(self) -> NDArray[np.float64]:
+        """(2,) left normal ``(-u_y, u_x)``."""
+        return np.array([-self.direction[1], self.direction[0]])
+
+    def offset(self, s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Offset ``d(s)`` (px) of the centreline from the reference line at arc parameter(s) ``s``."""
+        q0, q1, q2 = self.quad
+        return q0 + s * (q1 + s * q2)
+
+    def points(self, s: NDArray[np.float64], t: NDArray[np.float64] | float = 0.0) -> NDArray[np.float64]:
+        """Image points (..., 2) px at arc parameter ``s`` and cross offset ``t`` (broadcast)."""
+        s = np.asarray(s, dtype=np.float64)
+        d = self.offset(s) + t
+        return self.origin_px + s[..., None] * self.direction + np.asarray(d)[..., None] * self.normal
+
+    def line_px(self) -> NDArray[np.float64]:
+        """(3,) ``(a, b, c)`` of the best straight line ``a x + b y + c = 0`` with ``a^2 + b^2 = 1``.
+
+        The straight part ``q0 + q1 s`` of the offset is folded in; the curvature ``q2`` is ignored.
+        """
+        q0, q1, _ = self.quad
+        u = self.direction + q1 * self.normal
+        u = u / np.hypot(*u)
+        n = np.array([-u[1], u[0]])
+        p = self.origin_px + q0 * self.normal
+        return np.array([n[0], n[1], -float(n @ p)])
+
+
+def s_range_in_image(origin_px: NDArray[np.float64], direction: NDArray[np.float64], width: int, height: int,
+                     *, margin_px: float = 1.0) -> tuple[float, float]:
+    """Range of ``s`` for which ``origin + s direction`` lies inside the image shrunk by ``margin_px``.
+
+    Returns ``(nan, nan)`` when the line misses the image.
+    """
+    lo, hi = -np.inf, np.inf
+    for k, size in ((0, width), (1, height)):
+        a, b = margin_px, size - 1 - margin_px
+        o, d = origin_px[k], direction[k]
+        if abs(d) < 1e-12:
+            if not (a <= o <= b):
+                return float("nan"), float("nan")
+            continue
+        s0, s1 = (a - o) / d, (b - o) / d
+        lo, hi = max(lo, min(s0, s1)), min(hi, max(s0, s1))
+    if not lo < hi:
+        return float("nan"), float("nan")
+    return float(lo), float(hi)
+
+
+def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.float64], y_px: NDArray[np.float64],
+                    ) -> NDArray[np.float64]:
+    """Bilinear samples of one channel at points ``(x_px, y_px)`` (any matching shape), float64 grey levels.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8, C-contiguous
+    channel : int
+        Channel index (0..2, BGR) for a 3-channel image; ignored for a grey image.
+    x_px, y_px : array of float
+        Sample points, pixel centres at integers. Points outside ``[0, W-1] x [0, H-1]`` give NaN.
+
+    Returns
+    -------
+    values : float64 array, shape of ``x_px``
+    """
+    h, w = image.shape[:2]
+    nc = 1 if image.ndim == 2 else image.shape[2]
+    flat = image.reshape(-1)  # a view (contiguous input)
+    x = np.asarray(x_px, dtype=np.float64)
+    y = np.asarray(y_px, dtype=np.float64)
+    inside = (x >= 0.0) & (x <= w - 1) & (y >= 0.0) & (y <= h - 1)
+    xc = np.clip(x, 0.0, w - 1.000001)
+    yc = np.clip(y, 0.0, h - 1.000001)
+    x0 = xc.astype(np.intp)
+    y0 = yc.astype(np.intp)
+    fx = xc - x0
+    fy = yc - y0
+    base = (y0 * w + x0) * nc + (channel if nc > 1 else 0)
+    v00 = flat[base]
+    v01 = flat[base + nc]
+    v10 = flat[base + w * nc]
+    v11 = flat[base + (w + 1) * nc]
+    top = v00 + fx * (v01.astype(np.float64) - v00)
+    bot = v10 + fx * (v11.astype(np.float64) - v10)
+    out = top + fy * (bot - top)
+    if not inside.all():
+        out = np.where(inside, out, np.nan)
+    return out
+
+
+def sample_strip(image: NDArray[np.uint8], channel: int, line: Centreline, s: NDArray[np.float64],
+                 t: NDArray[np.float64], *, invert: bool = False) -> NDArray[np.float64]:
+    """Samples on the grid ``t`` (K,) x ``s`` (M,) around a centreline: ``(K, M)`` float64 grey levels.
+
+    ``invert`` returns ``255 - value`` (the suture made light). Outside the image: NaN.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    d = line.offset(s)[None, :] + t[:, None]  # (K, M)
+    u, n = line.direction, line.normal
+    x = line.origin_px[0] + s[None, :] * u[0] + d * n[0]
+    y = line.origin_px[1] + s[None, :] * u[1] + d * n[1]
+    v = sample_bilinear(image, channel, x, y)
+    return 255.0 - v if invert else v
+
+
+def line_profile(image: NDArray[np.uint8], channel: int, line: Centreline, s: NDArray[np.float64], *,
+                 half_width: int, spacing_px: float = 1.0, invert: bool = False) -> NDArray[np.float64]:
+    """Multi-line intensity profile along a centreline (the paper's Sec. 2.1.3).
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8
+    channel : int
+    line : Centreline
+    s : (M,) float
+        Arc parameters of the samples along the line, px.
+    half_width : int
+        ``N``: the mean over the ``2 N + 1`` parallel lines at cross offsets ``k * spacing_px``,
+        ``k = -N..N``.
+    spacing_px : float
+    invert : bool
+
+    Returns
+    -------
+    profile : (M,) float64
+        Mean grey level; NaN where any of the lines leaves the image.
+    """
+    t = np.arange(-half_width, half_width + 1, dtype=np.float64) * spacing_px
+    return sample_strip(image, channel, line, s, t, invert=invert).mean(axis=0)

@@ -1,0 +1,457 @@
+"""Per-camera suture tracker: acquisition (channel, Sobel/Hough line, profile, NCC markers, sub-pixel) on the
+first frame and after a loss; frame-to-frame tracking in predicted search windows otherwise.
+
+All geometry in image px (``docs/conventions.md``). Expected failures are statuses with a reason
+(``lost``, ``slack``); bad input and bad configuration raise :class:`~mono_core.errors.InputError`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._checks import check_image, check_positive
+from .channel import ChannelChoice, choose_channel, choose_marker_channel
+from .errors import InputError
+from .line import LineFit, hough_candidates, refine_line, image_extent
+from .markers import (SUBPIXEL_METHODS, centroid_sigma, dark_runs, dip_template, local_maxima, ncc,
+                      profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
+from .profile import Centreline, line_profile
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Options of :class:`SutureTracker` (all lengths in image px).
+
+    Attributes
+    ----------
+    profile_half_width : int or None
+        ``N``: the profile averages ``2 N + 1`` lines 1 px apart across the thread. None: the lines that stay
+        1.6 px inside the measured thread edges, ``floor(width / 2 - 1.6)`` (at least 0).
+    marker_length_px : float or None
+        Marker length along the thread; None: measured at acquisition from the profile's dark runs.
+    template_blur_px : float
+        Gaussian blur (sigma, px) of the box template used for the correlation.
+    marker_indices : (int, int) or None
+        Marker identities ``(I, J)`` (0-based, in suture order) that must be seen for status ``ok``; the strain
+        stage measures between them. None: all markers found at acquisition are required.
+    subpixel : str
+        ``"fit"`` (default: least-squares shift of a blurred-box dip model, a matched filter),
+        ``"centroid"`` (background-subtracted centroid of the dip) or ``"quadratic5"`` (the paper's eq. 3 on
+        the correlation peak). ``sigma_px`` is the fit's noise propagation for all three (the fit is what
+        ``quadratic5`` approximates; the centroid is noisier, see ``bench/bench_mono_localisation.py``).
+    ncc_min : float
+        Minimum correlation (eq. 2) for a marker.
+    min_markers : int
+        Fewest markers an acquisition must find.
+    acquire_downsample : int
+        Reduction factor of the Sobel/Hough stage.
+    search_px : float
+        Tracking search radius for the line offset and each marker's motion between frames.
+    max_spacing_change : float
+        Largest relative change of any marker gap between frames before the track is declared ``lost``
+        (an abrupt jump or a mismatch); a fraction.
+    slack_sag_px : float
+        A centreline whose quadratic sagitta over the thread exceeds this is ``slack``.
+    """
+
+    profile_half_width: int | None = None
+    marker_length_px: float | None = None
+    template_blur_px: float = 1.0
+    marker_indices: tuple[int, int] | None = None
+    subpixel: str = "fit"
+    ncc_min: float = 0.6
+    min_markers: int = 2
+    acquire_downsample: int = 4
+    search_px: float = 10.0
+    max_spacing_change: float = 0.05
+    slack_sag_px: float = 2.5
+
+    def __post_init__(self) -> None:
+        check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
+                       integer=True, inclusive=True)
+        check_positive(self.marker_length_px, name="TrackerConfig.marker_length_px", allow_none=True,
+                       minimum=1.0, inclusive=True)
+        check_positive(self.template_blur_px, name="TrackerConfig.template_blur_px")
+        if self.marker_indices is not None:
+            mi = self.marker_indices
+            if (not isinstance(mi, tuple) or len(mi) != 2
+                    or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in mi)
+                    or mi[0] < 0 or mi[1] <= mi[0]):
+                raise InputError(f"TrackerConfig.marker_indices must be (I, J) with 0 <= I < J, got {mi!r}")
+        if self.subpixel not in SUBPIXEL_METHODS:
+            raise InputError(f"TrackerConfig.subpixel must be one of {SUBPIXEL_METHODS}, got {self.subpixel!r}")
+        check_positive(self.ncc_min, name="TrackerConfig.ncc_min")
+        if self.ncc_min >= 1.0:
+            raise InputError(f"TrackerConfig.ncc_min must be < 1, got {self.ncc_min!r}")
+        check_positive(self.min_markers, name="TrackerConfig.min_markers", integer=True, minimum=2, inclusive=True)
+        check_positive(self.acquire_downsample, name="TrackerConfig.acquire_downsample", integer=True,
+                       minimum=1, inclusive=True)
+        check_positive(self.search_px, name="TrackerConfig.search_px", minimum=2.0, inclusive=True)
+        check_positive(self.max_spacing_change, name="TrackerConfig.max_spacing_change")
+        check_positive(self.slack_sag_px, name="TrackerConfig.slack_sag_px")
+
+
+_NAN3 = np.full(3, np.nan)
+_NAN2 = np.full(2, np.nan)
+
+
+@dataclass(frozen=True)
+class MonoObservation:
+    """What one camera sees of the suture in one frame (image px; see ``docs/conventions.md``).
+
+    Attributes
+    ----------
+    status : str
+        ``ok``, ``lost`` or ``slack``.
+    reason : str
+        Why, when not ``ok`` (empty otherwise).
+    markers_px : (N, 2) float64
+        Marker centres (x, y), ordered along the suture. On ``lost``: empty.
+    marker_ids : (N,) int64
+        Stable identities from acquisition on, increasing along the suture.
+    sigma_px : (N,) float64
+        1-sigma along-line localisation uncertainty of each marker (from the profile noise), px.
+    line_px : (3,) float64
+        ``(a, b, c)``, ``a x + b y + c = 0``, ``a^2 + b^2 = 1``; NaN when no line.
+    direction_px : (2,) float64
+        Unit vector along the suture in marker order; NaN when no line.
+    straightness_px : float
+        RMS deviation of the thread centre from the straight line, px; NaN when no line.
+    epoch : int
+        Incremented whenever marker identities are (re)assigned from scratch; a consumer holding a reference
+        (tare) must re-tare when it changes.
+    channel : int
+        Colour channel used (0, 1, 2 = B, G, R); -1 when none.
+    """
+
+    status: str
+    reason: str = ""
+    markers_px: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 2)))
+    marker_ids: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+    sigma_px: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    line_px: NDArray[np.float64] = field(default_factory=lambda: _NAN3.copy())
+    direction_px: NDArray[np.float64] = field(default_factory=lambda: _NAN2.copy())
+    straightness_px: float = float("nan")
+    epoch: int = 0
+    channel: int = -1
+
+    @property
+    def ok(self) -> bool:
+        """True when ``status == "ok"``."""
+        return self.status == "ok"
+
+
+@dataclass
+class _Track:
+    """Internal state of a track (mutable, private)."""
+
+    line_chan: ChannelChoice  # suture vs tissue (line refinement)
+    chan: ChannelChoice  # markers vs thread (profile)
+    fit: LineFit
+    s_markers: NDArray[np.float64]  # arc parameters of the markers along fit.line (ids 0..n-1)
+    ids: NDArray[np.int64]
+    length_px: float
+    half_width: int
+    template: NDArray[np.float64]
+    velocity: NDArray[np.float64]  # s per frame
+
+
+class SutureTracker:
+    """Track the markers of one suture in one camera's frames.
+
+    Parameters
+    ----------
+    config : TrackerConfig, optional
+
+    Examples
+    --------
+    >>> trk = SutureTracker(TrackerConfig())              # doctest: +SKIP
+    >>> obs = trk.update(frame_bgr)                       # doctest: +SKIP
+    >>> obs.status, obs.markers_px                        # doctest: +SKIP
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        if config is None:
+            config = TrackerConfig()
+        if not isinstance(config, TrackerConfig):
+            raise InputError(f"config must be a TrackerConfig, got {type(config).__name__}")
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the track, the marker count and the direction: the next frame is a fresh acquisition."""
+        self._track: _Track | None = None
+        self._n_expected: int | None = None
+        self._direction: NDArray[np.float64] | None = None
+        self._epoch = 0
+        self._shape: tuple[int, ...] | None = None
+
+    # ------------------------------------------------------------------------------------------ public
+    def update(self, image: NDArray[np.uint8]) -> MonoObservation:
+        """Measure one frame.
+
+        Parameters
+        ----------
+        image : (H, W) uint8 grey or (H, W, 3) uint8 BGR
+            The same size for every frame (a change of size resets the tracker).
+
+        Returns
+        -------
+        MonoObservation
+
+        Raises
+        ------
+        InputError
+            ``image`` is not a uint8 (H, W) / (H, W, 3) array.
+        """
+        img = check_image(image)
+        if self._shape is not None and img.shape != self._shape:
+            log.info("image shape changed %s -> %s: resetting the tracker", self._shape, img.shape)
+            self.reset()
+        self._shape = img.shape
+        if self._track is not None:
+            obs = self._track_frame(img)
+            if obs.status != "lost":
+                return obs
+            self._track = None
+            return obs
+        return self._acquire(img)
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
+        mi = self.config.marker_indices
+        need = set(range(self._n_expected or 0)) if mi is None else set(mi)
+        missing = sorted(need - set(int(i) for i in ids))
+        if missing:
+            return False, f"marker(s) {missing} not found"
+        return True, ""
+
+    def _lost(self, reason: str) -> MonoObservation:
+        return MonoObservation("lost", reason, epoch=self._epoch)
+
+    def _observation(self, trk: _Track, s_m: NDArray[np.float64], ids: NDArray[np.int64],
+                     sigma: NDArray[np.float64]) -> MonoObservation:
+        fit = trk.fit
+        pts = fit.line.points(s_m)
+        lp = fit.line.line_px()
+        u = np.array([lp[1], -lp[0]])
+        if u @ fit.line.direction < 0:
+            u = -u
+        status, reason = "ok", ""
+        if fit.sag_px > self.config.slack_sag_px:
+            status, reason = "slack", f"suture not straight: sag {fit.sag_px:.1f} px > {self.config.slack_sag_px} px"
+        return MonoObservation(status, reason, pts.astype(np.float64), ids.astype(np.int64), sigma, lp, u,
+                               fit.straightness_px, self._epoch, trk.chan.index)
+
+    def _measure_markers(self, img: NDArray[np.uint8], chan: ChannelChoice, line: Centreline,
+                         s0: float, s1: float, half_width: int, length_px: float,
+                         template: NDArray[np.float64], predicted: NDArray[np.float64] | None,
+                         window: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                                                 NDArray[np.float64]] | str:
+        """Profile along ``line`` over [s0, s1], NCC, peaks (near ``predicted`` if given), sub-pixel.
+
+        Returns (s_markers, sigma, ncc_peak, depth) or a reason.
+        """
+        s = np.arange(np.floor(s0), np.ceil(s1) + 1.0)
+        prof = line_profile(img, chan.index, line, s, half_width=half_width, invert=chan.invert)
+        if not np.isfinite(prof).all():
+            good = np.isfinite(prof)
+            if good.sum() < template.size + 8:
+                return "suture profile leaves the image"
+            # keep the finite middle run
+            ii = np.flatnonzero(good)
+            s, prof = s[ii[0]: ii[-1] + 1], prof[ii[0]: ii[-1] + 1]
+            if not np.isfinite(prof).all():
+                return "suture profile leaves the image"
+        r = ncc(prof, template)
+        T2 = template.size // 2
+        if predicted is None:
+            peaks = local_maxima(r, min_value=self.config.ncc_min, min_separation=max(3, int(1.5 * length_px)))
+        else:
+            k_pred = np.rint(predicted - s[0]).astype(np.intp) - T2
+            W = int(np.ceil(window))
+            peaks = np.empty(k_pred.size, dtype=np.intp)
+            for i, k in enumerate(k_pred):
+                lo, hi = max(0, k - W), min(r.size, k + W + 1)
+                if hi - lo < 3:
+                    return f"marker {i} predicted outside the profile"
+                peaks[i] = lo + int(np.argmax(r[lo:hi]))
+        if peaks.size == 0:
+            return "no marker found along the suture"
+        rp = r[peaks]
+        centres_idx = peaks + T2  # profile index of the dip centre
+        blur = self.config.template_blur_px
+        sub_f, depth, unit = subpixel_fit(prof, centres_idx.astype(np.float64), length_px=length_px,
+                                          blur_px=blur)
+        method = self.config.subpixel
+        if method == "quadratic5":
+            pos = subpixel_quadratic5(r, peaks) + T2
+        elif method == "centroid":
+            pos, _, _ = subpixel_centroid(prof, centres_idx.astype(np.float64), length_px=length_px)
+        else:
+            pos = sub_f
+        pos = np.where(np.isfinite(depth), pos, np.nan)
+        excl = np.zeros(prof.size, dtype=bool)
+        hwin = int(np.ceil(length_px / 2 + 4))
+        for c in centres_idx:
+            excl[max(0, c - hwin): c + hwin + 1] = True
+        noise = profile_noise(prof, exclude=excl)
+        sigma = unit * noise
+        return s[0] + pos, sigma, rp, depth
+
+    # ------------------------------------------------------------------------------------------ acquisition
+    def _acquire(self, img: NDArray[np.uint8]) -> MonoObservation:
+        cfg = self.config
+        h, w = img.shape[:2]
+        cands = hough_candidates(img, downsample=cfg.acquire_downsample)
+        if not cands:
+            return self._lost("no line found (Sobel/Hough)")
+        f = cfg.acquire_downsample
+        reasons = []
+        scored = []
+        for line in cands[:8]:
+            s_lo, s_hi = image_extent(line, w, h, margin_px=2.0)
+            if not np.isfinite(s_lo) or s_hi - s_lo < 40:
+                continue
+            s = np.linspace(s_lo + 4, s_hi - 4, 48)
+            ch = choose_channel(img, line, s, half_width_px=2.0 * f + 2)
+            scored.append((ch.contrast, line, ch, s_lo, s_hi))
+        scored.sort(key=lambda x: -x[0])
+        for contrast, line, chan, s_lo, s_hi in scored[:4]:
+            if contrast < 3.0:
+                reasons.append(f"line contrast {contrast:.1f} < 3")
+                break
+            res = self._acquire_on(img, line, chan, s_lo, s_hi)
+            if isinstance(res, MonoObservation):
+                return res
+            reasons.append(res)
+        return self._lost("acquisition failed: " + ("; ".join(reasons[:3]) or "no usable line"))
+
+    def _acquire_on(self, img: NDArray[np.uint8], line: Centreline, chan: ChannelChoice, s_lo: float,
+                    s_hi: float) -> MonoObservation | str:
+        cfg = self.config
+        h, w = img.shape[:2]
+        f = cfg.acquire_downsample
+        s = np.arange(s_lo + 3, s_hi - 3, 3.0)
+        fit = refine_line(img, chan.index, chan.invert, line, s, search_px=3.0 * f + 4)
+        if isinstance(fit, str):
+            return fit
+        width = fit.width_px if np.isfinite(fit.width_px) else 4.0
+        fit2 = refine_line(img, chan.index, chan.invert, fit.line, s, search_px=max(6.0, 1.5 * width + 4),
+                           width_px=width)
+        if isinstance(fit2, str):
+            return fit2
+        fit = fit2
+        width = fit.width_px if np.isfinite(fit.width_px) else width
+        # only the thread core: lines within ~1.6 px (2 blur sigma) of the edges mix in the tissue behind
+        half_width = (cfg.profile_half_width if cfg.profile_half_width is not None
+                      else max(0, int(np.floor(width / 2.0 - 1.6))))
+        # profile along the whole visible thread
+        s = np.arange(np.floor(fit.s_lo), np.ceil(fit.s_hi) + 1.0)
+        line_chan = chan
+        chan = choose_marker_channel(img, fit.line, s, half_width=half_width)
+        if chan is None:
+            return "suture profile leaves the image"
+        prof = line_profile(img, chan.index, fit.line, s, half_width=half_width, invert=chan.invert)
+        if cfg.marker_length_px is not None:
+            length = float(cfg.marker_length_px)
+        else:
+            _, lens, light, dark = dark_runs(prof, 0, prof.size)
+            lens = lens[lens >= 2.0]
+            if lens.size == 0:
+                return "no dark marker runs along the suture"
+            length = float(np.median(lens))
+        template = dip_template(length, blur_sigma_px=cfg.template_blur_px)
+        res = self._measure_markers(img, chan, fit.line, fit.s_lo, fit.s_hi, half_width, length, template,
+                                    None, 0.0)
+        if isinstance(res, str):
+            return res
+        s_m, sigma, rp, depth = res
+        ok = np.isfinite(s_m) & np.isfinite(depth)
+        # a marker is a clear dip with thread on both sides
+        ok &= depth > 0.5 * chan.contrast_grey
+        s_m, sigma = s_m[ok], sigma[ok]
+        if s_m.size < cfg.min_markers:
+            return f"found {s_m.size} marker(s), need {cfg.min_markers}"
+        order = np.argsort(s_m)
+        s_m, sigma = s_m[order], sigma[order]
+        line_c = fit.line
+        if self._direction is not None and line_c.direction @ self._direction < 0:
+            # keep the acquired direction: flip the parametrisation s -> -s
+            q0, q1, q2 = line_c.quad
+            line_c = Centreline(line_c.origin_px, -line_c.direction, np.array([-q0, q1, -q2]))
+            fit = LineFit(line_c, -fit.s_hi, -fit.s_lo, fit.width_px, fit.height, fit.straightness_px,
+                          fit.sag_px, fit.inlier_frac)
+            s_m, sigma = -s_m[::-1], sigma[::-1]
+        n = s_m.size
+        if self._n_expected is not None and n != self._n_expected:
+            return f"found {n} markers, expected {self._n_expected} (re-acquisition)"
+        if self._n_expected is None:
+            self._n_expected = n
+            self._direction = fit.line.direction.copy()
+            self._epoch += 1
+        if cfg.marker_indices is not None and cfg.marker_indices[1] >= n:
+            return f"marker_indices {cfg.marker_indices} but only {n} markers found"
+        ids = np.arange(n, dtype=np.int64)
+        self._track = _Track(line_chan, chan, fit, s_m, ids, length, half_width, template, np.zeros(n))
+        log.debug("acquired %d markers, channel %d invert %s width %.1f px length %.1f px", n, chan.index,
+                  chan.invert, width, length)
+        return self._observation(self._track, s_m, ids, sigma)
+
+    # ------------------------------------------------------------------------------------------ tracking
+    def _track_frame(self, img: NDArray[np.uint8]) -> MonoObservation:
+        cfg = self.config
+        trk = self._track
+        assert trk is not None  # internal invariant, not input validation
+        L = trk.length_px
+        pred = trk.s_markers + trk.velocity
+        # cross-sections between markers, across the marker span
+        margin = 2.0 * L
+        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, 64)
+        near = np.abs(s_cs[:, None] - pred[None, :]).min(axis=1) < 0.5 * L + 3.0
+        s_cs = s_cs[~near]
+        width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
+        fit = refine_line(img, trk.line_chan.index, trk.line_chan.invert, trk.fit.line, s_cs,
+                          search_px=cfg.search_px + width / 2 + 4, width_px=width, min_inlier_frac=0.6)
+        if isinstance(fit, str):
+            return self._lost(f"tracking: {fit}")
+        # the offset of the line must not jump
+        shift = float(np.abs(fit.line.offset(pred) - trk.fit.line.offset(pred)).max())
+        if shift > cfg.search_px:
+            return self._lost(f"tracking: line moved {shift:.1f} px > search_px {cfg.search_px}")
+        fit = LineFit(fit.line, trk.fit.s_lo, trk.fit.s_hi, fit.width_px if np.isfinite(fit.width_px) else width,
+                      fit.height, fit.straightness_px, fit.sag_px, fit.inlier_frac)
+        W = cfg.search_px
+        res = self._measure_markers(img, trk.chan, fit.line, pred[0] - L - W - 8, pred[-1] + L + W + 8,
+                                    trk.half_width, L, trk.template, pred, W)
+        if isinstance(res, str):
+            return self._lost(f"tracking: {res}")
+        s_m, sigma, rp, depth = res
+        ok = np.isfinite(s_m) & (rp >= cfg.ncc_min) & (depth > 0.5 * trk.chan.contrast_grey)
+        if not ok.all():
+            bad = np.flatnonzero(~ok)
+            ids_ok = trk.ids[ok]
+            good, why = self._required(ids_ok)
+            if not good:
+                return self._lost(f"tracking: {why} (correlation {np.nanmin(rp[bad]):.2f})")
+        # gaps between consecutive markers must be consistent with the previous frame
+        sm_ok = s_m[ok]
+        prev_ok = trk.s_markers[ok]
+        if sm_ok.size >= 2:
+            g_new, g_old = np.diff(sm_ok), np.diff(prev_ok)
+            if (g_new <= 0).any():
+                return self._lost("tracking: marker order changed")
+            change = float(np.max(np.abs(g_new / g_old - 1.0)))
+            if change > cfg.max_spacing_change:
+                return self._lost(f"tracking: marker gaps changed by {change:.1%} in one frame (jump?)")
+        s_new = trk.s_markers.copy()
+        s_new[ok] = s_m[ok]
+        vel = np.where(ok, s_new - trk.s_markers, 0.0)
+        self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, trk.half_width, trk.template, vel)
+        return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok])
