@@ -103,6 +103,16 @@ def _with_weights(c):
     return np.dstack([c, np.ones(c.shape[:2])])
 
 
+def _check_not_a_sub_board(image, board: tuple[int, int], name: str) -> None:
+    """OpenCV happily finds a 8x6 sub-board in a 9x6 board: refuse a --board smaller than the board seen."""
+    for bigger in ((board[0] + 1, board[1]), (board[0], board[1] + 1)):
+        if detect_corners(image, bigger).ok:
+            raise InputError(
+                f"board size mismatch: --board {board[0]}x{board[1]} but {name!r} shows a board with at least "
+                f"{bigger[0]}x{bigger[1]} inner corners (--board counts INNER corners)"
+            )
+
+
 def _from_images(args) -> tuple[list, list, list, list, tuple[int, int], str]:
     lf, rf = _glob(args.left, "--left"), _glob(args.right, "--right")
     if len(lf) != len(rf):
@@ -123,6 +133,8 @@ def _from_images(args) -> tuple[list, list, list, list, tuple[int, int], str]:
             why = "; ".join(x for x in ((("left: " + da.reason) if not da.ok else ""), (("right: " + db.reason) if not db.ok else "")) if x)
             rejected.append(PairRecord(i, a, b, why))
             continue
+        if not used:
+            _check_not_a_sub_board(ia, args.board, a)
         crr, flipped = align_pair(da.corners_px, db.corners_px)
         if flipped:
             logger.info("pair %d: right corners reversed to match the left order", i)

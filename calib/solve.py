@@ -342,3 +342,64 @@ def depth_sigma_mm(*, distance_mm: float, focal_px: float, baseline_mm: float, d
             f"depth_sigma_mm: distance, focal and baseline must be > 0, got {distance_mm}, {focal_px}, {baseline_mm}"
         )
     return float(distance_mm**2 / (focal_px * baseline_mm) * disparity_sigma_px)
+
+
+@dataclass(frozen=True)
+class ParameterSigmas:
+    """1-sigma uncertainties of the solved parameters from the noise seen in the fit.
+
+    The corner noise ``sigma_px`` (per coordinate) is inferred from the residuals at the optimum
+    (as mrcal does); the state covariance is ``sigma^2 (J^T J)^-1`` of the final problem
+    (regularisation included), unpacked to real units.
+
+    Attributes
+    ----------
+    sigma_px : float
+        Inferred corner noise per coordinate, px.
+    intrinsics : (2, 4) float64
+        1-sigma of (fx, fy, cx, cy) per camera, px.
+    baseline_mm : float
+        1-sigma of the baseline, mm.
+    rotation_deg : float
+        RMS angle of the relative-rotation error (sqrt of the trace of its covariance), deg.
+    translation_mm : float
+        RMS of the translation error vector, mm.
+    """
+
+    sigma_px: float
+    intrinsics: NDArray[np.float64]
+    baseline_mm: float
+    rotation_deg: float
+    translation_mm: float
+
+
+def parameter_sigmas(sol: StereoSolution) -> ParameterSigmas:
+    """Propagate the fitted corner noise to the intrinsics core and the extrinsics (see :class:`ParameterSigmas`)."""
+    oi = sol.optimization_inputs
+    b_packed, x, J, _ = mrcal.optimizer_callback(**oi)
+    Jd = J.toarray()
+    meas = np.asarray(mrcal.measurements_board(oi, x=x)).ravel()
+    sigma = float(np.sqrt(np.mean(meas**2)))
+    # packed -> real units: real = packed * s
+    s = np.ones(Jd.shape[1])
+    mrcal.unpack_state(s, **oi)
+    cov_packed = np.linalg.pinv(Jd.T @ Jd) * sigma**2
+    cov = cov_packed * np.outer(s, s)
+    intr = np.zeros((2, 4))
+    for icam in (0, 1):
+        i0 = mrcal.state_index_intrinsics(icam, **oi)
+        intr[icam] = np.sqrt(np.diag(cov)[i0 : i0 + 4])
+    e0 = mrcal.state_index_extrinsics(0, **oi)
+    ce = cov[e0 : e0 + 6, e0 : e0 + 6]
+    rt = np.asarray(oi["rt_cam_ref"][0])
+    # baseline = |C| with C = -R^T t the right camera centre in the left frame; d|t| = t/|t| . dt
+    # (|C| = |t|, and the rotation leaves the norm unchanged)
+    u = rt[3:] / np.linalg.norm(rt[3:])
+    sb = float(np.sqrt(u @ ce[3:, 3:] @ u))
+    return ParameterSigmas(
+        sigma_px=sigma,
+        intrinsics=intr,
+        baseline_mm=sb,
+        rotation_deg=float(np.degrees(np.sqrt(np.trace(ce[:3, :3])))),
+        translation_mm=float(np.sqrt(np.trace(ce[3:, 3:]))),
+    )

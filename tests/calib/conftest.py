@@ -1,0 +1,43 @@
+"""Shared fixtures: synthetic chessboard captures of a known rig (rendered once per session)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-stereo-samples"
+BOARD = (9, 6)
+SQUARE_MM = 3.0
+NOISE_GREY = 2.0
+
+
+@dataclass(frozen=True)
+class Captures:
+    rig: object
+    left: list
+    right: list
+    dir: Path
+
+
+@pytest.fixture(scope="session")
+def synthetic_captures(tmp_path_factory) -> Captures:
+    """14 pairs of a 9x6 board (3 mm squares) at ~60 mm, 640x480, grey noise 2 levels, written as PNG."""
+    from service.synthetic import SyntheticRig, chessboard_poses, render_chessboard_pair
+
+    rig = SyntheticRig.endoscope(width_px=640, height_px=480, f_px=550.0, baseline_mm=5.5, toe_in_deg=2.0)
+    rng = np.random.default_rng(20240611)
+    poses = chessboard_poses(rig, 14, board=BOARD, square_mm=SQUARE_MM, distance_mm=60.0, rng=rng)
+    d = tmp_path_factory.mktemp("syncal")
+    left, right = [], []
+    for i, T in enumerate(poses):
+        a, b, _, _ = render_chessboard_pair(rig, T, board=BOARD, square_mm=SQUARE_MM, noise_grey=NOISE_GREY, rng=rng)
+        pa, pb = d / f"left{i:02d}.png", d / f"right{i:02d}.png"
+        cv2.imwrite(str(pa), a)
+        cv2.imwrite(str(pb), b)
+        left.append(a)
+        right.append(b)
+    return Captures(rig=rig, left=left, right=right, dir=d)
