@@ -12,8 +12,9 @@
    each view, the reprojection residual, and ``strain_sigma``.
 
 Uncertainty. ``strain_sigma`` is propagated linearly (finite-difference Jacobian through the very
-solver used) from the marker localisation: ``sigma_px`` of the observations along the suture and
-``perp_sigma_px`` across it (default: the same value), independent per marker and view, plus
+solver used) from the marker localisation: ``sigma_px`` of the observations along the suture (not
+below ``sigma_floor_px``) and ``perp_sigma_px`` across it (default: the same value), independent per
+marker and view, plus
 ``calibration_sigma_px`` added in quadrature to both (a stand-in for calibration / lens-model error;
 0 by default). mrcal's projection uncertainty (from optimisation inputs) is NOT propagated: with a
 tare reference, a fixed calibration error largely cancels in L / L0; with an absolute
@@ -126,13 +127,19 @@ class StereoStrainEstimator:
         exceeds this.
     max_sigma_strain : float
         Frames whose strain sigma exceeds this (fraction) are ``lost`` (untrustworthy), not ``ok``.
+    segment_gate_n_sigma : float or None
+        Consistency gate: tension is the same along a free thread, so each segment's strain must agree
+        with the median segment strain within this many (approximate) sigma, else the frame is a
+        ``mismatch`` (a mislocalised marker: along the epipolar direction it passes the epipolar test
+        but corrupts the depth). None disables it (a suture with knots / non-uniform material).
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
                  method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.05,
                  calibration_sigma_px: float = 0.0,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
-                 max_sigma_strain: float = 0.01, n_iter: int = 3) -> None:
+                 max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 5.0,
+                 n_iter: int = 3) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
@@ -159,6 +166,7 @@ class StereoStrainEstimator:
         self.min_line_sin = float(min_line_sin)
         self.max_sigma_strain = float(max_sigma_strain)
         self.n_iter = int(n_iter)
+        self.segment_gate_n_sigma = None if segment_gate_n_sigma is None else float(segment_gate_n_sigma)
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: set[tuple[int, int]] | None = None
         self._epochs: tuple[int, int] | None = None
@@ -415,5 +423,16 @@ class StereoStrainEstimator:
         for a, b, s in zip(ids[:-1], ids[1:], seg):
             r, _ = self._ref_length((int(a), int(b)))
             seg_strains.append(None if r is None else float(s / r - 1.0))
+        if self.segment_gate_n_sigma is not None and len(seg_strains) >= 2 and None not in seg_strains:
+            refs = np.array([self._ref_length((int(a), int(b)))[0] for a, b in zip(ids[:-1], ids[1:])])
+            # a segment between two markers each ~sigma_L/sqrt(2) along the line: sigma_seg ~ sigma_L / L_seg
+            sig_seg = math.sqrt(2.0) * sol.length_sigma_mm / refs
+            dev = np.abs(np.array(seg_strains) - float(np.median(seg_strains)))
+            worst = int(np.argmax(dev / sig_seg))
+            if dev[worst] > self.segment_gate_n_sigma * sig_seg[worst]:
+                return StereoMeasurement("mismatch", f"segment strains inconsistent: segment {worst} (ids "
+                                         f"{int(ids[worst])}-{int(ids[worst + 1])}) differs from the median by "
+                                         f"{dev[worst]:.4f} (> {self.segment_gate_n_sigma:g} sigma): a marker "
+                                         "mislocalised in one view?", **common)
         return StereoMeasurement("ok", reason, strain=float(strain), strain_sigma=float(sigma),
                                  segment_strains=tuple(seg_strains), **common)

@@ -212,3 +212,18 @@ def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
     m = est.update(ol2, orr, 2)
     assert m.status == "tare" and "re-acquired" in m.reason and m.strain is None
     assert est.update(ol2, orr, 3).status == "ok"
+
+
+def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
+    """A marker 2 px off along a near-epipolar suture passes the epipolar test but not the segment gate."""
+    rng = np.random.default_rng(7)
+    P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=12.0)
+    est = StereoStrainEstimator(rig, tare_frames=5, perp_sigma_px=0.02)
+    for i in range(6):
+        m = est.update(*pair(h, synth_rig, P, rng, 0.05, 0.01), t_s=i)
+    assert m.status == "ok", m.reason
+    ol, orr = pair(h, synth_rig, P, rng, 0.05, 0.01)
+    q = orr.markers_px.copy()
+    q[0] += 2.0 * orr.direction_px
+    m = est.update(ol, h.make_obs(q, 0.05), t_s=7)
+    assert m.status == "mismatch" and "segment 0" in m.reason and m.strain is None
