@@ -111,7 +111,8 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
     bad = ~finite
     height = np.full(M, np.nan)
     for _ in range(3):
-        ci = np.rint(c).astype(np.intp)
+        bad |= ~np.isfinite(c)
+        ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw - plateau < 0) | (ci + hw + plateau >= K) | ~np.isfinite(c)
         ci = np.where(bad, hw + plateau, ci)
         ci = np.clip(ci, hw + plateau, K - 1 - hw - plateau)
@@ -224,14 +225,14 @@ def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Cent
     sel = inl.copy()
     sel[: g[0]] = False
     sel[g[-1] + 1:] = False
-    coef1, _ = _robust_polyfit(s, np.where(sel, centre, np.nan), 1, iterations=1)
-    res1 = centre[sel] - np.polyval(coef1[::-1], s[sel])
+    total = line.offset(s) + centre  # thread centre offsets from the reference line
+    coef1, _ = _robust_polyfit(s, np.where(sel, total, np.nan), 1, iterations=1)
+    res1 = total[sel] - np.polyval(coef1[::-1], s[sel])
     straight = float(np.sqrt(np.mean(res1 ** 2))) if res1.size else float("nan")
     coef2, _ = _robust_polyfit(s, np.where(sel, centre, np.nan), 2, iterations=2)
-    half = 0.5 * (s_hi - s_lo)
-    sag = abs(float(coef2[2])) * half * half
-    # width: FWHM of the ridge, from the strip re-sampled around the fit
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef2)
+    half = 0.5 * (s_hi - s_lo)
+    sag = abs(float(new_line.quad[2])) * half * half
     width = _ridge_fwhm(strip, t, centre, height, sel)
     return LineFit(new_line, s_lo, s_hi, width, float(np.median(height[sel])), straight, sag,
                    float(sel.sum()) / max(1, s[(s >= s_lo) & (s <= s_hi)].size))

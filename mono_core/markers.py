@@ -63,14 +63,13 @@ def ncc(profile: NDArray[np.float64], template: NDArray[np.float64]) -> NDArray[
     tn = np.sqrt(tz @ tz)
     win = np.lib.stride_tricks.sliding_window_view(p, T)
     num = win @ tz  # sum (p - pbar)(t - tbar) = sum p (t - tbar)
-    c1 = np.concatenate(([0.0], np.cumsum(p)))
-    c2 = np.concatenate(([0.0], np.cumsum(p * p)))
-    s1 = c1[T:] - c1[:-T]
-    s2 = c2[T:] - c2[:-T]
-    var = np.maximum(s2 - s1 * s1 / T, 0.0)
+    mean = win.mean(axis=1)
+    dev = win - mean[:, None]
+    var = np.einsum("ij,ij->i", dev, dev)  # direct (no cumulative-sum cancellation)
     den = np.sqrt(var) * tn
+    flat = var <= 1e-10 * T * (mean * mean + 1.0)  # numerically flat window (relative to its level)
     with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.where(den > 1e-9 * T, num / den, 0.0)
+        r = np.where(flat, 0.0, num / np.where(flat, 1.0, den))
     return r
 
 
@@ -147,7 +146,8 @@ def subpixel_centroid(profile: NDArray[np.float64], centres: NDArray[np.float64]
     wsum = np.full(n, np.nan)
     bad = np.zeros(n, dtype=bool)
     for _ in range(max(1, iterations)):
-        ci = np.rint(c).astype(np.intp)
+        bad |= ~np.isfinite(c)
+        ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         lo = ci - hw - plateau_px
         hi = ci + hw + plateau_px
         bad |= (lo < 0) | (hi >= p.size) | ~np.isfinite(c)

@@ -425,8 +425,9 @@ class SutureTracker:
         shift = float(np.abs(fit.line.offset(pred) - trk.fit.line.offset(pred)).max())
         if shift > cfg.search_px:
             return self._lost(f"tracking: line moved {shift:.1f} px > search_px {cfg.search_px}")
+        half = 0.5 * (trk.fit.s_hi - trk.fit.s_lo)  # sagitta over the thread seen at acquisition
         fit = LineFit(fit.line, trk.fit.s_lo, trk.fit.s_hi, fit.width_px if np.isfinite(fit.width_px) else width,
-                      fit.height, fit.straightness_px, fit.sag_px, fit.inlier_frac)
+                      fit.height, fit.straightness_px, abs(float(fit.line.quad[2])) * half * half, fit.inlier_frac)
         W = cfg.search_px
         res = self._measure_markers(img, trk.chan, fit.line, pred[0] - L - W - 8, pred[-1] + L + W + 8,
                                     trk.half_width, L, trk.template, pred, W)
