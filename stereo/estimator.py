@@ -138,7 +138,7 @@ class StereoStrainEstimator:
                  method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.05,
                  calibration_sigma_px: float = 0.0,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
-                 max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 5.0,
+                 max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
                  n_iter: int = 3) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")

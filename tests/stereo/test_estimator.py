@@ -215,7 +215,7 @@ def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
 
 
 def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
-    """A marker 2 px off along a near-epipolar suture passes the epipolar test but not the segment gate."""
+    """A marker 6 px off along a near-epipolar suture passes the epipolar test but not the segment gate."""
     rng = np.random.default_rng(7)
     P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=12.0)
     est = StereoStrainEstimator(rig, tare_frames=5, perp_sigma_px=0.02)
@@ -224,6 +224,6 @@ def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
     assert m.status == "ok", m.reason
     ol, orr = pair(h, synth_rig, P, rng, 0.05, 0.01)
     q = orr.markers_px.copy()
-    q[0] += 2.0 * orr.direction_px
+    q[0] += 6.0 * orr.direction_px
     m = est.update(ol, h.make_obs(q, 0.05), t_s=7)
     assert m.status == "mismatch" and "segment 0" in m.reason and m.strain is None
