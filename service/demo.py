@@ -37,7 +37,7 @@ def _free_port() -> int:
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``suture-strain demo``."""
     p.add_argument("--out", default=None, metavar="DIR", help="work directory (default: a new temporary one)")
-    p.add_argument("--frames", type=int, default=150, help="frames of the synthetic scene (default %(default)s)")
+    p.add_argument("--frames", type=int, default=90, help="frames of the synthetic scene (default %(default)s)")
     p.add_argument("--boards", type=int, default=12, help="chessboard captures for the calibration")
     p.add_argument("--preset", default="oblique", help="synthetic scenario preset (default %(default)s)")
     p.add_argument("--seed", type=int, default=1, help="random seed of the scene")
@@ -61,7 +61,7 @@ def _render(out: Path, args: argparse.Namespace) -> tuple[Path, Path, Any]:
                                                    rng=rng)
         cv2.imwrite(str(boards / f"left{i:03d}.png"), left)
         cv2.imwrite(str(boards / f"right{i:03d}.png"), right)
-    video = next(v for k, v in paths.items() if k != "truth")
+    video = next(Path(v) for v in paths.values() if Path(v).suffix.lower() in (".avi", ".mkv", ".mp4"))
     return Path(video), Path(paths["truth"]), (board, square_mm)
 
 
