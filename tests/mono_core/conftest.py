@@ -33,3 +33,15 @@ def truth_line(markers_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     _, _, vt = np.linalg.svd(markers_px - c)
     u = vt[0]
     return (u if u[0] > 0 else -u), c
+
+
+@pytest.fixture(scope="session")
+def make_scene():
+    """Factory: ``make_scene(name, **overrides)`` -> a small (640x512) scenario."""
+    return small_preset
+
+
+@pytest.fixture(scope="session")
+def line_through():
+    """Factory: ``line_through(markers_px)`` -> (unit direction, point) of the line through them."""
+    return truth_line

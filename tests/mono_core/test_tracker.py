@@ -1,0 +1,175 @@
+import numpy as np
+import pytest
+
+from mono_core.errors import InputError
+from mono_core.strain import VisibleStrainMeter
+from mono_core.tracker import MonoObservation, SutureTracker, TrackerConfig
+from service.synthetic import Occluder, render_frame
+
+NOISE = 2.0  # grey levels, the small scenes' default
+
+
+def _along_errors(obs: MonoObservation, truth_px: np.ndarray) -> np.ndarray:
+    d = obs.markers_px - truth_px[obs.marker_ids]
+    return d @ obs.direction_px, d @ np.array([-obs.direction_px[1], obs.direction_px[0]])
+
+
+@pytest.mark.parametrize("subpixel", ["fit", "quadratic5"])
+def test_markers_against_truth(paper_frames, subpixel):
+    sc, frames = paper_frames
+    trk = SutureTracker(TrackerConfig(subpixel=subpixel))
+    along, cross, sig = [], [], []
+    for fr in frames:
+        obs = trk.update(fr.left)
+        assert obs.status == "ok", obs.reason
+        np.testing.assert_array_equal(obs.marker_ids, np.arange(sc.spec.n_markers))
+        a, c = _along_errors(obs, fr.truth.markers_px_left)
+        along.append(a), cross.append(c), sig.append(obs.sigma_px)
+        assert obs.line_px[0] ** 2 + obs.line_px[1] ** 2 == pytest.approx(1.0)
+        assert obs.straightness_px < 0.2
+    along, cross, sig = map(np.concatenate, (along, cross, sig))
+    # sigma_px at noise 2 is ~0.012 px; the true projected centre and the image centroid of a band also differ
+    # by up to ~0.02 px through the lens distortion: bound 0.02 + 4 sigma
+    bound = 0.02 + 4.0 * float(np.sqrt(np.mean(sig ** 2)))
+    if subpixel == "quadratic5":
+        bound += 0.05  # eq. 3 on a sampled correlation peak is biased by up to ~0.05 px (see test_markers)
+    assert np.abs(along).max() < bound
+    assert np.abs(cross).max() < 0.1
+    if subpixel == "fit":
+        # honest uncertainty: the actual scatter about each marker's mean is sigma-sized
+        scatter = (along.reshape(len(frames), -1) - along.reshape(len(frames), -1).mean(axis=0)).std()
+        assert 0.6 < scatter / float(np.sqrt(np.mean(sig ** 2))) < 1.6
+
+
+def test_grey_input_and_tracking_cost_is_a_strip(paper_frames):
+    sc, frames = paper_frames
+    trk = SutureTracker()
+    grey = (frames[0].left.astype(float) @ [0.114, 0.587, 0.299]).astype(np.uint8)
+    obs = trk.update(grey)
+    assert obs.ok and obs.markers_px.shape == (sc.spec.n_markers, 2)
+    a, _ = _along_errors(obs, frames[0].truth.markers_px_left)
+    assert np.abs(a).max() < 0.1
+
+
+def test_slack_is_reported_without_strain(make_scene):
+    sc = make_scene("paper", n_frames=3, sag_mm=1.0, seed=4)
+    trk = SutureTracker()
+    meter = VisibleStrainMeter(tare_frames=1)
+    for i in range(3):
+        obs = trk.update(render_frame(sc, i).left)
+        assert obs.status == "slack" and "sag" in obs.reason
+        assert obs.straightness_px > 1.0
+        vs = meter.update(obs)
+        assert vs.status == "slack" and vs.strain is None
+
+
+def test_slight_sag_is_not_slack(make_scene):
+    sc = make_scene("paper", n_frames=1, sag_mm=0.1, seed=4)
+    obs = SutureTracker().update(render_frame(sc, 0).left)
+    assert obs.status == "ok"
+
+
+def test_bad_frames_then_reacquisition_keeps_identities(paper_frames):
+    sc, frames = paper_frames
+    rng = np.random.default_rng(7)
+    h, w = frames[0].left.shape[:2]
+    bad = {
+        "black": np.zeros((h, w, 3), np.uint8),
+        "white": np.full((h, w, 3), 255, np.uint8),
+        "noise": rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        "no suture": np.tile(frames[0].left[:120], (5, 1, 1))[:h],  # tissue rows above the suture
+    }
+    trk = SutureTracker()
+    first = trk.update(frames[0].left)
+    assert first.ok
+    for k, (name, img) in enumerate(bad.items()):
+        obs = trk.update(img)
+        assert obs.status == "lost", name
+        assert obs.reason
+        assert obs.markers_px.shape == (0, 2) and obs.marker_ids.size == 0
+        again = trk.update(frames[k + 1].left)
+        assert again.ok, (name, again.reason)
+        assert again.epoch == first.epoch
+        np.testing.assert_array_equal(again.marker_ids, first.marker_ids)
+        a, _ = _along_errors(again, frames[k + 1].truth.markers_px_left)
+        assert np.abs(a).max() < 0.1
+
+
+def test_abrupt_jump_is_lost_then_reacquired(paper_frames):
+    sc, frames = paper_frames
+    trk = SutureTracker(TrackerConfig(search_px=8.0))
+    assert trk.update(frames[0].left).ok
+    assert trk.update(frames[1].left).ok
+    dy = 40
+    jumped = np.roll(frames[2].left, dy, axis=0)
+    obs = trk.update(jumped)
+    assert obs.status == "lost" and "tracking" in obs.reason
+    obs = trk.update(np.roll(frames[3].left, dy, axis=0))
+    assert obs.ok, obs.reason
+    truth = frames[3].truth.markers_px_left + [0.0, dy]
+    a, c = _along_errors(obs, truth)
+    assert np.abs(a).max() < 0.1 and np.abs(c).max() < 0.1
+
+
+def test_marker_hidden_by_an_occluder(make_scene):
+    sc0 = make_scene("paper", n_frames=4, seed=8)
+    m = render_frame(sc0, 0).truth.markers_px_left
+    occ = Occluder(first_frame=1, last_frame=2, center_px=(float(m[2, 0]), float(m[2, 1]) - 4.0),
+                   radius_px=14.0, views=("left",))
+    sc = make_scene("paper", n_frames=4, seed=8, occluders=(occ,))
+    trk = SutureTracker()
+    statuses = [trk.update(render_frame(sc, i).left) for i in range(4)]
+    assert statuses[0].ok
+    assert statuses[1].status == "lost" and "2" in statuses[1].reason
+    assert statuses[2].status == "lost"
+    assert statuses[3].ok and statuses[3].epoch == statuses[0].epoch
+    # with only markers 0 and 1 required, the hidden marker 2 is just left out
+    trk = SutureTracker(TrackerConfig(marker_indices=(0, 1)))
+    obs = [trk.update(render_frame(sc, i).left) for i in range(2)]
+    assert obs[0].ok and obs[1].ok
+    assert 2 not in obs[1].marker_ids and {0, 1} <= set(obs[1].marker_ids.tolist())
+
+
+def test_suture_leaving_the_frame(paper_frames):
+    sc, frames = paper_frames
+    trk = SutureTracker()
+    assert trk.update(frames[0].left).ok
+    shifted = np.zeros_like(frames[1].left)
+    shifted[:, :-250] = frames[1].left[:, 250:]  # the first markers leave on the left
+    obs = trk.update(shifted)
+    assert obs.status == "lost" and obs.markers_px.size == 0
+    obs = trk.update(shifted)  # re-acquisition sees fewer markers than the track had: still lost
+    assert obs.status == "lost" and "expected" in obs.reason
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.zeros((64, 64), np.float32), "uint8"),
+    (np.zeros((64, 64, 4), np.uint8), "shape"),
+    (np.zeros((8, 8), np.uint8), "too small"),
+    ([[0, 1], [2, 3]], "numpy array"),
+])
+def test_bad_image_raises(bad, match):
+    with pytest.raises(InputError, match=match):
+        SutureTracker().update(bad)
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(profile_half_width=-1), "profile_half_width"),
+    (dict(marker_length_px=0.5), "marker_length_px"),
+    (dict(marker_indices=(2, 1)), "marker_indices"),
+    (dict(marker_indices=(0, 1.5)), "marker_indices"),
+    (dict(subpixel="gauss"), "subpixel"),
+    (dict(ncc_min=1.5), "ncc_min"),
+    (dict(min_markers=1), "min_markers"),
+    (dict(acquire_downsample=0), "acquire_downsample"),
+    (dict(search_px=float("nan")), "search_px"),
+    (dict(slack_sag_px=0), "slack_sag_px"),
+])
+def test_bad_config_raises(kw, match):
+    with pytest.raises(InputError, match=match):
+        TrackerConfig(**kw)
+
+
+def test_bad_config_type():
+    with pytest.raises(InputError, match="TrackerConfig"):
+        SutureTracker({"subpixel": "fit"})
