@@ -87,6 +87,11 @@ def _marker_pair(text: str) -> tuple[int, int]:
     return (min(i, j), max(i, j))
 
 
+def _subpixel_methods() -> tuple[str, ...]:
+    from mono_core.markers import SUBPIXEL_METHODS
+    return tuple(SUBPIXEL_METHODS)
+
+
 def _suffix(*suffixes: str):
     def check(text: str) -> str:
         if not text.lower().endswith(suffixes):
@@ -124,8 +129,11 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     trk.add_argument("--markers", type=_marker_pair, metavar="I,J",
                      help="track between markers I and J (0-based along the suture; default: the outermost)")
     trk.add_argument("--one-point", action="store_true",
-                     help="mono: one end of the suture is fixed; measure from the fixed point (Martell et al. "
-                          "one-point tracking) instead of between two tracked markers")
+                     help="mono: one end of the suture is fixed; the first chosen marker is taken as fixed at its "
+                          "tare position (Martell et al. one-point tracking) instead of tracking both markers")
+    trk.add_argument("--subpixel", choices=_subpixel_methods(), metavar="METHOD",
+                     help="sub-pixel marker estimator: " + ", ".join(_subpixel_methods())
+                          + " (quadratic5 = the paper's eq. 3; default: the tracker's)")
     out = p.add_argument_group("more outputs")
     out.add_argument("--csv", metavar="FILE.csv", type=_suffix(".csv"), help="scalar fields, one row per frame")
     out.add_argument("--plot", metavar="FILE.png", type=_suffix(".png"),
@@ -252,7 +260,11 @@ def run_measure(args: argparse.Namespace) -> int:
             rig.check_image_size(*src.frame_size, source=name)
         with Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                      title=f"suture strain: {name}") as outs:
-            pipe = Pipeline(rig=rig, tare_frames=args.tare_frames,
+            config = None
+            if args.subpixel is not None:
+                from mono_core.tracker import TrackerConfig
+                config = TrackerConfig(subpixel=args.subpixel, marker_indices=args.markers)
+            pipe = Pipeline(rig=rig, tracker_config=config, tare_frames=args.tare_frames,
                             reference_length_mm=args.reference_length_mm,
                             reference_length_px=args.reference_length_px,
                             one_point=args.one_point, markers=args.markers, fps=src.fps)

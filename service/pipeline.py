@@ -154,7 +154,7 @@ class Pipeline:
                                                     reference_length_mm=reference_length_mm)
         else:
             self._mono_strain = _MonoStrain(tare_frames=self.tare_frames, reference_length_px=reference_length_px,
-                                            one_point=self.one_point)
+                                            one_point=self.one_point, markers=markers)
         self._counts: Counter[str] = Counter()
         self._strain_min: float | None = None
         self._strain_max: float | None = None
@@ -249,8 +249,9 @@ class Pipeline:
         ref = self._mono_strain.reference_px
         if ref is not None:
             self._reference = ref
-        if status != "ok":
-            return StrainRecord(status=status, reason=reason, markers_px=markers, **base)
+        if status != "ok" or strain is None:
+            return StrainRecord(status=status if status != "ok" else "lost",
+                                reason=reason if status != "ok" else "no finite strain", markers_px=markers, **base)
         return StrainRecord(status="ok", reason=reason, strain=strain, strain_sigma=sigma, visible_strain=strain,
                             markers_px=markers, **base)
 
@@ -265,22 +266,21 @@ class Pipeline:
 
 
 class _MonoStrain:
-    """Visible strain of a mono observation via :mod:`mono_core.strain` (two-point or one-point)."""
+    """Visible strain of a mono observation: :class:`mono_core.strain.VisibleStrainMeter` (two- or one-point)."""
 
-    def __init__(self, *, tare_frames: int, reference_length_px: float | None, one_point: bool) -> None:
-        from mono_core import strain as ms
+    def __init__(self, *, tare_frames: int, reference_length_px: float | None, one_point: bool,
+                 markers: tuple[int, int] | None) -> None:
+        from mono_core.strain import VisibleStrainMeter
 
-        self._ms = ms
-        self.one_point = one_point
-        self._tare = ms.Tare(tare_frames=tare_frames, reference_length=reference_length_px)
+        self._meter = VisibleStrainMeter(marker_ids=markers, one_point=one_point, tare_frames=tare_frames,
+                                         reference_length_px=reference_length_px)
         self.reference_px: float | None = reference_length_px
 
     def tare(self) -> None:
-        self._tare.reset()
-        self.reference_px = None
+        self._meter.retare()
+        self.reference_px = self._meter.tare.reference_length
 
     def update(self, obs: Any) -> tuple[str, str, float | None, float | None]:
-        res = self._ms.visible_strain(obs, self._tare, one_point=self.one_point)
-        ref = getattr(self._tare, "reference", None)
-        self.reference_px = None if ref is None else float(ref)
-        return res.status, res.reason or "", _f(res.strain), _f(getattr(res, "sigma", None))
+        res = self._meter.update(obs)
+        self.reference_px = self._meter.tare.reference_length
+        return res.status, res.reason or "", _f(res.strain), _f(res.strain_sigma)
