@@ -28,7 +28,7 @@ log = logging.getLogger("suture_strain")
 
 PROG = "suture-strain"
 EPILOG = ("Units: lengths in mm (or px where named), time in s; strain is a fraction in files "
-          "(0.002 = 0.2 %%) and percent on screen. Pixels are (x, y), (0, 0) = centre of the top-left pixel; "
+          "(0.002 = 0.2 %) and percent on screen. Pixels are (x, y), (0, 0) = centre of the top-left pixel; "
           "3D points are in the left camera frame (x right, y down, z forward). See docs/conventions.md.")
 
 # name -> (module, add_arguments, run, one-line help) of the delegated subcommands

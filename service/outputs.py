@@ -149,15 +149,22 @@ class StrainPlot:
         s = 100.0 * np.asarray(self._s)
         sig = 100.0 * np.asarray(self._sig)
         vis = 100.0 * np.asarray(self._vis)
-        fig = Figure(figsize=(9, 4.5), dpi=100)
+        has_vis = bool(np.isfinite(vis).any())
+        fig = Figure(figsize=(9, 6.5 if has_vis else 4.5), dpi=100)
         FigureCanvasAgg(fig)
-        ax = fig.add_subplot(1, 1, 1)
+        ax = fig.add_subplot(2 if has_vis else 1, 1, 1)
         if np.isfinite(sig).any():
             ax.fill_between(t, s - sig, s + sig, where=np.isfinite(s) & np.isfinite(sig), color="tab:blue",
-                            alpha=0.25, linewidth=0, label="±1 sigma")
+                            alpha=0.3, linewidth=0, label="±1 sigma")
         ax.plot(t, s, color="tab:blue", linewidth=1.2, label="strain")
-        if np.isfinite(vis).any():
-            ax.plot(t, vis, color="tab:orange", linewidth=0.8, alpha=0.8, label="visible strain (left view)")
+        if has_vis:
+            ax2 = fig.add_subplot(2, 1, 2, sharex=ax)
+            ax2.plot(t, vis, color="tab:orange", linewidth=1.0, label="visible strain, left view (mono method)")
+            ax2.plot(t, s, color="tab:blue", linewidth=1.0, label="total strain (stereo)")
+            ax2.set_xlabel("time (s)")
+            ax2.set_ylabel("strain (%)")
+            ax2.grid(True, alpha=0.3)
+            ax2.legend(loc="lower left", fontsize="small")
         bad = [(ti, st) for ti, st in zip(self._t, self._status) if st != "ok"]
         if bad:
             colours = {"tare": "tab:green", "lost": "tab:red", "slack": "tab:purple", "one_view": "tab:brown",
@@ -166,7 +173,8 @@ class StrainPlot:
                 tt = [b[0] for b in bad if b[1] == st]
                 ax.plot(tt, np.zeros(len(tt)), "|", color=colours.get(st, "grey"), markersize=8,
                         transform=ax.get_xaxis_transform(), label=f"{st} ({len(tt)} frames)")
-        ax.set_xlabel("time (s)")
+        if not has_vis:
+            ax.set_xlabel("time (s)")
         ax.set_ylabel("strain (%)")
         ax.set_title(self.title)
         ax.grid(True, alpha=0.3)
