@@ -207,16 +207,20 @@ def _paper(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: 
 def _oblique(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: int | None,
              hold_s: float = 1.0, levels: tuple[float, ...] = (0.005, 0.01, 0.02), rate_per_s: float = 0.01,
              angle_range_deg: tuple[float, float] = (15.0, 55.0), depth_range_mm: tuple[float, float] = (55.0, 70.0),
-             translation_mm: float = 5.0, **kw: Any) -> Scenario:
+             translation_mm: float = 5.0, azimuth_deg: float = 35.0, **kw: Any) -> Scenario:
     """A suture translating (+-``translation_mm``) and rotating out of the image plane (15 -> 55 -> 15 deg),
-    depth 55-70 mm, strain trapezoids to 0.5 / 1 / 2 %, both ends moving (two-point)."""
+    depth 55-70 mm, strain trapezoids to 0.5 / 1 / 2 %, both ends moving (two-point).
+
+    ``azimuth_deg`` is the suture's direction in the image (0 = along the epipolar lines of the horizontal
+    baseline, the worst case for stereo: depth then rests on the along-suture marker positions alone; 35 by
+    default, a generic diagonal)."""
     rig = rig or SyntheticRig.endoscope()
     strain = trapezoid_profile(levels, rate_per_s=rate_per_s, hold_s=hold_s, fps=fps, lead_s=1.0)
     n = len(strain)
     ph = np.arange(n) / max(n - 1, 1)  # 0..1 over the sequence
     a0, a1 = map(math.radians, angle_range_deg)
     angle = a0 + (a1 - a0) * 0.5 * (1.0 - np.cos(2.0 * math.pi * ph))
-    az = math.radians(12.0)  # the in-image direction of the suture
+    az = math.radians(azimuth_deg)
     e = np.stack([np.cos(angle) * math.cos(az), np.cos(angle) * math.sin(az), np.sin(angle)], axis=-1)
     z0, z1 = depth_range_mm
     depth = z0 + (z1 - z0) * 0.5 * (1.0 - np.cos(2.0 * math.pi * 1.5 * ph))
@@ -231,7 +235,7 @@ def _oblique(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames
 
 def _rigid(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: int | None,
            duration_s: float = 6.0, translation_mm: float = 10.0, rotation_deg: float = 30.0,
-           depth_range_mm: tuple[float, float] = (50.0, 70.0), **kw: Any) -> Scenario:
+           depth_range_mm: tuple[float, float] = (50.0, 70.0), azimuth_deg: float = -30.0, **kw: Any) -> Scenario:
     """Zero strain under rigid motion: ``translation_mm`` of translation, ``rotation_deg`` of out-of-plane
     rotation (15 -> 45 deg) and a depth change over ``depth_range_mm``."""
     rig = rig or SyntheticRig.endoscope()
@@ -239,7 +243,7 @@ def _rigid(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: 
     ph = np.arange(n) / max(n - 1, 1)
     s = 0.5 * (1.0 - np.cos(math.pi * ph))  # 0 -> 1 smoothly
     angle = np.radians(15.0 + rotation_deg * s)
-    az = math.radians(-8.0)
+    az = math.radians(azimuth_deg)
     e = np.stack([np.cos(angle) * math.cos(az), np.cos(angle) * math.sin(az), np.sin(angle)], axis=-1)
     z0, z1 = depth_range_mm
     centre = np.stack([rig.baseline_mm / 2 - translation_mm / 2 + translation_mm * s, 0.3 * translation_mm * s,
@@ -250,12 +254,12 @@ def _rigid(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: 
 
 
 def _still(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: int | None,
-           angle_deg: float = 30.0, depth_mm: float = 60.0, **kw: Any) -> Scenario:
+           angle_deg: float = 30.0, depth_mm: float = 60.0, azimuth_deg: float = 30.0, **kw: Any) -> Scenario:
     """A still, unstrained suture (the noise floor), ``angle_deg`` out of the image plane."""
     rig = rig or SyntheticRig.endoscope()
     n = n_frames or int(3 * fps)
-    a = math.radians(angle_deg)
-    e = np.array([math.cos(a), 0.08, math.sin(a)])
+    a, az = math.radians(angle_deg), math.radians(azimuth_deg)
+    e = np.array([math.cos(a) * math.cos(az), math.cos(a) * math.sin(az), math.sin(a)])
     centre = np.array([rig.baseline_mm / 2.0, 0.0, depth_mm])
     u_mid = (spec.n_markers - 1) * spec.spacing_mm / 2.0
     return Scenario("still", rig, spec, fps, np.zeros(n), np.tile(centre, (n, 1)), np.tile(_unit(e), (n, 1)),
