@@ -187,8 +187,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if name == command:
             got = _delegated(name)
             if isinstance(got, str):
-                sp.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-                sp.set_defaults(func=_unavailable(got))
+                sp.set_defaults(func=_unavailable(got), _unavailable=True)
             else:
                 got[0](sp)
                 sp.set_defaults(func=got[1])
@@ -344,7 +343,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
     try:
-        args = parser.parse_args(argv)
+        args, unknown = parser.parse_known_args(argv)
+        if unknown and not getattr(args, "_unavailable", False):
+            parser.parse_args(argv)  # reports the unknown arguments (exit 2)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
     _configure_logging(args.verbose, args.quiet)

@@ -185,13 +185,7 @@ class Pipeline:
 
     # ------------------------------------------------------------------ per frame
     def process(self, frame: Frame) -> StrainRecord:
-        """Measure one frame; never raises for a bad frame (see the module docstring).
-
-        Raises
-        ------
-        InputError
-            Only for a programming error of the caller: a mono frame given to a stereo pipeline.
-        """
+        """Measure one frame; never raises for a bad frame (see the module docstring)."""
         t0 = time.perf_counter()
         try:
             rec = self._process(frame)
@@ -208,7 +202,8 @@ class Pipeline:
         if frame.error is not None:
             return StrainRecord(status="error", reason=frame.error, **base)
         if self.mode == "stereo" and frame.right is None:
-            raise InputError(f"frame {frame.index}: stereo pipeline needs a right view (source is mono)")
+            return StrainRecord(status="error", reason="stereo measurement needs a right view; the source is mono",
+                                **base)
         try:
             obs_l = self._left.update(frame.left)
             if self.mode == "mono":

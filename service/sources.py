@@ -370,7 +370,7 @@ class Source:
             log.warning("source ended: %s", self.end_reason)
 
 
-def open_source(*, left: str | int | None = None, right: str | int | None = None, sbs: str | None = None,
+def open_source(*, left: str | int | None = None, right: str | int | None = None, sbs: str | int | None = None,
                 camera: int | None = None, camera_right: int | None = None, realtime: bool = False,
                 fps: float | None = None) -> Source:
     """Open a mono or stereo frame source.
@@ -382,8 +382,9 @@ def open_source(*, left: str | int | None = None, right: str | int | None = None
     sbs : str, optional
         SRC of a side-by-side stereo stream (width ``2W``); exclusive with ``left``/``right``.
     camera, camera_right : int, optional
-        Camera indices (equivalent to ``left=str(camera)``); with ``camera`` alone and no
-        ``camera_right`` the camera is read as given (use ``sbs`` for a side-by-side camera).
+        Camera indices of a stereo source: ``camera`` alone is one side-by-side stereo camera
+        (``sbs=camera``); with ``camera_right`` they are two cameras (``left=camera, right=camera_right``).
+        A mono camera is ``left="0"`` (or ``left=0``).
     realtime : bool
         Pace file sources at their frame rate (cameras are always live).
     fps : float, optional
@@ -401,14 +402,17 @@ def open_source(*, left: str | int | None = None, right: str | int | None = None
     """
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise InputError(f"fps must be a positive number of frames/s, got {fps!r}")
+    if camera_right is not None and camera is None:
+        raise SourceError("a right camera index needs a left camera index (camera)")
     if camera is not None:
-        if left is not None:
-            raise SourceError("give either a left source or a camera index, not both")
-        left = int(camera)
-    if camera_right is not None:
-        if right is not None:
-            raise SourceError("give either a right source or a right camera index, not both")
-        right = int(camera_right)
+        if left is not None or sbs is not None:
+            raise SourceError("give either a source or a camera index, not both")
+        if camera_right is not None:
+            if right is not None:
+                raise SourceError("give either a right source or a right camera index, not both")
+            left, right = int(camera), int(camera_right)
+        else:
+            sbs = int(camera)  # a single stereo-endoscope camera delivers side-by-side frames
     if sbs is not None and (left is not None or right is not None):
         raise SourceError("a side-by-side source excludes separate left/right sources")
     if right is not None and left is None:

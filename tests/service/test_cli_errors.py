@@ -82,3 +82,25 @@ def test_unwritable_output_is_named(capsys, tmp_path):
     code, _, err = _run(capsys, "measure", "--left", _pngs(tmp_path / "a", 2), "--out",
                         str(tmp_path / "no" / "such" / "dir" / "o.jsonl"), "--plot", str(tmp_path / "x" / "p.png"))
     assert code == 2 and "p.png" in err
+
+
+@pytest.mark.parametrize(("cmd", "option"), [("calibrate", "--board"), ("serve", "--rig-id"),
+                                             ("listen", "--rig-id"), ("demo", "--out")])
+def test_delegated_subcommands_have_their_own_help(capsys, cmd, option):
+    code, out, _ = _run(capsys, cmd, "--help")
+    assert code == 0 and option in out
+
+
+def test_delegated_subcommand_not_available(capsys, monkeypatch):
+    from service import cli
+    monkeypatch.setitem(cli._DELEGATED, "demo", ("service.no_such_module", "add", "run", "demo"))
+    code, _, err = _run(capsys, "demo", "--whatever")
+    assert code == 2 and "not available yet" in err and "service.no_such_module" in err
+    # measure does not depend on it
+    code, _, err = _run(capsys, "measure", "--left", "nope.avi", "--out", "o.jsonl")
+    assert code == 2 and "nope.avi" in err
+
+
+def test_serve_bad_rig_is_one_line_exit_2(capsys, tmp_path):
+    code, _, err = _run(capsys, "serve", "--rig", str(tmp_path / "norig"), "--sbs", "x.avi", "--rig-id", "r1")
+    assert code == 2 and "norig" in err and "Traceback" not in err

@@ -180,3 +180,15 @@ def test_realtime_paces_files(tmp_path):
         n = sum(1 for _ in src)
     dt = time.monotonic() - t0
     assert n == 4 and dt >= 3 / 40.0 - 0.005
+
+
+def test_camera_arguments(tmp_path):
+    # index 57 does not exist on any test machine: opening fails with the camera named
+    with pytest.raises(SourceError, match="camera 57: cannot be opened"):
+        open_source(camera=57)                    # one side-by-side stereo camera
+    with pytest.raises(SourceError, match="camera 57: cannot be opened"):
+        open_source(camera=57, camera_right=58)  # two cameras
+    with pytest.raises(SourceError, match="right camera index needs a left"):
+        open_source(camera_right=3)
+    with pytest.raises(SourceError, match="not both"):
+        open_source(camera=1, left=_write_pngs(tmp_path / "a", 1))
