@@ -77,7 +77,7 @@ def hough_candidates(image: NDArray[np.uint8], *, downsample: int = 4, max_per_c
 
 
 def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_window: float,
-                  start: NDArray[np.float64] | None = None, plateau: int = 3,
+                  start: NDArray[np.float64] | None = None, plateau: int = 3, iterations: int = 3,
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Sub-pixel centre of a light ridge in each column of a cross-section strip.
 
@@ -110,7 +110,7 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
     c = k0.copy()
     bad = ~finite
     height = np.full(M, np.nan)
-    for _ in range(3):
+    for _ in range(iterations):
         bad |= ~np.isfinite(c)
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw - plateau < 0) | (ci + hw + plateau >= K) | ~np.isfinite(c)
@@ -192,11 +192,18 @@ def _robust_polyfit(s: NDArray[np.float64], d: NDArray[np.float64], deg: int, *,
 
 def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Centreline, s: NDArray[np.float64],
                 *, search_px: float, width_px: float | None = None, min_inlier_frac: float = 0.35,
-                ) -> LineFit | str:
+                fast: bool = False) -> LineFit | str:
     """Refine a centreline from cross-sections at positions ``s`` (M,) within ``+-search_px`` of ``line``.
+
+    ``fast`` (tracking): the thread is known to span all of ``s`` and ``width_px`` is known; skips the extent
+    search and the width measurement (``s_lo``, ``s_hi`` are the ends of ``s``; ``width_px`` is returned as
+    given).
 
     Returns a :class:`LineFit`, or a reason string when no consistent thread is found.
     """
+    if fast:
+        return _refine_fast(image, channel, invert, line, s, search_px=search_px, width_px=float(width_px),
+                            min_inlier_frac=min_inlier_frac)
     R = int(np.ceil(search_px))
     t = np.arange(-R, R + 1, dtype=np.float64)
     strip = sample_strip(image, channel, line, s, t, invert=invert)
@@ -236,6 +243,50 @@ def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Cent
     width = _ridge_fwhm(strip, t, centre, height, sel)
     return LineFit(new_line, s_lo, s_hi, width, float(np.median(height[sel])), straight, sag,
                    float(sel.sum()) / max(1, s[(s >= s_lo) & (s <= s_hi)].size))
+
+
+def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Centreline, s: NDArray[np.float64],
+                 *, search_px: float, width_px: float, min_inlier_frac: float) -> LineFit | str:
+    """Tracking variant of :func:`refine_line`: one strip, two centroid passes, one robust quadratic."""
+    R = int(np.ceil(search_px))
+    t = np.arange(-R, R + 1, dtype=np.float64)
+    strip = sample_strip(image, channel, line, s, t, invert=invert)
+    hw = min(0.5 * width_px + 1.5, R - 5.0)
+    if hw < 1.0:
+        return "search strip too narrow"
+    centre, height = ridge_centres(strip, t, half_window=hw, iterations=2)
+    good = np.isfinite(centre) & (height > 0)
+    n_good = int(good.sum())
+    if n_good < 6:
+        return "no suture ridge in the search strip"
+    hmed = float(np.median(height[good]))
+    ok = good & (height > 0.5 * hmed)
+    sc = max(1.0, float(np.abs(s).max()))
+    x = s / sc
+    V = np.stack([np.ones_like(x), x, x * x], axis=1)
+    d = np.where(ok, centre, 0.0)
+    coef = np.zeros(3)
+    for _ in range(3):
+        if ok.sum() < 6:
+            break
+        W = V[ok]
+        coef = np.linalg.solve(W.T @ W, W.T @ d[ok])
+        res = np.where(good, centre, np.inf) - V @ coef
+        r = np.abs(res[ok])
+        tol = max(0.4, 3.5 * 1.4826 * float(np.median(r)))
+        ok = np.abs(res) <= tol
+    frac = float(ok.sum()) / s.size
+    if frac < min_inlier_frac:
+        return f"suture centre not consistent along the line (inliers {frac:.0%} < {min_inlier_frac:.0%})"
+    coef = coef / np.array([1.0, sc, sc * sc])
+    new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
+    total = line.offset(s[ok]) + centre[ok]
+    A = np.stack([np.ones(total.size), s[ok]], axis=1)
+    c1 = np.linalg.lstsq(A, total, rcond=None)[0]
+    straight = float(np.sqrt(np.mean((total - A @ c1) ** 2)))
+    half = 0.5 * float(s[-1] - s[0])
+    sag = abs(float(new_line.quad[2])) * half * half
+    return LineFit(new_line, float(s[0]), float(s[-1]), width_px, hmed, straight, sag, frac)
 
 
 def _ridge_fwhm(strip: NDArray[np.float64], t: NDArray[np.float64], centre: NDArray[np.float64],

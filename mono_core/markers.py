@@ -73,6 +73,22 @@ def ncc(profile: NDArray[np.float64], template: NDArray[np.float64]) -> NDArray[
     return r
 
 
+def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArray[np.intp]) -> NDArray[np.float64]:
+    """:func:`ncc` evaluated only at window starts ``k`` (any shape, ``0 <= k <= M - T``): same values."""
+    p = np.asarray(profile, dtype=np.float64)
+    t = np.asarray(template, dtype=np.float64)
+    tz = t - t.mean()
+    tn = np.sqrt(tz @ tz)
+    win = np.lib.stride_tricks.sliding_window_view(p, t.size)[np.asarray(k)]
+    mean = win.mean(axis=-1)
+    dev = win - mean[..., None]
+    var = np.einsum("...j,...j->...", dev, dev)
+    num = dev @ tz
+    flat = var <= 1e-10 * t.size * (mean * mean + 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(flat, 0.0, num / np.where(flat, 1.0, np.sqrt(var) * tn))
+
+
 def local_maxima(r: NDArray[np.float64], *, min_value: float, min_separation: int) -> NDArray[np.intp]:
     """Indices of local maxima of ``r`` >= ``min_value``, greedy non-maximum suppression, sorted ascending."""
     r = np.where(np.isfinite(r), r, -np.inf)
@@ -323,10 +339,10 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
         det = np.linalg.det(JtJ)
         sing = ~(np.abs(det) > 1e-9)
         JtJ[sing] = np.eye(3)
-        sol = np.linalg.solve(JtJ, Jty[..., None])[..., 0]
+        inv = np.linalg.inv(JtJ)
+        sol = np.einsum("nij,nj->ni", inv, Jty)
         A = sol[:, 1]
         d = np.where(A > 0, sol[:, 2] / np.where(A > 0, A, 1.0), np.nan)
-        inv = np.linalg.inv(JtJ)
         unit = np.sqrt(np.maximum(inv[:, 2, 2], 0.0)) / np.where(A > 0, A, np.nan)
         depth = A
         bad |= sing | ~(A > 0) | ~np.isfinite(d) | (np.abs(d) > 0.5 * length_px)

@@ -17,7 +17,7 @@ from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
 from .line import LineFit, hough_candidates, refine_line, image_extent
-from .markers import (SUBPIXEL_METHODS, centroid_sigma, dark_runs, dip_template, local_maxima, ncc,
+from .markers import (SUBPIXEL_METHODS, centroid_sigma, dark_runs, dip_template, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .profile import Centreline, line_profile
 
@@ -269,27 +269,40 @@ class SutureTracker:
             s, prof = s[ii[0]: ii[-1] + 1], prof[ii[0]: ii[-1] + 1]
             if not np.isfinite(prof).all():
                 return "suture profile leaves the image"
-        r = ncc(prof, template)
         T2 = template.size // 2
+        n_r = prof.size - template.size + 1
+        method = self.config.subpixel
+        start = None
         if predicted is None:
+            r = ncc(prof, template)
             peaks = local_maxima(r, min_value=self.config.ncc_min, min_separation=max(3, int(1.5 * length_px)))
+            if peaks.size == 0:
+                return "no marker found along the suture"
+            rp = r[peaks]
         else:
-            k_pred = np.rint(predicted - s[0]).astype(np.intp) - T2
+            # tracking: the correlation only in each marker's search window
+            p_idx = predicted - s[0]
+            k_pred = np.rint(p_idx).astype(np.intp) - T2
             W = int(np.ceil(window))
-            peaks = np.empty(k_pred.size, dtype=np.intp)
-            for i, k in enumerate(k_pred):
-                lo, hi = max(0, k - W), min(r.size, k + W + 1)
-                if hi - lo < 3:
-                    return f"marker {i} predicted outside the profile"
-                peaks[i] = lo + int(np.argmax(r[lo:hi]))
-        if peaks.size == 0:
-            return "no marker found along the suture"
-        rp = r[peaks]
+            if k_pred.min() - W < 2 or k_pred.max() + W >= n_r - 2:
+                return "a marker is predicted outside the profile"
+            rw = ncc_at(prof, template, k_pred[:, None] + np.arange(-W, W + 1)[None, :])
+            j = np.argmax(rw, axis=1)
+            peaks = k_pred - W + j
+            rp = rw[np.arange(j.size), j]
+            near = np.abs(p_idx - (peaks + T2)) <= 1.0
+            start = np.where(near, p_idx, peaks + T2)
+            if method == "quadratic5":
+                k5 = peaks[:, None] + np.arange(-2, 3)[None, :]
+                r = np.full(n_r, np.nan)
+                r[k5] = ncc_at(prof, template, k5)
         centres_idx = peaks + T2  # profile index of the dip centre
         blur = self.config.template_blur_px
-        sub_f, depth, unit = subpixel_fit(prof, centres_idx.astype(np.float64), length_px=length_px,
-                                          blur_px=blur)
-        method = self.config.subpixel
+        if start is None:
+            start, iters = centres_idx.astype(np.float64), 3
+        else:
+            iters = 1 if np.all(near) else 2
+        sub_f, depth, unit = subpixel_fit(prof, start, length_px=length_px, blur_px=blur, iterations=iters)
         if method == "quadratic5":
             pos = subpixel_quadratic5(r, peaks) + T2
         elif method == "centroid":
@@ -413,12 +426,13 @@ class SutureTracker:
         pred = trk.s_markers + trk.velocity
         # cross-sections between markers, across the marker span
         margin = 2.0 * L
-        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, 64)
+        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, 48)
         near = np.abs(s_cs[:, None] - pred[None, :]).min(axis=1) < 0.5 * L + 3.0
         s_cs = s_cs[~near]
         width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
         fit = refine_line(img, trk.line_chan.index, trk.line_chan.invert, trk.fit.line, s_cs,
-                          search_px=cfg.search_px + width / 2 + 4, width_px=width, min_inlier_frac=0.6)
+                          search_px=cfg.search_px + width / 2 + 4, width_px=width, min_inlier_frac=0.6,
+                          fast=True)
         if isinstance(fit, str):
             return self._lost(f"tracking: {fit}")
         # the offset of the line must not jump
