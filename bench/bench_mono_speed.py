@@ -1,0 +1,78 @@
+"""Speed of the per-camera tracker at 1280x1024 vs decoding the same frames with cv2.VideoCapture.
+
+Writes a short MJPG video of the ``paper`` (and ``oblique``) scene to /tmp with the synthetic renderer, times
+``VideoCapture.read()`` per frame, then the tracker on the decoded frames: steady tracking (median over many
+updates) and a full acquisition (``reset()`` + ``update()``). Goals: tracking <= 3.3 ms (>= 300 fps) and <= 0.25x
+the decode time; acquisition <= 20 ms. Figures are printed (not a test).
+
+Usage: ``.venv/bin/python bench/bench_mono_speed.py [--frames N] [--repeat R]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mono_core.tracker import SutureTracker, TrackerConfig
+from service.synthetic import preset, write_scenario
+
+
+def decode_all(path: Path) -> tuple[list[np.ndarray], list[float]]:
+    cap = cv2.VideoCapture(str(path))
+    frames, times = [], []
+    while True:
+        t0 = time.perf_counter()
+        ok, img = cap.read()
+        dt = time.perf_counter() - t0
+        if not ok:
+            break
+        frames.append(img)
+        times.append(dt)
+    cap.release()
+    return frames, times
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=20, help="frames rendered per scene")
+    ap.add_argument("--repeat", type=int, default=5, help="passes over the frames for the tracking timing")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    print(f"cv2 {cv2.__version__}, numpy {np.__version__}; cv2 threads 1")
+    print(f"{'scene':8s} {'decode ms':>10s} {'track ms':>9s} {'p90':>6s} {'fps':>6s} {'track/decode':>12s} "
+          f"{'acquire ms':>10s} {'p90':>6s} {'ok':>5s}")
+    with tempfile.TemporaryDirectory(prefix="bench_mono_speed_", dir="/tmp") as tmp:
+        for name in ("paper", "oblique"):
+            sc = preset(name, n_frames=args.frames, seed=1)
+            paths = write_scenario(sc, Path(tmp) / name, layout="pair", codec="MJPG", views=("left",))
+            frames, dec = decode_all(paths["left"])
+            trk = SutureTracker(TrackerConfig())
+            trk.update(frames[0])
+            track_t, n_ok, n_all = [], 0, 0
+            for _ in range(args.repeat):
+                for img in frames:
+                    t0 = time.perf_counter()
+                    obs = trk.update(img)
+                    track_t.append(time.perf_counter() - t0)
+                    n_ok += obs.ok
+                    n_all += 1
+            acq_t = []
+            for img in frames:
+                trk.reset()
+                t0 = time.perf_counter()
+                trk.update(img)
+                acq_t.append(time.perf_counter() - t0)
+            d, t, a = (np.median(dec) * 1e3, np.median(track_t) * 1e3, np.median(acq_t) * 1e3)
+            print(f"{name:8s} {d:10.2f} {t:9.2f} {np.percentile(track_t, 90) * 1e3:6.2f} {1e3 / t:6.0f} "
+                  f"{t / d:12.2f} {a:10.1f} {np.percentile(acq_t, 90) * 1e3:6.1f} {n_ok:>2d}/{n_all}")
+    print("goals: track <= 3.3 ms and track/decode <= 0.25; acquire <= 20 ms (medians; 2 shared cores)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
