@@ -1,0 +1,89 @@
+"""service.pipeline.Pipeline on rendered frames: statuses, tare, summary, bad frames, bad options."""
+
+import numpy as np
+import pytest
+
+from mono_core.errors import InputError
+from service.pipeline import Pipeline
+from service.sources import Frame
+from service.synthetic import SyntheticRig, preset, render_frame
+
+# see tests/service/test_cli_measure.py: a NaN-to-int cast warning inside mono_core (reported to its owner)
+pytestmark = pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")
+
+SMALL = SyntheticRig.endoscope(width_px=640, height_px=512, f_px=550.0)
+
+
+def _frames(sc, n, *, stereo):
+    views = ("left", "right") if stereo else ("left",)
+    for i in range(n):
+        fr = render_frame(sc, i, views=views)
+        yield Frame(index=i, t_s=sc.t_s(i), t_capture_ns=0, left=fr.left, right=fr.right), fr.truth
+
+
+@pytest.fixture(scope="module")
+def still_stereo():
+    sc = preset("still", rig=SMALL, n_frames=14, seed=3)
+    return list(_frames(sc, 14, stereo=True))
+
+
+def test_mono_tare_and_retare():
+    sc = preset("still", rig=SMALL, n_frames=12, seed=1)
+    pipe = Pipeline(tare_frames=3)
+    frames = list(_frames(sc, 12, stereo=False))
+    recs = [pipe.process(f) for f, _ in frames[:6]]
+    assert [r.status for r in recs] == ["tare", "tare", "ok", "ok", "ok", "ok"]
+    truth_len = np.linalg.norm(frames[0][1].markers_px_left[-1] - frames[0][1].markers_px_left[0])
+    assert pipe.reference == pytest.approx(truth_len, abs=0.2)         # px
+    for r in recs[2:]:
+        assert abs(r.strain) < 5 * r.strain_sigma + 1e-5 and r.visible_strain == r.strain
+    assert pipe.tare() is None and pipe.reference is None
+    recs = [pipe.process(f) for f, _ in frames[6:]]
+    assert [r.status for r in recs] == ["tare", "tare", "ok", "ok", "ok", "ok"]
+    s = pipe.summary()
+    assert s.mode == "mono" and s.frames == 12 and s.counts == {"tare": 4, "ok": 8}
+    assert s.strain_min <= s.strain_max and s.processing_fps > 0
+    assert "mono: 12 frames: ok 8, tare 4" in s.describe()
+
+
+def test_stereo_tare_reference_and_statuses(still_stereo):
+    from stereo.rig import Rig
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        SMALL.write_cameramodels(d)
+        rig = Rig.load(d)
+    pipe = Pipeline(rig=rig, tare_frames=4)
+    recs = [pipe.process(f) for f, _ in still_stereo[:8]]
+    assert [r.status for r in recs] == ["tare"] * 4 + ["ok"] * 4
+    truth = still_stereo[0][1]
+    assert pipe.reference == pytest.approx(truth.length_mm, abs=0.1)     # mm (sigma ~0.02 mm here)
+    for r in recs[4:]:
+        assert r.reference_length_mm == pytest.approx(pipe.reference)
+        assert abs(r.strain) < 5 * r.strain_sigma and len(r.segment_strains) == 4
+        assert np.max(np.abs(np.subtract(r.markers_mm, truth.markers_mm))) < 0.5   # mm
+    # a mono frame, a corrupt frame and a black frame: statuses with reasons, no number
+    f = still_stereo[8][0]
+    mono = pipe.process(Frame(index=8, t_s=f.t_s, t_capture_ns=0, left=f.left))
+    assert mono.status == "error" and "right view" in mono.reason and mono.strain is None
+    bad = pipe.process(Frame(index=9, t_s=0.3, t_capture_ns=0, left=None, error="frame 9 cannot be decoded"))
+    assert bad.status == "error" and bad.reason == "frame 9 cannot be decoded"
+    black = np.zeros_like(f.left)
+    lost = pipe.process(Frame(index=10, t_s=0.33, t_capture_ns=0, left=black, right=black))
+    assert lost.status == "lost" and lost.strain is None and lost.reason
+    # back to good frames: re-acquired; ok again (or re-collecting its reference after re-acquisition)
+    after = [pipe.process(fr).status for fr, _ in still_stereo[11:]]
+    assert after[-1] in ("ok", "tare") and "lost" not in after[1:]
+    assert pipe.summary().counts["error"] == 2
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    (dict(tare_frames=0), "tare_frames"),
+    (dict(tare_frames=2.5), "tare_frames"),
+    (dict(reference_length_mm=40.0), "reference_length_mm needs a calibrated rig"),
+    (dict(reference_length_px=-1.0), "reference_length_px"),
+    (dict(markers=(1, 1)), "markers"),
+    (dict(markers=(-1, 2)), "markers"),
+])
+def test_bad_options(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        Pipeline(**kwargs)
