@@ -13,10 +13,13 @@ Only this module configures logging (``-v`` / ``-q``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 
@@ -112,6 +115,8 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--fps", type=_positive_float, metavar="F",
                      help="frame rate of image globs and of videos that state none (frames/s, default 30)")
     src.add_argument("--max-frames", type=_positive_int, metavar="N", help="stop after N frames")
+    src.add_argument("--realtime", action="store_true",
+                     help="pace a file source at its frame rate (as a live camera would deliver it)")
     p.add_argument("--rig", metavar="DIR",
                    help="calibrated rig directory (left.cameramodel, right.cameramodel); required for stereo, "
                         "its image size must match each view")
@@ -226,6 +231,23 @@ class _Progress:
         print(f"{PROG}: {done}{of} frames, {rate:.1f} frames/s ({counts})", file=sys.stderr, flush=True)
 
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM behaves like Ctrl-C (KeyboardInterrupt) while measuring, so every writer is closed cleanly."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_measure(args: argparse.Namespace) -> int:
     """The ``measure`` subcommand (see ``suture-strain measure --help``)."""
     from service.outputs import Outputs
@@ -250,7 +272,7 @@ def run_measure(args: argparse.Namespace) -> int:
     if stereo and args.one_point:
         raise InputError("--one-point is a mono tracking mode; stereo measures between tracked markers")
 
-    with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps) as src:
+    with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         rig = None
         if stereo:
@@ -273,12 +295,13 @@ def run_measure(args: argparse.Namespace) -> int:
             progress = _Progress(total, enabled=not args.quiet)
             interrupted = False
             try:
-                for frame in src:
-                    outs.write(frame, pipe.process(frame))
-                    done = frame.index + 1
-                    progress.update(done, pipe.summary())
-                    if args.max_frames is not None and done >= args.max_frames:
-                        break
+                with _sigterm_as_interrupt():
+                    for frame in src:
+                        outs.write(frame, pipe.process(frame))
+                        done = frame.index + 1
+                        progress.update(done, pipe.summary())
+                        if args.max_frames is not None and done >= args.max_frames:
+                            break
             except KeyboardInterrupt:
                 interrupted = True
         summary = pipe.summary()

@@ -104,3 +104,8 @@ def test_delegated_subcommand_not_available(capsys, monkeypatch):
 def test_serve_bad_rig_is_one_line_exit_2(capsys, tmp_path):
     code, _, err = _run(capsys, "serve", "--rig", str(tmp_path / "norig"), "--sbs", "x.avi", "--rig-id", "r1")
     assert code == 2 and "norig" in err and "Traceback" not in err
+
+
+def test_render_unknown_preset(capsys, tmp_path):
+    code, _, err = _run(capsys, "render", "--preset", "nope", "--out", str(tmp_path / "r"))
+    assert code == 2 and "unknown preset 'nope'" in err

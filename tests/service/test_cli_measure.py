@@ -151,3 +151,64 @@ def test_measure_mono_paper_against_truth(paper, capsys, one_point, rmse_max):
     for r, t in ok:
         assert r.visible_strain == r.strain and r.markers_mm is None and r.angle_deg is None
         assert np.max(np.abs(np.subtract(r.markers_px, t["markers_px_left"]))) < 0.3    # px
+
+
+def test_sigterm_keeps_every_record_and_draws_the_plot(paper, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, plot = tmp_path / "m.jsonl", tmp_path / "p.png"
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "-q", "measure", "--realtime",
+                             "--left", str(paper / "left.avi"), "--out", str(out), "--plot", str(plot),
+                             "--tare-frames", str(TARE)], cwd=root, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not out.exists() or len(out.read_text().splitlines()) < 3):
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=30)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+    assert rc == 130, err
+    lines = out.read_text().splitlines()
+    assert 3 <= len(lines) < MONO_FRAMES                               # realtime: 4 s of video, stopped early
+    assert [StrainRecord.from_json(x).frame for x in lines] == list(range(len(lines)))
+    assert plot.stat().st_size > 0 and "interrupted" in err
+
+
+def test_measure_between_chosen_markers_with_progress(paper, capsys, monkeypatch):
+    from service import cli
+    monkeypatch.setattr(cli._Progress, "__init__", _progress_every_frame)
+    out = paper / "m13.jsonl"
+    code = main(["measure", "--left", str(paper / "left.avi"), "--out", str(out), "--tare-frames", str(TARE),
+                 "--markers", "1,3", "--max-frames", "20"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "20/20 frames" in err and "frames/s" in err                  # progress lines
+    recs = [StrainRecord.from_dict(r) for r in _jsonl(out)]
+    truth = _jsonl(paper / "truth.jsonl")
+    assert len(recs) == 20
+    ok = [(r, t) for r, t in zip(recs, truth) if r.status == "ok"]
+    assert len(ok) >= 20 - TARE
+    # strain between the inner markers 1 and 3 is the same uniform strain (half the length: ~2x the noise)
+    e = np.array([r.strain - t["strain"] for r, t in ok])
+    assert np.sqrt(np.mean(e ** 2)) <= 0.0002
+    ref_truth = np.linalg.norm(np.subtract(truth[0]["markers_px_left"][3], truth[0]["markers_px_left"][1]))
+    summary = [ln for ln in err.splitlines() if "reference" in ln][-1]
+    assert f"reference {ref_truth:.1f}" in summary or abs(float(summary.split("reference ")[1].split()[0])
+                                                           - ref_truth) < 0.2
+
+
+def _progress_every_frame(self, total, *, enabled, every_s=2.0):
+    import time
+    self.total, self.enabled, self.every_s = total, enabled, 0.0
+    self.t0 = self.last = time.monotonic() - 1.0
