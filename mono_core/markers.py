@@ -275,26 +275,32 @@ def dark_runs(profile: NDArray[np.float64], lo: int, hi: int) -> tuple[NDArray[n
     return np.asarray(cs), np.asarray(ls), light, dark
 
 
-def _template_and_slope(x: NDArray[np.float64], length_px: float, blur_px: float,
-                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Dip model ``m(x) = box(x) * Gaussian`` (1 inside the marker) and ``dm/dx`` at offsets ``x`` (px)."""
+def _template_and_slope(x: NDArray[np.float64], length_px, blur_px: float,
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Dip model ``m(x) = box(x) * Gaussian`` (1 inside the marker), ``dm/dx`` and ``dm/dL`` at offsets ``x``.
+
+    ``length_px`` broadcasts against ``x``.
+    """
     sg = max(blur_px, 0.3)
-    a = (x + length_px / 2.0) / (sg * np.sqrt(2.0))
-    b = (x - length_px / 2.0) / (sg * np.sqrt(2.0))
+    r2 = sg * np.sqrt(2.0)
+    a = (x + 0.5 * length_px) / r2
+    b = (x - 0.5 * length_px) / r2
     m = 0.5 * (erf(a) - erf(b))
-    g = (np.exp(-a * a) - np.exp(-b * b)) / (sg * np.sqrt(2.0 * np.pi))
-    return m, g
+    ea, eb = np.exp(-a * a), np.exp(-b * b)
+    k = 1.0 / (sg * np.sqrt(2.0 * np.pi))
+    return m, (ea - eb) * k, 0.5 * (ea + eb) * k
 
 
-def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px: float,
-                 blur_px: float = 1.0, iterations: int = 3,
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Least-squares shift of a blurred-box dip model: ``p(x) ~ B - A m(x - c)`` (the default estimator).
+def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px,
+                 blur_px: float = 1.0, iterations: int = 3, fit_length: bool = True,
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Least-squares fit of a blurred-box dip model ``p(x) ~ B - A m(x - c; L)`` (the default estimator).
 
-    Gauss-Newton on ``c`` with ``B`` (light level) and ``A`` (dip depth) free, over a window of
-    ``length_px / 2 + 3 blur_px + 2`` around the current centre, iterated from the integer start. Only the edges
-    of the dip carry weight for ``c`` (``dm/dx`` vanishes on the plateaus), so the estimate approaches the
-    Cramer-Rao bound; a symmetric window keeps it unbiased when the true length or blur differ from the model.
+    Gauss-Newton on the centre ``c`` (and, with ``fit_length``, the marker length ``L``, which differs from
+    marker to marker under perspective), with ``B`` (light level) and ``A`` (dip depth) free, over a window of
+    ``L / 2 + 3 blur_px + 2`` around the current centre, iterated from the start. Only the edges of the dip carry
+    weight for ``c`` (``dm/dc`` vanishes on the plateaus), so the estimate approaches the Cramer-Rao bound; the
+    symmetric window keeps it unbiased when the true blur differs from the model.
 
     Parameters
     ----------
@@ -302,49 +308,63 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
         Light thread with dark markers, samples 1 px apart.
     centres : (n,) float
         Start positions (profile indices).
-    length_px, blur_px : float
-        Marker length and edge blur (Gaussian sigma) of the model, px.
+    length_px : float or (n,) float
+        Start marker lengths, px.
+    blur_px : float
+        Edge blur (Gaussian sigma) of the model, px.
 
     Returns
     -------
     centre : (n,) float64
         Refined positions (profile indices); NaN when the window leaves the profile, the fit is singular,
-        the dip is not dark, or the shift diverges.
+        the dip is not dark, or the fit diverges.
     depth : (n,) float64
         Fitted dip depth ``A``, grey levels.
     crlb_unit : (n,) float64
-        ``sqrt([(J^T J)^-1]_cc)``: the 1-sigma of ``c`` per grey level of profile noise (multiply by the noise).
+        ``sqrt([(J^T J)^-1]_cc) / A``: the 1-sigma of ``c`` per grey level of profile noise.
+    length : (n,) float64
+        Fitted (or given) marker lengths, px.
     """
     p = np.asarray(profile, dtype=np.float64)
     c = np.asarray(centres, dtype=np.float64).copy()
     n = c.size
-    h = length_px / 2.0 + 3.0 * blur_px + 2.0
-    hw = int(np.ceil(h))
+    L = np.broadcast_to(np.asarray(length_px, dtype=np.float64), (n,)).copy()
+    L0 = L.copy()
+    hw = int(np.ceil(np.max(L0, initial=1.0) / 2.0 + 3.0 * blur_px + 2.0))
     offs = np.arange(-hw, hw + 1)
-    bad = ~np.isfinite(c)
+    bad = ~np.isfinite(c) | ~(L > 1.0)
     depth = np.full(n, np.nan)
     unit = np.full(n, np.nan)
+    npar = 4 if fit_length else 3
+    eye = np.eye(npar)
     for _ in range(max(1, iterations)):
-        ci = np.where(bad, hw, np.rint(np.where(bad, 0.0, c))).astype(np.intp)
+        ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw < 0) | (ci + hw >= p.size)
         ci = np.clip(ci, hw, p.size - 1 - hw)
         idx = ci[:, None] + offs[None, :]
         x = idx - np.where(bad, ci, c)[:, None]
+        h = 0.5 * L + 3.0 * blur_px + 2.0
+        wgt = np.clip(h[:, None] + 0.5 - np.abs(x), 0.0, 1.0)  # symmetric window, fractional ends
         y = p[idx]
-        m, g = _template_and_slope(x, length_px, blur_px)
-        # y = B - A m(x - c - d) ~ B - A m + (A d) g  ->  linear in (B, A, A d)
-        J = np.stack([np.ones_like(m), -m, g], axis=-1)  # (n, W, 3)
+        m, g, k = _template_and_slope(x, L[:, None], blur_px)
+        # y = B - A m(x - c - d; L + l) ~ B - A m + (A d) g - (A l) k  ->  linear in (B, A, A d, A l)
+        cols = [np.ones_like(m), -m, g] + ([-k] if fit_length else [])
+        J = np.stack(cols, axis=-1) * wgt[..., None]
         JtJ = np.einsum("nwi,nwj->nij", J, J)
-        Jty = np.einsum("nwi,nw->ni", J, y)
+        Jty = np.einsum("nwi,nw->ni", J, y * wgt)
         det = np.linalg.det(JtJ)
-        sing = ~(np.abs(det) > 1e-9)
-        JtJ[sing] = np.eye(3)
+        sing = ~(np.abs(det) > 1e-12 * np.abs(np.einsum("nii->n", JtJ)) ** npar)
+        JtJ[sing] = eye
         inv = np.linalg.inv(JtJ)
         sol = np.einsum("nij,nj->ni", inv, Jty)
         A = sol[:, 1]
-        d = np.where(A > 0, sol[:, 2] / np.where(A > 0, A, 1.0), np.nan)
+        Ap = np.where(A > 0, A, 1.0)
+        d = np.where(A > 0, sol[:, 2] / Ap, np.nan)
         unit = np.sqrt(np.maximum(inv[:, 2, 2], 0.0)) / np.where(A > 0, A, np.nan)
         depth = A
-        bad |= sing | ~(A > 0) | ~np.isfinite(d) | (np.abs(d) > 0.5 * length_px)
+        bad |= sing | ~(A > 0) | ~np.isfinite(d) | (np.abs(d) > 0.5 * L)
         c = np.where(bad, np.nan, c + np.clip(np.nan_to_num(d), -2.0, 2.0))
-    return c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit)
+        if fit_length:
+            dl = np.clip(np.nan_to_num(sol[:, 3] / Ap), -0.25 * L, 0.25 * L)
+            L = np.clip(L + dl, 0.5 * L0, 1.5 * L0)
+    return c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L

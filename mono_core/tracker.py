@@ -160,6 +160,7 @@ class _Track:
     half_width: int
     template: NDArray[np.float64]
     velocity: NDArray[np.float64]  # s per frame
+    lengths: NDArray[np.float64]  # per-marker length along the profile, px
 
 
 class SutureTracker:
@@ -252,11 +253,11 @@ class SutureTracker:
     def _measure_markers(self, img: NDArray[np.uint8], chan: ChannelChoice, line: Centreline,
                          s0: float, s1: float, half_width: int, length_px: float,
                          template: NDArray[np.float64], predicted: NDArray[np.float64] | None,
-                         window: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
-                                                 NDArray[np.float64]] | str:
+                         window: float, marker_lengths: NDArray[np.float64] | None = None,
+                         ) -> tuple[NDArray[np.float64], ...] | str:
         """Profile along ``line`` over [s0, s1], NCC, peaks (near ``predicted`` if given), sub-pixel.
 
-        Returns (s_markers, sigma, ncc_peak, depth) or a reason.
+        Returns (s_markers, sigma, ncc_peak, depth, marker_lengths) or a reason.
         """
         s = np.arange(np.floor(s0), np.ceil(s1) + 1.0)
         prof = line_profile(img, chan.index, line, s, half_width=half_width, invert=chan.invert)
@@ -302,7 +303,9 @@ class SutureTracker:
             start, iters = centres_idx.astype(np.float64), 3
         else:
             iters = 1 if np.all(near) else 2
-        sub_f, depth, unit = subpixel_fit(prof, start, length_px=length_px, blur_px=blur, iterations=iters)
+        start_len = length_px if marker_lengths is None else marker_lengths
+        sub_f, depth, unit, lengths = subpixel_fit(prof, start, length_px=start_len, blur_px=blur,
+                                                   iterations=iters)
         if method == "quadratic5":
             pos = subpixel_quadratic5(r, peaks) + T2
         elif method == "centroid":
@@ -316,7 +319,7 @@ class SutureTracker:
             excl[max(0, c - hwin): c + hwin + 1] = True
         noise = profile_noise(prof, exclude=excl)
         sigma = unit * noise
-        return s[0] + pos, sigma, rp, depth
+        return s[0] + pos, sigma, rp, depth, lengths
 
     # ------------------------------------------------------------------------------------------ acquisition
     def _acquire(self, img: NDArray[np.uint8]) -> MonoObservation:
@@ -385,15 +388,15 @@ class SutureTracker:
                                     None, 0.0)
         if isinstance(res, str):
             return res
-        s_m, sigma, rp, depth = res
+        s_m, sigma, rp, depth, mlen = res
         ok = np.isfinite(s_m) & np.isfinite(depth)
         # a marker is a clear dip with thread on both sides
         ok &= depth > 0.5 * chan.contrast_grey
-        s_m, sigma = s_m[ok], sigma[ok]
+        s_m, sigma, mlen = s_m[ok], sigma[ok], mlen[ok]
         if s_m.size < cfg.min_markers:
             return f"found {s_m.size} marker(s), need {cfg.min_markers}"
         order = np.argsort(s_m)
-        s_m, sigma = s_m[order], sigma[order]
+        s_m, sigma, mlen = s_m[order], sigma[order], mlen[order]
         line_c = fit.line
         if self._direction is not None and line_c.direction @ self._direction < 0:
             # keep the acquired direction: flip the parametrisation s -> -s
@@ -401,7 +404,7 @@ class SutureTracker:
             line_c = Centreline(line_c.origin_px, -line_c.direction, np.array([-q0, q1, -q2]))
             fit = LineFit(line_c, -fit.s_hi, -fit.s_lo, fit.width_px, fit.height, fit.straightness_px,
                           fit.sag_px, fit.inlier_frac)
-            s_m, sigma = -s_m[::-1], sigma[::-1]
+            s_m, sigma, mlen = -s_m[::-1], sigma[::-1], mlen[::-1]
         n = s_m.size
         if self._n_expected is not None and n != self._n_expected:
             return f"found {n} markers, expected {self._n_expected} (re-acquisition)"
@@ -412,7 +415,7 @@ class SutureTracker:
         if cfg.marker_indices is not None and cfg.marker_indices[1] >= n:
             return f"marker_indices {cfg.marker_indices} but only {n} markers found"
         ids = np.arange(n, dtype=np.int64)
-        self._track = _Track(line_chan, chan, fit, s_m, ids, length, half_width, template, np.zeros(n))
+        self._track = _Track(line_chan, chan, fit, s_m, ids, length, half_width, template, np.zeros(n), mlen)
         log.debug("acquired %d markers, channel %d invert %s width %.1f px length %.1f px", n, chan.index,
                   chan.invert, width, length)
         return self._observation(self._track, s_m, ids, sigma)
@@ -444,10 +447,10 @@ class SutureTracker:
                       fit.height, fit.straightness_px, abs(float(fit.line.quad[2])) * half * half, fit.inlier_frac)
         W = cfg.search_px
         res = self._measure_markers(img, trk.chan, fit.line, pred[0] - L - W - 8, pred[-1] + L + W + 8,
-                                    trk.half_width, L, trk.template, pred, W)
+                                    trk.half_width, L, trk.template, pred, W, trk.lengths)
         if isinstance(res, str):
             return self._lost(f"tracking: {res}")
-        s_m, sigma, rp, depth = res
+        s_m, sigma, rp, depth, mlen = res
         ok = np.isfinite(s_m) & (rp >= cfg.ncc_min) & (depth > 0.5 * trk.chan.contrast_grey)
         if not ok.all():
             bad = np.flatnonzero(~ok)
@@ -468,5 +471,7 @@ class SutureTracker:
         s_new = trk.s_markers.copy()
         s_new[ok] = s_m[ok]
         vel = np.where(ok, s_new - trk.s_markers, 0.0)
-        self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, trk.half_width, trk.template, vel)
+        lengths = np.where(ok, mlen, trk.lengths)
+        self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, trk.half_width, trk.template, vel,
+                             lengths)
         return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok])
