@@ -56,7 +56,7 @@ def test_estimators_without_noise(length, blur):
     c_true = 60.0 + np.arange(5) * 70.0 + rng.uniform(-0.5, 0.5, 5)
     p = dip_profile(x, c_true, length=length, blur=blur)
     start = np.rint(c_true)
-    c_fit, depth, _ = subpixel_fit(p, start, length_px=length, blur_px=1.0)
+    c_fit, depth, _, _ = subpixel_fit(p, start, length_px=length, blur_px=1.0)
     c_cen, _, _ = subpixel_centroid(p, start, length_px=length)
     # model blur differs from the true blur: symmetry keeps both unbiased to far below 0.01 px
     np.testing.assert_allclose(c_fit, c_true, atol=2e-3)
@@ -82,7 +82,7 @@ def test_fit_sigma_is_honest(noise):
         c_true = np.array([60.0, 120.0, 180.0]) + rng.uniform(-0.5, 0.5, 3)
         p = dip_profile(x, c_true, length=length, blur=blur) + noise * rng.standard_normal(x.size)
         start = np.rint(c_true)
-        c, _, unit = subpixel_fit(p, start, length_px=length)
+        c, _, unit, _ = subpixel_fit(p, start, length_px=length)
         excl = np.zeros(x.size, bool)
         for cc in c_true:
             excl[int(cc - 12): int(cc + 13)] = True
@@ -119,3 +119,17 @@ def test_dark_runs_lengths():
     c, lengths, light, dark = dark_runs(p, 0, p.size)
     np.testing.assert_allclose(c, [50.3, 150.0, 250.6], atol=0.05)
     np.testing.assert_allclose(lengths, 16.0, atol=0.1)
+
+
+def test_fit_recovers_per_marker_lengths():
+    """Foreshortened markers (perspective): lengths 10..18 px from one start length; centres stay exact."""
+    x = np.arange(400, dtype=float)
+    c_true = np.array([60.3, 160.7, 260.1, 340.5])
+    lengths = np.array([10.0, 13.0, 16.0, 18.0])
+    p = np.full(x.shape, 200.0)
+    for c, L in zip(c_true, lengths):
+        p -= dip_profile(x, [c], length=L, blur=1.0, light=0.0, depth=-120.0)
+    c, depth, _, L = subpixel_fit(p, np.rint(c_true), length_px=14.0, blur_px=1.0, iterations=5)
+    np.testing.assert_allclose(c, c_true, atol=2e-3)
+    np.testing.assert_allclose(L, lengths, atol=0.05)
+    np.testing.assert_allclose(depth, 120.0, rtol=0.02)
