@@ -212,3 +212,35 @@ def _progress_every_frame(self, total, *, enabled, every_s=2.0):
     import time
     self.total, self.enabled, self.every_s = total, enabled, 0.0
     self.t0 = self.last = time.monotonic() - 1.0
+
+
+def test_measure_two_streams_of_different_lengths(oblique, capsys, tmp_path):
+    """--left/--right as two videos (re-encoded losslessly from the side-by-side one); the right one is
+    shorter: measuring stops at the shorter one, says so, and keeps everything before."""
+    import cv2
+    n_right = 12
+    cap = cv2.VideoCapture(str(oblique / "sbs.avi"))
+    fourcc = cv2.VideoWriter_fourcc(*"FFV1")
+    wl = cv2.VideoWriter(str(tmp_path / "l.avi"), fourcc, 10.0, (1280, 1024))
+    wr = cv2.VideoWriter(str(tmp_path / "r.avi"), fourcc, 10.0, (1280, 1024))
+    for i in range(n_right + 3):
+        ok, img = cap.read()
+        assert ok
+        wl.write(img[:, :1280])
+        if i < n_right:
+            wr.write(img[:, 1280:])
+    for v in (cap, wl, wr):
+        v.release()
+    out = tmp_path / "m.jsonl"
+    code = main(["measure", "--left", str(tmp_path / "l.avi"), "--right", str(tmp_path / "r.avi"),
+                 "--rig", str(oblique / "rig"), "--out", str(out), "--tare-frames", str(TARE)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f"right source ended after {n_right} frames" in err
+    recs = [StrainRecord.from_dict(r) for r in _jsonl(out)]
+    truth = _jsonl(oblique / "truth.jsonl")
+    assert len(recs) == n_right
+    ok = [(r, t) for r, t in zip(recs, truth) if r.status == "ok"]
+    assert len(ok) == n_right - TARE
+    e = np.array([r.strain - t["strain"] for r, t in ok])
+    assert np.sqrt(np.mean(e ** 2)) <= 0.0010                           # as with the side-by-side video
