@@ -54,8 +54,8 @@ def main() -> int:
             trk = SutureTracker(TrackerConfig())
             trk.update(frames[0])
             track_t, n_ok, n_all = [], 0, 0
-            for _ in range(args.repeat):
-                for img in frames:
+            for rep in range(args.repeat):
+                for img in (frames if rep % 2 == 0 else frames[::-1]):  # ping-pong: no jump at the wrap
                     t0 = time.perf_counter()
                     obs = trk.update(img)
                     track_t.append(time.perf_counter() - t0)

@@ -53,8 +53,8 @@ def strip_contrast(strip: NDArray[np.float64], *, core: int) -> tuple[float, flo
     c, outer = c[:, ok], outer[:, ok]
     med = np.median(outer, axis=0)
     spread = max(1.0, 1.4826 * float(np.median(np.abs(outer - med[None, :]))))
-    bright = float(np.median(c.max(axis=0) - med)) / spread
-    dark = float(np.median(med - c.min(axis=0))) / spread
+    bm = np.median(np.stack([c.max(axis=0) - med, med - c.min(axis=0)]), axis=1)
+    bright, dark = float(bm[0]) / spread, float(bm[1]) / spread
     return bright, dark
 
 

@@ -18,6 +18,25 @@ from .profile import Centreline, sample_strip, s_range_in_image
 log = logging.getLogger(__name__)
 
 
+def downsample_image(image: NDArray[np.uint8], factor: int) -> NDArray[np.uint8]:
+    """Block-mean reduction by ``factor`` (small pixel ``i`` covers full pixels ``f i .. f i + f - 1``).
+
+    Powers of two use repeated exact 2x2 means (``INTER_LINEAR`` at scale 1/2 averages 2x2 blocks), which is
+    several times faster than ``INTER_AREA`` in OpenCV 5; other factors use ``INTER_AREA``.
+    """
+    h, w = image.shape[:2]
+    f = int(factor)
+    if f <= 1:
+        return image
+    if f & (f - 1) == 0:
+        out = image[: (h // f) * f, : (w // f) * f]
+        while f > 1:
+            out = cv2.resize(out, (out.shape[1] // 2, out.shape[0] // 2), interpolation=cv2.INTER_LINEAR)
+            f //= 2
+        return out
+    return cv2.resize(image[: (h // f) * f, : (w // f) * f], (w // f, h // f), interpolation=cv2.INTER_AREA)
+
+
 def hough_candidates(image: NDArray[np.uint8], *, downsample: int = 4, max_per_channel: int = 3,
                      min_votes_frac: float = 0.2) -> list[Centreline]:
     """Candidate suture lines from Sobel edges and the standard Hough transform, per colour channel.
@@ -38,7 +57,7 @@ def hough_candidates(image: NDArray[np.uint8], *, downsample: int = 4, max_per_c
     """
     h, w = image.shape[:2]
     f = max(1, int(downsample))
-    small = cv2.resize(image, (w // f, h // f), interpolation=cv2.INTER_AREA) if f > 1 else image
+    small = downsample_image(image, f)
     chans = [small] if small.ndim == 2 else cv2.split(small)
     thr_votes = max(20, int(min_votes_frac * min(small.shape[:2])))
     found: list[tuple[int, float, float]] = []  # (rank, rho, theta) small px
@@ -49,7 +68,7 @@ def hough_candidates(image: NDArray[np.uint8], *, downsample: int = 4, max_per_c
         mean, std = cv2.meanStdDev(mag)
         thr = max(float(mean[0, 0] + 2.0 * std[0, 0]), 24.0)
         _, edges = cv2.threshold(mag, thr, 255, cv2.THRESH_BINARY)
-        lines = cv2.HoughLines(edges, 1.0, np.pi / 360.0, thr_votes)
+        lines = cv2.HoughLines(edges, 1.0, np.pi / 180.0, thr_votes)
         if lines is None:
             continue
         kept = 0

@@ -331,11 +331,11 @@ class SutureTracker:
         f = cfg.acquire_downsample
         reasons = []
         scored = []
-        for line in cands[:8]:
+        for line in cands[:6]:
             s_lo, s_hi = image_extent(line, w, h, margin_px=2.0)
             if not np.isfinite(s_lo) or s_hi - s_lo < 40:
                 continue
-            s = np.linspace(s_lo + 4, s_hi - 4, 48)
+            s = np.linspace(s_lo + 4, s_hi - 4, 32)
             ch = choose_channel(img, line, s, half_width_px=2.0 * f + 2)
             scored.append((ch.contrast, line, ch, s_lo, s_hi))
         scored.sort(key=lambda x: -x[0])
