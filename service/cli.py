@@ -6,7 +6,8 @@ human displays (progress, summary, plot, overlay); marker pixels are (x, y) in e
 coordinates with (0, 0) the centre of the top-left pixel; 3D points in the left camera frame.
 
 Exit codes: 0 success, 2 bad input (argparse errors and every ``SutureStrainError``, reported as one line
-on stderr naming the problem), 130 interrupted (everything measured so far is in the output files).
+on stderr naming the problem), 1 an operating-system failure (disk full, ...), 130 interrupted (Ctrl-C or
+SIGTERM; everything measured so far is in the output files).
 Only this module configures logging (``-v`` / ``-q``).
 """
 
@@ -231,6 +232,15 @@ class _Progress:
         print(f"{PROG}: {done}{of} frames, {rate:.1f} frames/s ({counts})", file=sys.stderr, flush=True)
 
 
+def _check_outputs_are_not_inputs(args: argparse.Namespace) -> None:
+    import os
+    inputs = {os.path.realpath(p): p for p in (args.left, args.right, args.sbs) if p and os.path.exists(p)}
+    for opt in ("out", "csv", "plot", "overlay"):
+        path = getattr(args, opt)
+        if path and os.path.realpath(path) in inputs:
+            raise InputError(f"--{opt} {path!r} is also an input source: refusing to overwrite it")
+
+
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
     """SIGTERM behaves like Ctrl-C (KeyboardInterrupt) while measuring, so every writer is closed cleanly."""
@@ -272,6 +282,7 @@ def run_measure(args: argparse.Namespace) -> int:
     if stereo and args.one_point:
         raise InputError("--one-point is a mono tracking mode; stereo measures between tracked markers")
 
+    _check_outputs_are_not_inputs(args)
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         rig = None
@@ -359,6 +370,8 @@ def _configure_logging(verbose: int, quiet: bool) -> None:
     handler._suture_strain = True  # type: ignore[attr-defined]
     root.addHandler(handler)
     root.setLevel(level)
+    for noisy in ("matplotlib", "PIL"):
+        logging.getLogger(noisy).setLevel(max(level, logging.WARNING))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -380,6 +393,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # the environment failed (disk full, device gone): one line, not a traceback
+        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

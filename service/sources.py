@@ -250,6 +250,7 @@ class _CameraStream(_Stream):
         self.count = None
         self._failures = 0
         self._init_size()
+        self._pending.clear()  # the peeked frame is stale by the time frames are consumed: deliver fresh ones
 
     def _read(self):
         ok, img = self.cap.read()

@@ -109,3 +109,14 @@ def test_serve_bad_rig_is_one_line_exit_2(capsys, tmp_path):
 def test_render_unknown_preset(capsys, tmp_path):
     code, _, err = _run(capsys, "render", "--preset", "nope", "--out", str(tmp_path / "r"))
     assert code == 2 and "unknown preset 'nope'" in err
+
+
+def test_output_may_not_overwrite_the_input(capsys, tmp_path):
+    import shutil
+    src = _pngs(tmp_path / "a", 1)
+    video = tmp_path / "in.avi"
+    shutil.copy(src.replace("*", "000"), video)  # any existing file will do
+    code, _, err = _run(capsys, "measure", "--left", str(video), "--out", str(tmp_path / "o.jsonl"),
+                        "--overlay", str(video))
+    assert code == 2 and "--overlay" in err and "refusing to overwrite" in err
+    assert video.stat().st_size > 0

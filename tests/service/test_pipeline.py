@@ -87,3 +87,15 @@ def test_stereo_tare_reference_and_statuses(still_stereo):
 def test_bad_options(kwargs, match):
     with pytest.raises(InputError, match=match):
         Pipeline(**kwargs)
+
+
+def test_mono_given_reference_length_px_needs_no_tare():
+    sc = preset("still", rig=SMALL, n_frames=3, seed=2)
+    frames = list(_frames(sc, 3, stereo=False))
+    q = frames[0][1].markers_px_left
+    true_len = float(np.linalg.norm(q[-1] - q[0]))
+    pipe = Pipeline(tare_frames=5, reference_length_px=true_len * 1.01)   # a reference 1 % too long
+    recs = [pipe.process(f) for f, _ in frames]
+    assert [r.status for r in recs] == ["ok"] * 3
+    for r in recs:  # the strain follows the given reference: -1/1.01 + 1 = -0.99 %
+        assert r.strain == pytest.approx(1 / 1.01 - 1, abs=5 * r.strain_sigma + 2e-5)
