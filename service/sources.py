@@ -96,7 +96,7 @@ def parse_src(src: str | int) -> tuple[str, str | int]:
         raise SourceError(f"source must be a video file, an image glob or a camera index, got {src!r}")
     if src.strip().isdigit() and not os.path.exists(src):
         return "camera", int(src)
-    if any(c in src for c in "*?["):
+    if any(c in src for c in "*?[") and not os.path.isfile(src):
         return "glob", src
     if not os.path.exists(src):
         raise SourceError(f"source {src!r}: no such file")
