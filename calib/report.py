@@ -119,6 +119,8 @@ def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
             "total": sol.stats[0].n_outliers + sol.stats[1].n_outliers,
         },
         "board_warp_mm": None if sol.board_warp is None else [float(v) for v in sol.board_warp],
+        "model_tests": sol.model_tests,
+        "model_tests_meaning": "likelihood-ratio tests of the optional terms (board warp; with --lensmodel auto the OPENCV8 rational terms): kept when chi2_drop > threshold (chi^2 quantile, n_extra_params dof)",
         "working_distance_mm": info.working_distance_mm,
         "projection_uncertainty_meaning": "mrcal.projection_uncertainty, worst-direction 1-sigma px, points at z = working_distance_mm behind the image centre and corners (5 % inset)",
         "depth_sigma_mm": depth_sigma_mm(
@@ -159,6 +161,7 @@ def imported_dict(left, right, *, source_files: list[str], working_distance_mm: 
         "pairs": None,
         "outliers": None,
         "board_warp_mm": None,
+        "model_tests": None,
         "working_distance_mm": working_distance_mm,
         "depth_sigma_mm": (
             float(working_distance_mm**2 / (fx * baseline) * 0.1) if baseline > 0 else None

@@ -7,8 +7,13 @@ The staging follows mrcal's own ``mrcal-calibrate-cameras``:
 2. geometry only (poses; intrinsics locked), ``LENSMODEL_STEREOGRAPHIC``;
 3. geometry + intrinsics core (fx, fy, cx, cy), still stereographic;
 4. the full lens model (``lensmodel``; rational terms of OPENCV8+ seeded near 0), with mrcal's
-   outlier rejection and regularisation, board flat;
-5. the board warp (``calobject_warp``) added, outlier rejection again.
+   outlier rejection and regularisation, board flat. With ``lensmodel="auto"`` this is OPENCV5,
+   then OPENCV8 is tried on the same corners and kept only if a likelihood-ratio test says its
+   rational terms are needed;
+5. the board warp (``calobject_warp``) tried, kept only when significant (likelihood-ratio test),
+   outlier rejection again;
+6. for models well posed without regularisation (OPENCV4/5), a final polish without it (the
+   maximum-likelihood solution, which OpenCV's ``stereoCalibrate`` also computes).
 
 Frames and poses follow ``docs/conventions.md``: camera 0 (left) is the reference, the right
 camera's extrinsics are ``rt_cam_ref = rt_right_left`` (``p_right = R p_left + t``). Lengths are in
@@ -29,7 +34,10 @@ from mono_core.errors import CalibrationError, InputError
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_LENSMODEL = "LENSMODEL_OPENCV8"
+DEFAULT_LENSMODEL = "auto"
+AUTO_LENSMODELS = ("LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8")
+# models that are well posed without mrcal's regularisation (no rational / splined terms)
+_UNREGULARISED_OK = frozenset({"LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5"})
 
 
 @dataclass(frozen=True)
@@ -39,19 +47,24 @@ class SolveOptions:
     Attributes
     ----------
     lensmodel : str
-        mrcal lens model of both cameras (default ``LENSMODEL_OPENCV8``; see docs/calibration.md).
+        mrcal lens model of both cameras, or ``"auto"`` (default): ``LENSMODEL_OPENCV5``, upgraded to
+        ``LENSMODEL_OPENCV8`` when its rational terms lower the fit significantly (see docs/calibration.md).
     focal_estimate_px : float
         Rough focal length for the seed, px.
     outlier_rejection : bool
         mrcal's outlier rejection in stages 4-5.
     board_warp : bool
-        Solve for the board warp (stage 5).
+        Solve for the board warp (stage 5); it is kept only when significant (``model_test_alpha``).
+    model_test_alpha : float
+        False-alarm probability of the likelihood-ratio tests that decide whether the board warp and
+        (with ``lensmodel="auto"``) the rational lens terms are kept.
     """
 
     lensmodel: str = DEFAULT_LENSMODEL
     focal_estimate_px: float = 1000.0
     outlier_rejection: bool = True
     board_warp: bool = True
+    model_test_alpha: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -94,6 +107,9 @@ class StereoSolution:
         mrcal's ``calobject_warp`` (x, y sag of the board, in the unit of ``square_mm``).
     stage_rms_px : dict
         mrcal's per-coordinate RMS after each stage.
+    model_tests : dict
+        The likelihood-ratio tests of the optional model terms: ``{"board_warp": {...}, "lensmodel":
+        {...}}`` (when run), each with ``chi2_drop``, ``threshold``, ``n_extra_params``, ``kept``.
     """
 
     left: object
@@ -105,6 +121,7 @@ class StereoSolution:
     rotation_deg: float
     board_warp: NDArray[np.float64] | None
     stage_rms_px: dict = field(default_factory=dict)
+    model_tests: dict = field(default_factory=dict)
 
 
 def _check_corners(corners_left: NDArray, corners_right: NDArray) -> tuple[NDArray, NDArray]:
@@ -118,6 +135,48 @@ def _check_corners(corners_left: NDArray, corners_right: NDArray) -> tuple[NDArr
     if cl.shape[0] < 1:
         raise InputError("corners: no pairs")
     return cl, cr
+
+
+def _extend_intrinsics(intrinsics: NDArray, lensmodel: str, rng: np.random.Generator) -> NDArray[np.float64]:
+    """Append the parameters ``lensmodel`` has beyond ``intrinsics`` (both cameras), seeded near 0.
+
+    A tiny random perturbation (as ``mrcal-calibrate-cameras``); the rational denominator terms
+    k4..k6 of OPENCV8+ are seeded 1000x smaller so the denominator starts at ~1.
+    """
+    n_have = intrinsics.shape[-1]
+    n_new = mrcal.lensmodel_num_params(lensmodel) - n_have
+    if n_new < 0:
+        raise InputError(f"lensmodel: {lensmodel!r} has fewer parameters than the stereographic seed")
+    new = (rng.random((intrinsics.shape[0], n_new)) - 0.5) * 2e-6
+    m = re.search("OPENCV([0-9]+)", lensmodel)
+    if m and int(m.group(1)) >= 8:
+        d = n_have - 4 + np.arange(n_new)  # index into the distortion vector
+        new[:, (d >= 5) & (d < 8)] *= 1e-3
+    return np.ascontiguousarray(np.concatenate([intrinsics, new], axis=-1))
+
+
+def _copy_problem(oi: dict) -> dict:
+    """A copy of an mrcal problem whose arrays mrcal may change in place (state, outlier weights)."""
+    return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in oi.items()}
+
+
+def _lr_test(oi0: dict, s0: dict, oi1: dict, s1: dict, *, n_extra: int, alpha: float) -> dict:
+    """Likelihood-ratio test of a nested model with ``n_extra`` more parameters, same corners.
+
+    ``chi2_drop = (SSR_0 - SSR_1) / sigma^2`` with the corner noise ``sigma^2 = SSR_1 / (N - P_1)``
+    (board measurements only, outliers excluded, degrees of freedom corrected); under the smaller
+    model it follows chi^2(``n_extra``), so the extra terms are kept when it exceeds the
+    ``1 - alpha`` quantile.
+    """
+    from scipy.stats import chi2
+
+    r0 = np.asarray(mrcal.measurements_board(oi0, x=s0["x"])).ravel()
+    r1 = np.asarray(mrcal.measurements_board(oi1, x=s1["x"])).ravel()
+    n_state = int(mrcal.num_states(**oi1))
+    sigma2 = float(np.sum(r1**2)) / max(r1.size - n_state, 1)
+    drop = (float(np.sum(r0**2)) - float(np.sum(r1**2))) / sigma2
+    thr = float(chi2.ppf(1.0 - alpha, n_extra))
+    return {"chi2_drop": drop, "threshold": thr, "n_extra_params": int(n_extra), "kept": bool(drop > thr)}
 
 
 def calibrate_stereo(
@@ -161,8 +220,12 @@ def calibrate_stereo(
         raise InputError(f"square_mm: must be > 0, got {square_mm!r}")
     if not options.focal_estimate_px > 0:
         raise InputError(f"focal_estimate_px: must be > 0, got {options.focal_estimate_px!r}")
+    auto = options.lensmodel == "auto"
+    if not 0.0 < options.model_test_alpha < 1.0:
+        raise InputError(f"model_test_alpha: must be in (0, 1), got {options.model_test_alpha!r}")
     try:
-        n_intrinsics = mrcal.lensmodel_num_params(options.lensmodel)
+        if not auto:
+            mrcal.lensmodel_num_params(options.lensmodel)
     except Exception as e:  # mrcal raises a bare Exception for unknown models
         raise InputError(f"lensmodel: unknown mrcal lens model {options.lensmodel!r} ({e})") from e
     w, h = int(imagersize[0]), int(imagersize[1])
@@ -176,6 +239,7 @@ def calibrate_stereo(
     imagersizes = np.array([[w, h], [w, h]], dtype=np.int32)
 
     stage_rms: dict[str, float] = {}
+    tests: dict[str, dict] = {}
     common = dict(
         observations_board=observations,
         indices_frame_camintrinsics_camextrinsics=indices_fcice,
@@ -211,14 +275,8 @@ def calibrate_stereo(
             logger.info("stage %s: RMS %.3f px (per coordinate)", name, stage_rms[name])
 
         rng = np.random.default_rng(seed)
-        n_new = n_intrinsics - intrinsics.shape[-1]
-        new = (rng.random((2, n_new)) - 0.5) * 2e-6
-        m = re.search("OPENCV([0-9]+)", options.lensmodel)
-        if m and int(m.group(1)) >= 8:
-            new[..., 5:8] *= 1e-3  # keep the rational denominator ~1 (as mrcal-calibrate-cameras)
-        if n_new < 0:
-            raise InputError(f"lensmodel: {options.lensmodel!r} has fewer parameters than the stereographic seed")
-        intrinsics = np.ascontiguousarray(np.concatenate([intrinsics, new], axis=-1))
+        first = "LENSMODEL_OPENCV5" if auto else options.lensmodel
+        intrinsics = _extend_intrinsics(intrinsics, first, rng)
         oi = dict(
             intrinsics=intrinsics,
             rt_cam_ref=rt_cam_ref,
@@ -226,9 +284,9 @@ def calibrate_stereo(
             points=None,
             observations_point=None,
             indices_point_camintrinsics_camextrinsics=None,
-            lensmodel=options.lensmodel,
+            lensmodel=first,
             calobject_warp=None,
-            do_optimize_intrinsics_core=not options.lensmodel.startswith("LENSMODEL_SPLINED"),
+            do_optimize_intrinsics_core=not first.startswith("LENSMODEL_SPLINED"),
             do_optimize_intrinsics_distortions=True,
             do_optimize_extrinsics=True,
             do_optimize_frames=True,
@@ -239,13 +297,48 @@ def calibrate_stereo(
         )
         s = mrcal.optimize(**oi)
         stage_rms["full_lensmodel"] = float(s["rms_reproj_error__pixels"])
-        logger.info("stage full_lensmodel: RMS %.3f px (per coordinate)", stage_rms["full_lensmodel"])
+        logger.info("stage full_lensmodel (%s): RMS %.3f px (per coordinate)", first, stage_rms["full_lensmodel"])
+        if auto:
+            # OPENCV8 = OPENCV5 + the rational terms k4..k6: kept only when they lower the fit
+            # significantly (likelihood-ratio test, 3 extra parameters)
+            oi8 = _copy_problem(oi)
+            oi8["lensmodel"] = "LENSMODEL_OPENCV8"
+            oi8["intrinsics"] = _extend_intrinsics(oi["intrinsics"], "LENSMODEL_OPENCV8", rng)
+            oi8["do_apply_outlier_rejection"] = False
+            s8 = mrcal.optimize(**oi8)
+            tests["lensmodel"] = _lr_test(oi, s, oi8, s8, n_extra=3, alpha=options.model_test_alpha)
+            logger.info("lens model test OPENCV8 vs OPENCV5: %s", tests["lensmodel"])
+            if tests["lensmodel"]["kept"]:
+                oi, s = oi8, s8
+                oi["do_apply_outlier_rejection"] = options.outlier_rejection
+                s = mrcal.optimize(**oi)
+                stage_rms["rational_lensmodel"] = float(s["rms_reproj_error__pixels"])
         if options.board_warp:
-            oi["calobject_warp"] = np.zeros((2,), dtype=np.float64)
-            oi["do_optimize_calobject_warp"] = True
+            # the board warp (2 parameters) is kept only when it lowers the fit significantly: on a
+            # flat board its 2 free parameters, correlated with the focal lengths, only add variance
+            # (measured: +18 % RMS focal error on flat synthetic boards, docs/calibration.md)
+            oiw = _copy_problem(oi)
+            oiw["calobject_warp"] = np.zeros((2,), dtype=np.float64)
+            oiw["do_optimize_calobject_warp"] = True
+            oiw["do_apply_outlier_rejection"] = False
+            sw = mrcal.optimize(**oiw)
+            stage_rms["board_warp"] = float(sw["rms_reproj_error__pixels"])
+            tests["board_warp"] = _lr_test(oi, s, oiw, sw, n_extra=2, alpha=options.model_test_alpha)
+            tests["board_warp"]["warp_mm"] = [float(v) for v in oiw["calobject_warp"]]
+            logger.info("stage board_warp: RMS %.3f px (per coordinate); test %s", stage_rms["board_warp"], tests["board_warp"])
+            if tests["board_warp"]["kept"]:
+                oi, s = oiw, sw
+                if options.outlier_rejection:
+                    oi["do_apply_outlier_rejection"] = True
+                    s = mrcal.optimize(**oi)
+        if oi["lensmodel"] in _UNREGULARISED_OK:
+            # polish without mrcal's regularisation (a pull of the distortion to 0 and of the principal
+            # point to the imager centre, scaled for ~1 px noise: a bias at the ~0.03 px noise of a good
+            # board); OPENCV4/5 are well posed without it (this is OpenCV's own solution)
+            oi["do_apply_regularization"] = False
+            oi["do_apply_outlier_rejection"] = False
             s = mrcal.optimize(**oi)
-            stage_rms["board_warp"] = float(s["rms_reproj_error__pixels"])
-            logger.info("stage board_warp: RMS %.3f px (per coordinate)", stage_rms["board_warp"])
+        stage_rms["final"] = float(s["rms_reproj_error__pixels"])
     except InputError:
         raise
     except Exception as e:
@@ -253,6 +346,7 @@ def calibrate_stereo(
 
     if not np.all(np.isfinite(oi["intrinsics"])) or not np.all(np.isfinite(oi["rt_cam_ref"])):
         raise CalibrationError("mrcal solve diverged (non-finite parameters)")
+    observations = oi["observations_board"]
 
     x = s["x"]
     stats = []
@@ -291,7 +385,21 @@ def calibrate_stereo(
         rotation_deg=float(np.degrees(np.linalg.norm(rt[:3]))),
         board_warp=warp,
         stage_rms_px=stage_rms,
+        model_tests=tests,
     )
+
+
+def corner_noise_px(optimization_inputs: dict) -> float:
+    """The corner noise (1-sigma per coordinate, px) inferred from the fit residuals.
+
+    ``sqrt(SSR / (N - P))``: the board residuals at the optimum (outliers excluded), corrected for
+    the ``P`` fitted parameters (mrcal's own default divides by ``N``; the correction is ~2 % for 14
+    boards). Used as ``observed_pixel_uncertainty`` of every uncertainty figure here.
+    """
+    oi = optimization_inputs
+    r = np.asarray(mrcal.measurements_board(oi)).ravel()
+    dof = max(r.size - int(mrcal.num_states(**oi)), 1)
+    return float(np.sqrt(np.sum(r**2) / dof))
 
 
 def projection_uncertainty_px(
@@ -330,7 +438,8 @@ def projection_uncertainty_px(
     )
     v = mrcal.unproject(q, *model.intrinsics(), normalize=False)
     p = v / v[:, 2:3] * distance_mm
-    s = mrcal.projection_uncertainty(p, model, what="worstdirection-stdev")
+    sigma = corner_noise_px(model.optimization_inputs())
+    s = mrcal.projection_uncertainty(p, model, what="worstdirection-stdev", observed_pixel_uncertainty=sigma)
     names = ("centre", "top_left", "top_right", "bottom_left", "bottom_right")
     return {n: float(x) for n, x in zip(names, np.atleast_1d(s))}
 
@@ -349,7 +458,7 @@ class ParameterSigmas:
     """1-sigma uncertainties of the solved parameters from the noise seen in the fit.
 
     The corner noise ``sigma_px`` (per coordinate) is inferred from the residuals at the optimum
-    (as mrcal does); the state covariance is ``sigma^2 (J^T J)^-1`` of the final problem
+    (:func:`corner_noise_px`, degrees of freedom corrected); the state covariance is ``sigma^2 (J^T J)^-1`` of the final problem
     (regularisation included), unpacked to real units.
 
     Attributes
@@ -378,8 +487,7 @@ def parameter_sigmas(sol: StereoSolution) -> ParameterSigmas:
     oi = sol.optimization_inputs
     b_packed, x, J, _ = mrcal.optimizer_callback(**oi)
     Jd = J.toarray()
-    meas = np.asarray(mrcal.measurements_board(oi, x=x)).ravel()
-    sigma = float(np.sqrt(np.mean(meas**2)))
+    sigma = corner_noise_px(oi)
     # packed -> real units: real = packed * s
     s = np.ones(Jd.shape[1])
     mrcal.unpack_state(s, **oi)
