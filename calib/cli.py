@@ -72,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--board", type=_wxh, metavar="COLSxROWS", help="inner corners of the chessboard, e.g. 9x6")
     b.add_argument("--square-mm", type=_positive, help="side of one square, mm (lengths in the rig come out in this unit)")
     b.add_argument("--out", required=True, metavar="RIGDIR", help="output directory (replaced only on success)")
-    b.add_argument("--lensmodel", default=DEFAULT_LENSMODEL, help=f"mrcal lens model (default {DEFAULT_LENSMODEL}; see docs/calibration.md)")
+    b.add_argument("--lensmodel", default=DEFAULT_LENSMODEL, help="mrcal lens model, or auto (default): LENSMODEL_OPENCV5, upgraded to LENSMODEL_OPENCV8 when its rational terms lower the fit significantly (see docs/calibration.md)")
     b.add_argument("--focal-estimate-px", type=_positive, help="rough focal length for the seed, px (default 0.7 x image width, a ~70 deg field of view)")
     b.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help="corner detector (default %(default)s: measured better on the real samples)")
     b.add_argument("--no-outlier-rejection", action="store_true", help="keep every corner")

@@ -473,6 +473,8 @@ class ParameterSigmas:
         RMS angle of the relative-rotation error (sqrt of the trace of its covariance), deg.
     translation_mm : float
         RMS of the translation error vector, mm.
+    board_warp_mm : (2,) float64 or None
+        1-sigma of the board warp (x, y), in the unit of ``square_mm``; None when it was not kept.
     """
 
     sigma_px: float
@@ -480,6 +482,7 @@ class ParameterSigmas:
     baseline_mm: float
     rotation_deg: float
     translation_mm: float
+    board_warp_mm: NDArray[np.float64] | None = None
 
 
 def parameter_sigmas(sol: StereoSolution) -> ParameterSigmas:
@@ -504,10 +507,15 @@ def parameter_sigmas(sol: StereoSolution) -> ParameterSigmas:
     # (|C| = |t|, and the rotation leaves the norm unchanged)
     u = rt[3:] / np.linalg.norm(rt[3:])
     sb = float(np.sqrt(u @ ce[3:, 3:] @ u))
+    warp = None
+    if oi.get("do_optimize_calobject_warp") and oi.get("calobject_warp") is not None:
+        w0 = mrcal.state_index_calobject_warp(**oi)
+        warp = np.sqrt(np.diag(cov)[w0 : w0 + 2])
     return ParameterSigmas(
         sigma_px=sigma,
         intrinsics=intr,
         baseline_mm=sb,
         rotation_deg=float(np.degrees(np.sqrt(np.trace(ce[:3, :3])))),
         translation_mm=float(np.sqrt(np.trace(ce[3:, 3:]))),
+        board_warp_mm=warp,
     )

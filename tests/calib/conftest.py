@@ -21,6 +21,7 @@ class Captures:
     left: list
     right: list
     dir: Path
+    poses: list  # (4, 4) T_left_board per pair
 
 
 @pytest.fixture(scope="session")
@@ -40,4 +41,4 @@ def synthetic_captures(tmp_path_factory) -> Captures:
         cv2.imwrite(str(pb), b)
         left.append(a)
         right.append(b)
-    return Captures(rig=rig, left=left, right=right, dir=d)
+    return Captures(rig=rig, left=left, right=right, dir=d, poses=poses)

@@ -14,7 +14,7 @@ import pytest
 
 from calib.cli import main
 from calib.detect import align_pair, detect_corners
-from calib.solve import SolveOptions, calibrate_stereo, parameter_sigmas
+from calib.solve import SolveOptions, calibrate_stereo, corner_noise_px, parameter_sigmas
 
 from .conftest import BOARD, SQUARE_MM
 
@@ -66,32 +66,37 @@ def test_extrinsics_within_noise(solved, synthetic_captures):
     # the 2 degree toe-in is recovered (an angle in degrees, not a cosine)
     assert sol.rotation_deg == pytest.approx(2.0, abs=K_SIGMA * ps.rotation_deg)
     assert np.linalg.norm(sol.T_right_left[:3, 3] - rig.T_right_left[:3, 3]) <= K_SIGMA * ps.translation_mm
-    # the rendered board is flat
-    assert np.all(np.abs(sol.board_warp) < 0.01)
+    # the rendered board is flat: the warp is tried, found insignificant and left out
+    assert sol.board_warp is None and sol.model_tests["board_warp"]["kept"] is False
+    assert np.all(np.abs(sol.model_tests["board_warp"]["warp_mm"]) < 0.01)
 
 
 def test_projection_error_and_uncertainty(solved, synthetic_captures):
-    """mrcal's projection uncertainty at 60 mm vs the actual projection difference from the truth.
+    """mrcal's projection uncertainty at 60 mm vs the actual projection error, taken the way mrcal
+    defines its uncertainty ("mean-pcam"): a point fixed in the solved left camera frame, carried into
+    every solved board frame and from there through the TRUE board pose into the true camera.
 
-    The solved and true camera frames are related by the (unknown) transform fitted by
-    ``mrcal.projection_diff`` over the image centre, as mrcal compares models.
+    Measured over 12 seeds (bench/bench_calib.py): the detector is unbiased (mean error < 0.001 px,
+    0.023 px/coord spread, = the fit residual) and the actual error / mrcal's 1-sigma has an RMS of
+    ~0.7-0.9 (honest). One seed here: every point within 3 sigma (P(chi^2(2) > 9) = 1 %), and the
+    sigma bounded in pixels so an inflated uncertainty cannot pass.
     """
     sol, _ = solved
-    cam = synthetic_captures.rig.left
-    truth = mrcal.cameramodel(intrinsics=cam.mrcal_intrinsics(), imagersize=(cam.width_px, cam.height_px))
-    difflen, _, q0, _ = mrcal.projection_diff((truth, sol.left), gridn_width=8, distance=60.0, use_uncertainties=False)
-    q = q0.reshape(-1, 2)
-    err = difflen.ravel()
+    caps = synthetic_captures
+    cam = caps.rig.left
+    oi = sol.optimization_inputs
+    sigma_px = corner_noise_px(oi)
+    xs, ys = np.meshgrid(np.linspace(0.25, 0.75, 3) * (cam.width_px - 1), np.linspace(0.25, 0.75, 3) * (cam.height_px - 1))
+    q = np.stack([xs.ravel(), ys.ravel()], 1)
     v = mrcal.unproject(q, *sol.left.intrinsics(), normalize=False)
-    sig = mrcal.projection_uncertainty(v / v[:, 2:3] * 60.0, sol.left, what="worstdirection-stdev")
-    centre = np.linalg.norm(q - [319.5, 239.5], axis=1) < 120
-    assert np.all(sig[centre] < 0.1)
-    # Measured: near the centre the actual difference (~0.02 px) is ~5x mrcal's 1-sigma (~0.003 px):
-    # mrcal's estimate covers sensor noise only, not the sub-pixel detector's systematic bias on
-    # blurred corners. So we assert the physical bound (0.05 px, ~2x the per-coordinate corner
-    # noise seen in the fit) and that the uncertainty is not wildly above the error (useless).
-    assert np.all(err[centre] < 0.05), err[centre]
-    assert np.all(sig[centre] < 2.0 * err[centre] + 0.01)
+    p = v / v[:, 2:3] * 60.0
+    cov = mrcal.projection_uncertainty(p, sol.left, what="covariance", observed_pixel_uncertainty=sigma_px)
+    sig = np.sqrt(np.trace(cov, axis1=-2, axis2=-1))
+    p_true = np.mean([T[:3, :3] @ mrcal.transform_point_rt(mrcal.invert_rt(rt), p).T + T[:3, 3:4]
+                      for T, rt in zip(caps.poses, oi["rt_ref_frame"])], axis=0).T
+    err = np.linalg.norm(cam.project(p_true) - mrcal.project(p, *sol.left.intrinsics()), axis=1)
+    assert np.all(sig < 0.03), sig  # px: ~0.3 x the corner noise, 14 boards
+    assert np.all(err <= 3.0 * sig), (err, sig)
 
 
 def test_cli_on_synthetic_images(synthetic_captures, tmp_path):
