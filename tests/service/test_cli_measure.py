@@ -8,10 +8,6 @@ import pytest
 from service.cli import main
 from service.schema import StrainRecord
 
-# mono_core/line.py ridge_centres casts a NaN to int (a RuntimeWarning, harmless outside pytest but an exception
-# under filterwarnings=error, which the pipeline then reports as status "error"): reported to the mono_core
-# owner; remove this filter once fixed.
-pytestmark = pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")
 
 STEREO_FRAMES = 30
 TARE = 5

@@ -8,8 +8,6 @@ from service.pipeline import Pipeline
 from service.sources import Frame
 from service.synthetic import SyntheticRig, preset, render_frame
 
-# see tests/service/test_cli_measure.py: a NaN-to-int cast warning inside mono_core (reported to its owner)
-pytestmark = pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")
 
 SMALL = SyntheticRig.endoscope(width_px=640, height_px=512, f_px=550.0)
 
