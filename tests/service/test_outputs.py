@@ -77,3 +77,25 @@ def test_unwritable_paths_are_named(tmp_path):
         Outputs(plot=str(tmp_path / "p.jpg"))
     with pytest.raises(InputError, match="output file"):
         Outputs(out=str(tmp_path))  # a directory
+
+
+def test_overlay_stereo_is_side_by_side_and_survives_error_frames(tmp_path):
+    ov = tmp_path / "s.avi"
+    q = np.column_stack([np.linspace(50, 250, 4), np.full(4, 120.0)])
+    with Outputs(overlay=str(ov), fps=10.0) as outs:
+        img = np.full((240, 320, 3), 60, np.uint8)
+        ok = StrainRecord(frame=0, t_s=0.0, status="ok", strain=0.004, strain_sigma=0.0003,
+                          markers_mm=np.column_stack([q, np.full(4, 60.0)]), markers_px_left=q,
+                          markers_px_right=q - [20.0, 0.0])
+        outs.write(Frame(index=0, t_s=0.0, t_capture_ns=0, left=img, right=img), ok)
+        bad = StrainRecord(frame=1, t_s=0.1, status="error", reason="frame 1 cannot be decoded")
+        outs.write(Frame(index=1, t_s=0.1, t_capture_ns=0, left=None, error="x"), bad)
+    cap = cv2.VideoCapture(str(ov))
+    shapes = []
+    while True:
+        got, f = cap.read()
+        if not got:
+            break
+        shapes.append(f.shape)
+    cap.release()
+    assert shapes == [(240, 640, 3)] * 2

@@ -192,3 +192,72 @@ def test_camera_arguments(tmp_path):
         open_source(camera_right=3)
     with pytest.raises(SourceError, match="not both"):
         open_source(camera=1, left=_write_pngs(tmp_path / "a", 1))
+
+
+class _FlakyCapture:
+    """A real cv2.VideoCapture whose reads fail at the given 0-based read numbers (a decoder hiccup)."""
+
+    def __init__(self, real, fail_at):
+        self._real, self._fail_at, self._n = real, set(fail_at), 0
+
+    def read(self):
+        n = self._n
+        self._n += 1
+        ok, img = self._real.read()
+        return (False, None) if n in self._fail_at else (ok, img)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+def test_video_frame_that_fails_to_decode_is_an_error_frame(tmp_path, monkeypatch):
+    import service.sources as sources
+    path = _write_video(tmp_path / "v.avi", 10)
+    real = cv2.VideoCapture
+    monkeypatch.setattr(sources.cv2, "VideoCapture", lambda p: _FlakyCapture(real(p), fail_at={4, 5}))
+    with open_source(left=path) as src:
+        frames = list(src)
+    assert [f.index for f in frames] == list(range(10))
+    assert [f.error is not None for f in frames] == [i in (4, 5) for i in range(10)]
+    assert "frame 4 cannot be decoded" in frames[4].error
+    assert all(_bright_column(f.left) == f.index for f in frames if f.error is None)
+    assert src.end_reason is None
+
+
+class _FakeCamera:
+    """A camera that delivers `good` frames, then stops."""
+
+    def __init__(self, index, good):
+        self.index, self.good, self.n = index, good, 0
+
+    def isOpened(self):
+        return True
+
+    def get(self, prop):
+        return 60.0 if prop == cv2.CAP_PROP_FPS else 0.0
+
+    def read(self):
+        self.n += 1
+        if self.n <= self.good:
+            return True, np.hstack([_img(self.n), _img(self.n + 1)])
+        return False, None
+
+    def release(self):
+        pass
+
+
+def test_camera_that_stops_delivering_ends_with_a_reason(monkeypatch):
+    import service.sources as sources
+    monkeypatch.setattr(sources.cv2, "VideoCapture", lambda i: _FakeCamera(i, good=6))
+    with open_source(camera=2) as src:                 # one side-by-side stereo camera
+        assert src.stereo and src.live and src.fps == 60.0 and src.frame_size == (W, H)
+        frames = list(src)
+    good = [f for f in frames if f.error is None]
+    # the frame peeked at open is dropped (stale): 5 fresh frames, then failed reads reported as errors
+    assert len(good) == 5 and _bright_column(good[0].left) == 2
+    assert all(f.left.shape == f.right.shape == (H, W, 3) for f in good)
+    errors = [f for f in frames if f.error is not None]
+    assert len(errors) == sources.CAMERA_MAX_FAILURES - 1 and "camera 2" in errors[0].error
+    ts = [f.t_s for f in frames]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))   # wall-clock source time, monotonic
+    assert "camera 2 stopped delivering" in src.end_reason
