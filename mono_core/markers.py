@@ -73,18 +73,36 @@ def ncc(profile: NDArray[np.float64], template: NDArray[np.float64]) -> NDArray[
     return r
 
 
+def dip_templates(lengths_px: NDArray[np.float64], size: int, *, blur_sigma_px: float = 1.0,
+                  ) -> NDArray[np.float64]:
+    """Templates like :func:`dip_template` for several marker lengths, all of odd ``size``: ``(n, size)``."""
+    half = size // 2
+    x = np.arange(-half, half + 1, dtype=np.float64)[None, :]
+    L = np.asarray(lengths_px, dtype=np.float64)[:, None]
+    sg = max(blur_sigma_px, 0.3) * np.sqrt(2.0)
+    return 1.0 - 0.5 * (erf((x + L / 2.0) / sg) - erf((x - L / 2.0) / sg))
+
+
 def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArray[np.intp]) -> NDArray[np.float64]:
-    """:func:`ncc` evaluated only at window starts ``k`` (any shape, ``0 <= k <= M - T``): same values."""
+    """:func:`ncc` evaluated only at window starts ``k``: same values.
+
+    ``template`` (T,) with ``k`` of any shape, or one template per row: ``template`` (n, T) with ``k`` (n, K).
+    """
     p = np.asarray(profile, dtype=np.float64)
     t = np.asarray(template, dtype=np.float64)
-    tz = t - t.mean()
-    tn = np.sqrt(tz @ tz)
-    win = np.lib.stride_tricks.sliding_window_view(p, t.size)[np.asarray(k)]
+    T = t.shape[-1]
+    tz = t - t.mean(axis=-1, keepdims=True)
+    tn = np.sqrt(np.einsum("...j,...j->...", tz, tz))
+    win = np.lib.stride_tricks.sliding_window_view(p, T)[np.asarray(k)]
     mean = win.mean(axis=-1)
     dev = win - mean[..., None]
     var = np.einsum("...j,...j->...", dev, dev)
-    num = dev @ tz
-    flat = var <= 1e-10 * t.size * (mean * mean + 1.0)
+    if t.ndim == 1:
+        num = dev @ tz
+    else:
+        num = np.einsum("nkj,nj->nk", dev, tz)
+        tn = tn[:, None]
+    flat = var <= 1e-10 * T * (mean * mean + 1.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(flat, 0.0, num / np.where(flat, 1.0, np.sqrt(var) * tn))
 

@@ -17,7 +17,7 @@ from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
 from .line import LineFit, hough_candidates, refine_line, image_extent
-from .markers import (SUBPIXEL_METHODS, centroid_sigma, dark_runs, dip_template, local_maxima, ncc, ncc_at,
+from .markers import (SUBPIXEL_METHODS, centroid_sigma, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .profile import Centreline, line_profile
 
@@ -57,7 +57,9 @@ class TrackerConfig:
         Largest relative change of any marker gap between frames before the track is declared ``lost``
         (an abrupt jump or a mismatch); a fraction.
     slack_sag_px : float
-        A centreline whose quadratic sagitta over the thread exceeds this is ``slack``.
+        A centreline whose quadratic sagitta over the thread (seen at acquisition) exceeds this is ``slack``.
+        Lens distortion bends the image of a straight thread too (3.7 px over ~1000 px at k1 = -0.12 in the
+        ``rigid`` preset), hence the default of 6 px; a slack suture sags by millimetres.
     """
 
     profile_half_width: int | None = None
@@ -70,7 +72,7 @@ class TrackerConfig:
     acquire_downsample: int = 4
     search_px: float = 10.0
     max_spacing_change: float = 0.05
-    slack_sag_px: float = 2.5
+    slack_sag_px: float = 6.0
 
     def __post_init__(self) -> None:
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
@@ -80,6 +82,9 @@ class TrackerConfig:
         check_positive(self.template_blur_px, name="TrackerConfig.template_blur_px")
         if self.marker_indices is not None:
             mi = self.marker_indices
+            if isinstance(mi, (list, np.ndarray)):
+                mi = tuple(mi.tolist() if isinstance(mi, np.ndarray) else mi)
+                object.__setattr__(self, "marker_indices", mi)
             if (not isinstance(mi, tuple) or len(mi) != 2
                     or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in mi)
                     or mi[0] < 0 or mi[1] <= mi[0]):
@@ -287,7 +292,10 @@ class SutureTracker:
             W = int(np.ceil(window))
             if k_pred.min() - W < 2 or k_pred.max() + W >= n_r - 2:
                 return "a marker is predicted outside the profile"
-            rw = ncc_at(prof, template, k_pred[:, None] + np.arange(-W, W + 1)[None, :])
+            # one template per marker, with its own (perspective-foreshortened) length
+            tmpl = (dip_templates(marker_lengths, template.size, blur_sigma_px=self.config.template_blur_px)
+                    if marker_lengths is not None else np.broadcast_to(template, (k_pred.size, template.size)))
+            rw = ncc_at(prof, tmpl, k_pred[:, None] + np.arange(-W, W + 1)[None, :])
             j = np.argmax(rw, axis=1)
             peaks = k_pred - W + j
             rp = rw[np.arange(j.size), j]
@@ -296,7 +304,7 @@ class SutureTracker:
             if method == "quadratic5":
                 k5 = peaks[:, None] + np.arange(-2, 3)[None, :]
                 r = np.full(n_r, np.nan)
-                r[k5] = ncc_at(prof, template, k5)
+                r[k5] = ncc_at(prof, tmpl, k5)
         centres_idx = peaks + T2  # profile index of the dip centre
         blur = self.config.template_blur_px
         if start is None:

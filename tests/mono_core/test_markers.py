@@ -3,7 +3,8 @@ import pytest
 from scipy.special import erf
 
 from mono_core.errors import InputError
-from mono_core.markers import (dark_runs, dip_template, local_maxima, ncc, profile_noise, subpixel_centroid,
+from mono_core.markers import (dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at, profile_noise,
+                               subpixel_centroid,
                                subpixel_fit, subpixel_quadratic5)
 
 
@@ -133,3 +134,16 @@ def test_fit_recovers_per_marker_lengths():
     np.testing.assert_allclose(c, c_true, atol=2e-3)
     np.testing.assert_allclose(L, lengths, atol=0.05)
     np.testing.assert_allclose(depth, 120.0, rtol=0.02)
+
+
+def test_ncc_at_matches_ncc_and_per_row_templates():
+    rng = np.random.default_rng(11)
+    x = np.arange(300, dtype=float)
+    p = dip_profile(x, [80.0, 200.0], length=12.0, blur=1.0) + rng.standard_normal(x.size)
+    t = dip_template(12.0)
+    r = ncc(p, t)
+    k = np.array([[60, 61, 62], [180, 181, 190]])
+    np.testing.assert_allclose(ncc_at(p, t, k), r[k], atol=1e-12)
+    T = dip_templates(np.array([12.0, 12.0]), t.size)
+    np.testing.assert_allclose(T[0], t, atol=1e-12)
+    np.testing.assert_allclose(ncc_at(p, T, k), r[k], atol=1e-12)
