@@ -240,3 +240,17 @@ def test_measure_two_streams_of_different_lengths(oblique, capsys, tmp_path):
     assert len(ok) == n_right - TARE
     e = np.array([r.strain - t["strain"] for r, t in ok])
     assert np.sqrt(np.mean(e ** 2)) <= 0.0010                           # as with the side-by-side video
+
+
+def test_measure_stereo_given_reference_length(oblique, capsys, tmp_path):
+    """--reference-length-mm (4 intervals x 10 mm spacing): strain from the first frame on, no tare frames."""
+    out = tmp_path / "m.jsonl"
+    code = main(["-q", "measure", "--sbs", str(oblique / "sbs.avi"), "--rig", str(oblique / "rig"),
+                 "--out", str(out), "--reference-length-mm", "40", "--max-frames", "12"])
+    assert code == 0, capsys.readouterr().err
+    recs = [StrainRecord.from_dict(r) for r in _jsonl(out)]
+    truth = _jsonl(oblique / "truth.jsonl")
+    assert len(recs) == 12 and all(r.status == "ok" for r in recs)
+    assert all(r.reference_length_mm == pytest.approx(40.0) for r in recs)
+    e = np.array([r.strain - t["strain"] for r, t in zip(recs, truth)])
+    assert np.sqrt(np.mean(e ** 2)) <= 0.0010                           # no tare: absolute length accuracy
