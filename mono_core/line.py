@@ -270,10 +270,16 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     R = int(np.ceil(search_px))
     t = np.arange(-R, R + 1, dtype=np.float64)
     strip = sample_strip(image, channel, line, s, t, invert=invert)
-    hw = min(0.5 * width_px + 1.5, R - 5.0)
+    # one centroid pass in a window around the prediction that holds the whole ridge (unbiased wherever the
+    # ridge sits inside it); a second pass only where the ridge moved by more than 1 px
+    hw = min(0.5 * width_px + 3.0, R - 4.0)
     if hw < 1.0:
         return "search strip too narrow"
-    centre, height = ridge_centres(strip, t, half_window=hw, iterations=2)
+    centre, height = ridge_centres(strip, t, half_window=hw, iterations=1, start=np.zeros(s.size))
+    moved = ~np.isfinite(centre) | (np.abs(centre) > 1.0)
+    if moved.any():
+        c2, h2 = ridge_centres(strip[:, moved], t, half_window=min(0.5 * width_px + 1.5, R - 5.0), iterations=2)
+        centre[moved], height[moved] = c2, h2
     good = np.isfinite(centre) & (height > 0)
     n_good = int(good.sum())
     if n_good < 6:

@@ -60,6 +60,10 @@ class TrackerConfig:
         A centreline whose quadratic sagitta over the thread (seen at acquisition) exceeds this is ``slack``.
         Lens distortion bends the image of a straight thread too (3.7 px over ~1000 px at k1 = -0.12 in the
         ``rigid`` preset), hence the default of 6 px; a slack suture sags by millimetres.
+    reassign_after : int
+        After a loss, re-acquisitions that find a different number of markers than the track had are
+        ``lost`` (a marker hidden, the suture partly out of view) - until this many consecutive ones agree
+        on the new count; then identities are re-assigned from scratch (``epoch`` + 1: consumers re-tare).
     """
 
     profile_half_width: int | None = None
@@ -73,6 +77,7 @@ class TrackerConfig:
     search_px: float = 10.0
     max_spacing_change: float = 0.05
     slack_sag_px: float = 6.0
+    reassign_after: int = 15
 
     def __post_init__(self) -> None:
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
@@ -100,6 +105,8 @@ class TrackerConfig:
         check_positive(self.search_px, name="TrackerConfig.search_px", minimum=2.0, inclusive=True)
         check_positive(self.max_spacing_change, name="TrackerConfig.max_spacing_change")
         check_positive(self.slack_sag_px, name="TrackerConfig.slack_sag_px")
+        check_positive(self.reassign_after, name="TrackerConfig.reassign_after", integer=True, minimum=1,
+                       inclusive=True)
 
 
 _NAN3 = np.full(3, np.nan)
@@ -197,6 +204,7 @@ class SutureTracker:
         self._direction: NDArray[np.float64] | None = None
         self._epoch = 0
         self._shape: tuple[int, ...] | None = None
+        self._recount: tuple[int, int] = (0, 0)  # (count seen, consecutive acquisitions with it)
 
     # ------------------------------------------------------------------------------------------ public
     def update(self, image: NDArray[np.uint8]) -> MonoObservation:
@@ -415,7 +423,14 @@ class SutureTracker:
             s_m, sigma, mlen = -s_m[::-1], sigma[::-1], mlen[::-1]
         n = s_m.size
         if self._n_expected is not None and n != self._n_expected:
-            return f"found {n} markers, expected {self._n_expected} (re-acquisition)"
+            seen, k = self._recount
+            k = k + 1 if seen == n else 1
+            self._recount = (n, k)
+            if k < cfg.reassign_after:
+                return f"found {n} markers, expected {self._n_expected} (re-acquisition {k}/{cfg.reassign_after})"
+            log.info("marker count changed %d -> %d for %d acquisitions: new identities", self._n_expected, n, k)
+            self._n_expected = None
+        self._recount = (0, 0)
         if self._n_expected is None:
             self._n_expected = n
             self._direction = fit.line.direction.copy()

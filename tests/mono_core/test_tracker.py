@@ -140,6 +140,17 @@ def test_suture_leaving_the_frame(paper_frames):
     assert obs.status == "lost" and obs.markers_px.size == 0
     obs = trk.update(shifted)  # re-acquisition sees fewer markers than the track had: still lost
     assert obs.status == "lost" and "expected" in obs.reason
+    # ... until the new count has been seen reassign_after times: then new identities (a new epoch)
+    trk = SutureTracker(TrackerConfig(reassign_after=3))
+    first = trk.update(frames[0].left)
+    n = first.marker_ids.size
+    statuses = [trk.update(shifted) for _ in range(4)]
+    assert [o.status for o in statuses[:3]] == ["lost"] * 3
+    assert statuses[3].ok and statuses[3].epoch == first.epoch + 1
+    assert 0 < statuses[3].marker_ids.size < n
+    truth = frames[1].truth.markers_px_left - [250.0, 0.0]
+    seen = truth[truth[:, 0] > 20]
+    np.testing.assert_allclose(statuses[3].markers_px, seen[-statuses[3].marker_ids.size:], atol=0.1)
 
 
 @pytest.mark.parametrize("bad,match", [
@@ -164,6 +175,7 @@ def test_bad_image_raises(bad, match):
     (dict(acquire_downsample=0), "acquire_downsample"),
     (dict(search_px=float("nan")), "search_px"),
     (dict(slack_sag_px=0), "slack_sag_px"),
+    (dict(reassign_after=0), "reassign_after"),
 ])
 def test_bad_config_raises(kw, match):
     with pytest.raises(InputError, match=match):
