@@ -291,24 +291,33 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     V = np.stack([np.ones_like(x), x, x * x], axis=1)
     d = np.where(ok, centre, 0.0)
     coef = np.zeros(3)
-    for _ in range(3):
+    cen = np.where(good, centre, np.inf)
+    for it in range(2):  # fit, reject outliers (markers' shadows, vessels, highlights), refit
         if ok.sum() < 6:
             break
         W = V[ok]
         coef = np.linalg.solve(W.T @ W, W.T @ d[ok])
-        res = np.where(good, centre, np.inf) - V @ coef
-        r = np.abs(res[ok])
-        tol = max(0.4, 3.5 * 1.4826 * float(np.median(r)))
-        ok = np.abs(res) <= tol
+        res = cen - V @ coef
+        if it == 0:
+            tol = max(0.4, 3.5 * 1.4826 * float(np.median(np.abs(res[ok]))))
+            ok = np.abs(res) <= tol
+            d = np.where(ok, centre, 0.0)
+    ok = np.abs(res) <= tol
     frac = float(ok.sum()) / s.size
     if frac < min_inlier_frac:
         return f"suture centre not consistent along the line (inliers {frac:.0%} < {min_inlier_frac:.0%})"
+    # deviation from the straight chord: the quadratic's own curvature plus the residual scatter
+    r_ok = res[ok]
+    xo = x[ok]
+    # total curvature (previous centreline + this update), in the scaled coordinate x = s / sc
+    q2x = line.quad[2] * sc * sc + coef[2]
+    y2 = xo * xo
+    xm = xo - xo.mean()
+    b = float(xm @ (y2 - y2.mean())) / max(float(xm @ xm), 1e-12)
+    curv = q2x * (y2 - y2.mean() - b * xm)  # the quadratic part minus its best straight-line approximation
+    straight = float(np.sqrt(np.mean((r_ok + curv) ** 2)))
     coef = coef / np.array([1.0, sc, sc * sc])
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
-    total = line.offset(s[ok]) + centre[ok]
-    A = np.stack([np.ones(total.size), s[ok]], axis=1)
-    c1 = np.linalg.lstsq(A, total, rcond=None)[0]
-    straight = float(np.sqrt(np.mean((total - A @ c1) ** 2)))
     half = 0.5 * float(s[-1] - s[0])
     sag = abs(float(new_line.quad[2])) * half * half
     return LineFit(new_line, float(s[0]), float(s[-1]), width_px, hmed, straight, sag, frac)
