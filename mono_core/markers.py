@@ -311,7 +311,7 @@ def _template_and_slope(x: NDArray[np.float64], length_px, blur_px: float,
 
 def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px,
                  blur_px: float = 1.0, iterations: int = 3, fit_length: bool = True,
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+                 return_residual: bool = False) -> tuple[NDArray[np.float64], ...]:
     """Least-squares fit of a blurred-box dip model ``p(x) ~ B - A m(x - c; L)`` (the default estimator).
 
     Gauss-Newton on the centre ``c`` (and, with ``fit_length``, the marker length ``L``, which differs from
@@ -342,6 +342,9 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
         ``sqrt([(J^T J)^-1]_cc) / A``: the 1-sigma of ``c`` per grey level of profile noise.
     length : (n,) float64
         Fitted (or given) marker lengths, px.
+    residual_rms : (n,) float64
+        Only with ``return_residual``: RMS of the fit residuals (grey levels, per degree of freedom, at the
+        last linearisation); larger than the noise when the model does not fit (clutter, a partial occlusion).
     """
     p = np.asarray(profile, dtype=np.float64)
     c = np.asarray(centres, dtype=np.float64).copy()
@@ -385,4 +388,10 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
         if fit_length:
             dl = np.clip(np.nan_to_num(sol[:, 3] / Ap), -0.25 * L, 0.25 * L)
             L = np.clip(L + dl, 0.5 * L0, 1.5 * L0)
+        res = y * wgt - np.einsum("nwi,ni->nw", J, sol)
+        dof = np.maximum(wgt.sum(axis=1) - npar, 1.0)
+        resid_rms = np.sqrt(np.einsum("nw,nw->n", res, res) / dof)
+    if return_residual:
+        return (c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L,
+                np.where(bad, np.nan, resid_rms))
     return c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L

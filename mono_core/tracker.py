@@ -320,8 +320,8 @@ class SutureTracker:
         else:
             iters = 1 if np.all(near) else 2
         start_len = length_px if marker_lengths is None else marker_lengths
-        sub_f, depth, unit, lengths = subpixel_fit(prof, start, length_px=start_len, blur_px=blur,
-                                                   iterations=iters)
+        sub_f, depth, unit, lengths, resid = subpixel_fit(prof, start, length_px=start_len, blur_px=blur,
+                                                          iterations=iters, return_residual=True)
         if method == "quadratic5":
             pos = subpixel_quadratic5(r, peaks) + T2
         elif method == "centroid":
@@ -334,7 +334,9 @@ class SutureTracker:
         for c in centres_idx:
             excl[max(0, c - hwin): c + hwin + 1] = True
         noise = profile_noise(prof, exclude=excl)
-        sigma = unit * noise
+        # honest sigma: the profile noise, or the marker's own fit residual when the model fits worse there
+        # (clutter behind the thread edges, highlights, partial occlusion)
+        sigma = unit * np.maximum(noise, np.nan_to_num(resid, nan=noise))
         return s[0] + pos, sigma, rp, depth, lengths
 
     # ------------------------------------------------------------------------------------------ acquisition

@@ -147,3 +147,15 @@ def test_ncc_at_matches_ncc_and_per_row_templates():
     T = dip_templates(np.array([12.0, 12.0]), t.size)
     np.testing.assert_allclose(T[0], t, atol=1e-12)
     np.testing.assert_allclose(ncc_at(p, T, k), r[k], atol=1e-12)
+
+
+def test_fit_residual_flags_clutter():
+    """Where the dip model does not fit (clutter on the thread), the residual RMS exceeds the noise."""
+    rng = np.random.default_rng(12)
+    x = np.arange(300, dtype=float)
+    c_true = np.array([80.0, 200.0])
+    p = dip_profile(x, c_true, length=14.0, blur=1.0) + 1.0 * rng.standard_normal(x.size)
+    p[190:212] += 6.0 * np.sin(np.arange(22) * 1.3)  # structured clutter on the second marker
+    c, _, unit, _, resid = subpixel_fit(p, c_true, length_px=14.0, return_residual=True)
+    assert resid[0] == pytest.approx(1.0, rel=0.35)
+    assert resid[1] > 3.0
