@@ -238,6 +238,16 @@ class SutureTracker:
         return self._acquire(img)
 
     # ------------------------------------------------------------------------------------------ helpers
+    def _templates(self, lengths: NDArray[np.float64], size: int) -> NDArray[np.float64]:
+        """Per-marker templates, rebuilt only when a length changed by more than 1 %."""
+        cache = getattr(self, "_tmpl_cache", None)
+        if (cache is None or cache[0].shape != lengths.shape or cache[1].shape[1] != size
+                or np.any(np.abs(lengths / cache[0] - 1.0) > 0.01)):
+            cache = (lengths.copy(), dip_templates(lengths, size, blur_sigma_px=self.config.template_blur_px))
+            self._tmpl_cache = cache
+        return cache[1]
+
+
     def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
         mi = self.config.marker_indices
         need = set(range(self._n_expected or 0)) if mi is None else set(mi)
@@ -301,8 +311,8 @@ class SutureTracker:
             if k_pred.min() - W < 2 or k_pred.max() + W >= n_r - 2:
                 return "a marker is predicted outside the profile"
             # one template per marker, with its own (perspective-foreshortened) length
-            tmpl = (dip_templates(marker_lengths, template.size, blur_sigma_px=self.config.template_blur_px)
-                    if marker_lengths is not None else np.broadcast_to(template, (k_pred.size, template.size)))
+            tmpl = (self._templates(marker_lengths, template.size) if marker_lengths is not None
+                    else np.broadcast_to(template, (k_pred.size, template.size)))
             rw = ncc_at(prof, tmpl, k_pred[:, None] + np.arange(-W, W + 1)[None, :])
             j = np.argmax(rw, axis=1)
             peaks = k_pred - W + j
@@ -329,10 +339,9 @@ class SutureTracker:
         else:
             pos = sub_f
         pos = np.where(np.isfinite(depth), pos, np.nan)
-        excl = np.zeros(prof.size, dtype=bool)
         hwin = int(np.ceil(length_px / 2 + 4))
-        for c in centres_idx:
-            excl[max(0, c - hwin): c + hwin + 1] = True
+        ii = np.arange(prof.size)
+        excl = np.abs(ii[:, None] - centres_idx[None, :]).min(axis=1) <= hwin
         noise = profile_noise(prof, exclude=excl)
         # honest sigma: the profile noise, or the marker's own fit residual when the model fits worse there
         # (clutter behind the thread edges, highlights, partial occlusion)
@@ -454,7 +463,7 @@ class SutureTracker:
         pred = trk.s_markers + trk.velocity
         # cross-sections between markers, across the marker span
         margin = 2.0 * L
-        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, 48)
+        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, 36)
         near = np.abs(s_cs[:, None] - pred[None, :]).min(axis=1) < 0.5 * L + 3.0
         s_cs = s_cs[~near]
         width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
