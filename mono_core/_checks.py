@@ -10,9 +10,10 @@ from .errors import InputError
 
 
 def check_image(image: Any, *, name: str = "image") -> np.ndarray:
-    """Return ``image`` as a C-contiguous uint8 ``(H, W)`` or ``(H, W, 3)`` array, or raise InputError.
+    """Return ``image`` as a uint8 ``(H, W)`` or ``(H, W, 3)`` array with contiguous pixels, or raise InputError.
 
-    The array is not copied when it is already contiguous.
+    Not copied when its pixels are contiguous within rows (any row stride, e.g. one view of a side-by-side
+    stereo frame ``frame[:, :W]``); copied otherwise.
     """
     if not isinstance(image, np.ndarray):
         raise InputError(f"{name} must be a numpy array, got {type(image).__name__}")
@@ -22,7 +23,10 @@ def check_image(image: Any, *, name: str = "image") -> np.ndarray:
         raise InputError(f"{name} must have shape (H, W) or (H, W, 3), got {image.shape}")
     if image.shape[0] < 16 or image.shape[1] < 16:
         raise InputError(f"{name} is too small: shape {image.shape} (need at least 16x16 px)")
-    return np.ascontiguousarray(image)
+    px = image.itemsize * (1 if image.ndim == 2 else 3)
+    if image.strides[-1] != image.itemsize or (image.ndim == 3 and image.strides[1] != px) or image.strides[0] < 0:
+        return np.ascontiguousarray(image)
+    return image
 
 
 def check_positive(value: Any, *, name: str, allow_none: bool = False, integer: bool = False,

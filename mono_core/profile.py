@@ -91,7 +91,7 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
 
     Parameters
     ----------
-    image : (H, W) or (H, W, 3) uint8, C-contiguous
+    image : (H, W) or (H, W, 3) uint8 (C-contiguous or a strided view)
     channel : int
         Channel index (0..2, BGR) for a 3-channel image; ignored for a grey image.
     x_px, y_px : array of float
@@ -103,7 +103,6 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
     """
     h, w = image.shape[:2]
     nc = 1 if image.ndim == 2 else image.shape[2]
-    flat = image.reshape(-1)  # a view (contiguous input)
     x = np.asarray(x_px, dtype=np.float64)
     y = np.asarray(y_px, dtype=np.float64)
     inside = (x >= 0.0) & (x <= w - 1) & (y >= 0.0) & (y <= h - 1)
@@ -113,11 +112,19 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
     y0 = yc.astype(np.intp)
     fx = xc - x0
     fy = yc - y0
-    base = (y0 * w + x0) * nc + (channel if nc > 1 else 0)
-    v00 = flat[base]
-    v01 = flat[base + nc]
-    v10 = flat[base + w * nc]
-    v11 = flat[base + (w + 1) * nc]
+    if image.flags.c_contiguous:
+        flat = image.reshape(-1)  # a view
+        base = (y0 * w + x0) * nc + (channel if nc > 1 else 0)
+        v00 = flat[base]
+        v01 = flat[base + nc]
+        v10 = flat[base + w * nc]
+        v11 = flat[base + (w + 1) * nc]
+    else:  # a strided view (e.g. one half of a side-by-side frame): index it, never copy it
+        plane = image if nc == 1 else image[..., channel]
+        v00 = plane[y0, x0]
+        v01 = plane[y0, x0 + 1]
+        v10 = plane[y0 + 1, x0]
+        v11 = plane[y0 + 1, x0 + 1]
     top = v00 + fx * (v01.astype(np.float64) - v00)
     bot = v10 + fx * (v11.astype(np.float64) - v10)
     out = top + fy * (bot - top)

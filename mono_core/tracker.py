@@ -17,7 +17,7 @@ from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
 from .line import LineFit, hough_candidates, refine_line, image_extent
-from .markers import (SUBPIXEL_METHODS, centroid_sigma, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
+from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .profile import Centreline, line_profile
 
@@ -128,7 +128,10 @@ class MonoObservation:
     marker_ids : (N,) int64
         Stable identities from acquisition on, increasing along the suture.
     sigma_px : (N,) float64
-        1-sigma along-line localisation uncertainty of each marker (from the profile noise), px.
+        1-sigma along-line localisation uncertainty of each marker, px: the dip fit's noise propagation with
+        the larger of the profile noise and the marker's own fit residual. Random error only: the image centre
+        of a marker band differs from the projection of its 3D centre by a systematic ~0.01-0.02 px (lens
+        distortion) and up to ~0.05-0.09 px (perspective, suture 15-45 deg out of the image plane).
     line_px : (3,) float64
         ``(a, b, c)``, ``a x + b y + c = 0``, ``a^2 + b^2 = 1``; NaN when no line.
     direction_px : (2,) float64

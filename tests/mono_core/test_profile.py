@@ -57,3 +57,15 @@ def test_s_range():
     assert (lo, hi) == pytest.approx((-9.0, 88.0))
     lo, hi = s_range_in_image(np.array([10.0, 80.0]), np.array([1.0, 0.0]), 100, 50)
     assert np.isnan(lo) and np.isnan(hi)
+
+
+def test_bilinear_on_a_strided_view_equals_the_copy():
+    rng = np.random.default_rng(3)
+    sbs = rng.integers(0, 256, (40, 100, 3), dtype=np.uint8)
+    view = sbs[:, 50:]
+    assert not view.flags.c_contiguous
+    x = rng.uniform(0, 49, 300)
+    y = rng.uniform(0, 39, 300)
+    for ch in range(3):
+        np.testing.assert_array_equal(sample_bilinear(view, ch, x, y),
+                                      sample_bilinear(np.ascontiguousarray(view), ch, x, y))

@@ -185,3 +185,16 @@ def test_bad_config_raises(kw, match):
 def test_bad_config_type():
     with pytest.raises(InputError, match="TrackerConfig"):
         SutureTracker({"subpixel": "fit"})
+
+
+def test_side_by_side_view_is_tracked_without_copy(paper_frames):
+    sc, frames = paper_frames
+    fr = frames[0]
+    sbs = np.concatenate([fr.left, fr.right], axis=1)
+    w = fr.left.shape[1]
+    a = SutureTracker().update(sbs[:, w:])  # the right view, a strided view of the frame
+    b = SutureTracker().update(np.ascontiguousarray(sbs[:, w:]))
+    assert a.ok and b.ok
+    np.testing.assert_allclose(a.markers_px, b.markers_px, atol=1e-9)
+    d = a.markers_px - fr.truth.markers_px_right[a.marker_ids]
+    assert np.abs(d).max() < 0.1
