@@ -488,7 +488,7 @@ class SutureTracker:
         if isinstance(res, str):
             return self._lost(f"tracking: {res}")
         s_m, sigma, rp, depth, mlen = res
-        ok = np.isfinite(s_m) & (rp >= cfg.ncc_min) & (depth > 0.5 * trk.chan.contrast_grey)
+        ok = np.isfinite(s_m) & (rp >= cfg.ncc_min) & (depth > 0.35 * trk.chan.contrast_grey)
         if not ok.all():
             bad = np.flatnonzero(~ok)
             ids_ok = trk.ids[ok]

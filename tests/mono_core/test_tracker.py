@@ -198,3 +198,15 @@ def test_side_by_side_view_is_tracked_without_copy(paper_frames):
     np.testing.assert_allclose(a.markers_px, b.markers_px, atol=1e-9)
     d = a.markers_px - fr.truth.markers_px_right[a.marker_ids]
     assert np.abs(d).max() < 0.1
+
+
+def test_exposure_drop_keeps_the_track(paper_frames):
+    """Gain changes (auto-exposure, flicker) cancel in the correlation and the dip fit."""
+    sc, frames = paper_frames
+    trk = SutureTracker()
+    ref = trk.update(frames[0].left)
+    dark = np.clip(frames[1].left * 0.55, 0, 255).astype(np.uint8)
+    obs = trk.update(dark)
+    assert obs.ok and obs.epoch == ref.epoch
+    a, _ = _along_errors(obs, frames[1].truth.markers_px_left)
+    assert np.abs(a).max() < 0.1
