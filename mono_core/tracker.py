@@ -348,7 +348,10 @@ class SutureTracker:
         noise = profile_noise(prof, exclude=excl)
         # honest sigma: the profile noise, or the marker's own fit residual when the model fits worse there
         # (clutter behind the thread edges, highlights, partial occlusion)
-        sigma = unit * np.maximum(noise, np.nan_to_num(resid, nan=noise))
+        # (model mismatch of a clean dip, e.g. its blur, leaves residuals up to ~1.5x the noise but no random
+        # error: only larger residuals count)
+        resid = np.nan_to_num(resid, nan=noise)
+        sigma = unit * np.where(resid > 1.5 * noise, resid, noise)
         return s[0] + pos, sigma, rp, depth, lengths
 
     # ------------------------------------------------------------------------------------------ acquisition
