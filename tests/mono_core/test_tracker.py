@@ -210,3 +210,19 @@ def test_exposure_drop_keeps_the_track(paper_frames):
     assert obs.ok and obs.epoch == ref.epoch
     a, _ = _along_errors(obs, frames[1].truth.markers_px_left)
     assert np.abs(a).max() < 0.1
+
+
+def test_tracking_a_moving_oblique_suture(make_scene):
+    """Translation, rotation 15-55 deg out of the image plane, depth change: tracked without loss.
+
+    The image centre of an oblique marker band is not the projection of its 3D centre (perspective): up to
+    ~0.1 px here, so the bound is 0.15 px rather than a few sigma."""
+    sc = make_scene("oblique", n_frames=12, fps=6.0, seed=13)
+    trk = SutureTracker()
+    for i in range(sc.n_frames):
+        fr = render_frame(sc, i)
+        obs = trk.update(fr.left)
+        assert obs.ok, (i, obs.reason)
+        np.testing.assert_array_equal(obs.marker_ids, np.arange(sc.spec.n_markers))
+        d = obs.markers_px - fr.truth.markers_px_left
+        assert np.abs(d).max() < 0.15, (i, d)
