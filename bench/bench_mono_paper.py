@@ -6,9 +6,8 @@ Definitions (printed with the results):
   "visible": what the mode measures with perfect markers, from the renderer's true projections (the tracker's
   own accuracy); "applied": the strain applied to the suture. They differ because (a) lens distortion
   (k1 = -0.12) changes the image scale along the suture (~0.03 % at 0.45 % strain; undistorting the marker
-  pixels with the camera model removes it: column "undist."), and (b) the preset clamps the thread
-  ``margin_mm`` before marker 0, so marker 0 moves and one-point reads the strain scaled by
-  ``(span + margin) / span``.
+  pixels with the camera model removes it: column "undist."). The preset clamps the thread at marker 0, so
+  one-point tracking (marker 0 fixed) measures the applied strain itself.
 - Minimum detectable strain: 3 x the standard deviation of the measured strain about its mean within each
   hold (true strain constant for >= 1 s; the first 0.2 s after a ramp skipped), pooled over all holds.
 Paper (Martell et al. 2011): minimum detectable 0.2 % (one-point) and 0.5 % (two-point), RMSE 0.04-0.06 %.
@@ -108,7 +107,7 @@ def main() -> int:
     vis = dict(zip(("two-point", "one-point"), one_and_two_point(truth_px, tare_idx)))
     und = dict(zip(("two-point", "one-point"), one_and_two_point(undistort(sc.rig.left, meas_px), tare_idx)))
     span = (sc.spec.n_markers - 1) * sc.spec.spacing_mm
-    scale = {"two-point": 1.0, "one-point": (span + sc.spec.margin_mm) / span}
+    scale = {"two-point": 1.0, "one-point": 1.0}  # the paper preset clamps the thread at marker 0
     print(f"paper preset: {n} frames at {args.fps:g} fps, noise {args.noise:g} grey levels, 1280x1024, "
           f"{sc.spec.n_markers} markers over {span:g} mm, estimator {args.subpixel!r}")
     print(f"tracker statuses: {statuses}; median update {np.median(track_t) * 1e3:.2f} ms")

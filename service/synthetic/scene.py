@@ -90,6 +90,7 @@ class Scenario:
     anchor_mm: NDArray[np.float64] = field(repr=False)
     direction: NDArray[np.float64] = field(repr=False)
     u_anchor_mm: float = 0.0
+    clamped: bool = False  # the thread is clamped at the anchor: material below it does not stretch
     sag_mm: float = 0.0
     sag_direction: tuple[float, float, float] = (0.0, 1.0, 0.0)
     noise_grey: float = 2.0
@@ -124,7 +125,11 @@ class Scenario:
         """3D positions (left camera frame, mm) of material points ``u_mm (M,)`` at ``frame``: ``(M, 3)``."""
         u = np.asarray(u_mm, dtype=np.float64)
         e = self.direction[frame]
-        p = self.anchor_mm[frame] + np.outer((1.0 + self.strain[frame]) * (u - self.u_anchor_mm), e)
+        du = u - self.u_anchor_mm
+        stretch = 1.0 + self.strain[frame]
+        if self.clamped:
+            stretch = np.where(du > 0, stretch, 1.0)
+        p = self.anchor_mm[frame] + np.outer(stretch * du, e)
         if self.sag_mm:
             u0, u1 = self.spec.u_range_mm
             w = (u - u0) / (u1 - u0)
@@ -190,7 +195,8 @@ def _paper(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: 
            hold_s: float = 2.0, levels: tuple[float, ...] = (0.001, 0.002, 0.003, 0.004, 0.0045),
            rate_per_s: float = 0.002, depth_mm: float = 60.0, inplane_deg: float = 3.0, **kw: Any) -> Scenario:
     """The seed paper's loading test: a still suture perpendicular to the camera axis, one end fixed,
-    trapezoidal strain cycles of 0.1 .. 0.45 % at 0.2 %/s with holds."""
+    trapezoidal strain cycles of 0.1 .. 0.45 % at 0.2 %/s with holds. The thread is clamped at marker 0
+    (it does not move; the thread before it is not loaded), as one-point tracking assumes."""
     rig = rig or SyntheticRig.endoscope()
     strain = trapezoid_profile(levels, rate_per_s=rate_per_s, hold_s=hold_s, fps=fps, lead_s=1.0)
     n = len(strain)
@@ -199,9 +205,9 @@ def _paper(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: 
     u0, u1 = spec.u_range_mm
     span = (spec.n_markers - 1) * spec.spacing_mm
     # the markers' span centred on the optical axis; the thread's first end is the fixed clamp
-    anchor = np.array([0.0, 0.0, depth_mm]) + (u0 - span / 2.0) * e
+    anchor = np.array([0.0, 0.0, depth_mm]) - (span / 2.0) * e  # marker 0; the span centred on the axis
     strain, anchor_mm, direction = _truncate(n_frames, strain, np.tile(anchor, (n, 1)), np.tile(e, (n, 1)))
-    return Scenario("paper", rig, spec, fps, strain, anchor_mm, direction, u_anchor_mm=u0, **kw)
+    return Scenario("paper", rig, spec, fps, strain, anchor_mm, direction, u_anchor_mm=0.0, clamped=True, **kw)
 
 
 def _oblique(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: int | None,

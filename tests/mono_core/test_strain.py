@@ -101,8 +101,7 @@ def test_short_paper_sequence_strain(make_scene, one_point):
             ref = np.linalg.norm(m_tare[-1] - m_tare[0])
         if r.status == "ok":
             if one_point:
-                # the preset clamps the thread's end, margin_mm before marker 0, so marker 0 moves a little:
-                # the one-point truth is the visible length from marker 0's tare position
+                # the one-point truth: the visible length from marker 0's tare position (marker 0 is clamped)
                 expected = np.linalg.norm(m[-1] - anchor) / ref - 1.0
             else:
                 expected = fr.truth.strain

@@ -90,9 +90,11 @@ def test_strain_stretches_material_points():
         t = frame_truth(sc, f)
         assert t.length_mm == pytest.approx((1 + s[f]) * sc.spec.spacing_mm * (sc.spec.n_markers - 1), rel=1e-12)
         assert t.angle_deg == pytest.approx(0.0, abs=1e-9)
-    # one end fixed: the thread's clamp end does not move
-    u0 = sc.spec.u_range_mm[0]
-    assert np.allclose(sc.material_points_mm(0, [u0]), sc.material_points_mm(int(np.argmax(s)), [u0]))
+    # one end fixed: marker 0 is clamped; neither it nor the unloaded thread before it moves
+    fmax = int(np.argmax(s))
+    for u in (sc.spec.u_range_mm[0], 0.0):
+        assert np.allclose(sc.material_points_mm(0, [u]), sc.material_points_mm(fmax, [u]), atol=1e-12)
+    assert np.linalg.norm(frame_truth(sc, fmax).markers_mm[0] - frame_truth(sc, 0).markers_mm[0]) < 1e-12
 
 
 def test_oblique_preset_ranges():
