@@ -121,6 +121,23 @@ def encode_json(obj: Mapping[str, Any]) -> bytes:
     return json.dumps(_clean(data), allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
+def _finalising(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
+    """Wrap a queryable handler so that the query is finalised (``Query.drop``) as soon as it returns.
+
+    A query is otherwise finalised only when the Python object is garbage-collected; while anything
+    still refers to it (a traceback, a frame kept by a debugger or a test runner), the querier's
+    ``get`` keeps waiting for more replies until its timeout (seen as a 5 s tare under pytest).
+    """
+
+    def wrapped(query: zenoh.Query) -> None:
+        try:
+            handler(query)
+        finally:
+            query.drop()
+
+    return wrapped
+
+
 @dataclass(frozen=True)
 class PublisherStats:
     """Counts of a :class:`StrainPublisher` (samples of the ``strain`` key)."""
@@ -204,9 +221,9 @@ class StrainPublisher:
             reliability=zenoh.Reliability.RELIABLE,
             express=True,
         )
-        self._q_latest = session.declare_queryable(f"{k}/latest", self._on_latest)
-        self._q_calibration = session.declare_queryable(f"{k}/calibration", self._on_calibration)
-        self._q_tare = session.declare_queryable(f"{k}/control/tare", self._on_tare)
+        self._q_latest = session.declare_queryable(f"{k}/latest", _finalising(self._on_latest))
+        self._q_calibration = session.declare_queryable(f"{k}/calibration", _finalising(self._on_calibration))
+        self._q_tare = session.declare_queryable(f"{k}/control/tare", _finalising(self._on_tare))
         self._token = session.liveliness().declare_token(f"{k}/alive")
         self._thread = threading.Thread(target=self._run, name=f"zenoh-pub:{k}", daemon=True)
         self._thread.start()
