@@ -119,18 +119,29 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--realtime", action="store_true",
                      help="pace a file source at its frame rate (as a live camera would deliver it)")
     p.add_argument("--rig", metavar="DIR",
-                   help="calibrated rig directory (left.cameramodel, right.cameramodel); required for stereo, "
-                        "its image size must match each view")
+                   help="calibrated rig directory (left.cameramodel, right.cameramodel); its image size must "
+                        "match each view. Stereo: required. Mono: the left camera's model is used (the right one "
+                        "is ignored) to undistort the marker positions, so lens distortion does not read as "
+                        "strain: the strain is computed from undistorted positions (an ideal pinhole with the "
+                        "model's principal point and focal (fx + fy) / 2), markers_px in the records stay as "
+                        "measured in the source (distorted). Without it, mono strain includes the distortion")
     p.add_argument("--out", required=True, metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson"),
                    help="per-frame records, schema suture_strain/v1, one JSON object per line, flushed per frame")
     ref = p.add_argument_group("reference (zero strain)")
     ref.add_argument("--tare-frames", type=_positive_int, default=10, metavar="N",
                      help="take the reference length from the first N frames with status ok (default 10)")
     ref.add_argument("--reference-length-mm", type=_positive_float, metavar="L",
-                     help="reference length between the outermost tracked markers (mm; stereo), instead of tare "
-                          "frames, e.g. marker spacing x intervals")
+                     help="unstrained length between the tracked markers (mm), instead of tare frames, e.g. marker "
+                          "spacing x intervals. Stereo: the 3D length. Mono: needs --rig and --working-distance-mm; "
+                          "the suture is assumed fronto-parallel (perpendicular to the optical axis) at distance Z, "
+                          "as in the seed paper's set-up, and the reference is L x f / Z px with f the left "
+                          "camera's focal length after undistortion; a 1 %% error in L or Z is a 1 %% strain error")
+    ref.add_argument("--working-distance-mm", type=_positive_float, metavar="Z",
+                     help="mono with --reference-length-mm: distance from the left camera centre to the "
+                          "fronto-parallel suture, along the optical axis (mm)")
     ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
-                     help="mono only: reference visible length between the tracked markers (px)")
+                     help="mono only: reference visible length between the tracked markers (px; with --rig, px of "
+                          "the undistorted image)")
     trk = p.add_argument_group("tracking")
     trk.add_argument("--markers", type=_marker_pair, metavar="I,J",
                      help="track between markers I and J (0-based along the suture; default: the outermost)")
@@ -184,7 +195,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     m = sub.add_parser("measure", help="measure strain from a video/image sequence/camera into JSONL",
                        description="Measure the strain of a marked suture, frame by frame. Mono (--left only): "
-                                   "visible (in-image) strain. Stereo (--rig with --right or --sbs): total 3D "
+                                   "visible (in-image) strain, computed from undistorted marker positions when "
+                                   "--rig gives the camera model. Stereo (--rig with --right or --sbs): total 3D "
                                    "strain.", epilog=EPILOG)
     _add_measure_arguments(m)
     m.set_defaults(func=run_measure)
@@ -261,45 +273,25 @@ def _sigterm_as_interrupt():
 def run_measure(args: argparse.Namespace) -> int:
     """The ``measure`` subcommand (see ``suture-strain measure --help``)."""
     from service.outputs import Outputs
-    from service.pipeline import Pipeline
+    from service.pipeline import check_pipeline_options, pipeline_from_args
     from service.sources import open_source
 
-    stereo = args.right is not None or args.sbs is not None
     if args.sbs is not None and (args.left is not None or args.right is not None):
         raise InputError("--sbs excludes --left/--right")
     if args.right is not None and args.left is None:
         raise InputError("--right needs --left")
     if args.sbs is None and args.left is None:
         raise InputError("no source: give --left SRC (mono), --left SRC --right SRC or --sbs SRC (stereo)")
-    if stereo and args.rig is None:
-        raise InputError("stereo measurement (--right or --sbs) needs a calibrated rig: --rig DIR")
-    if not stereo and args.rig is not None:
-        raise InputError("--rig is for stereo: give --right SRC or --sbs SRC as well (mono needs no rig)")
-    if args.reference_length_mm is not None and args.reference_length_px is not None:
-        raise InputError("give --reference-length-mm (stereo) or --reference-length-px (mono), not both")
-    if stereo and args.reference_length_px is not None:
-        raise InputError("--reference-length-px is for mono; in stereo give --reference-length-mm")
-    if stereo and args.one_point:
-        raise InputError("--one-point is a mono tracking mode; stereo measures between tracked markers")
-
+    check_pipeline_options(stereo=args.right is not None or args.sbs is not None, rig_dir=args.rig,
+                           reference_length_mm=args.reference_length_mm,
+                           reference_length_px=args.reference_length_px,
+                           working_distance_mm=args.working_distance_mm, one_point=args.one_point)
     _check_outputs_are_not_inputs(args)
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
-        rig = None
-        if stereo:
-            from stereo.rig import Rig
-            rig = Rig.load(args.rig)
-            rig.check_image_size(*src.frame_size, source=name)
+        pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
         with Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                      title=f"suture strain: {name}") as outs:
-            config = None
-            if args.subpixel is not None:
-                from mono_core.tracker import TrackerConfig
-                config = TrackerConfig(subpixel=args.subpixel, marker_indices=args.markers)
-            pipe = Pipeline(rig=rig, tracker_config=config, tare_frames=args.tare_frames,
-                            reference_length_mm=args.reference_length_mm,
-                            reference_length_px=args.reference_length_px,
-                            one_point=args.one_point, markers=args.markers, fps=src.fps)
             total = src.frame_count
             if args.max_frames is not None:
                 total = args.max_frames if total is None else min(total, args.max_frames)

@@ -1,8 +1,14 @@
 """Frames in, ``suture_strain/v1`` records out: the per-frame measurement loop shared by ``measure`` and ``serve``.
 
-Mono mode (no rig): one :class:`mono_core.tracker.SutureTracker` on the left view; the record's ``strain``
-is the visible (in-image) strain of :mod:`mono_core.strain` (two-point between the tracked markers, or
-one-point with one end fixed), ``markers_px`` the markers in source pixels.
+Mono mode (no stereo rig): one :class:`mono_core.tracker.SutureTracker` on the left view; the record's
+``strain`` is the visible (in-image) strain of :mod:`mono_core.strain` (two-point between the tracked markers,
+or one-point with one end fixed), ``markers_px`` the markers as measured in source pixels. With the left
+camera's model (:class:`MonoCamera`, ``measure --left SRC --rig DIR``) the strain is computed from the marker
+positions *undistorted* to an ideal pinhole (the model's principal point, square pixels of focal
+``(fx + fy) / 2``), so lens distortion does not read as strain; ``markers_px`` stays as measured (distorted).
+Without it, distortion is not corrected (logged once): on the ``paper`` preset (k1 = -0.12) it adds ~7 % of the
+strain itself to the error. A reference length in mm (``reference_length_mm``) needs the camera model and the
+working distance ``Z`` of a fronto-parallel suture: reference px = ``L * f / Z``.
 
 Stereo mode (a :class:`stereo.rig.Rig`): one tracker per view and a
 :class:`stereo.estimator.StereoStrainEstimator`; ``strain`` is the total 3D strain, with ``markers_mm``
@@ -15,20 +21,24 @@ Whatever happens in a frame, :meth:`Pipeline.process` returns a record: a corrup
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 from service.schema import StrainRecord
 from service.sources import Frame
 
-__all__ = ["Pipeline", "PipelineSummary"]
+__all__ = ["MonoCamera", "Pipeline", "PipelineSummary", "check_pipeline_options", "pipeline_from_args",
+           "pipeline_from_options"]
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +61,8 @@ class PipelineSummary:
         Frames processed per second of processing time (excludes decoding).
     reference : float or None
         The current reference length (mm in stereo, px in mono), once known.
+    reference_unit : str
+        Its unit: ``"mm"``, ``"px"`` or ``"px (undistorted)"`` (mono with a camera model).
     """
 
     mode: str
@@ -60,6 +72,7 @@ class PipelineSummary:
     strain_max: float | None = None
     processing_fps: float = 0.0
     reference: float | None = None
+    reference_unit: str = ""
 
     def describe(self) -> str:
         """One line for humans (strain in %)."""
@@ -67,7 +80,7 @@ class PipelineSummary:
         others = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()) if k != "ok")
         rng = ("no strain measured" if self.strain_min is None else
                f"strain {100 * self.strain_min:+.3f} % .. {100 * self.strain_max:+.3f} %")
-        unit = "mm" if self.mode == "stereo" else "px"
+        unit = self.reference_unit or ("mm" if self.mode == "stereo" else "px")
         ref = f", reference {self.reference:.4f} {unit}" if self.reference is not None else ""
         return (f"{self.mode}: {self.frames} frames: ok {ok}" + (f", {others}" if others else "")
                 + f"; {rng}{ref}; processing {self.processing_fps:.1f} frames/s")
@@ -78,6 +91,115 @@ def _f(value: Any) -> float | None:
         return None
     v = float(value)
     return v if math.isfinite(v) else None
+
+
+@dataclass(frozen=True, eq=False)
+class MonoCamera:
+    """The calibrated model of the one camera of a mono measurement: marker pixels -> undistorted pixels.
+
+    The undistorted image is an ideal pinhole with the model's principal point ``(cx, cy)`` and square pixels
+    of focal ``focal_px = (fx + fy) / 2``: a fronto-parallel segment of length ``L`` mm at distance ``Z`` mm
+    is ``L * focal_px / Z`` px long in it, whatever its direction.
+
+    Attributes
+    ----------
+    model : mrcal.cameramodel
+        Any mrcal lens model with a pinhole core (``LENSMODEL_OPENCV*``, ``LENSMODEL_PINHOLE``, splined, ...).
+    source : str
+        Where it was loaded from (for messages).
+    """
+
+    model: Any
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        import mrcal
+
+        lensmodel, intr = self.model.intrinsics()
+        if not mrcal.lensmodel_metadata_and_config(lensmodel).get("has_core", False):
+            raise InputError(f"camera model {self.source or ''}: lens model {lensmodel} has no pinhole core "
+                             "(fx, fy, cx, cy); cannot undistort to a pinhole")
+        fx, fy, cx, cy = (float(v) for v in intr[:4])
+        if not (fx > 0 and fy > 0 and all(math.isfinite(v) for v in (cx, cy))):
+            raise InputError(f"camera model {self.source or ''}: invalid pinhole core fx={fx}, fy={fy}, "
+                             f"cx={cx}, cy={cy}")
+
+    @classmethod
+    def load(cls, dirpath: str | Path) -> "MonoCamera":
+        """``DIR/left.cameramodel`` of a rig directory (``right.cameramodel``, if any, is not read).
+
+        Raises
+        ------
+        InputError
+            Naming the directory or file when missing or unreadable.
+        """
+        import mrcal
+
+        d = Path(dirpath)
+        if not d.is_dir():
+            raise InputError(f"rig directory {str(d)!r} does not exist or is not a directory")
+        path = d / "left.cameramodel"
+        if not path.is_file():
+            raise InputError(f"rig: missing camera model file {str(path)!r} (mono uses the left camera's model)")
+        try:
+            model = mrcal.cameramodel(str(path))
+        except Exception as exc:  # mrcal raises bare Exception on parse errors
+            raise InputError(f"rig: cannot read camera model {str(path)!r}: {exc}") from exc
+        cam = cls(model=model, source=str(path))
+        log.info("mono: camera model %s (%s, %dx%d px, f %.2f px): marker positions are undistorted",
+                 path, model.intrinsics()[0], *cam.imagersize, cam.focal_px)
+        return cam
+
+    @property
+    def imagersize(self) -> tuple[int, int]:
+        """``(width_px, height_px)`` of the model."""
+        w, h = (int(v) for v in self.model.imagersize())
+        return w, h
+
+    @property
+    def focal_px(self) -> float:
+        """Focal length of the undistorted pinhole, ``(fx + fy) / 2`` (px)."""
+        fx, fy = self.model.intrinsics()[1][:2]
+        return 0.5 * (float(fx) + float(fy))
+
+    def check_image_size(self, width_px: int, height_px: int, *, source: str) -> None:
+        """Raise ``InputError`` unless a view of ``source`` is ``width_px`` x ``height_px`` (the model's size)."""
+        if (int(width_px), int(height_px)) != self.imagersize:
+            raise InputError(f"{source}: view size {int(width_px)}x{int(height_px)} px does not match the camera "
+                             f"model ({self.imagersize[0]}x{self.imagersize[1]} px, {self.source})")
+
+    def undistort_px(self, q_px: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Pixels ``(..., 2)`` of the camera -> the same rays in the undistorted pinhole, px (NaN if no ray)."""
+        import mrcal
+
+        lensmodel, intr = self.model.intrinsics()
+        q = np.ascontiguousarray(q_px, dtype=np.float64)
+        v = mrcal.unproject(q, lensmodel, intr)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = v[..., :2] / v[..., 2:3]
+        xy[~(v[..., 2] > 0)] = np.nan
+        return xy * self.focal_px + np.asarray(intr[2:4], dtype=np.float64)
+
+    def undistort_observation(self, obs: Any) -> Any:
+        """A :class:`~mono_core.tracker.MonoObservation` with undistorted ``markers_px`` and ``sigma_px``.
+
+        ``sigma_px`` is scaled by the local magnification of the undistortion along the suture
+        (``direction_px``; the first-to-last marker direction when there is no line).
+        """
+        m = np.asarray(obs.markers_px, dtype=np.float64)
+        if m.ndim != 2 or m.shape[0] == 0:
+            return obs
+        d = np.asarray(obs.direction_px, dtype=np.float64)
+        if d.shape != (2,) or not np.all(np.isfinite(d)):
+            d = m[-1] - m[0]
+        d = d / max(float(np.linalg.norm(d)), 1e-12)
+        u = self.undistort_px(np.concatenate([m, m - 0.5 * d, m + 0.5 * d]))
+        n = m.shape[0]
+        scale = np.linalg.norm(u[2 * n:] - u[n:2 * n], axis=1)
+        sigma = np.asarray(obs.sigma_px, dtype=np.float64)
+        if sigma.shape == scale.shape:
+            sigma = sigma * scale
+        return dataclasses.replace(obs, markers_px=u[:n], sigma_px=sigma)
 
 
 class Pipeline:
@@ -91,10 +213,19 @@ class Pipeline:
         Tracker options (default: ``TrackerConfig()`` with ``marker_indices=markers``).
     tare_frames : int
         Number of ``ok`` frames averaged into the reference length (>= 1).
+    camera : MonoCamera, optional
+        Mono: the camera's model; the strain is then computed from undistorted marker positions (see the
+        module docstring). Not used in stereo mode (the rig has the models).
     reference_length_mm : float, optional
-        Stereo: given reference length between the outermost tracked markers (mm) instead of tare frames.
+        Given reference length between the tracked markers (mm) instead of tare frames. Stereo: the 3D
+        length. Mono: needs ``camera`` and ``working_distance_mm`` (a fronto-parallel suture).
     reference_length_px : float, optional
-        Mono: given reference visible length (px) instead of tare frames.
+        Mono: given reference visible length (px; with ``camera``, px of the undistorted pinhole) instead of
+        tare frames.
+    working_distance_mm : float, optional
+        Mono with ``reference_length_mm``: distance ``Z`` from the camera centre to the suture, assumed
+        perpendicular to the optical axis (fronto-parallel); the reference is ``L * camera.focal_px / Z`` px.
+        A relative error in ``Z`` or ``L`` is the same relative error of ``1 + strain`` (1 % of Z: 1 % strain).
     one_point : bool
         Mono: one-point tracking (first chosen marker fixed at its tare position, as in Martell et al.).
     markers : (int, int), optional
@@ -108,12 +239,14 @@ class Pipeline:
         Inconsistent options (e.g. a mm reference length in mono mode).
     """
 
-    def __init__(self, *, rig: Any = None, tracker_config: Any = None, tare_frames: int = 10,
-                 reference_length_mm: float | None = None, reference_length_px: float | None = None,
+    def __init__(self, *, rig: Any = None, camera: MonoCamera | None = None, tracker_config: Any = None,
+                 tare_frames: int = 10, reference_length_mm: float | None = None,
+                 reference_length_px: float | None = None, working_distance_mm: float | None = None,
                  one_point: bool = False, markers: tuple[int, int] | None = None, fps: float | None = None) -> None:
         if isinstance(tare_frames, bool) or not isinstance(tare_frames, (int, np.integer)) or tare_frames < 1:
             raise InputError(f"tare_frames must be an integer >= 1, got {tare_frames!r}")
-        for name, v in (("reference_length_mm", reference_length_mm), ("reference_length_px", reference_length_px)):
+        for name, v in (("reference_length_mm", reference_length_mm), ("reference_length_px", reference_length_px),
+                        ("working_distance_mm", working_distance_mm)):
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"{name} must be a positive length, got {v!r}")
         if markers is not None:
@@ -122,11 +255,31 @@ class Pipeline:
                 raise InputError(f"markers must be two different indices >= 0, got {markers!r}")
             markers = (int(markers[0]), int(markers[1]))
         self.mode = "mono" if rig is None else "stereo"
+        if camera is not None and not isinstance(camera, MonoCamera):
+            raise InputError(f"camera must be a MonoCamera, got {type(camera).__name__}")
+        if self.mode == "stereo" and camera is not None:
+            raise InputError("camera is for mono mode; in stereo the rig carries both camera models")
+        if self.mode == "stereo" and working_distance_mm is not None:
+            raise InputError("working_distance_mm is for mono mode; stereo measures the depth")
+        if reference_length_mm is not None and reference_length_px is not None:
+            raise InputError("give reference_length_mm or reference_length_px, not both")
         if self.mode == "mono" and reference_length_mm is not None:
-            raise InputError("reference_length_mm needs a calibrated rig (stereo); in mono mode the visible "
-                             "length is in px: give reference_length_px")
+            missing = [n for n, v in (("camera (the camera model, --rig DIR)", camera),
+                                      ("working_distance_mm (--working-distance-mm)", working_distance_mm))
+                       if v is None]
+            if missing:
+                raise InputError("a mono reference length in mm needs the image scale: missing "
+                                 + " and ".join(missing))
+            reference_length_px = reference_length_mm * camera.focal_px / working_distance_mm
+            log.info("mono reference %.4g mm at %.4g mm (fronto-parallel), f %.2f px: %.3f px",
+                     reference_length_mm, working_distance_mm, camera.focal_px, reference_length_px)
+        elif working_distance_mm is not None:
+            raise InputError("working_distance_mm only serves to convert a mono reference_length_mm to px")
         if self.mode == "stereo" and reference_length_px is not None:
             raise InputError("reference_length_px is for mono mode; in stereo give reference_length_mm")
+        if self.mode == "mono" and camera is None:
+            log.warning("mono without a camera model: lens distortion is not corrected and reads as strain "
+                        "(give the calibrated rig, --rig DIR)")
         if self.mode == "stereo" and one_point:
             raise InputError("one_point is a mono tracking mode; stereo measures between tracked markers")
         from mono_core.tracker import SutureTracker, TrackerConfig
@@ -137,6 +290,8 @@ class Pipeline:
             raise InputError(f"markers {markers} disagree with tracker_config.marker_indices "
                              f"{tracker_config.marker_indices}")
         self.rig = rig
+        self.camera = camera
+        self.working_distance_mm = working_distance_mm
         self.tracker_config = tracker_config
         self.tare_frames = int(tare_frames)
         self.reference_length_mm = reference_length_mm
@@ -160,6 +315,7 @@ class Pipeline:
         self._strain_max: float | None = None
         self._busy_s = 0.0
         self._reference: float | None = reference_length_mm if self.mode == "stereo" else reference_length_px
+        self._mono_reference_mm = reference_length_mm if self.mode == "mono" else None
 
     # ------------------------------------------------------------------ control
     def tare(self) -> float | None:
@@ -240,6 +396,11 @@ class Pipeline:
             markers = q if np.all(np.isfinite(q)) else None
         if obs.status != "ok":
             return StrainRecord(status=obs.status, reason=obs.reason or "", markers_px=markers, **base)
+        if self.camera is not None:
+            obs = self.camera.undistort_observation(obs)
+            if not np.all(np.isfinite(obs.markers_px)):
+                return StrainRecord(status="lost", reason="a marker has no ray in the camera model (outside its "
+                                    "valid field of view)", markers_px=markers, **base)
         status, reason, strain, sigma = self._mono_strain.update(obs)
         ref = self._mono_strain.reference_px
         if ref is not None:
@@ -248,7 +409,7 @@ class Pipeline:
             return StrainRecord(status=status if status != "ok" else "lost",
                                 reason=reason if status != "ok" else "no finite strain", markers_px=markers, **base)
         return StrainRecord(status="ok", reason=reason, strain=strain, strain_sigma=sigma, visible_strain=strain,
-                            markers_px=markers, **base)
+                            markers_px=markers, reference_length_mm=self._mono_reference_mm, **base)
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> PipelineSummary:
@@ -257,7 +418,9 @@ class Pipeline:
         return PipelineSummary(mode=self.mode, frames=n, counts=dict(self._counts), strain_min=self._strain_min,
                                strain_max=self._strain_max,
                                processing_fps=n / self._busy_s if self._busy_s > 0 else 0.0,
-                               reference=self._reference)
+                               reference=self._reference,
+                               reference_unit=("mm" if self.mode == "stereo" else
+                                               "px" if self.camera is None else "px (undistorted)"))
 
 
 class _MonoStrain:
@@ -279,3 +442,106 @@ class _MonoStrain:
         res = self._meter.update(obs)
         self.reference_px = self._meter.tare.reference_length
         return res.status, res.reason or "", _f(res.strain), _f(res.strain_sigma)
+
+
+def check_pipeline_options(*, stereo: bool, rig_dir: str | Path | None = None,
+                           reference_length_mm: float | None = None, reference_length_px: float | None = None,
+                           working_distance_mm: float | None = None, one_point: bool = False) -> None:
+    """Raise ``InputError`` (naming the command-line options) when the options do not go together.
+
+    Pure: no file is read. :func:`pipeline_from_options` calls it; a command may call it before opening
+    its source.
+    """
+    if stereo and rig_dir is None:
+        raise InputError("stereo measurement (--right or --sbs) needs a calibrated rig: --rig DIR")
+    if reference_length_mm is not None and reference_length_px is not None:
+        raise InputError("give --reference-length-mm or --reference-length-px, not both")
+    if stereo:
+        if reference_length_px is not None:
+            raise InputError("--reference-length-px is for mono; in stereo give --reference-length-mm")
+        if working_distance_mm is not None:
+            raise InputError("--working-distance-mm is for mono; stereo measures the depth")
+        if one_point:
+            raise InputError("--one-point is a mono tracking mode; stereo measures between tracked markers")
+    elif reference_length_mm is not None:
+        missing = [o for o, v in (("--rig DIR (the camera model: focal length, distortion)", rig_dir),
+                                  ("--working-distance-mm Z (camera to suture)", working_distance_mm)) if v is None]
+        if missing:
+            raise InputError("mono --reference-length-mm needs the image scale of the suture, assumed "
+                             "fronto-parallel at a known distance: missing " + " and ".join(missing))
+    elif working_distance_mm is not None:
+        raise InputError("--working-distance-mm is only used with --reference-length-mm (mono)")
+
+
+def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_name: str,
+                          rig_dir: str | Path | None = None, tare_frames: int | None = None,
+                          reference_length_mm: float | None = None, reference_length_px: float | None = None,
+                          working_distance_mm: float | None = None, one_point: bool = False,
+                          markers: tuple[int, int] | None = None, subpixel: str | None = None,
+                          fps: float | None = None) -> Pipeline:
+    """The :class:`Pipeline` of the command-line options shared by ``measure`` and ``serve``.
+
+    Loads the rig directory and checks its image size against the source: stereo,
+    :meth:`stereo.rig.Rig.load` (both models); mono, :meth:`MonoCamera.load` (``left.cameramodel`` only) or,
+    without ``rig_dir``, no distortion correction. Error messages name the command-line options
+    (``--rig``, ``--reference-length-mm``, ...).
+
+    Parameters
+    ----------
+    stereo : bool
+        The source delivers a right view too (``Source.stereo``).
+    frame_size : (int, int)
+        ``(width_px, height_px)`` of one view of the source (``Source.frame_size``).
+    source_name : str
+        For messages (``Source.describe()``).
+    rig_dir : str or Path, optional
+        ``--rig DIR``: required in stereo; in mono the left camera's model (undistortion).
+    tare_frames, reference_length_mm, reference_length_px, working_distance_mm, one_point, markers, fps
+        As :class:`Pipeline` (``None``: its default).
+    subpixel : str, optional
+        ``TrackerConfig.subpixel`` (``None``: the tracker's default).
+
+    Raises
+    ------
+    InputError
+        A missing or unreadable rig, an image-size mismatch, or options that do not go together.
+    """
+    check_pipeline_options(stereo=stereo, rig_dir=rig_dir, reference_length_mm=reference_length_mm,
+                           reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
+                           one_point=one_point)
+    rig = camera = None
+    if stereo:
+        from stereo.rig import Rig
+
+        rig = Rig.load(rig_dir)
+        rig.check_image_size(*frame_size, source=source_name)
+    elif rig_dir is not None:
+        camera = MonoCamera.load(rig_dir)
+        camera.check_image_size(*frame_size, source=source_name)
+    config = None
+    if subpixel is not None:
+        from mono_core.tracker import TrackerConfig
+
+        config = TrackerConfig(subpixel=subpixel, marker_indices=markers)
+    kwargs: dict[str, Any] = {} if tare_frames is None else {"tare_frames": tare_frames}
+    return Pipeline(rig=rig, camera=camera, tracker_config=config, reference_length_mm=reference_length_mm,
+                    reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
+                    one_point=one_point, markers=markers, fps=fps, **kwargs)
+
+
+def pipeline_from_args(args: Any, source: Any) -> Pipeline:
+    """:func:`pipeline_from_options` from parsed arguments (missing attributes: defaults) and an open source.
+
+    Reads ``args.rig``, ``tare_frames``, ``reference_length_mm``, ``reference_length_px``,
+    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``; and ``source.stereo``,
+    ``source.frame_size``, ``source.describe()``, ``source.fps``.
+    """
+    def opt(name: str, default: Any = None) -> Any:
+        return getattr(args, name, default)
+
+    return pipeline_from_options(
+        stereo=bool(source.stereo), frame_size=tuple(source.frame_size), source_name=source.describe(),
+        rig_dir=opt("rig"), tare_frames=opt("tare_frames"), reference_length_mm=opt("reference_length_mm"),
+        reference_length_px=opt("reference_length_px"), working_distance_mm=opt("working_distance_mm"),
+        one_point=bool(opt("one_point", False)), markers=opt("markers"), subpixel=opt("subpixel"),
+        fps=source.fps)
