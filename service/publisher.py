@@ -54,6 +54,7 @@ _RIG_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 #: Status events the service emits (others may be added; consumers must ignore unknown ones).
 STATUS_EVENTS = (
     "started",
+    "no_subscriber",
     "tracking_acquired",
     "tracking_lost",
     "tare_done",
@@ -286,6 +287,38 @@ class StrainPublisher:
             self._status_seq += 1
             self._status.append(msg)
             self._cond.notify()
+
+    def has_subscriber(self) -> bool:
+        """Whether at least one subscriber matches ``<prefix>/strain`` now (Zenoh matching status)."""
+        return bool(self._pub_strain.matching_status.matching)
+
+    def wait_for_subscriber(self, timeout_s: float, *, stop: threading.Event | None = None,
+                            period_s: float = 0.01) -> bool:
+        """Wait until a subscriber matches ``<prefix>/strain`` (Zenoh matching status).
+
+        Zenoh reports *whether* some subscriber matches, not how many. Once it matches, every
+        sample put afterwards reaches that subscriber (reliable, congestion control BLOCK).
+
+        Parameters
+        ----------
+        timeout_s : float
+            Give up after this many seconds (s).
+        stop : threading.Event, optional
+            Give up when it is set (a signal).
+        period_s : float
+            Polling period (s).
+
+        Returns
+        -------
+        bool
+            ``True`` when a subscriber matches; ``False`` on timeout or stop.
+        """
+        deadline = time.monotonic() + timeout_s
+        while not self.has_subscriber():
+            if (stop is not None and stop.is_set()) or time.monotonic() >= deadline:
+                return self.has_subscriber()
+            time.sleep(period_s)
+        return True
 
     @property
     def stats(self) -> PublisherStats:

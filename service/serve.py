@@ -5,7 +5,11 @@ The frame loop (:func:`serve_frames`) runs in the calling thread; frames are rea
 frame: measured samples are never lost) and to a :class:`service.publisher.StrainPublisher` (a bounded
 hand-off to a publishing thread: the loop never waits on the network).
 
-Status events (``<prefix>/status``): ``started``, ``tracking_acquired`` / ``tracking_lost`` (the record
+``--wait-subscriber`` holds the first frame until a subscriber matches ``<prefix>/strain`` (Zenoh
+matching status; at most ``--wait-timeout-s``, then ``no_subscriber`` and the run goes on): a
+subscriber started together with the service then receives every sample.
+
+Status events (``<prefix>/status``): ``no_subscriber``, ``started``, ``tracking_acquired`` / ``tracking_lost`` (the record
 status enters / leaves ``ok``), ``tare_done`` (a reference length is set), ``frame_error`` (first corrupt
 or wrong-size frame of a run), ``source_stalled`` (no frame for ``--stall-timeout-s``), ``source_ended``
 (with the source's reason), ``error`` (the pipeline raised on a frame: the frame is recorded as
@@ -43,6 +47,8 @@ log = logging.getLogger(__name__)
 DEFAULT_STALL_TIMEOUT_S = 2.0
 #: Seconds a tare request waits for the frame loop.
 TARE_TIMEOUT_S = 3.0
+#: Seconds ``--wait-subscriber`` waits for a subscriber before starting anyway.
+DEFAULT_WAIT_TIMEOUT_S = 30.0
 _DROPPED_REPORT_PERIOD_S = 1.0
 
 
@@ -104,6 +110,10 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="a known unstrained length between the outermost markers (mm) instead of a tare")
     p.add_argument("--stall-timeout-s", type=_positive_float, default=DEFAULT_STALL_TIMEOUT_S,
                    help="seconds without a frame before the status 'source_stalled' (s)")
+    p.add_argument("--wait-subscriber", action="store_true",
+                   help="hold the first frame until a subscriber matches <prefix>/strain (so that it gets every sample)")
+    p.add_argument("--wait-timeout-s", type=_positive_float, default=DEFAULT_WAIT_TIMEOUT_S,
+                   help="with --wait-subscriber: start anyway after this many seconds (default %(default)s s)")
     p.add_argument("--queue-size", type=_positive_int, default=256,
                    help="bound of the publishing hand-off queue (samples); the oldest is dropped when full")
 
@@ -233,6 +243,7 @@ def serve_frames(
     live: bool = False,
     source_end_reason: Callable[[], str | None] | None = None,
     started_info: Mapping[str, Any] | None = None,
+    wait_subscriber_s: float | None = None,
 ) -> ServeSummary:
     """Process frames, record and publish each record, publish status events.
 
@@ -258,6 +269,9 @@ def serve_frames(
         Returns why the source ended (``Source.end_reason``), read at the end.
     started_info : mapping, optional
         Extra fields of the ``started`` event (source description, ...).
+    wait_subscriber_s : float, optional
+        Before the first frame, wait up to this long (s) for a subscriber of ``<prefix>/strain``
+        (:meth:`StrainPublisher.wait_for_subscriber`); on timeout publish ``no_subscriber`` and go on.
 
     Returns
     -------
@@ -279,7 +293,17 @@ def serve_frames(
     last_drop_report = (time.monotonic(), 0)
     end, end_reason = "stopped", None
 
-    publisher.status("started", **dict(started_info or {}))
+    info = dict(started_info or {})
+    if wait_subscriber_s is not None:
+        t_wait = time.monotonic()
+        matched = publisher.wait_for_subscriber(wait_subscriber_s, stop=stop)
+        info["waited_for_subscriber_s"] = round(time.monotonic() - t_wait, 3)
+        if not matched and not stop.is_set():
+            log.warning("no subscriber within %g s: starting anyway", wait_subscriber_s)
+            publisher.status("no_subscriber", reason=f"no subscriber of {publisher.key_prefix}/strain within "
+                                                     f"{wait_subscriber_s:g} s")
+    publisher.status("started", **info)
+    last_frame_t = time.monotonic()
     reader.start()
     try:
         while True:
@@ -425,6 +449,7 @@ def run_service(
                 fields = {} if summary is None else {
                     "frames": summary.frames, "frames_ok": summary.frames_ok, "frames_error": summary.frames_error,
                     "end": summary.end}
+                publisher.flush(timeout_s=2.0)  # 'stopped' follows the last sample and counts it
                 publisher.status("stopped", **fields)
                 publisher.close(timeout_s=2.0)
         finally:
@@ -519,6 +544,7 @@ def run_serve(args: argparse.Namespace) -> int:
                 source, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id,
                 calibration=calibration, record_path=args.record, stop=stop, queue_size=args.queue_size,
                 stall_timeout_s=args.stall_timeout_s, live=source.live,
+                wait_subscriber_s=args.wait_timeout_s if args.wait_subscriber else None,
                 source_end_reason=lambda: source.end_reason,
                 started_info={"source": source.describe(), "key_prefix": key_prefix})
     except KeyboardInterrupt:
