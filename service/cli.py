@@ -140,8 +140,8 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                      help="mono with --reference-length-mm: distance from the left camera centre to the "
                           "fronto-parallel suture, along the optical axis (mm)")
     ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
-                     help="mono only: reference visible length between the tracked markers (px; with --rig, px of "
-                          "the undistorted image)")
+                     help="mono only: reference visible length between the tracked markers (px); with --rig, px of "
+                          "the undistorted image")
     trk = p.add_argument_group("tracking")
     trk.add_argument("--markers", type=_marker_pair, metavar="I,J",
                      help="track between markers I and J (0-based along the suture; default: the outermost)")

@@ -24,6 +24,8 @@ def test_help_states_units(capsys):
     assert code == 0
     flat = " ".join(out.split())
     assert "(mm" in flat and "(px)" in flat and "frames/s" in flat and "left camera frame" in flat
+    # mono: what --rig does and what a mm reference assumes
+    assert "computed from undistorted positions" in flat and "fronto-parallel" in flat and "L x f / Z" in flat
 
 
 @pytest.mark.parametrize(("argv", "match"), [
@@ -35,6 +37,8 @@ def test_help_states_units(capsys):
      "--reference-length-mm.*'-3'"),
     (["measure", "--left", "x.avi", "--out", "o.jsonl", "--reference-length-mm", "nan"],
      "--reference-length-mm.*'nan'"),
+    (["measure", "--left", "x.avi", "--out", "o.jsonl", "--working-distance-mm", "0"],
+     "--working-distance-mm.*'0'"),
     (["measure", "--left", "x.avi", "--out", "o.jsonl", "--markers", "3"], "--markers.*'3'"),
     (["measure", "--left", "x.avi", "--out", "o.jsonl", "--markers", "2,2"], "--markers.*'2,2'"),
     (["measure", "--left", "x.avi", "--out", "o.jsonl", "--plot", "p.jpg"], "--plot.*png"),
@@ -63,7 +67,18 @@ def test_source_and_option_errors_exit_2_naming_the_problem(capsys, tmp_path):
         (["--left", str(tmp_path / "none" / "*.png")], r"none/\*\.png.*matches no file"),
         (["--sbs", _pngs(tmp_path / "odd", 2, w=65), "--rig", str(tmp_path)], "width 65 px is odd"),
         (["--left", _pngs(tmp_path / "a", 2), "--right", _pngs(tmp_path / "b", 2)], "needs a calibrated rig"),
-        (["--left", _pngs(tmp_path / "c", 2), "--rig", str(tmp_path)], "--rig is for stereo"),
+        (["--left", _pngs(tmp_path / "c", 2), "--rig", str(tmp_path)], "missing camera model file.*left.cameramodel"),
+        # mono --reference-length-mm needs the scale: the camera model and the working distance
+        (["--left", "x.avi", "--reference-length-mm", "40"],
+         "missing --rig DIR .* and --working-distance-mm Z"),
+        (["--left", "x.avi", "--reference-length-mm", "40", "--rig", str(tmp_path)],
+         "fronto-parallel.*missing --working-distance-mm Z"),
+        (["--left", "x.avi", "--reference-length-mm", "40", "--working-distance-mm", "60"],
+         "missing --rig DIR \\(the camera model"),
+        (["--left", "x.avi", "--working-distance-mm", "60"], "only used with --reference-length-mm"),
+        (["--sbs", "x.avi", "--rig", str(tmp_path), "--working-distance-mm", "60"],
+         "--working-distance-mm is for mono"),
+        (["--left", "x.avi", "--reference-length-mm", "40", "--reference-length-px", "700"], "not both"),
         (["--sbs", "x.avi", "--left", "y.avi"], "--sbs excludes"),
         (["--right", "y.avi"], "--right needs --left"),
         (["--sbs", _pngs(tmp_path / "d", 2), "--rig", str(tmp_path / "norig")], "norig"),

@@ -77,7 +77,12 @@ def test_stereo_tare_reference_and_statuses(still_stereo):
 @pytest.mark.parametrize(("kwargs", "match"), [
     (dict(tare_frames=0), "tare_frames"),
     (dict(tare_frames=2.5), "tare_frames"),
-    (dict(reference_length_mm=40.0), "reference_length_mm needs a calibrated rig"),
+    (dict(reference_length_mm=40.0), r"missing camera .* and working_distance_mm"),
+    (dict(reference_length_mm=40.0, working_distance_mm=60.0), r"missing camera \(the camera model"),
+    (dict(working_distance_mm=60.0), "working_distance_mm only serves"),
+    (dict(working_distance_mm=-1.0), "working_distance_mm must be a positive length"),
+    (dict(reference_length_mm=40.0, reference_length_px=700.0), "not both"),
+    (dict(camera="left.cameramodel"), "camera must be a MonoCamera"),
     (dict(reference_length_px=-1.0), "reference_length_px"),
     (dict(markers=(1, 1)), "markers"),
     (dict(markers=(-1, 2)), "markers"),
@@ -97,3 +102,49 @@ def test_mono_given_reference_length_px_needs_no_tare():
     assert [r.status for r in recs] == ["ok"] * 3
     for r in recs:  # the strain follows the given reference: -1/1.01 + 1 = -0.99 %
         assert r.strain == pytest.approx(1 / 1.01 - 1, abs=5 * r.strain_sigma + 2e-5)
+
+
+def test_mono_camera_undistorts_to_the_ideal_pinhole(tmp_path):
+    """MonoCamera: the renderer's distorted projections -> f X / Z + c of the pinhole with f = (fx + fy) / 2."""
+    from service.pipeline import MonoCamera
+    rig = SyntheticRig.endoscope()                                       # k1 = -0.12, fy = 1.0005 fx
+    rig.write_cameramodels(tmp_path)
+    (tmp_path / "right.cameramodel").unlink()                            # mono reads the left model only
+    cam = MonoCamera.load(tmp_path)
+    assert cam.imagersize == (1280, 1024)
+    left = rig.left
+    assert cam.focal_px == pytest.approx(0.5 * (left.fx_px + left.fy_px))
+    rng = np.random.default_rng(4)
+    p = np.column_stack([rng.uniform(-25, 25, 50), rng.uniform(-20, 20, 50), rng.uniform(50, 80, 50)])
+    q, _ = rig.project(p)
+    ideal = cam.focal_px * p[:, :2] / p[:, 2:3] + [left.cx_px, left.cy_px]
+    assert np.max(np.abs(q - ideal)) > 5.0                               # the distortion is real (px)
+    assert np.max(np.abs(cam.undistort_px(q) - ideal)) < 1e-6            # px
+    cam.check_image_size(1280, 1024, source="v")
+    with pytest.raises(InputError, match=r"v: view size 640x512 px does not match the camera model \(1280x1024"):
+        cam.check_image_size(640, 512, source="v")
+    with pytest.raises(InputError, match="missing camera model file.*left.cameramodel"):
+        MonoCamera.load(_empty(tmp_path))
+
+
+def _empty(tmp_path):
+    d = tmp_path / "empty"
+    d.mkdir()
+    return d
+
+
+def test_mono_reference_length_mm_is_l_f_over_z(tmp_path):
+    """Pipeline(camera=, reference_length_mm=L, working_distance_mm=Z) on a fronto-parallel still suture at Z:
+    reference L f / Z px, strain 0 within the noise from the first frame (no tare), records carry L."""
+    from service.pipeline import MonoCamera
+    sc = preset("paper", rig=SMALL, n_frames=3, seed=2, depth_mm=60.0)
+    SMALL.write_cameramodels(tmp_path)
+    cam = MonoCamera.load(tmp_path)
+    pipe = Pipeline(camera=cam, reference_length_mm=40.0, working_distance_mm=60.0, tare_frames=5)
+    assert pipe.reference == pytest.approx(40.0 * cam.focal_px / 60.0)
+    recs = [pipe.process(f) for f, _ in _frames(sc, 3, stereo=False)]
+    assert [r.status for r in recs] == ["ok"] * 3
+    for r in recs:   # noise (5 sigma) + the markers' systematic band-centre offset, 2 x 0.02 px
+        assert abs(r.strain) < 5 * r.strain_sigma + 2 * 0.02 / pipe.reference
+        assert r.reference_length_mm == 40.0
+    assert "px (undistorted)" in pipe.summary().describe()
