@@ -116,8 +116,9 @@ class StrainRecord:
     segment_strains : tuple of (float or None) or None
         Strain of each segment between consecutive markers (fraction).
     length_mm, reference_length_mm : float or None
-        Current and reference length between the outermost tracked markers (mm; in mono mode the
-        reference is in px and reported only through ``visible_strain``).
+        Current and reference length between the tracked markers (mm). Mono mode: ``length_mm`` is
+        null and ``reference_length_mm`` is the given ``--reference-length-mm`` (converted to px with the
+        working distance) or null (a px reference from tare frames, reported only through ``visible_strain``).
     angle_deg : float or None
         Angle between the suture and the left image plane (degrees).
     markers_mm : tuple of (x, y, z) or None
