@@ -6,8 +6,9 @@ or one-point with one end fixed), ``markers_px`` the markers as measured in sour
 camera's model (:class:`MonoCamera`, ``measure --left SRC --rig DIR``) the strain is computed from the marker
 positions *undistorted* to an ideal pinhole (the model's principal point, square pixels of focal
 ``(fx + fy) / 2``), so lens distortion does not read as strain; ``markers_px`` stays as measured (distorted).
-Without it, distortion is not corrected (logged once): on the ``paper`` preset (k1 = -0.12) it adds ~2.5 % of the
-strain itself to the error (two-point, span 40 mm centred on the axis; 0.01 % at 0.4 %). A reference length in mm (``reference_length_mm``) needs the camera model and the
+Without it, distortion is not corrected (logged once): on the ``paper`` preset (k1 = -0.12; two-point, span
+40 mm centred on the axis) it adds ~2.5 % of the strain itself to the error (0.01 % at 0.4 %). A reference length
+in mm (``reference_length_mm``) needs the camera model and the
 working distance ``Z`` of a fronto-parallel suture: reference px = ``L * f / Z``.
 
 Stereo mode (a :class:`stereo.rig.Rig`): one tracker per view and a
