@@ -143,6 +143,11 @@ class MonoObservation:
         (tare) must re-tare when it changes.
     channel : int
         Colour channel used (0, 1, 2 = B, G, R); -1 when none.
+    marker_lengths_px : (N,) float64
+        Fitted length of each marker band along the suture, px (the band runs from ``markers_px - L/2 d`` to
+        ``markers_px + L/2 d``; ``markers_px`` is the centre of the band IN THE IMAGE). Under perspective the image
+        centre of an oblique band is not the projection of its 3D centre; a stereo consumer corrects that with
+        these lengths and the 3D line (``stereo.geometry.band_centre_correction``). Empty when unknown.
     """
 
     status: str
@@ -155,6 +160,7 @@ class MonoObservation:
     straightness_px: float = float("nan")
     epoch: int = 0
     channel: int = -1
+    marker_lengths_px: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
 
     @property
     def ok(self) -> bool:
@@ -263,7 +269,7 @@ class SutureTracker:
         return MonoObservation("lost", reason, epoch=self._epoch)
 
     def _observation(self, trk: _Track, s_m: NDArray[np.float64], ids: NDArray[np.int64],
-                     sigma: NDArray[np.float64]) -> MonoObservation:
+                     sigma: NDArray[np.float64], lengths: NDArray[np.float64]) -> MonoObservation:
         fit = trk.fit
         pts = fit.line.points(s_m)
         lp = fit.line.line_px()
@@ -274,7 +280,8 @@ class SutureTracker:
         if fit.sag_px > self.config.slack_sag_px:
             status, reason = "slack", f"suture not straight: sag {fit.sag_px:.1f} px > {self.config.slack_sag_px} px"
         return MonoObservation(status, reason, pts.astype(np.float64), ids.astype(np.int64), sigma, lp, u,
-                               fit.straightness_px, self._epoch, trk.chan.index)
+                               fit.straightness_px, self._epoch, trk.chan.index,
+                               np.asarray(lengths, dtype=np.float64).copy())
 
     def _measure_markers(self, img: NDArray[np.uint8], chan: ChannelChoice, line: Centreline,
                          s0: float, s1: float, half_width: int, length_px: float,
@@ -458,7 +465,7 @@ class SutureTracker:
         self._track = _Track(line_chan, chan, fit, s_m, ids, length, half_width, template, np.zeros(n), mlen)
         log.debug("acquired %d markers, channel %d invert %s width %.1f px length %.1f px", n, chan.index,
                   chan.invert, width, length)
-        return self._observation(self._track, s_m, ids, sigma)
+        return self._observation(self._track, s_m, ids, sigma, mlen)
 
     # ------------------------------------------------------------------------------------------ tracking
     def _track_frame(self, img: NDArray[np.uint8]) -> MonoObservation:
@@ -514,4 +521,4 @@ class SutureTracker:
         lengths = np.where(ok, mlen, trk.lengths)
         self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, trk.half_width, trk.template, vel,
                              lengths)
-        return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok])
+        return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok], lengths[ok])

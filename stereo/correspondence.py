@@ -54,8 +54,55 @@ class Correspondence:
     unmatched_right: NDArray[np.int64]
 
 
+def _others(n: int, idx: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Indices in ``range(n)`` not in ``idx``."""
+    keep = np.ones(n, dtype=bool)
+    keep[idx] = False
+    return np.flatnonzero(keep).astype(np.int64)
+
+
 def _empty_int() -> NDArray[np.int64]:
     return np.zeros(0, dtype=np.int64)
+
+
+def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, n_sigma, floor_px, min_pairs,
+                      max_depth_mm, prior_pairs, ids_left, ids_right) -> Correspondence | None:
+    """The previous frame's pairing, when it still holds for all of the smaller view's markers.
+
+    It is then the answer of the full search too (no hypothesis has more pairs, and a tie is resolved by the
+    previous frame's identities, which only this hypothesis matches entirely), at a fraction of the cost.
+    """
+    nl, nr = len(xy_left), len(xy_right)
+    right_of = {int(a): int(b) for a, b in prior_pairs}
+    pos_r = {int(v): j for j, v in enumerate(np.asarray(ids_right).tolist())}
+    il, ir = [], []
+    for i, v in enumerate(np.asarray(ids_left).tolist()):
+        j = pos_r.get(right_of.get(int(v), -1))
+        if j is not None:
+            il.append(i)
+            ir.append(j)
+    if len(il) < max(min_pairs, min(nl, nr)):
+        return None
+    il_a, ir_a = np.asarray(il, dtype=np.int64), np.asarray(ir, dtype=np.int64)
+    step = np.diff(ir_a)
+    if not (np.all(step == 1) or np.all(step == -1)):
+        return None
+    d_px = epipolar_distance_px(rig, xy_left[il_a], xy_right[ir_a])
+    thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[il_a], np.asarray(sigma_right_px)[ir_a])
+    v0 = np.concatenate([xy_left[il_a], np.ones((len(il_a), 1))], axis=-1)
+    v1 = np.concatenate([xy_right[ir_a], np.ones((len(il_a), 1))], axis=-1)
+    Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
+    X = mrcal.triangulate_lindstrom(v0, v1, Rt01=Rt01)
+    z_r = X @ rig.T_right_left[2, :3] + rig.T_right_left[2, 3]
+    if not (np.all(d_px < thr) and np.all((X[:, 2] > 0) & (X[:, 2] < max_depth_mm) & (z_r > 0)
+                                            & (z_r < max_depth_mm))):
+        return None
+    ul = _others(nl, il_a)
+    ur = _others(nr, ir_a)
+    reason = ""
+    if len(ul) or len(ur):
+        reason = f"markers seen in one view only: left {ul.tolist()}, right {ur.tolist()} (indices)"
+    return Correspondence("ok", reason, il_a, ir_a, bool(len(step) and step[0] < 0), d_px, ul, ur)
 
 
 def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float64],
@@ -97,6 +144,12 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
     if nl < min_pairs or nr < min_pairs:
         return Correspondence("mismatch", f"too few markers to match (left {nl}, right {nr}; need {min_pairs})",
                               _empty_int(), _empty_int(), False, np.zeros(0), np.arange(nl), np.arange(nr))
+    if prior_pairs and ids_left is not None and ids_right is not None:
+        fast = _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
+                                 floor_px=floor_px, min_pairs=min_pairs, max_depth_mm=max_depth_mm,
+                                 prior_pairs=prior_pairs, ids_left=ids_left, ids_right=ids_right)
+        if fast is not None:
+            return fast
     # all pairs at once: epipolar distance and depth
     d_px = epipolar_distance_px(rig, xy_left[:, None, :], xy_right[None, :, :])
     thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[:, None], np.asarray(sigma_right_px)[None, :])
@@ -151,8 +204,8 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
     _, _, rev, il, ir = chosen
     order = np.argsort(il)
     il, ir = il[order].astype(np.int64), ir[order].astype(np.int64)
-    ul = np.setdiff1d(np.arange(nl), il).astype(np.int64)
-    ur = np.setdiff1d(np.arange(nr), ir).astype(np.int64)
+    ul = _others(nl, il)
+    ur = _others(nr, ir)
     reason = ""
     if len(ul) or len(ur):
         reason = f"markers seen in one view only: left {ul.tolist()}, right {ur.tolist()} (indices)"

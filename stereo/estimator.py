@@ -31,19 +31,24 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import mrcal
 import numpy as np
 from numpy.typing import NDArray
+from scipy import stats
 
 from mono_core.errors import InputError
+
+from stereo import adjust as adj
 from stereo import geometry as geo
 from stereo.correspondence import match_markers
 from stereo.rig import Rig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StereoMeasurement", "StereoStrainEstimator", "METHODS"]
+__all__ = ["StereoMeasurement", "StereoStrainEstimator", "METHODS", "STRAIN_ESTIMATORS"]
 
 METHODS = ("auto", "points", "line")
+STRAIN_ESTIMATORS = ("fit", "chord")
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,6 +83,18 @@ class StereoMeasurement:
     segment_lengths_mm: NDArray[np.float64] | None = None
     line_sin_angle: float | None = None
     length_sigma_mm: float | None = None
+    band_length_mm: float | None = None
+
+
+_CHI2_CACHE: dict[tuple[int, float], float] = {}
+
+
+def _chi2_limit(dof: int, n_sigma: float) -> float:
+    """Chi-square quantile with the two-sided tail probability of ``n_sigma`` for a normal variable."""
+    key = (dof, n_sigma)
+    if key not in _CHI2_CACHE:
+        _CHI2_CACHE[key] = float(stats.chi2.isf(2.0 * stats.norm.sf(n_sigma), dof))
+    return _CHI2_CACHE[key]
 
 
 def _direction(obs: Any, q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -87,15 +104,20 @@ def _direction(obs: Any, q: NDArray[np.float64]) -> NDArray[np.float64]:
     return d / np.linalg.norm(d)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _Solution:
     method: str
     X: NDArray[np.float64]          # (M, 3)
-    length_mm: float
+    length_mm: float                # outermost chord
     length_sigma_mm: float
-    residual_px: float
-    direction: NDArray[np.float64]  # (3,)
+    direction: NDArray[np.float64]  # (3,) unit, first -> last marker
     sin_angle: float
+    s: NDArray[np.float64]          # (M,) abscissae along direction, mm
+    cov_s: NDArray[np.float64]      # (M, M)
+    seg_var: NDArray[np.float64]    # (M-1,) variance of each segment length, mm^2
+    P0: NDArray[np.float64] | None = None  # line method: the line's point nearest the left camera centre
+    gain: Any = None                # points: (M, 3, 4) dX/dobs; line: the adjust.LineSolution
+    cov_X: NDArray[np.float64] | None = None  # points: (M, 3, 3)
 
 
 class StereoStrainEstimator:
@@ -135,11 +157,12 @@ class StereoStrainEstimator:
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
-                 method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.05,
-                 calibration_sigma_px: float = 0.0,
+                 method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.005,
+                 perp_floor_px: float = 0.03, calibration_sigma_px: float = 0.0,
+                 strain_estimator: str = "fit", band_correction: bool = True,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
-                 n_iter: int = 3) -> None:
+                 n_iter: int = 2) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
@@ -152,7 +175,17 @@ class StereoStrainEstimator:
             raise InputError(f"perp_sigma_px must be > 0, got {perp_sigma_px!r}")
         if not calibration_sigma_px >= 0:
             raise InputError(f"calibration_sigma_px must be >= 0, got {calibration_sigma_px!r}")
+        if strain_estimator not in STRAIN_ESTIMATORS:
+            raise InputError(f"strain_estimator must be one of {STRAIN_ESTIMATORS}, got {strain_estimator!r}")
+        if not perp_floor_px >= 0:
+            raise InputError(f"perp_floor_px must be >= 0, got {perp_floor_px!r}")
         self.rig = rig
+        self.strain_estimator = strain_estimator
+        self.band_correction = bool(band_correction)
+        self.perp_floor_px = float(perp_floor_px)
+        self._R = np.ascontiguousarray(rig.T_right_left[:3, :3])
+        self._t = np.ascontiguousarray(rig.T_right_left[:3, 3])
+        self._Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
         self.tare_frames = max(int(tare_frames), 1)
         self.reference_length_mm = None if reference_length_mm is None else float(reference_length_mm)
         self.method = method
@@ -215,74 +248,143 @@ class StereoStrainEstimator:
         return self._ref(self._ref3d, key), self._ref_count.get(key, 0)
 
     # ------------------------------------------------------------------ solvers
-    def _infos(self, obs_sig: NDArray[np.float64], d: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
+    def _sigmas(self, obs_sig: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         obs_sig = np.maximum(obs_sig, self.sigma_floor_px)
-        sa = np.hypot(obs_sig, self.calibration_sigma_px)
-        sp = np.hypot(obs_sig if self.perp_sigma_px is None else np.full_like(obs_sig, self.perp_sigma_px),
-                      self.calibration_sigma_px)
-        return geo.information_matrices(np.broadcast_to(d, obs_sig.shape + (2,)), sa, sp), sa, sp
+        sp = (np.maximum(obs_sig, self.perp_floor_px) if self.perp_sigma_px is None
+              else np.full_like(obs_sig, self.perp_sigma_px))
+        return np.hypot(obs_sig, self.calibration_sigma_px), np.hypot(sp, self.calibration_sigma_px)
 
-    def _solve_batch(self, method: str, ql, qr, xyl, xyr, infl, infr, X_seed):
-        """Markers (B, M, 3) for a batch of observation sets; also the line conditioning (B,)."""
-        rig = self.rig
+    def _solve(self, method: str, xyl, xyr, Sl, Sr, X_seed, *, n_iter: int,
+               line: tuple | None = None, done: _Solution | None = None) -> _Solution | None:
+        """Markers by ``method`` from a seed (points: per-point GN; line: joint line + abscissae GN, started
+        from ``line`` = (P0, D, s) when given, else from the two image-line planes)."""
+        R, t = self._R, self._t
         if method == "points":
-            X = geo.triangulate_points(rig, ql, qr, xy_left=xyl, xy_right=xyr, info_left=infl, info_right=infr,
-                                       n_iter=self.n_iter)
-            return X, np.full(X.shape[0], np.nan), None
-        nl = geo.fit_plane_normal(xyl)
-        nr = geo.fit_plane_normal(xyr)
-        P0, D, sin_a = geo.suture_line_3d(rig, nl, nr)
-        s0 = np.sum((X_seed[None] - P0[:, None, :]) * D[:, None, :], axis=-1)
-        s = geo.triangulate_on_line(rig, ql, qr, P0=P0, D=D, s0=s0, info_left=infl, info_right=infr,
-                                    n_iter=self.n_iter)
-        return P0[:, None, :] + s[..., None] * D[:, None, :], sin_a, D
-
-    def _solution(self, method: str, ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr,
-                  X_seed, Jl_xy, Jr_xy) -> _Solution | None:
-        """Solve with ``method`` and propagate the chord's sigma (``J*_xy``: (M, 2, 2) d(xy)/d(q))."""
-        rig = self.rig
-        m = len(ql)
-        # perturbation batch: for the points method only the outermost markers move the chord
-        movers = [0, m - 1] if method == "points" else list(range(m))
-        h = 1e-3
-        nl_ = np.array([-dl[1], dl[0]])
-        nr_ = np.array([-dr[1], dr[0]])
-        pert = [(None, None, None, 0.0)]
-        for i in movers:
-            pert += [("l", i, dl, sal[i]), ("l", i, nl_, spl[i]), ("r", i, dr, sar[i]), ("r", i, nr_, spr[i])]
-        B = len(pert)
-        QL = np.repeat(ql[None], B, 0)
-        QR = np.repeat(qr[None], B, 0)
-        XYL = np.repeat(xyl[None], B, 0)
-        XYR = np.repeat(xyr[None], B, 0)
-        for b, (view, i, u, _) in enumerate(pert[1:], start=1):
-            if view == "l":
-                QL[b, i] += h * u
-                XYL[b, i] += h * Jl_xy[i] @ u
-            else:
-                QR[b, i] += h * u
-                XYR[b, i] += h * Jr_xy[i] @ u
-        INFL = np.broadcast_to(infl, (B,) + infl.shape)
-        INFR = np.broadcast_to(infr, (B,) + infr.shape)
-        X, sin_a, D = self._solve_batch(method, QL, QR, XYL, XYR, INFL, INFR, X_seed)
-        if not np.all(np.isfinite(X)):
-            return None
-        L = np.linalg.norm(X[:, -1] - X[:, 0], axis=-1)
-        sig = np.array([p[3] for p in pert[1:]])
-        var_L = float(np.sum(((L[1:] - L[0]) / h * sig) ** 2))
-        X0 = X[0]
-        # reprojection residual
-        R_rl = rig.T_right_left[:3, :3]
-        t_rl = rig.T_right_left[:3, 3]
-        pl, _ = geo.project(rig.left, X0)
-        pr, _ = geo.project(rig.right, X0 @ R_rl.T + t_rl)
-        res = float(np.sqrt(np.mean(np.concatenate([np.sum((pl - ql) ** 2, -1), np.sum((pr - qr) ** 2, -1)]))))
-        if D is None:
-            c = X0 - X0.mean(0)
-            direction = np.linalg.svd(c)[2][0]
+            if done is None:
+                X, C, G = adj.adjust_points(R, t, X_seed, xyl, xyr, Sl, Sr, n_iter=n_iter)
+            else:  # X_seed already updated to first order; keep the covariance and gain
+                X, C, G = X_seed, done.cov_X, done.gain
+            if not (float(X[:, 2].min()) > 0 and float((X @ R[2]).min()) + t[2] > 0):  # NaN fails too
+                return None
+            u = X[-1] - X[0]
+            D = u / np.linalg.norm(u)  # abscissae along the chord (collinear markers)
+            s = X @ D
+            cov_s = np.diag(np.einsum("i,kij,j->k", D, C, D))
+            uc = u / np.linalg.norm(u)
+            var_chord = float(uc @ (C[0] + C[-1]) @ uc)
+            seg_var = np.einsum("i,kij,j->k", D, C, D)
+            seg_var = seg_var[:-1] + seg_var[1:]
+            return _Solution("points", X, float(np.linalg.norm(u)), math.sqrt(var_chord), D, float("nan"), s,
+                             cov_s, seg_var, gain=G, cov_X=C)
+        if line is None:
+            nl = geo.fit_plane_normal(xyl)
+            nr = geo.fit_plane_normal(xyr)
+            P0, D, sin_a = geo.suture_line_3d(self.rig, nl, nr)
+            if not float(sin_a) > self.min_line_sin:
+                return None
+            if D @ (X_seed[-1] - X_seed[0]) < 0:
+                D = -D
+            s0 = (X_seed - P0) @ D
+            sol = adj.adjust_line(R, t, P0, D, s0, xyl, xyr, Sl, Sr, n_iter=n_iter)
         else:
-            direction = D[0]
-        return _Solution(method, X0, float(L[0]), math.sqrt(var_L), res, direction, float(sin_a[0]))
+            sol, sin_a = line
+        X = sol.P0 + sol.s[:, None] * sol.D
+        if not (float(X[:, 2].min()) > 0 and float((X @ R[2]).min()) + t[2] > 0):
+            return None
+        cs = sol.cov_s
+        var_chord = float(cs[0, 0] + cs[-1, -1] - 2.0 * cs[0, -1])
+        k = np.arange(len(X) - 1)
+        seg_var = cs[k, k] + cs[k + 1, k + 1] - 2.0 * cs[k, k + 1]
+        return _Solution("line", X, float(abs(sol.s[-1] - sol.s[0])), math.sqrt(max(var_chord, 0.0)), sol.D,
+                         float(sin_a), sol.s, cs, seg_var, sol.P0, gain=sol)
+
+    def _band_corrections(self, sol: _Solution, len_l, len_r, Jql, Jqr):
+        """xy corrections (band image centre -> projection of the 3D centre) for both views, or None."""
+        X, D = sol.X, sol.direction
+        R, t = self._R, self._t
+        Xr = X @ R.T + t
+        Dr = R @ D
+        # the 3D band length: image length / local scale (px per mm along the suture), median over markers/views
+        scale_l = np.linalg.norm(Jql @ (adj.pinhole_jacobian(X)[1] @ D)[..., None], axis=(1, 2))
+        scale_r = np.linalg.norm(Jqr @ (adj.pinhole_jacobian(Xr)[1] @ Dr)[..., None], axis=(1, 2))
+        ell = np.concatenate([len_l / scale_l, len_r / scale_r])
+        ell = ell[np.isfinite(ell) & (ell > 0)]
+        if ell.size == 0:
+            return None
+        ell = np.sort(ell)
+        m = ell.size // 2
+        h = 0.5 * float(ell[m] if ell.size % 2 else 0.5 * (ell[m - 1] + ell[m]))
+        bl = adj.band_centre_bias_px(self.rig.left, X, D, h)
+        br = adj.band_centre_bias_px(self.rig.right, Xr, Dr, h)
+        return np.linalg.solve(Jql, bl[..., None])[..., 0], np.linalg.solve(Jqr, br[..., None])[..., 0], 2.0 * h
+
+    def _uniformity_gate(self, sol: _Solution, ids, n0: int) -> str | None:
+        """Reason when the markers are not uniformly spaced relative to the reference, else None.
+
+        Tension is the same along a free thread, so the abscissae ``s_k`` must be an affine function of the
+        reference abscissae ``r_k``. The residuals ``e = (I - P) s`` of that fit (``P`` projects on
+        ``span(1, r)``) have covariance ``(I - P) C_s (I - P)^T``; their chi-square (``M - 2`` dof) must stay
+        below the two-sided ``segment_gate_n_sigma`` quantile. A marker mislocalised along the epipolar direction
+        passes the epipolar test but fails this one.
+        """
+        r = self._ref_abscissae(ids)
+        if r is None:
+            return None
+        m = len(r)
+        A = np.stack([np.ones(m), r], axis=1)
+        Q = np.eye(m) - A @ np.linalg.solve(A.T @ A, A.T)
+        e = Q @ sol.s
+        C = Q @ sol.cov_s @ Q.T * (1.0 + (1.0 / n0 if n0 else 0.0))
+        chi2 = float(e @ np.linalg.pinv(C, rcond=1e-10, hermitian=True) @ e)
+        lim = _chi2_limit(m - 2, self.segment_gate_n_sigma)
+        if chi2 <= lim:
+            return None
+        k = int(np.argmax(np.abs(e) / np.sqrt(np.maximum(np.diag(C), 1e-30))))
+        return (f"markers not uniformly spaced: chi-square {chi2:.1f} > {lim:.1f} ({m - 2} dof, "
+                f"{self.segment_gate_n_sigma:g} sigma); worst marker id {int(ids[k])} off by {1e3 * e[k]:.1f} um "
+                "along the suture: a marker mislocalised in one view?")
+
+    def _ref_abscissae(self, ids) -> NDArray[np.float64] | None:
+        """Reference abscissae of markers ``ids`` relative to the first (mm), or None when not all known."""
+        r = [0.0]
+        for k in ids[1:]:
+            v, _ = self._ref_length((int(ids[0]), int(k)))
+            if v is None:
+                return None
+            r.append(v)
+        return np.asarray(r)
+
+    def _sigma_key(self, ids):
+        """Sort key for ``method="auto"``: the strain sigma the solution would give (reference ~ itself)."""
+        def key(sol: _Solution) -> float:
+            if self.strain_estimator == "chord":
+                return sol.length_sigma_mm / sol.length_mm
+            sc = sol.s - sol.s.mean()
+            c = sc / float(sc @ sc) * float(np.ptp(sol.s))
+            return float(c @ sol.cov_s @ c) / float(np.ptp(sol.s)) ** 2
+        return key
+
+    def _residual_px(self, X, xyl, xyr, Jql, Jqr) -> float:
+        pred, _ = adj.point_jacobians(self._R, self._t, X)
+        rl = (Jql @ (pred[:, :2] - xyl)[..., None])[..., 0]
+        rr = (Jqr @ (pred[:, 2:] - xyr)[..., None])[..., 0]
+        return float(np.sqrt(np.mean(np.concatenate([np.sum(rl ** 2, -1), np.sum(rr ** 2, -1)]))))
+
+    def _strain_of(self, sol: _Solution, ids, L0: float, n0: int) -> tuple[float, float] | None:
+        """Strain and its sigma with the configured estimator; None when the reference is incomplete."""
+        if self.strain_estimator == "chord":
+            strain = sol.length_mm / L0 - 1.0
+            var = (sol.length_sigma_mm / L0) ** 2
+        else:
+            r = self._ref_abscissae(ids)
+            if r is None:
+                return None
+            rc = r - r.mean()
+            c = rc / float(rc @ rc)
+            strain = float(c @ sol.s) - 1.0
+            var = float(c @ sol.cov_s @ c)
+        var *= 1.0 + (1.0 / n0 if n0 else 0.0)  # the tare reference is a mean of n0 such measurements
+        return float(strain), math.sqrt(var)
 
     # ------------------------------------------------------------------ main entry
     def update(self, obs_left: Any, obs_right: Any, t_s: float) -> StereoMeasurement:
@@ -338,8 +440,8 @@ class StereoStrainEstimator:
         if len(ql_all) < 2 or len(qr_all) < 2:
             return StereoMeasurement("lost", f"fewer than 2 markers (left {len(ql_all)}, right {len(qr_all)})", t_s)
 
-        xyl_all = geo.unproject_xy(self.rig.left, ql_all)
-        xyr_all = geo.unproject_xy(self.rig.right, qr_all)
+        xyl_all, Jql_all = adj.undistort_with_jacobian(self.rig.left, ql_all)
+        xyr_all, Jqr_all = adj.undistort_with_jacobian(self.rig.right, qr_all)
         corr = match_markers(self.rig, xyl_all, xyr_all, sig_l, sig_r, n_sigma=self.epipolar_n_sigma,
                              floor_px=self.epipolar_floor_px, prior_pairs=self._prior_pairs,
                              ids_left=ids_l, ids_right=ids_r)
@@ -348,33 +450,47 @@ class StereoStrainEstimator:
         il, ir = corr.idx_left, corr.idx_right
         ql, qr = ql_all[il], qr_all[ir]
         xyl, xyr = xyl_all[il], xyr_all[ir]
+        Jql, Jqr = Jql_all[il], Jqr_all[ir]
         ids = ids_l[il]
         dl = _direction(obs_left, ql)
         dr = _direction(obs_right, qr)  # right markers are in left order now
         if corr.reversed:
             dr = _direction(None, qr)
-        infl, sal, spl = self._infos(sig_l[il], dl)
-        infr, sar, spr = self._infos(sig_r[ir], dr)
-        # Jacobians d(xy)/d(q) for first-order undistortion of perturbations
-        one = np.ones((len(xyl), 1))
-        jl = np.linalg.inv(geo.project(self.rig.left, np.concatenate([xyl, one], 1))[1][..., :2])
-        jr = np.linalg.inv(geo.project(self.rig.right, np.concatenate([xyr, one], 1))[1][..., :2])
-
-        sol_pts = self._solution("points", ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr, None, jl, jr)
+        sal, spl = self._sigmas(sig_l[il])
+        sar, spr = self._sigmas(sig_r[ir])
+        Sl = adj.whitening(Jql, dl, sal, spl)
+        Sr = adj.whitening(Jqr, dr, sar, spr)
+        v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
+        v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
+        X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
+        if not np.all(np.isfinite(X0)) or not np.all(X0[:, 2] > 0):
+            return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
+        methods = ("points",) if self.method == "points" else ("line",) if self.method == "line" else ("points", "line")
+        sol_pts = self._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=1)
         if sol_pts is None:
             return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
-        sol = sol_pts
-        if self.method in ("auto", "line") and len(ql) >= 2:
-            nl = geo.fit_plane_normal(xyl)
-            nr = geo.fit_plane_normal(xyr)
-            _, _, sin_a = geo.suture_line_3d(self.rig, nl, nr)
-            if float(sin_a) > self.min_line_sin:
-                sol_line = self._solution("line", ql, qr, xyl, xyr, dl, dr, sal, spl, sar, spr, infl, infr,
-                                          sol_pts.X, jl, jr)
-                if sol_line is not None and (self.method == "line" or sol_line.length_sigma_mm < sol_pts.length_sigma_mm):
-                    sol = sol_line
-            elif self.method == "line":
-                log.debug("line method ill-conditioned (sin %.3g); using points", float(sin_a))
+        sol_line = self._solve("line", xyl, xyr, Sl, Sr, sol_pts.X, n_iter=self.n_iter) if "line" in methods else None
+        if self.method == "line" and sol_line is None:
+            log.debug("line method ill-conditioned; using points")
+        band_mm = None
+        len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
+        len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
+        if self.band_correction and len_l.shape == (len(ql_all),) and len_r.shape == (len(qr_all),):
+            corr_xy = self._band_corrections(sol_line or sol_pts, len_l[il], len_r[ir], Jql, Jqr)
+            if corr_xy is not None:
+                # first-order update of both solutions (the correction is ~0.1 px; the gain is dtheta/dobs)
+                xyl, xyr = xyl - corr_xy[0], xyr - corr_xy[1]
+                band_mm = corr_xy[2]
+                dX = -(sol_pts.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
+                sol_pts = self._solve("points", xyl, xyr, Sl, Sr, sol_pts.X + dX, n_iter=0, done=sol_pts)
+                if sol_line is not None:
+                    sol_line = self._solve("line", xyl, xyr, Sl, Sr, None, n_iter=0,
+                                           line=(sol_line.gain.shifted(-corr_xy[0], -corr_xy[1]), sol_line.sin_angle))
+        sols = {"points": sol_pts}
+        if sol_line is not None:
+            sols["line"] = sol_line
+        cand = [sols[m] for m in methods if m in sols]
+        sol = cand[0] if len(cand) == 1 else min(cand, key=self._sigma_key(ids))
         self._prior_pairs = {(int(a), int(b)) for a, b in zip(ids, ids_r[ir])}
 
         X = sol.X
@@ -382,9 +498,9 @@ class StereoStrainEstimator:
         poly = float(np.sum(seg))
         angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
         common = dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=ql,
-                      markers_px_right=qr, residual_px=sol.residual_px, method=sol.method, marker_ids=ids,
-                      polyline_length_mm=poly, segment_lengths_mm=seg, line_sin_angle=sol.sin_angle,
-                      length_sigma_mm=sol.length_sigma_mm)
+                      markers_px_right=qr, residual_px=self._residual_px(X, xyl, xyr, Jql, Jqr), method=sol.method,
+                      marker_ids=ids, polyline_length_mm=poly, segment_lengths_mm=seg,
+                      line_sin_angle=sol.sin_angle, length_sigma_mm=sol.length_sigma_mm, band_length_mm=band_mm)
         reason = "; ".join(r for r in (note, corr.reason) if r)
 
         # reference collection (tare frames; also the visible-strain references)
@@ -413,9 +529,11 @@ class StereoStrainEstimator:
             return StereoMeasurement("lost", f"outermost markers (ids {key[0]}, {key[1]}) are not in the tare "
                                      "reference; re-tare", **common)
         common["reference_length_mm"] = L0
-        strain = sol.length_mm / L0 - 1.0
-        var_L0 = sol.length_sigma_mm ** 2 / n0 if n0 else 0.0
-        sigma = math.sqrt(sol.length_sigma_mm ** 2 + (sol.length_mm / L0) ** 2 * var_L0) / L0
+        got = self._strain_of(sol, ids, L0, n0)
+        if got is None:
+            return StereoMeasurement("lost", f"markers {ids.tolist()} are not all in the tare reference; re-tare",
+                                     **common)
+        strain, sigma = got
         if not sigma <= self.max_sigma_strain:
             return StereoMeasurement("lost", f"strain too uncertain (sigma {sigma:.4g} > {self.max_sigma_strain:.4g})",
                                      **common)
@@ -423,16 +541,9 @@ class StereoStrainEstimator:
         for a, b, s in zip(ids[:-1], ids[1:], seg):
             r, _ = self._ref_length((int(a), int(b)))
             seg_strains.append(None if r is None else float(s / r - 1.0))
-        if self.segment_gate_n_sigma is not None and len(seg_strains) >= 2 and None not in seg_strains:
-            refs = np.array([self._ref_length((int(a), int(b)))[0] for a, b in zip(ids[:-1], ids[1:])])
-            # a segment between two markers each ~sigma_L/sqrt(2) along the line: sigma_seg ~ sigma_L / L_seg
-            sig_seg = math.sqrt(2.0) * sol.length_sigma_mm / refs
-            dev = np.abs(np.array(seg_strains) - float(np.median(seg_strains)))
-            worst = int(np.argmax(dev / sig_seg))
-            if dev[worst] > self.segment_gate_n_sigma * sig_seg[worst]:
-                return StereoMeasurement("mismatch", f"segment strains inconsistent: segment {worst} (ids "
-                                         f"{int(ids[worst])}-{int(ids[worst + 1])}) differs from the median by "
-                                         f"{dev[worst]:.4f} (> {self.segment_gate_n_sigma:g} sigma): a marker "
-                                         "mislocalised in one view?", **common)
+        if self.segment_gate_n_sigma is not None and len(ids) >= 3:
+            bad = self._uniformity_gate(sol, ids, n0)
+            if bad is not None:
+                return StereoMeasurement("mismatch", bad, **common)
         return StereoMeasurement("ok", reason, strain=float(strain), strain_sigma=float(sigma),
                                  segment_strains=tuple(seg_strains), **common)

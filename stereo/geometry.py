@@ -193,6 +193,9 @@ def fit_plane_normal(xy: NDArray[np.float64]) -> NDArray[np.float64]:
     v = v / np.linalg.norm(v, axis=-1, keepdims=True)
     if v.shape[-2] == 2:
         n = np.cross(v[..., 0, :], v[..., 1, :])
+    elif v.ndim == 2:
+        # smallest eigenvector of the 3x3 scatter (cheaper than an SVD of the N x 3 rays)
+        n = np.linalg.eigh(v.T @ v)[1][:, 0]
     else:
         _, _, vt = np.linalg.svd(v)
         n = vt[..., -1, :]
@@ -224,7 +227,11 @@ def suture_line_3d(rig: Any, n_left: NDArray[np.float64],
     R_lr = rig.T_left_right[:3, :3]
     c_r = rig.T_left_right[:3, 3]
     nr = n_right @ R_lr.T
-    D = np.cross(n_left, nr)
+    if n_left.ndim == 1:
+        a, b = n_left, nr
+        D = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    else:
+        D = np.cross(n_left, nr)
     sin_angle = np.linalg.norm(D, axis=-1)
     D = D / np.maximum(sin_angle, 1e-300)[..., None]
     A = np.stack([n_left, nr, D], axis=-2)

@@ -89,16 +89,17 @@ def test_rigid_motion_gives_zero_strain(h, rig, synth_rig, motion):
 
 
 def test_uncertainty_coverage_monte_carlo(h, rig, synth_rig):
-    """|error| < 2 sigma in 90-98 % of frames over random poses (independent frames: exact reference)."""
+    """|error| < 2 sigma in 90-98 % of frames over random poses, along / across noise told to the estimator
+    (independent frames: exact reference)."""
     rng = np.random.default_rng(3)
-    est = StereoStrainEstimator(rig, reference_length_mm=40.0)
     inside = []
     for i in range(300):
         strain = rng.uniform(0.0, 0.02)
         P = h.suture_points(angle_deg=rng.uniform(15, 55), depth_mm=rng.uniform(55, 70), strain=strain,
-                          azimuth_deg=rng.uniform(0, 180), centre_xy_mm=tuple(rng.uniform(-4, 4, 2)))
-        sigma = rng.uniform(0.05, 0.3)
-        m = est.update(*pair(h, synth_rig, P, rng, sigma, sigma * rng.uniform(0.1, 1.0)), t_s=i)
+                            azimuth_deg=rng.uniform(0, 180), centre_xy_mm=tuple(rng.uniform(-4, 4, 2)))
+        sigma, sp = rng.uniform(0.01, 0.2), rng.uniform(0.01, 0.1)
+        est = StereoStrainEstimator(rig, reference_length_mm=40.0, perp_sigma_px=sp, sigma_floor_px=0.0)
+        m = est.update(*pair(h, synth_rig, P, rng, sigma, sp), t_s=i)
         if m.status == "ok":
             inside.append(abs(m.strain - strain) < 2 * m.strain_sigma)
     assert len(inside) > 250
@@ -215,7 +216,7 @@ def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
 
 
 def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
-    """A marker 6 px off along a near-epipolar suture passes the epipolar test but not the segment gate."""
+    """A marker 6 px off along a near-epipolar suture passes the epipolar test but not the uniform-spacing gate."""
     rng = np.random.default_rng(7)
     P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=12.0)
     est = StereoStrainEstimator(rig, tare_frames=5, perp_sigma_px=0.02)
@@ -226,4 +227,4 @@ def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
     q = orr.markers_px.copy()
     q[0] += 6.0 * orr.direction_px
     m = est.update(ol, h.make_obs(q, 0.05), t_s=7)
-    assert m.status == "mismatch" and "segment 0" in m.reason and m.strain is None
+    assert m.status == "mismatch" and "not uniformly spaced" in m.reason and m.strain is None

@@ -1,0 +1,303 @@
+"""Fast two-view adjustment with analytic Jacobians: points, the 3D suture line, and the band-centre correction.
+
+All solvers work on UNDISTORTED normalised observations ``xy = (x/z, y/z)`` (``geometry.unproject_xy``) with
+their information (inverse covariance) carried over from pixels through the lens Jacobian ``dq/dxy`` (exact to
+first order), so that each Gauss-Newton step is a few small dense numpy products (no projection through the
+lens model inside the loop). Every solver returns the Gauss-Newton covariance ``H^-1`` of its parameters,
+which is the linear propagation of the observation covariances (``tests/stereo/test_adjust.py`` checks the
+analytic Jacobians against finite differences and the covariances against Monte-Carlo).
+
+Frames, units and names: ``docs/conventions.md``. ``R, t`` below are ``T_right_left[:3, :3]`` and
+``T_right_left[:3, 3]`` (``p_right = R p_left + t``); 3D points are in the LEFT camera frame, mm.
+
+Parametrisation of the line solver (``adjust_line``): the line is ``P0 + s D`` (``|D| = 1``); the 4 line
+degrees of freedom are a shift of ``P0`` along two unit vectors ``e1, e2`` orthogonal to ``D`` and a tilt of
+``D`` towards them; each marker k has its abscissa ``s_k`` (mm). Marker k is ``X_k = P0 + s_k D``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import mrcal
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "undistort_with_jacobian",
+    "whitening",
+    "pinhole_jacobian",
+    "point_jacobians",
+    "adjust_points",
+    "line_jacobian",
+    "LineSolution",
+    "adjust_line",
+    "band_centre_bias_px",
+]
+
+
+def undistort_with_jacobian(model: Any, q_px: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Undistort pixels to normalised coordinates, and the lens Jacobian ``dq/dxy`` there.
+
+    Parameters
+    ----------
+    model : mrcal.cameramodel
+    q_px : (N, 2) float64
+
+    Returns
+    -------
+    xy : (N, 2) float64
+        Normalised coordinates ``(x/z, y/z)``.
+    dq_dxy : (N, 2, 2) float64
+        Jacobian of the pixel projection with respect to ``xy`` (px per unit normalised coordinate).
+    """
+    lens = model.intrinsics()
+    v = mrcal.unproject(np.ascontiguousarray(q_px, dtype=np.float64), *lens)
+    xy = v[..., :2] / v[..., 2:3]
+    p = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+    _, dq_dp, _ = mrcal.project(p, *lens, get_gradients=True)
+    return xy, dq_dp[..., :2]
+
+
+def whitening(dq_dxy: NDArray[np.float64], direction_px: NDArray[np.float64], sigma_along_px: NDArray[np.float64],
+              sigma_perp_px: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Whitening matrices ``S`` (N, 2, 2) of normalised-coordinate residuals: ``S^T S`` = information in xy.
+
+    The pixel observation has 1-sigma ``sigma_along_px`` along the suture (unit ``direction_px``, (N, 2) or (2,))
+    and ``sigma_perp_px`` across it; ``S = diag(1/sa, 1/sp) [d; n] dq/dxy`` maps an xy residual to
+    independent unit-variance components.
+    """
+    d = np.broadcast_to(np.asarray(direction_px, dtype=np.float64), dq_dxy.shape[:-2] + (2,))
+    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    B = np.stack([d / np.asarray(sigma_along_px)[..., None], n / np.asarray(sigma_perp_px)[..., None]], axis=-2)
+    return B @ dq_dxy
+
+
+def pinhole_jacobian(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``xy = (x/z, y/z)`` of points ``P`` (..., 3) and ``dxy/dP`` (..., 2, 3)."""
+    z = P[..., 2]
+    iz = 1.0 / z
+    xy = P[..., :2] * iz[..., None]
+    J = np.zeros(P.shape[:-1] + (2, 3))
+    J[..., 0, 0] = iz
+    J[..., 1, 1] = iz
+    J[..., 0, 2] = -xy[..., 0] * iz
+    J[..., 1, 2] = -xy[..., 1] * iz
+    return xy, J
+
+
+def point_jacobians(R: NDArray[np.float64], t: NDArray[np.float64], X: NDArray[np.float64]
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Predicted observations of left-frame points ``X`` (N, 3) in both views and their Jacobians.
+
+    Returns
+    -------
+    pred : (N, 4) float64
+        ``(x_l, y_l, x_r, y_r)`` normalised.
+    J : (N, 4, 3) float64
+        ``d pred / d X``.
+    """
+    xl, Jl = pinhole_jacobian(X)
+    xr, Jr = pinhole_jacobian(X @ R.T + t)
+    return np.concatenate([xl, xr], axis=-1), np.concatenate([Jl, Jr @ R], axis=-2)
+
+
+def adjust_points(R: NDArray[np.float64], t: NDArray[np.float64], X0: NDArray[np.float64],
+                  xy_left: NDArray[np.float64], xy_right: NDArray[np.float64], S_left: NDArray[np.float64],
+                  S_right: NDArray[np.float64], *, n_iter: int = 1
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Each point on its own: Gauss-Newton on its whitened reprojection error in both views.
+
+    Parameters
+    ----------
+    R, t : rotation (3, 3) and translation (3,) of ``T_right_left``.
+    X0 : (N, 3) float64
+        Start (e.g. ``mrcal.triangulate_lindstrom``, optimal for isotropic noise), left frame, mm.
+    xy_left, xy_right : (N, 2) float64
+        Undistorted normalised observations.
+    S_left, S_right : (N, 2, 2) float64
+        Whitening matrices (``whitening``).
+    n_iter : int
+        Gauss-Newton steps (>= 1). The covariance and gain come from the last linearisation.
+
+    Returns
+    -------
+    X : (N, 3) float64
+    cov : (N, 3, 3) float64
+        Gauss-Newton covariance of each point (mm^2): ``H^-1``.
+    gain : (N, 3, 4) float64
+        ``dX / d(x_l, y_l, x_r, y_r)``: the first-order change of each point per change of its observations.
+    """
+    obs = np.concatenate([xy_left, xy_right], axis=-1)
+    n = len(X0)
+    S = np.zeros((n, 4, 4))
+    S[:, :2, :2] = S_left
+    S[:, 2:, 2:] = S_right
+    X = np.array(X0, dtype=np.float64)
+    for _ in range(max(n_iter, 1)):
+        pred, J = point_jacobians(R, t, X)
+        Jw = S @ J
+        JwT = np.swapaxes(Jw, -1, -2)
+        cov = np.linalg.inv(JwT @ Jw)
+        gain = cov @ JwT @ S
+        X = X - (gain @ (pred - obs)[..., None])[..., 0]
+    return X, cov, gain
+
+
+def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cross product of two (3,) vectors (``np.cross`` costs ~20 us of overhead)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _basis(D: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    if abs(D[0]) < 0.9:  # e1 = D x (1, 0, 0)
+        e1 = np.array([0.0, D[2], -D[1]])
+    else:  # e1 = D x (0, 1, 0)
+        e1 = np.array([-D[2], 0.0, D[0]])
+    e1 /= math.sqrt(float(e1 @ e1))
+    return e1, cross3(D, e1)
+
+
+def line_jacobian(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.float64], D: NDArray[np.float64],
+                  s: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple]:
+    """Predicted observations of the markers ``P0 + s_k D`` and the Jacobian in the line parametrisation.
+
+    Returns
+    -------
+    pred : (N, 4) float64
+        ``(x_l, y_l, x_r, y_r)`` normalised per marker.
+    J : (N, 4, 4 + N) float64
+        ``d pred_k / d theta`` with ``theta = (c1, c2, a1, a2, s_1 .. s_N)``: ``P0 + c1 e1 + c2 e2`` and
+        ``D + a1 e1 + a2 e2`` (module docstring).
+    basis : (e1, e2)
+    """
+    e1, e2 = _basis(D)
+    n = len(s)
+    X = P0 + s[:, None] * D
+    pred, Jp = point_jacobians(R, t, X)  # (N, 4, 3)
+    Je = Jp @ np.stack([e1, e2], axis=-1)  # (N, 4, 2)
+    J = np.zeros((n, 4, 4 + n))
+    J[:, :, 0:2] = Je
+    J[:, :, 2:4] = Je * s[:, None, None]
+    J[np.arange(n), :, 4 + np.arange(n)] = Jp @ D
+    return pred, J, (e1, e2)
+
+
+@dataclass(frozen=True, eq=False)
+class LineSolution:
+    """Result of :func:`adjust_line`.
+
+    Attributes
+    ----------
+    P0, D : (3,) float64
+        The 3D suture line (left frame, mm; unit direction); ``P0`` is its point nearest the left camera centre.
+    s : (N,) float64
+        Marker abscissae along D (mm): markers ``P0 + s D``.
+    cov_s : (N, N) float64
+        Covariance of ``s`` (mm^2), marginalised over the line's own uncertainty.
+    cov : (4 + N, 4 + N) float64
+        Full Gauss-Newton covariance in the parametrisation of :func:`line_jacobian`.
+    gain : (4 + N, N, 4) float64
+        ``d theta / d(x_l, y_l, x_r, y_r)_k``: first-order change of the parameters per change of marker k's
+        observations (``shifted`` applies it).
+    """
+
+    P0: NDArray[np.float64]
+    D: NDArray[np.float64]
+    s: NDArray[np.float64]
+    cov_s: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    gain: NDArray[np.float64]
+
+    def shifted(self, d_left: NDArray[np.float64], d_right: NDArray[np.float64]) -> "LineSolution":
+        """The solution for observations moved by ``d_left``, ``d_right`` (N, 2) (first order, same covariance)."""
+        d = np.concatenate([d_left, d_right], axis=-1)
+        step = self.gain.reshape(self.gain.shape[0], -1) @ d.reshape(-1)
+        P0, D, s = _apply_step(self.P0, self.D, self.s, step)
+        return LineSolution(P0, D, s, self.cov_s, self.cov, self.gain)
+
+
+def _apply_step(P0, D, s, step):
+    e1, e2 = _basis(D)
+    P0 = P0 + step[0] * e1 + step[1] * e2
+    Dn = D + step[2] * e1 + step[3] * e2
+    nd = math.sqrt(float(Dn @ Dn))
+    D = Dn / nd
+    s = (s + step[4:]) * nd
+    shift = float(P0 @ D)  # keep P0 the point of the line nearest the left camera centre
+    return P0 - shift * D, D, s + shift
+
+
+def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.float64], D: NDArray[np.float64],
+                s0: NDArray[np.float64], xy_left: NDArray[np.float64], xy_right: NDArray[np.float64],
+                S_left: NDArray[np.float64], S_right: NDArray[np.float64], *, n_iter: int = 2) -> LineSolution:
+    """Collinear markers: Gauss-Newton on the line (4 dof) and the abscissae jointly.
+
+    Minimises the whitened reprojection error of all markers in both views under the constraint that they lie
+    on one 3D line. Across the suture the observations fix the line (two planes); along it they fix each
+    ``s_k`` from both views at once.
+
+    Parameters
+    ----------
+    R, t : ``T_right_left`` rotation and translation.
+    P0, D : (3,) float64
+        Start line (e.g. ``geometry.suture_line_3d`` of the two image-line planes).
+    s0 : (N,) float64
+        Start abscissae (mm).
+    xy_left, xy_right : (N, 2) float64
+    S_left, S_right : (N, 2, 2) float64
+        Whitening matrices.
+    n_iter : int
+        Gauss-Newton steps (>= 1); the covariance and gain come from the last linearisation.
+
+    Returns
+    -------
+    LineSolution
+    """
+    P0 = np.array(P0, dtype=np.float64)
+    D = np.array(D, dtype=np.float64) / np.linalg.norm(D)
+    s = np.array(s0, dtype=np.float64)
+    n = len(s)
+    obs = np.concatenate([xy_left, xy_right], axis=-1)
+    S = np.zeros((n, 4, 4))
+    S[:, :2, :2] = S_left
+    S[:, 2:, 2:] = S_right
+    for _ in range(max(n_iter, 1)):
+        pred, J, _ = line_jacobian(R, t, P0, D, s)
+        Jw = S @ J  # (N, 4, P)
+        Jf = Jw.reshape(4 * n, 4 + n)
+        cov = np.linalg.inv(Jf.T @ Jf)
+        gain = np.swapaxes(cov @ (np.swapaxes(Jw, -1, -2) @ S), 0, 1)  # (P, N, 4)
+        step = -(gain.reshape(4 + n, 4 * n) @ (pred - obs).reshape(4 * n))
+        P0, D, s = _apply_step(P0, D, s, step)
+    return LineSolution(P0, D, s, cov[4:, 4:], cov, gain)
+
+
+def band_centre_bias_px(model: Any, X: NDArray[np.float64], D: NDArray[np.float64], half_length_mm: float
+                        ) -> NDArray[np.float64]:
+    """Image centre of each marker band minus the projection of its 3D centre (px), in one view.
+
+    A band of 3D length ``2 half_length_mm`` centred at ``X_k`` along ``D`` images as the segment between the
+    projections of its ends; the tracker measures the middle of that segment, which under perspective (and,
+    to second order, lens distortion) is not the projection of ``X_k``: the near half looks longer.
+
+    Parameters
+    ----------
+    model : mrcal.cameramodel
+    X : (N, 3) float64
+        Band centres in THAT camera's frame (mm).
+    D : (3,) float64
+        Unit direction of the suture in that frame.
+    half_length_mm : float
+
+    Returns
+    -------
+    (N, 2) float64
+        ``(q(X - h D) + q(X + h D)) / 2 - q(X)``, px.
+    """
+    P = np.concatenate([X - half_length_mm * D, X + half_length_mm * D, X], axis=0)
+    q = mrcal.project(np.ascontiguousarray(P), *model.intrinsics())
+    n = len(X)
+    return 0.5 * (q[:n] + q[n:2 * n]) - q[2 * n:]
