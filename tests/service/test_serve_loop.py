@@ -178,3 +178,54 @@ def test_signal_stops_serve_subprocess_cleanly(tmp_path, sig):
     assert end == "stopped" and int(recorded) == int(frames_n) == len(lines) >= 20
     assert [json.loads(x)["seq"] for x in lines] == list(range(len(lines)))  # complete, every line whole
     assert [s["event"] for s in status][-1] == "stopped"
+
+
+def test_wait_subscriber_late_listener_gets_every_sample():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    samples, status = [], []
+
+    def late_listener():
+        time.sleep(0.5)  # joins after the service is up
+        with StrainClient("rig1", [ep], connect_timeout_s=10) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(samples.append)
+            deadline = time.monotonic() + 10
+            while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+    th = threading.Thread(target=late_listener)
+    th.start()
+    summary = run_service(frames([10] * 40), FakePipeline(), conf=build_config(listen=[ep]),
+                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", wait_subscriber_s=10.0)
+    th.join(15)
+    assert summary.published == 40
+    assert [s["seq"] for s in samples] == list(range(40))
+    events = [s["event"] for s in status]
+    assert events[0] == "started" and events[-1] == "stopped" and "no_subscriber" not in events
+    assert status[0]["waited_for_subscriber_s"] >= 0.3
+    assert status[-1]["published_samples"] == 40  # 'stopped' comes after the last sample and counts it
+
+
+def test_wait_subscriber_times_out_with_a_status_event():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    status = []
+    ready = threading.Event()
+
+    def status_only():  # subscribes to status, not to strain: the strain publisher never matches
+        with StrainClient("rig1", [ep], connect_timeout_s=10) as c:
+            c.subscribe(status.append, topic="status")
+            ready.set()
+            deadline = time.monotonic() + 10
+            while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+    th = threading.Thread(target=status_only)
+    th.start()
+    t0 = time.monotonic()
+    summary = run_service(frames([10] * 5), FakePipeline(), conf=build_config(listen=[ep]),
+                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", wait_subscriber_s=1.5)
+    th.join(15)
+    assert ready.is_set() and time.monotonic() - t0 >= 1.5 and summary.frames == 5 and summary.published == 5
+    events = [s["event"] for s in status]
+    assert events[:2] == ["no_subscriber", "started"] and events[-1] == "stopped"
+    assert "no subscriber of suture_strain/rig1/v1/strain within 1.5 s" in status[0]["reason"]
