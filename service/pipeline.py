@@ -479,7 +479,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
                           reference_length_mm: float | None = None, reference_length_px: float | None = None,
                           working_distance_mm: float | None = None, one_point: bool = False,
                           markers: tuple[int, int] | None = None, subpixel: str | None = None,
-                          fps: float | None = None) -> Pipeline:
+                          fps: float | None = None, rig: Any = None) -> Pipeline:
     """The :class:`Pipeline` of the command-line options shared by ``measure`` and ``serve``.
 
     Loads the rig directory and checks its image size against the source: stereo,
@@ -501,6 +501,9 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
         As :class:`Pipeline` (``None``: its default).
     subpixel : str, optional
         ``TrackerConfig.subpixel`` (``None``: the tracker's default).
+    rig : stereo.rig.Rig, optional
+        The rig of ``rig_dir`` already loaded by the caller (not read again; its size is checked). Mono: its
+        left model is the camera model.
 
     Raises
     ------
@@ -510,15 +513,18 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     check_pipeline_options(stereo=stereo, rig_dir=rig_dir, reference_length_mm=reference_length_mm,
                            reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
                            one_point=one_point)
-    rig = camera = None
+    camera = None
     if stereo:
-        from stereo.rig import Rig
+        if rig is None:
+            from stereo.rig import Rig
 
-        rig = Rig.load(rig_dir)
+            rig = Rig.load(rig_dir)
         rig.check_image_size(*frame_size, source=source_name)
-    elif rig_dir is not None:
-        camera = MonoCamera.load(rig_dir)
+    elif rig is not None or rig_dir is not None:
+        camera = (MonoCamera.load(rig_dir) if rig is None else
+                  MonoCamera(model=rig.left, source=f"{rig.source or 'rig'}/left.cameramodel"))
         camera.check_image_size(*frame_size, source=source_name)
+        rig = None
     config = None
     if subpixel is not None:
         from mono_core.tracker import TrackerConfig
@@ -530,12 +536,13 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
                     one_point=one_point, markers=markers, fps=fps, **kwargs)
 
 
-def pipeline_from_args(args: Any, source: Any) -> Pipeline:
+def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
     """:func:`pipeline_from_options` from parsed arguments (missing attributes: defaults) and an open source.
 
     Reads ``args.rig``, ``tare_frames``, ``reference_length_mm``, ``reference_length_px``,
     ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``; and ``source.stereo``,
-    ``source.frame_size``, ``source.describe()``, ``source.fps``.
+    ``source.frame_size``, ``source.describe()``, ``source.fps``. ``rig``: an already loaded stereo rig
+    of ``args.rig`` (see :func:`pipeline_from_options`).
     """
     def opt(name: str, default: Any = None) -> Any:
         return getattr(args, name, default)
@@ -545,4 +552,4 @@ def pipeline_from_args(args: Any, source: Any) -> Pipeline:
         rig_dir=opt("rig"), tare_frames=opt("tare_frames"), reference_length_mm=opt("reference_length_mm"),
         reference_length_px=opt("reference_length_px"), working_distance_mm=opt("working_distance_mm"),
         one_point=bool(opt("one_point", False)), markers=opt("markers"), subpixel=opt("subpixel"),
-        fps=source.fps)
+        fps=source.fps, rig=rig)

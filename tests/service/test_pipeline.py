@@ -148,3 +148,22 @@ def test_mono_reference_length_mm_is_l_f_over_z(tmp_path):
         assert abs(r.strain) < 5 * r.strain_sigma + 2 * 0.02 / pipe.reference
         assert r.reference_length_mm == 40.0
     assert "px (undistorted)" in pipe.summary().describe()
+
+
+def test_pipeline_from_options_with_a_loaded_rig(tmp_path):
+    """The shared construction of measure/serve: a preloaded rig is used as is (stereo) or for its left model
+    (mono); sizes are checked against the source; option errors name the command-line options."""
+    from service.pipeline import pipeline_from_options
+    from stereo.rig import Rig
+    SMALL.write_cameramodels(tmp_path)
+    rig = Rig.load(tmp_path)
+    kw = dict(frame_size=(640, 512), source_name="src", rig_dir=str(tmp_path))
+    stereo = pipeline_from_options(stereo=True, rig=rig, tare_frames=3, **kw)
+    assert stereo.mode == "stereo" and stereo.rig is rig and stereo.tare_frames == 3
+    mono = pipeline_from_options(stereo=False, rig=rig, reference_length_mm=40.0, working_distance_mm=60.0, **kw)
+    assert mono.mode == "mono" and mono.rig is None and mono.camera.model is rig.left
+    assert mono.reference == pytest.approx(40.0 * mono.camera.focal_px / 60.0)
+    with pytest.raises(InputError, match="src: view size 1280x1024 px does not match the rig"):
+        pipeline_from_options(stereo=True, rig=rig, **{**kw, "frame_size": (1280, 1024)})
+    with pytest.raises(InputError, match="--one-point is a mono tracking mode"):
+        pipeline_from_options(stereo=True, one_point=True, **kw)
