@@ -511,7 +511,7 @@ def load_calibration_summary(rigdir: str | Path) -> dict[str, Any] | None:
 
 def run_serve(args: argparse.Namespace) -> int:
     """Run ``suture-strain serve`` from parsed arguments; returns the exit code (0 on a clean stop)."""
-    from service.pipeline import Pipeline
+    from service.pipeline import pipeline_from_args
     from service.sources import open_source
     from stereo.rig import Rig
 
@@ -527,14 +527,11 @@ def run_serve(args: argparse.Namespace) -> int:
     calibration.setdefault("imagersize", list(getattr(rig, "imagersize", ()) or ()))
     source = open_source(left=args.left, right=args.right, sbs=args.sbs, camera=args.camera,
                          camera_right=args.camera_right, realtime=args.realtime, fps=args.fps)
-    w, h = source.frame_size
-    rig.check_image_size(w, h, source=source.describe())
-    kwargs: dict[str, Any] = {"rig": rig}
-    if args.tare_frames is not None:
-        kwargs["tare_frames"] = args.tare_frames
-    if args.reference_length_mm is not None:
-        kwargs["reference_length_mm"] = args.reference_length_mm
-    pipeline = Pipeline(**kwargs)
+    try:
+        pipeline = pipeline_from_args(args, source, rig=rig)  # checks the rig's image size against the source
+    except BaseException:
+        source.close()
+        raise
     stop = threading.Event()
     restore = install_signal_handlers(stop)
     log.info("serving %s as %s", source.describe(), key_prefix)
