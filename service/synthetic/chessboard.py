@@ -9,6 +9,7 @@ anti-aliased in closed form with the optics blur (erf of the pixel distance to t
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +27,15 @@ def chessboard_corners_mm(board: tuple[int, int], square_mm: float) -> NDArray[n
     return np.stack([ii.ravel() * square_mm, jj.ravel() * square_mm, np.zeros(cols * rows)], axis=1)
 
 
+@lru_cache(maxsize=4)
+def _undistorted_grid(cam: Camera) -> NDArray[np.float64]:
+    """(H*W, 2) undistorted normalised coordinates of every pixel centre of ``cam`` (same for every board)."""
+    ys, xs = np.mgrid[0:cam.height_px, 0:cam.width_px]
+    xy = cam.undistort_px(np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64))
+    xy.setflags(write=False)
+    return xy
+
+
 def render_chessboard(cam: Camera, T_cam_board: NDArray[np.float64], *, board: tuple[int, int],
                       square_mm: float, blur_sigma_px: float = 0.7, noise_grey: float = 1.0,
                       rng: np.random.Generator | None = None, dark: float = 30.0, light: float = 220.0,
@@ -37,8 +47,7 @@ def render_chessboard(cam: Camera, T_cam_board: NDArray[np.float64], *, board: t
     rng = rng or np.random.default_rng(0)
     H, W = cam.height_px, cam.width_px
     # pixel -> undistorted normalised coordinates -> board plane (homography [r1 r2 t]^-1)
-    ys, xs = np.mgrid[0:H, 0:W]
-    xy = cam.undistort_px(np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64))
+    xy = _undistorted_grid(cam)
     Hb = np.linalg.inv(np.column_stack([T_cam_board[:3, 0], T_cam_board[:3, 1], T_cam_board[:3, 3]]))
     bh = np.column_stack([xy, np.ones(len(xy))]) @ Hb.T
     front = bh[:, 2] > 0  # the ray meets the plane in front of the camera (w > 0 for a board in front)
