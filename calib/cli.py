@@ -105,8 +105,11 @@ def _with_weights(c):
 
 def _check_not_a_sub_board(image, board: tuple[int, int], name: str) -> None:
     """OpenCV happily finds a 8x6 sub-board in a 9x6 board: refuse a --board smaller than the board seen."""
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
     for bigger in ((board[0] + 1, board[1]), (board[0], board[1] + 1)):
-        if detect_corners(image, bigger).ok:
+        # FAST_CHECK: the usual answer (no bigger board) comes in milliseconds instead of seconds
+        if cv2.findChessboardCorners(gray, bigger, flags=flags)[0]:
             raise InputError(
                 f"board size mismatch: --board {board[0]}x{board[1]} but {name!r} shows a board with at least "
                 f"{bigger[0]}x{bigger[1]} inner corners (--board counts INNER corners)"
