@@ -39,7 +39,7 @@ def strip_contrast(strip: NDArray[np.float64], *, core: int) -> tuple[float, flo
     """Contrast of a ridge in a cross-section strip ``(K, M)`` (K cross offsets x M positions along).
 
     The central ``2 core + 1`` rows are the suture region, the outer quarter rows on both sides the
-    surroundings. Returns ``(bright, dark)``: the median over positions of ``max(core) - median(outer)`` and of
+    surroundings. Returns ``(bright, dark)``: the upper quartile over positions of ``max(core) - median(outer)`` and of
     ``median(outer) - min(core)``, both divided by the MAD spread of the outer samples (never below 1 grey level).
     """
     K = strip.shape[0]
@@ -53,7 +53,9 @@ def strip_contrast(strip: NDArray[np.float64], *, core: int) -> tuple[float, flo
     c, outer = c[:, ok], outer[:, ok]
     med = np.median(outer, axis=0)
     spread = max(1.0, 1.4826 * float(np.median(np.abs(outer - med[None, :]))))
-    bm = np.median(np.stack([c.max(axis=0) - med, med - c.min(axis=0)]), axis=1)
+    # upper quartile over positions: a thread covering only a quarter of the candidate line (an oblique suture
+    # seen short, the rest of the line over tissue) still scores its own contrast
+    bm = np.percentile(np.stack([c.max(axis=0) - med, med - c.min(axis=0)]), 75.0, axis=1)
     bright, dark = float(bm[0]) / spread, float(bm[1]) / spread
     return bright, dark
 

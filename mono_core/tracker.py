@@ -214,6 +214,8 @@ class SutureTracker:
         self._epoch = 0
         self._shape: tuple[int, ...] | None = None
         self._recount: tuple[int, int] = (0, 0)  # (count seen, consecutive acquisitions with it)
+        self._frame_no = 0
+        self._recount_frame = -1  # the frame that last advanced the recount (one step per frame)
 
     # ------------------------------------------------------------------------------------------ public
     def update(self, image: NDArray[np.uint8]) -> MonoObservation:
@@ -238,6 +240,7 @@ class SutureTracker:
             log.info("image shape changed %s -> %s: resetting the tracker", self._shape, img.shape)
             self.reset()
         self._shape = img.shape
+        self._frame_no += 1
         if self._track is not None:
             obs = self._track_frame(img)
             if obs.status != "lost":
@@ -307,12 +310,37 @@ class SutureTracker:
         n_r = prof.size - template.size + 1
         method = self.config.subpixel
         start = None
+        start_len = length_px if marker_lengths is None else marker_lengths
         if predicted is None:
             r = ncc(prof, template)
-            peaks = local_maxima(r, min_value=self.config.ncc_min, min_separation=max(3, int(1.5 * length_px)))
+            if self.config.marker_length_px is None:
+                # a longer template too: under perspective the near marker of an oblique suture can look nearly
+                # twice as long as the median dark run (the far ones, shorter, still correlate well with the
+                # median length); the best length per position wins
+                best = np.full(prof.size, -np.inf)
+                best[T2: T2 + n_r] = r
+                best_len = np.full(prof.size, float(length_px))
+                for f in (1.7,):
+                    tm = dip_template(length_px * f, blur_sigma_px=self.config.template_blur_px)
+                    rj = ncc(prof, tm)
+                    if rj.size == 0:
+                        continue
+                    idx = np.arange(rj.size) + tm.size // 2
+                    better = rj > best[idx]
+                    best[idx[better]] = rj[better]
+                    best_len[idx[better]] = length_px * f
+                best = np.where(np.isfinite(best), best, -1.0)
+                c_pk = local_maxima(best, min_value=self.config.ncc_min,
+                                    min_separation=max(3, int(1.5 * length_px)))
+                c_pk = c_pk[(c_pk - T2 >= 2) & (c_pk - T2 < n_r - 2)]
+                peaks = c_pk - T2
+                rp = best[c_pk]
+                start_len = best_len[c_pk]
+            else:
+                peaks = local_maxima(r, min_value=self.config.ncc_min, min_separation=max(3, int(1.5 * length_px)))
+                rp = r[peaks]
             if peaks.size == 0:
                 return "no marker found along the suture"
-            rp = r[peaks]
         else:
             # tracking: the correlation only in each marker's search window
             p_idx = predicted - s[0]
@@ -339,7 +367,6 @@ class SutureTracker:
             start, iters = centres_idx.astype(np.float64), 3
         else:
             iters = 1 if np.all(near) else 2
-        start_len = length_px if marker_lengths is None else marker_lengths
         sub_f, depth, unit, lengths, resid = subpixel_fit(prof, start, length_px=start_len, blur_px=blur,
                                                           iterations=iters, return_residual=True)
         if method == "quadratic5":
@@ -349,6 +376,22 @@ class SutureTracker:
         else:
             pos = sub_f
         pos = np.where(np.isfinite(depth), pos, np.nan)
+        if predicted is None:
+            # acquisition: a marker is a dip with light thread on BOTH sides (not the thread running into a dark
+            # region: the black border of a shifted image, an instrument)
+            light = float(np.median(prof))
+            ok_pos = np.isfinite(pos) & np.isfinite(lengths)
+            pp = np.where(ok_pos, pos, 0.0)
+            off = 0.5 * np.where(ok_pos, lengths, 0.0) + 2.0 * blur + 2.0
+            sides = []
+            for sgn in (-1.0, 1.0):
+                k = np.rint(pp[:, None] + sgn * (off[:, None] + np.arange(3)[None, :])).astype(np.intp)
+                inside = (k >= 0) & (k < prof.size)
+                v = np.where(inside, prof[np.clip(k, 0, prof.size - 1)], -np.inf)
+                sides.append(np.median(v, axis=1))
+            thread_both = np.minimum(sides[0], sides[1]) > light - 0.5 * np.where(np.isfinite(depth), depth, 0.0)
+            depth = np.where(thread_both, depth, np.nan)
+            pos = np.where(thread_both, pos, np.nan)
         hwin = int(np.ceil(length_px / 2 + 4))
         ii = np.arange(prof.size)
         excl = np.abs(ii[:, None] - centres_idx[None, :]).min(axis=1) <= hwin
@@ -395,12 +438,13 @@ class SutureTracker:
         h, w = img.shape[:2]
         f = cfg.acquire_downsample
         s = np.arange(s_lo + 3, s_hi - 3, 3.0)
-        fit = refine_line(img, chan.index, chan.invert, line, s, search_px=3.0 * f + 4)
+        # the thread may cover only part of the image line (oblique, foreshortened): inliers >= 20 % of it
+        fit = refine_line(img, chan.index, chan.invert, line, s, search_px=3.0 * f + 4, min_inlier_frac=0.2)
         if isinstance(fit, str):
             return fit
         width = fit.width_px if np.isfinite(fit.width_px) else 4.0
         fit2 = refine_line(img, chan.index, chan.invert, fit.line, s, search_px=max(6.0, 1.5 * width + 4),
-                           width_px=width)
+                           width_px=width, min_inlier_frac=0.2)
         if isinstance(fit2, str):
             return fit2
         fit = fit2
@@ -432,6 +476,7 @@ class SutureTracker:
         ok = np.isfinite(s_m) & np.isfinite(depth)
         # a marker is a clear dip with thread on both sides
         ok &= depth > 0.5 * chan.contrast_grey
+        ok &= mlen >= 2.0  # a band shorter than 2 px is clutter (and cannot be localised)
         s_m, sigma, mlen = s_m[ok], sigma[ok], mlen[ok]
         if s_m.size < cfg.min_markers:
             return f"found {s_m.size} marker(s), need {cfg.min_markers}"
@@ -448,8 +493,10 @@ class SutureTracker:
         n = s_m.size
         if self._n_expected is not None and n != self._n_expected:
             seen, k = self._recount
-            k = k + 1 if seen == n else 1
+            if self._recount_frame != self._frame_no or seen != n:  # several candidate lines in one frame: one step
+                k = k + 1 if seen == n else 1
             self._recount = (n, k)
+            self._recount_frame = self._frame_no
             if k < cfg.reassign_after:
                 return f"found {n} markers, expected {self._n_expected} (re-acquisition {k}/{cfg.reassign_after})"
             log.info("marker count changed %d -> %d for %d acquisitions: new identities", self._n_expected, n, k)
