@@ -100,7 +100,7 @@ def build_config(
     config_file : str or Path, optional
         A full Zenoh configuration (JSON5), e.g. with TLS certificates and access control.
     default_listen : sequence of str
-        See ``listen``.
+        See ``listen``; not applied in client mode (a client listens only on explicit ``listen``).
     default_mode : str
         See ``mode``. When ``connect`` is given and ``mode`` is not, the default is ``client``:
         a Zenoh router does not forward between *peers* that are not meshed (and gossip is off),
@@ -145,7 +145,9 @@ def build_config(
         _insert(conf, "listen/endpoints", list(listen))
     elif _get(conf, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
         # Zenoh's own default listens on *all* interfaces (tcp/[::]:0 for peers): never keep it.
-        _insert(conf, "listen/endpoints", list(default_listen))
+        # A client reaches others through its router: it listens on nothing unless asked (two
+        # `serve --connect` on one machine, or a local zenohd on 7447, would otherwise collide).
+        _insert(conf, "listen/endpoints", [] if chosen_mode == "client" else list(default_listen))
     if connect:
         _insert(conf, "connect/endpoints", list(connect))
 
@@ -211,7 +213,7 @@ def add_zenoh_arguments(
             help=(
                 "endpoint to listen on, repeatable (default: "
                 + ", ".join(listen_help_default)
-                + ", loopback only; exposing on a network is explicit, e.g. tcp/0.0.0.0:7447)"
+                + ", loopback only; none in client mode; exposing on a network is explicit, e.g. tcp/0.0.0.0:7447)"
             ),
         )
     g.add_argument(

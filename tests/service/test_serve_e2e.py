@@ -1,0 +1,290 @@
+"""``serve`` and ``listen`` end to end: real subprocesses, real rendered input, the real pipeline.
+
+Input: the synthetic renderer's oblique suture on a small 320x256 stereo rig (its true camera models
+as ``--rig``), rendered once per module: a 300-frame side-by-side MJPG video and a 24-frame PNG
+sequence. Networking: loopback endpoints on free ports chosen here, multicast and gossip scouting
+off (the service's defaults), every session closed, every wait bounded. What is measured (strain
+values) does not matter here: the counts, ``seq`` numbers, status events and record files do.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from service.client import StrainClient
+from service.synthetic import SyntheticRig, preset, write_scenario
+from service.zenoh_config import DEFAULT_LISTEN, _get, build_config
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+RIG_ID = "e2e"
+#: Keys of a received sample that its record line does not have (or has as null).
+_TRANSPORT_KEYS = ("t_publish_ns", "t_receive_ns", "rig_id")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def wait_until(cond, timeout_s: float, period_s: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(period_s)
+    return cond()
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The complete lines of a JSONL file (a line being written is left out)."""
+    if not path.exists():
+        return []
+    text = path.read_text(encoding="utf-8")
+    return [json.loads(x) for x in text.splitlines(keepends=True) if x.endswith("\n")]
+
+
+def n_lines(path: Path) -> int:
+    return path.read_bytes().count(b"\n") if path.exists() else 0
+
+
+@contextlib.contextmanager
+def cli(tmp_path: Path, name: str, *args: str) -> Iterator[subprocess.Popen]:
+    """``python -m service.cli <args>`` with stdout/stderr in ``<name>.out``/``.err``; never left running."""
+    out = open(tmp_path / f"{name}.out", "w")  # noqa: SIM115 - closed below
+    err = open(tmp_path / f"{name}.err", "w")  # noqa: SIM115
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", *args], cwd=ROOT, env=ENV, stdout=out, stderr=err)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        out.close()
+        err.close()
+
+
+def log_of(tmp_path: Path, name: str) -> str:
+    return (tmp_path / f"{name}.err").read_text()[-3000:]
+
+
+def finished(proc: subprocess.Popen, timeout_s: float, tmp_path: Path, name: str) -> int:
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{name} did not finish within {timeout_s} s:\n{log_of(tmp_path, name)}")
+
+
+def same_as_record(sample: dict, rec: dict) -> bool:
+    """A received sample is its record line plus the transport fields."""
+    a = {k: v for k, v in sample.items() if k not in _TRANSPORT_KEYS}
+    b = {k: v for k, v in rec.items() if k not in _TRANSPORT_KEYS}
+    return a == b
+
+
+@pytest.fixture(scope="module")
+def rig() -> SyntheticRig:
+    return SyntheticRig.endoscope(width_px=320, height_px=256, f_px=275.0)
+
+
+@pytest.fixture(scope="module")
+def clip300(tmp_path_factory, rig) -> dict[str, Path]:
+    """300 frames (10 s at 30 frames/s), side-by-side MJPG, and the true rig."""
+    return write_scenario(preset("oblique", rig=rig, n_frames=300), tmp_path_factory.mktemp("clip300"),
+                          layout="sbs", codec="MJPG")
+
+
+@pytest.fixture(scope="module")
+def clip_png(tmp_path_factory, rig) -> dict[str, Path]:
+    """24 frames as left/ and right/ PNG sequences, and the true rig."""
+    return write_scenario(preset("oblique", rig=rig, n_frames=24), tmp_path_factory.mktemp("clip_png"), layout="png")
+
+
+def png_args(paths: dict[str, Path]) -> list[str]:
+    return ["--rig", str(paths["rig"]), "--left", str(paths["left"] / "*.png"), "--right",
+            str(paths["right"] / "*.png"), "--fps", "30"]
+
+
+# ------------------------------------------------------------------------------------------ 1
+def test_every_sample_of_a_300_frame_file_reaches_a_listener_there_from_the_start(clip300, tmp_path):
+    ep, rec = loopback(), tmp_path / "rec.jsonl"
+    with cli(tmp_path, "listen", "listen", "--rig-id", RIG_ID, "--format", "json", "--connect", ep,
+             "--connect-timeout-s", "30", "--count", "300", "--timeout-s", "30") as listener, \
+            cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
+                "--rig-id", RIG_ID, "--listen", ep, "--record", str(rec), "--wait-subscriber",
+                "--wait-timeout-s", "30") as server:
+        assert finished(server, 90, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+        assert finished(listener, 30, tmp_path, "listen") == 0, log_of(tmp_path, "listen")
+    samples = read_jsonl(tmp_path / "listen.out")
+    records = read_jsonl(rec)
+    assert [s["seq"] for s in samples] == list(range(300))
+    assert [s["frame"] for s in samples] == list(range(300))
+    assert [r["seq"] for r in records] == list(range(300))
+    assert all(s["rig_id"] == RIG_ID and s["t_capture_ns"] <= s["t_publish_ns"] <= s["t_receive_ns"]
+               for s in samples)
+    assert all(same_as_record(s, r) for s, r in zip(samples, records, strict=True))
+    assert "300 frames" in log_of(tmp_path, "serve") and "300 published, 0 dropped" in log_of(tmp_path, "serve")
+
+
+# ------------------------------------------------------------------------------------------ 2
+def test_serve_clients_do_not_listen_by_default():
+    """A ``serve --connect`` session is a client of a router: it must not bind the default 7447 too."""
+    conf = build_config(connect=["tcp/127.0.0.1:7000"], default_listen=DEFAULT_LISTEN, connect_timeout_s=-1)
+    assert _get(conf, "mode") == "client" and _get(conf, "listen/endpoints") == []
+    conf = build_config(connect=["tcp/127.0.0.1:7000"], listen=["tcp/127.0.0.1:7001"], default_listen=DEFAULT_LISTEN)
+    assert _get(conf, "listen/endpoints") == ["tcp/127.0.0.1:7001"]  # explicit: kept
+    assert _get(build_config(default_listen=DEFAULT_LISTEN), "listen/endpoints") == list(DEFAULT_LISTEN)  # peer
+
+
+def alive_rigs(session: zenoh.Session) -> set[str]:
+    replies = session.liveliness().get("suture_strain/*/v1/alive", timeout=1.0)
+    return {str(r.ok.key_expr).split("/")[1] for r in replies if r.ok is not None}
+
+
+def test_two_serve_processes_through_a_router_one_wildcard_listen(clip_png, tmp_path):
+    ep = loopback()
+    n = 24
+    recs = {r: tmp_path / f"{r}.jsonl" for r in ("rigA", "rigB")}
+    with zenoh.open(build_config(mode="router", listen=[ep])) as router, \
+            cli(tmp_path, "serveA", "serve", *png_args(clip_png), "--rig-id", "rigA", "--connect", ep,
+                "--record", str(recs["rigA"]), "--wait-subscriber", "--wait-timeout-s", "30") as a, \
+            cli(tmp_path, "serveB", "serve", *png_args(clip_png), "--rig-id", "rigB", "--connect", ep,
+                "--record", str(recs["rigB"]), "--wait-subscriber", "--wait-timeout-s", "30") as b:
+        # both services are up at the same time on one machine (waiting for a subscriber) ...
+        assert wait_until(lambda: alive_rigs(router) == {"rigA", "rigB"}, 30), \
+            log_of(tmp_path, "serveA") + log_of(tmp_path, "serveB")
+        # ... then one wildcard listener gets both
+        with cli(tmp_path, "listen", "listen", "--rig-id", "*", "--format", "json", "--connect", ep,
+                 "--count", str(2 * n), "--timeout-s", "30") as listener:
+            assert finished(a, 60, tmp_path, "serveA") == 0, log_of(tmp_path, "serveA")
+            assert finished(b, 60, tmp_path, "serveB") == 0, log_of(tmp_path, "serveB")
+            assert finished(listener, 30, tmp_path, "listen") == 0, log_of(tmp_path, "listen")
+    samples = read_jsonl(tmp_path / "listen.out")
+    assert sorted({s["rig_id"] for s in samples}) == ["rigA", "rigB"]
+    for rig_id, path in recs.items():
+        mine = [s for s in samples if s["rig_id"] == rig_id]
+        assert [s["seq"] for s in mine] == list(range(n)), rig_id  # per rig: all, in order
+        assert all(same_as_record(s, r) for s, r in zip(mine, read_jsonl(path), strict=True))
+
+
+# ------------------------------------------------------------------------------------------ 3
+def test_a_subscriber_that_leaves_and_comes_back(clip300, tmp_path):
+    """Nobody listening for a while: serve keeps measuring and recording; the returning subscriber gets
+    samples again (seq continuous), ``latest`` answers; SIGTERM then stops the real pipeline cleanly."""
+    ep, rec = loopback(), tmp_path / "rec.jsonl"
+    first, second, status = [], [], []
+    with cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
+             "--rig-id", RIG_ID, "--listen", ep, "--record", str(rec), "--realtime") as server:
+        with StrainClient(RIG_ID, [ep], connect_timeout_s=30) as c:
+            c.subscribe(first.append)
+            assert wait_until(lambda: len(first) >= 10, 30), log_of(tmp_path, "serve")
+        left_at = n_lines(rec)  # the subscriber has left
+        assert wait_until(lambda: n_lines(rec) >= left_at + 20, 20), "serve stopped measuring without a subscriber"
+        with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(second.append)
+            assert wait_until(lambda: len(second) >= 10, 20)
+            latest = c.latest(timeout_s=5)
+            server.send_signal(signal.SIGTERM)
+            assert finished(server, 10, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+            assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
+    records = read_jsonl(rec)
+    n = len(records)
+    assert n_lines(rec) == n and [r["seq"] for r in records] == list(range(n))  # complete, every line whole
+    assert [r["frame"] for r in records] == list(range(n)) and n < 300  # stopped by the signal
+    seq1, seq2 = [s["seq"] for s in first], [s["seq"] for s in second]
+    assert seq1 == list(range(seq1[0], seq1[0] + len(seq1)))  # no gap while subscribed
+    assert seq2 == list(range(seq2[0], seq2[-1] + 1))
+    assert seq2[0] >= left_at + 20 > seq1[-1]  # measured (and recorded) while nobody listened
+    assert all(same_as_record(s, records[s["seq"]]) for s in first + second)
+    assert latest is not None and latest["rig_id"] == RIG_ID and seq2[0] <= latest["seq"] < n
+    assert same_as_record(latest, records[latest["seq"]])
+    stopped = next(e for e in status if e["event"] == "stopped")
+    assert (stopped["frames"], stopped["end"], stopped["published_samples"], stopped["dropped_samples"]) == \
+        (n, "stopped", n, 0)
+
+
+# ------------------------------------------------------------------------------------------ 4
+def test_sigint_stops_a_real_serve_cleanly(clip300, tmp_path):
+    ep, rec = loopback(), tmp_path / "rec.jsonl"
+    status, samples = [], []
+    with cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
+             "--rig-id", RIG_ID, "--listen", ep, "--record", str(rec), "--realtime", "--wait-subscriber",
+             "--wait-timeout-s", "30") as server:
+        with StrainClient(RIG_ID, [ep], connect_timeout_s=30) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(samples.append)
+            assert wait_until(lambda: n_lines(rec) >= 20, 30), log_of(tmp_path, "serve")
+            t_signal = time.monotonic()
+            server.send_signal(signal.SIGINT)
+            assert finished(server, 10, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+            t_exit = time.monotonic() - t_signal
+            assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
+    records = read_jsonl(rec)
+    n = len(records)
+    assert n_lines(rec) == n >= 20 and [r["seq"] for r in records] == list(range(n))
+    assert t_exit < 5.0  # no hang at exit (the frame loop stops after the current frame)
+    events = [e["event"] for e in status]
+    assert events[0] == "started" and events[-1] == "stopped" and "source_ended" not in events
+    stopped = status[-1]
+    assert (stopped["frames"], stopped["end"], stopped["published_samples"], stopped["dropped_samples"]) == \
+        (n, "stopped", n, 0)
+    assert [s["seq"] for s in samples] == list(range(n))  # --wait-subscriber: all of them, up to the stop
+    assert f"stopped: {n} frames" in log_of(tmp_path, "serve")
+
+
+# ------------------------------------------------------------------------------------------ 5
+def test_a_corrupt_png_in_the_middle_is_an_error_record_and_a_status_event(clip_png, tmp_path):
+    n, bad = 24, 10
+    paths = dict(clip_png)
+    for view in ("left", "right"):
+        paths[view] = tmp_path / view
+        shutil.copytree(clip_png[view], paths[view])
+    victim = paths["left"] / f"{bad:06d}.png"
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])  # truncated: libpng cannot decode it
+    ep, rec = loopback(), tmp_path / "rec.jsonl"
+    status, samples = [], []
+    with cli(tmp_path, "serve", "serve", *png_args(paths), "--rig-id", RIG_ID, "--listen", ep, "--record", str(rec),
+             "--wait-subscriber", "--wait-timeout-s", "30") as server:
+        with StrainClient(RIG_ID, [ep], connect_timeout_s=30) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(samples.append)
+            assert finished(server, 30, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+            assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
+    records = read_jsonl(rec)
+    assert [r["frame"] for r in records] == list(range(n)) and [r["seq"] for r in records] == list(range(n))
+    assert records[bad]["status"] == "error" and f"{victim.name}: cannot decode image" in records[bad]["reason"]
+    assert records[bad]["strain"] is None and records[bad]["markers_px_left"] is None
+    # the other frames went through the measurement (whatever its verdict), none is a decoding error
+    assert all("cannot decode" not in r["reason"] for i, r in enumerate(records) if i != bad)
+    measured = [r for i, r in enumerate(records) if i != bad and r["status"] != "error"]
+    assert len(measured) >= n - 1 - 2, [r["reason"] for r in records if r["status"] == "error"]
+    assert sum(r["markers_px_left"] is not None for r in measured) >= len(measured) // 2  # really measured
+    frame_errors = [e for e in status if e["event"] == "frame_error"]
+    assert any(e["frame"] == bad and victim.name in e["reason"] for e in frame_errors)
+    events = [e["event"] for e in status]
+    assert events[0] == "started" and events[-2:] == ["source_ended", "stopped"]
+    assert status[-1]["frames"] == n and status[-1]["end"] == "source_ended" and status[-1]["frames_error"] >= 1
+    assert [s["seq"] for s in samples] == list(range(n)) and samples[bad]["status"] == "error"
