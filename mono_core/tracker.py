@@ -64,6 +64,10 @@ class TrackerConfig:
         After a loss, re-acquisitions that find a different number of markers than the track had are
         ``lost`` (a marker hidden, the suture partly out of view) - until this many consecutive ones agree
         on the new count; then identities are re-assigned from scratch (``epoch`` + 1: consumers re-tare).
+    cross_sections : int
+        Tracking: cross-sections of the thread (over the marker span, those on markers dropped) that refit the
+        centreline each frame. The across-suture precision of the line (what fixes the 3D line in stereo)
+        improves as 1/sqrt of their number; the cost grows linearly.
     """
 
     profile_half_width: int | None = None
@@ -78,6 +82,7 @@ class TrackerConfig:
     max_spacing_change: float = 0.05
     slack_sag_px: float = 6.0
     reassign_after: int = 15
+    cross_sections: int = 36
 
     def __post_init__(self) -> None:
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
@@ -106,6 +111,8 @@ class TrackerConfig:
         check_positive(self.max_spacing_change, name="TrackerConfig.max_spacing_change")
         check_positive(self.slack_sag_px, name="TrackerConfig.slack_sag_px")
         check_positive(self.reassign_after, name="TrackerConfig.reassign_after", integer=True, minimum=1,
+                       inclusive=True)
+        check_positive(self.cross_sections, name="TrackerConfig.cross_sections", integer=True, minimum=12,
                        inclusive=True)
 
 
@@ -523,7 +530,7 @@ class SutureTracker:
         pred = trk.s_markers + trk.velocity
         # cross-sections between markers, across the marker span
         margin = 2.0 * L
-        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, 36)
+        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, self.config.cross_sections)
         near = np.abs(s_cs[:, None] - pred[None, :]).min(axis=1) < 0.5 * L + 3.0
         s_cs = s_cs[~near]
         width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0

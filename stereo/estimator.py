@@ -4,22 +4,53 @@
 
 1. statuses of the two views (``lost`` / ``one_view`` / ``slack``);
 2. marker correspondence (``stereo.correspondence``; ``mismatch`` when the views disagree);
-3. 3D markers (left camera frame, mm) by point triangulation and, when the two image-line planes
-   meet at a usable angle, on the 3D suture line; the solution with the smaller propagated strain
-   sigma is used (``method="auto"``), so the choice follows the conditioning frame by frame;
-4. lengths (chord between the outermost markers, polyline, segments), strain against the reference
-   (tare frames or a given length), the angle to the left image plane, the visible (2-D) strain of
-   each view, the reprojection residual, and ``strain_sigma``.
+3. observations undistorted to normalised coordinates once (``stereo.adjust.undistort_with_jacobian``; every
+   solver then works on undistorted observations, with the pixel covariances carried through the lens
+   Jacobian); 3D markers (left camera frame, mm) by
+   - ``points``: each marker on its own (Lindstrom seed, one weighted Gauss-Newton step), or
+   - ``line``: all markers jointly on ONE 3D line (4 line dof + one abscissa per marker, Gauss-Newton seeded by
+     the intersection of the two image-line planes): across the suture the observations fix the line, along
+     it both views fix each abscissa;
+   ``method="auto"`` uses the line whenever there are >= 3 markers and it solves (points otherwise): the joint
+   adjustment is the constrained maximum-likelihood estimate, never worse than points; it stays well posed
+   where the two image-line planes nearly coincide (suture along the epipolar lines) because the markers'
+   along-line disparities then fix the depth (``line_sin_angle`` reports that conditioning). On the rendered
+   ``oblique`` preset most of the depth information comes from the along-line positions (0.011 px) rather than
+   across (0.015-0.02 px), through the 35 deg azimuth;
+4. band-centre correction (perspective): the tracker measures the centre of each marker band IN THE IMAGE, which
+   for a suture out of the image plane is not the projection of the band's 3D centre (the near half looks
+   longer: 0.04-0.11 px on the ``oblique`` preset). From the first solution and the tracker's band lengths
+   (``MonoObservation.marker_lengths_px`` -> the 3D band length, median over markers and views) the exact bias
+   ``(q(X - h D) + q(X + h D)) / 2 - q(X)`` is computed through each full lens model and removed, and the
+   solution updated to first order (its gain ``dtheta/dobs``). Skipped when the observations carry no lengths.
+5. lengths, strain, the angle to the left image plane, the visible (2-D) strain of each view, the reprojection
+   residual, ``strain_sigma`` and a uniform-spacing consistency gate.
 
-Uncertainty. ``strain_sigma`` is propagated linearly (finite-difference Jacobian through the very
-solver used) from the marker localisation: ``sigma_px`` of the observations along the suture (not
-below ``sigma_floor_px``) and ``perp_sigma_px`` across it (default: the same value), independent per
-marker and view, plus
-``calibration_sigma_px`` added in quadrature to both (a stand-in for calibration / lens-model error;
-0 by default). mrcal's projection uncertainty (from optimisation inputs) is NOT propagated: with a
-tare reference, a fixed calibration error largely cancels in L / L0; with an absolute
-``reference_length_mm`` it does not, and the caller should set ``calibration_sigma_px``. The tare
-reference's own noise (mean of N frames) is included.
+What ``strain`` is. Markers are at abscissae ``s_k`` (mm) along the suture's 3D direction (``line``: exactly
+on the fitted line; ``points``: projected on the outermost chord). The reference gives each marker id a
+reference abscissa ``r_k`` (mm, relative to the first marker present): from the tare frames (mean pairwise
+3D distances) or, with ``reference_length_mm``, ``(id_k - id_0) * reference_length_mm / intervals``.
+With ``strain_estimator="fit"`` (default) the strain is the least-squares scale of the markers' positions
+against their reference positions, ``s_k ~ a + (1 + strain) r_k`` over ALL matched markers: exact for a
+uniformly stretched thread (the same tension all along, which the gate below checks) and ~10-20 % less noisy
+than the outermost pair alone. With ``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost
+pair only). ``length_mm`` is always the 3D chord between the two outermost matched markers and
+``reference_length_mm`` its reference; ``segment_strains`` are per consecutive pair.
+
+Uniformity gate. The residuals of that fit must be consistent with their propagated covariance (chi-square,
+``M - 2`` dof, at the two-sided ``segment_gate_n_sigma`` level), else the frame is a ``mismatch``: a marker
+mislocalised along the epipolar direction passes the epipolar test but not this one.
+
+Uncertainty. ``strain_sigma`` is the linear propagation of the observation covariances through the solver
+(the Gauss-Newton covariance ``H^-1`` of the abscissae; analytic Jacobians, checked against finite differences
+and Monte-Carlo in ``tests/stereo/test_adjust.py``): along the suture ``sigma_px`` of the tracker (honest on
+rendered oblique frames: RMS of error / sigma ~1.05 against the band centres), not below ``sigma_floor_px``;
+across it ``perp_sigma_px``, or by default ``max(sigma_px, perp_floor_px = 0.03 px)`` (the tracker does not
+report its across-line precision; measured 0.015-0.03 px RMS on the rendered ``oblique`` preset, correlated
+between neighbouring markers); plus ``calibration_sigma_px`` in quadrature (0 by default). The tare
+reference's own noise (a mean of N frames) is included. mrcal's projection uncertainty (from optimisation
+inputs) is NOT propagated: with a tare reference a fixed calibration error largely cancels in the ratio; with an
+absolute ``reference_length_mm`` it does not, and the caller should set ``calibration_sigma_px``.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
@@ -59,7 +90,9 @@ class StereoMeasurement:
     in LEFT marker order; ``markers_mm`` in the left camera frame (mm); pixels in each view's own
     coordinates. Extra fields (not in the record): ``t_s``, ``method`` (``"points"`` or ``"line"``),
     ``marker_ids`` (left tracker ids), ``polyline_length_mm``, ``segment_lengths_mm``,
-    ``line_sin_angle`` (conditioning of the line method), ``length_sigma_mm``.
+    ``line_sin_angle`` (conditioning of the line method; NaN for points), ``length_sigma_mm`` (1-sigma of
+    ``length_mm``), ``band_length_mm`` (3D marker band length behind the band-centre correction; None when not
+    applied). ``strain`` is defined in the module docstring (least-squares scale over all markers by default).
     """
 
     status: str
@@ -133,27 +166,30 @@ class StereoStrainEstimator:
         other marker pairs scale by their id difference (equally spaced markers). With it, strain is
         reported from the first frame on; the visible-strain references still use ``tare_frames``.
     method : {"auto", "points", "line"}
-        3D marker solver; ``auto`` picks per frame the one with the smaller strain sigma.
+        3D marker solver; ``auto``: the line with >= 3 markers, else points (module docstring).
     perp_sigma_px : float, optional
-        1-sigma marker localisation across the suture (px); None = the along-line sigma (conservative).
+        1-sigma marker localisation across the suture (px); None = ``max(sigma_px, perp_floor_px)``.
     sigma_floor_px : float
-        Lower bound of the along-line sigma (px). The tracker's ``sigma_px`` comes from the profile
-        noise only; on rendered sequences its actual along-line error is several times larger
-        (blur, vessels, highlights), so the default does not trust values below 0.05 px.
+        Lower bound of the along-line sigma (px).
+    perp_floor_px : float
+        Lower bound of the default across-line sigma (px).
+    strain_estimator : {"fit", "chord"}
+        ``fit``: least-squares scale over all markers (module docstring); ``chord``: outermost pair.
+    band_correction : bool
+        Remove the perspective bias of the band centres (needs ``marker_lengths_px`` in the observations).
     calibration_sigma_px : float
         Extra isotropic pixel sigma for calibration error, added in quadrature (px).
     epipolar_n_sigma, epipolar_floor_px : float
         Correspondence gate: ``floor + n_sigma * hypot(sigma_left, sigma_right)`` px.
     min_line_sin : float
-        The line method is tried only when the sine of the angle between the two image-line planes
-        exceeds this.
+        Unused (kept for compatibility): the joint line adjustment does not need the planes to intersect.
     max_sigma_strain : float
         Frames whose strain sigma exceeds this (fraction) are ``lost`` (untrustworthy), not ``ok``.
     segment_gate_n_sigma : float or None
-        Consistency gate: tension is the same along a free thread, so each segment's strain must agree
-        with the median segment strain within this many (approximate) sigma, else the frame is a
-        ``mismatch`` (a mislocalised marker: along the epipolar direction it passes the epipolar test
-        but corrupts the depth). None disables it (a suture with knots / non-uniform material).
+        Uniform-spacing gate (module docstring), as a two-sided normal level; None disables it (a suture with
+        knots / non-uniform material).
+    n_iter : int
+        Gauss-Newton steps of the line solver.
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
@@ -185,6 +221,7 @@ class StereoStrainEstimator:
         self.perp_floor_px = float(perp_floor_px)
         self._R = np.ascontiguousarray(rig.T_right_left[:3, :3])
         self._t = np.ascontiguousarray(rig.T_right_left[:3, 3])
+        self._c_right = np.ascontiguousarray(rig.T_left_right[:3, 3])  # right camera centre, left frame
         self._Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
         self.tare_frames = max(int(tare_frames), 1)
         self.reference_length_mm = None if reference_length_mm is None else float(reference_length_mm)
@@ -277,15 +314,18 @@ class StereoStrainEstimator:
             return _Solution("points", X, float(np.linalg.norm(u)), math.sqrt(var_chord), D, float("nan"), s,
                              cov_s, seg_var, gain=G, cov_X=C)
         if line is None:
-            nl = geo.fit_plane_normal(xyl)
-            nr = geo.fit_plane_normal(xyr)
-            P0, D, sin_a = geo.suture_line_3d(self.rig, nl, nr)
-            if not float(sin_a) > self.min_line_sin:
-                return None
-            if D @ (X_seed[-1] - X_seed[0]) < 0:
-                D = -D
-            s0 = (X_seed - P0) @ D
-            sol = adj.adjust_line(R, t, P0, D, s0, xyl, xyr, Sl, Sr, n_iter=n_iter)
+            # seed: the points' chord (the joint adjustment does not need the two image-line planes to intersect
+            # well: the markers' along-line disparities fix the depth where the planes nearly coincide)
+            u = X_seed[-1] - X_seed[0]
+            D = u / math.sqrt(float(u @ u))
+            c = X_seed.mean(axis=0)
+            P0 = c - float(c @ D) * D
+            sol = adj.adjust_line(R, t, P0, D, (X_seed - P0) @ D, xyl, xyr, Sl, Sr, n_iter=n_iter)
+            # conditioning of the plane intersection: sine of the angle between the planes (line, centre)
+            nl = adj.cross3(sol.P0, sol.D)
+            nr = adj.cross3(sol.P0 - self._c_right, sol.D)
+            x = adj.cross3(nl, nr)
+            sin_a = math.sqrt(float(x @ x) / max(float(nl @ nl) * float(nr @ nr), 1e-300))
         else:
             sol, sin_a = line
         X = sol.P0 + sol.s[:, None] * sol.D
@@ -322,9 +362,9 @@ class StereoStrainEstimator:
         """Reason when the markers are not uniformly spaced relative to the reference, else None.
 
         Tension is the same along a free thread, so the abscissae ``s_k`` must be an affine function of the
-        reference abscissae ``r_k``. The residuals ``e = (I - P) s`` of that fit (``P`` projects on
-        ``span(1, r)``) have covariance ``(I - P) C_s (I - P)^T``; their chi-square (``M - 2`` dof) must stay
-        below the two-sided ``segment_gate_n_sigma`` quantile. A marker mislocalised along the epipolar direction
+        reference abscissae ``r_k``. The generalised least-squares residuals ``e`` of that fit (covariance
+        ``C_s`` of the abscissae) give ``chi2 = e^T C_s^-1 e`` with ``M - 2`` dof, which must stay below the
+        two-sided ``segment_gate_n_sigma`` quantile. A marker mislocalised along the epipolar direction
         passes the epipolar test but fails this one.
         """
         r = self._ref_abscissae(ids)
@@ -332,10 +372,12 @@ class StereoStrainEstimator:
             return None
         m = len(r)
         A = np.stack([np.ones(m), r], axis=1)
-        Q = np.eye(m) - A @ np.linalg.solve(A.T @ A, A.T)
-        e = Q @ sol.s
-        C = Q @ sol.cov_s @ Q.T * (1.0 + (1.0 / n0 if n0 else 0.0))
-        chi2 = float(e @ np.linalg.pinv(C, rcond=1e-10, hermitian=True) @ e)
+        C = sol.cov_s * (1.0 + (1.0 / n0 if n0 else 0.0))
+        Ci = np.linalg.inv(C)
+        CiA = Ci @ A
+        beta = np.linalg.solve(A.T @ CiA, CiA.T @ sol.s)  # generalised least squares s ~ a + b r
+        e = sol.s - A @ beta
+        chi2 = float(e @ Ci @ e)
         lim = _chi2_limit(m - 2, self.segment_gate_n_sigma)
         if chi2 <= lim:
             return None
@@ -465,32 +507,34 @@ class StereoStrainEstimator:
         X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
         if not np.all(np.isfinite(X0)) or not np.all(X0[:, 2] > 0):
             return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
-        methods = ("points",) if self.method == "points" else ("line",) if self.method == "line" else ("points", "line")
-        sol_pts = self._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=1)
-        if sol_pts is None:
-            return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
-        sol_line = self._solve("line", xyl, xyr, Sl, Sr, sol_pts.X, n_iter=self.n_iter) if "line" in methods else None
-        if self.method == "line" and sol_line is None:
-            log.debug("line method ill-conditioned; using points")
+        bad_3d = StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
+        sol = None
+        if self.method != "points" and len(xyl) >= 3:
+            # seeded by the Lindstrom points directly (the points' own Gauss-Newton is not needed)
+            sol = self._solve("line", xyl, xyr, Sl, Sr, X0, n_iter=self.n_iter)
+            if sol is None:
+                log.debug("line solution failed; using points")
+        if sol is None:
+            sol = self._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=1)
+            if sol is None:
+                return bad_3d
         band_mm = None
         len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
         len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
         if self.band_correction and len_l.shape == (len(ql_all),) and len_r.shape == (len(qr_all),):
-            corr_xy = self._band_corrections(sol_line or sol_pts, len_l[il], len_r[ir], Jql, Jqr)
+            corr_xy = self._band_corrections(sol, len_l[il], len_r[ir], Jql, Jqr)
             if corr_xy is not None:
-                # first-order update of both solutions (the correction is ~0.1 px; the gain is dtheta/dobs)
+                # first-order update of the solution (the correction is ~0.1 px; the gain is dtheta/dobs)
                 xyl, xyr = xyl - corr_xy[0], xyr - corr_xy[1]
                 band_mm = corr_xy[2]
-                dX = -(sol_pts.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
-                sol_pts = self._solve("points", xyl, xyr, Sl, Sr, sol_pts.X + dX, n_iter=0, done=sol_pts)
-                if sol_line is not None:
-                    sol_line = self._solve("line", xyl, xyr, Sl, Sr, None, n_iter=0,
-                                           line=(sol_line.gain.shifted(-corr_xy[0], -corr_xy[1]), sol_line.sin_angle))
-        sols = {"points": sol_pts}
-        if sol_line is not None:
-            sols["line"] = sol_line
-        cand = [sols[m] for m in methods if m in sols]
-        sol = cand[0] if len(cand) == 1 else min(cand, key=self._sigma_key(ids))
+                if sol.method == "line":
+                    sol = self._solve("line", xyl, xyr, Sl, Sr, None, n_iter=0,
+                                      line=(sol.gain.shifted(-corr_xy[0], -corr_xy[1]), sol.sin_angle))
+                else:
+                    dX = -(sol.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
+                    sol = self._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)
+                if sol is None:
+                    return bad_3d
         self._prior_pairs = {(int(a), int(b)) for a, b in zip(ids, ids_r[ir])}
 
         X = sol.X

@@ -226,3 +226,28 @@ def test_tracking_a_moving_oblique_suture(make_scene):
         np.testing.assert_array_equal(obs.marker_ids, np.arange(sc.spec.n_markers))
         d = obs.markers_px - fr.truth.markers_px_left
         assert np.abs(d).max() < 0.15, (i, d)
+
+
+def test_sigma_and_lengths_are_honest_on_a_moving_oblique_suture(make_scene):
+    """Against the image centre and length of each rendered band (the projected band ends, renderer geometry):
+    the along-line error over sigma_px has an RMS near 1 and |error| < 2 sigma_px for ~95 % of the markers;
+    marker_lengths_px match the projected band lengths."""
+    sc = make_scene("oblique", n_frames=24, fps=12.0, seed=21)
+    spec = sc.spec
+    trk = SutureTracker()
+    z, len_err = [], []
+    for i in range(sc.n_frames):
+        fr = render_frame(sc, i)
+        obs = trk.update(fr.left)
+        assert obs.ok, (i, obs.reason)
+        h = spec.marker_length_mm / 2
+        qa = sc.rig.project(sc.material_points_mm(i, spec.u_markers_mm - h))[0]
+        qb = sc.rig.project(sc.material_points_mm(i, spec.u_markers_mm + h))[0]
+        band = 0.5 * (qa + qb)[obs.marker_ids]
+        z.append(((obs.markers_px - band) @ obs.direction_px) / obs.sigma_px)
+        len_err.append(obs.marker_lengths_px - np.linalg.norm(qb - qa, axis=1)[obs.marker_ids])
+    z = np.concatenate(z)
+    # 96 markers: the RMS of a unit normal sample is 1 +- ~0.07; the tracker's model error adds a little
+    assert 0.7 < np.sqrt(np.mean(z ** 2)) < 1.35, z
+    assert 0.88 <= np.mean(np.abs(z) < 2.0) <= 1.0
+    assert np.sqrt(np.mean(np.concatenate(len_err) ** 2)) < 0.3  # px, over ~10-20 px long bands
