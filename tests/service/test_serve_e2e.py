@@ -190,26 +190,33 @@ def test_two_serve_processes_through_a_router_one_wildcard_listen(clip_png, tmp_
 
 
 # ------------------------------------------------------------------------------------------ 3
-def test_a_subscriber_that_leaves_and_comes_back(clip300, tmp_path):
-    """Nobody listening for a while: serve keeps measuring and recording; the returning subscriber gets
-    samples again (seq continuous), ``latest`` answers; SIGTERM then stops the real pipeline cleanly."""
+def test_a_subscriber_that_leaves_and_comes_back_after_a_router_restart(clip300, tmp_path):
+    """``serve --connect`` to a router. The subscriber leaves, the router goes down and comes back: serve
+    keeps measuring and recording all along, reconnects, the returning subscriber gets samples again (seq
+    continuous), ``latest`` answers; SIGTERM then stops the real pipeline cleanly."""
     ep, rec = loopback(), tmp_path / "rec.jsonl"
     first, second, status = [], [], []
-    with cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
-             "--rig-id", RIG_ID, "--listen", ep, "--record", str(rec), "--realtime") as server:
-        with StrainClient(RIG_ID, [ep], connect_timeout_s=30) as c:
-            c.subscribe(first.append)
-            assert wait_until(lambda: len(first) >= 10, 30), log_of(tmp_path, "serve")
-        left_at = n_lines(rec)  # the subscriber has left
-        assert wait_until(lambda: n_lines(rec) >= left_at + 20, 20), "serve stopped measuring without a subscriber"
-        with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
-            c.subscribe(status.append, topic="status")
-            c.subscribe(second.append)
-            assert wait_until(lambda: len(second) >= 10, 20)
-            latest = c.latest(timeout_s=5)
-            server.send_signal(signal.SIGTERM)
-            assert finished(server, 10, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
-            assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
+    router = zenoh.open(build_config(mode="router", listen=[ep]))
+    try:
+        with cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
+                 "--rig-id", RIG_ID, "--connect", ep, "--record", str(rec), "--realtime") as server:
+            with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
+                c.subscribe(first.append)
+                assert wait_until(lambda: len(first) >= 10, 30), log_of(tmp_path, "serve")
+            router.close()  # the subscriber has left, then the router goes down
+            left_at = n_lines(rec)
+            assert wait_until(lambda: n_lines(rec) >= left_at + 20, 20), "serve stopped measuring without a router"
+            router = zenoh.open(build_config(mode="router", listen=[ep]))
+            with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
+                c.subscribe(status.append, topic="status")
+                c.subscribe(second.append)
+                assert wait_until(lambda: len(second) >= 10, 20), "serve did not reconnect to the restarted router"
+                latest = c.latest(timeout_s=5)
+                server.send_signal(signal.SIGTERM)
+                assert finished(server, 10, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+                assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
+    finally:
+        router.close()
     records = read_jsonl(rec)
     n = len(records)
     assert n_lines(rec) == n and [r["seq"] for r in records] == list(range(n))  # complete, every line whole
