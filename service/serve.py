@@ -382,7 +382,8 @@ def serve_frames(
         reader.join(timeout=1.0)
         if reader.is_alive():
             log.warning("frame reader did not stop within 1 s (blocked in the source); leaving it")
-    if end == "source_ended":
+    if end == "source_ended":  # after the source's last sample, so that it counts every one of them
+        publisher.flush(timeout_s=2.0)
         publisher.status("source_ended", reason=end_reason or "end of source", frames=n)
     stats = publisher.stats
     summary = ServeSummary(frames=n, frames_ok=n_ok, frames_error=n_err, published=stats.published,

@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,7 +26,9 @@ import pytest
 import zenoh
 
 from service.client import StrainClient
-from service.schema import STATUSES
+from service.publisher import key_prefix_for
+from service.schema import STATUSES, StrainRecord
+from service.serve import run_service
 from service.synthetic import SyntheticRig, preset, write_scenario
 from service.zenoh_config import DEFAULT_LISTEN, _get, build_config
 
@@ -297,5 +300,46 @@ def test_a_corrupt_png_in_the_middle_is_an_error_record_and_a_status_event(clip_
     assert any(e["frame"] == bad and victim.name in e["reason"] for e in frame_errors)
     events = [e["event"] for e in status]
     assert events[0] == "started" and events[-2:] == ["source_ended", "stopped"]
+    assert status[-2]["frames"] == status[-2]["published_samples"] == n  # sent after the source's last sample
     assert status[-1]["frames"] == n and status[-1]["end"] == "source_ended" and status[-1]["frames_error"] >= 1
     assert [s["seq"] for s in samples] == list(range(n)) and samples[bad]["status"] == "error"
+
+
+# ------------------------------------------------------------------------------------------ event order
+class _Frame:
+    def __init__(self, i: int) -> None:
+        self.index, self.t_s, self.t_capture_ns, self.error = i, i / 30.0, time.time_ns(), None
+        self.left = self.right = None
+
+
+class _InstantPipeline:
+    """Answers at once, so that the frame loop runs ahead of the publishing thread."""
+
+    def process(self, frame):
+        return StrainRecord(frame=frame.index, t_s=frame.t_s, status="lost", reason="test")
+
+    def tare(self):
+        return None
+
+
+def test_source_ended_comes_after_the_last_sample_of_the_source():
+    """In process: the frame loop is far ahead of the publishing thread at the end of the source; the
+    ``source_ended`` event still counts every sample (it used to overtake the pending ones)."""
+    ep, n = loopback(), 500
+    status, done = [], threading.Event()
+
+    def watch() -> None:
+        with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(lambda _s: None)  # a strain subscriber: the service waits for it
+            wait_until(lambda: any(e["event"] == "stopped" for e in status), 20)
+        done.set()
+
+    th = threading.Thread(target=watch)
+    th.start()
+    summary = run_service((_Frame(i) for i in range(n)), _InstantPipeline(), conf=build_config(listen=[ep]),
+                          key_prefix=key_prefix_for(RIG_ID), rig_id=RIG_ID, wait_subscriber_s=10.0)
+    th.join(25)
+    assert done.is_set() and summary.published == n
+    ended = next(e for e in status if e["event"] == "source_ended")
+    assert ended["frames"] == ended["published_samples"] == n
