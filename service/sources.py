@@ -58,7 +58,8 @@ class Frame:
     t_s : float
         Source time of the frame (s): ``index / fps`` for files, time since opening for cameras.
     t_capture_ns : int
-        Wall-clock time (``time.time_ns()``) when the frame was read.
+        Wall-clock time (``time.time_ns()``) when a camera frame was read, or when a file frame was delivered
+        (after ``realtime`` pacing).
     left : (H, W, 3) uint8 BGR array or None
         The left (or only) view; ``None`` when ``error`` is set.
     right : (H, W, 3) uint8 BGR array or None
@@ -329,6 +330,9 @@ class Source:
                 s.close()
 
     def __iter__(self) -> Iterator[Frame]:
+        # time and pacing start with the first frame delivered (not when the source was opened: a caller may
+        # build its pipeline or wait for subscribers in between)
+        self._t0_mono = time.monotonic()
         while not self._closed:
             items = [s.read() for s in self._streams]
             ends = [it for it in items if it[0] == "end"]
@@ -345,7 +349,8 @@ class Source:
                     delay = self._t0_mono + t_s - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-            ns = max(it[2] for it in items)
+            # a camera frame was captured when read; a file frame is "captured" when delivered (after pacing)
+            ns = max(it[2] for it in items) if self.live else time.time_ns()
             errors = [it[1] for it in items if it[0] == "error"]
             if errors:
                 yield Frame(index=i, t_s=t_s, t_capture_ns=ns, left=None, right=None, error="; ".join(errors))
