@@ -56,7 +56,7 @@ class Frame:
     index : int
         0-based index of the frame in the source.
     t_s : float
-        Source time of the frame (s): ``index / fps`` for files, time since opening for cameras.
+        Source time of the frame (s): ``index / fps`` for files, time since the first frame for cameras.
     t_capture_ns : int
         Wall-clock time (``time.time_ns()``) when a camera frame was read, or when a file frame was delivered
         (after ``realtime`` pacing).

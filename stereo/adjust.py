@@ -77,14 +77,11 @@ def whitening(dq_dxy: NDArray[np.float64], direction_px: NDArray[np.float64], si
 
 def pinhole_jacobian(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``xy = (x/z, y/z)`` of points ``P`` (..., 3) and ``dxy/dP`` (..., 2, 3)."""
-    z = P[..., 2]
-    iz = 1.0 / z
-    xy = P[..., :2] * iz[..., None]
+    iz = 1.0 / P[..., 2:3]
+    xy = P[..., :2] * iz
     J = np.zeros(P.shape[:-1] + (2, 3))
-    J[..., 0, 0] = iz
-    J[..., 1, 1] = iz
-    J[..., 0, 2] = -xy[..., 0] * iz
-    J[..., 1, 2] = -xy[..., 1] * iz
+    J[..., 0, 0] = J[..., 1, 1] = iz[..., 0]
+    J[..., :, 2] = -xy * iz
     return xy, J
 
 
@@ -99,9 +96,16 @@ def point_jacobians(R: NDArray[np.float64], t: NDArray[np.float64], X: NDArray[n
     J : (N, 4, 3) float64
         ``d pred / d X``.
     """
-    xl, Jl = pinhole_jacobian(X)
-    xr, Jr = pinhole_jacobian(X @ R.T + t)
-    return np.concatenate([xl, xr], axis=-1), np.concatenate([Jl, Jr @ R], axis=-2)
+    n = X.shape[0]
+    Xr = X @ R.T + t
+    P = np.concatenate([X, Xr], axis=0)  # both views in one pass
+    iz = 1.0 / P[:, 2:3]
+    xy = P[:, :2] * iz
+    J = np.zeros((2 * n, 2, 3))
+    J[:, 0, 0] = J[:, 1, 1] = iz[:, 0]
+    J[:, :, 2] = -xy * iz
+    Jr = J[n:] @ R
+    return (np.concatenate([xy[:n], xy[n:]], axis=1), np.concatenate([J[:n], Jr], axis=1))
 
 
 def adjust_points(R: NDArray[np.float64], t: NDArray[np.float64], X0: NDArray[np.float64],
@@ -232,7 +236,8 @@ def _apply_step(P0, D, s, step):
 
 def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.float64], D: NDArray[np.float64],
                 s0: NDArray[np.float64], xy_left: NDArray[np.float64], xy_right: NDArray[np.float64],
-                S_left: NDArray[np.float64], S_right: NDArray[np.float64], *, n_iter: int = 2) -> LineSolution:
+                S_left: NDArray[np.float64], S_right: NDArray[np.float64], *, n_iter: int = 3,
+                tol: float = 1e-5) -> LineSolution:
     """Collinear markers: Gauss-Newton on the line (4 dof) and the abscissae jointly.
 
     Minimises the whitened reprojection error of all markers in both views under the constraint that they lie
@@ -250,7 +255,9 @@ def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.f
     S_left, S_right : (N, 2, 2) float64
         Whitening matrices.
     n_iter : int
-        Gauss-Newton steps (>= 1); the covariance and gain come from the last linearisation.
+        At most this many Gauss-Newton steps (>= 1); the covariance and gain come from the last linearisation.
+    tol : float
+        Stop after a step whose largest component (mm for shifts and abscissae, rad for the tilt) is below this.
 
     Returns
     -------
@@ -272,6 +279,8 @@ def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.f
         gain = np.swapaxes(cov @ (np.swapaxes(Jw, -1, -2) @ S), 0, 1)  # (P, N, 4)
         step = -(gain.reshape(4 + n, 4 * n) @ (pred - obs).reshape(4 * n))
         P0, D, s = _apply_step(P0, D, s, step)
+        if float(np.max(np.abs(step))) < tol:
+            break
     return LineSolution(P0, D, s, cov[4:, 4:], cov, gain)
 
 

@@ -189,7 +189,8 @@ class StereoStrainEstimator:
         Uniform-spacing gate (module docstring), as a two-sided normal level; None disables it (a suture with
         knots / non-uniform material).
     n_iter : int
-        Gauss-Newton steps of the line solver.
+        Most Gauss-Newton steps of the line solver (it stops when a step is below 1e-5 mm / rad; from the
+        Lindstrom seed one or two steps are typical).
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
@@ -198,7 +199,7 @@ class StereoStrainEstimator:
                  strain_estimator: str = "fit", band_correction: bool = True,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
-                 n_iter: int = 2) -> None:
+                 n_iter: int = 3) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
