@@ -65,7 +65,7 @@ from typing import Any
 import mrcal
 import numpy as np
 from numpy.typing import NDArray
-from scipy import stats
+from scipy import special  # not scipy.stats: importing it costs ~2.7 s at every start
 
 from mono_core.errors import InputError
 
@@ -126,7 +126,7 @@ def _chi2_limit(dof: int, n_sigma: float) -> float:
     """Chi-square quantile with the two-sided tail probability of ``n_sigma`` for a normal variable."""
     key = (dof, n_sigma)
     if key not in _CHI2_CACHE:
-        _CHI2_CACHE[key] = float(stats.chi2.isf(2.0 * stats.norm.sf(n_sigma), dof))
+        _CHI2_CACHE[key] = float(special.chdtri(dof, 2.0 * special.ndtr(-n_sigma)))
     return _CHI2_CACHE[key]
 
 
