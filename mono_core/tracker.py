@@ -403,6 +403,9 @@ class SutureTracker:
         ii = np.arange(prof.size)
         excl = np.abs(ii[:, None] - centres_idx[None, :]).min(axis=1) <= hwin
         noise = profile_noise(prof, exclude=excl)
+        if not (np.isfinite(noise) and noise > 0):
+            # without a noise estimate there is no honest sigma: not a measurement
+            return "cannot estimate the profile noise (too little thread between the markers)"
         # honest sigma: the profile noise, or the marker's own fit residual when the model fits worse there
         # (clutter behind the thread edges, highlights, partial occlusion)
         # (model mismatch of a clean dip, e.g. its blur, leaves residuals up to ~1.5x the noise but no random
