@@ -306,8 +306,17 @@ class Pipeline:
             from stereo.estimator import StereoStrainEstimator
 
             self._right = SutureTracker(tracker_config)
+            # Calibration uncertainty: against an absolute reference length a calibration error is a strain
+            # error, so the calibration's projection uncertainty enters strain_sigma; against a tare reference
+            # a fixed calibration error largely cancels in the ratio (measured: the oblique preset on a rig
+            # calibrated from 18 rendered boards gives the true rig's RMSE within 2 %), so it is left out.
+            cal_sigma = rig.projection_sigma_px() if reference_length_mm is not None else None
+            if reference_length_mm is not None and cal_sigma is None:
+                log.warning("the rig has no calibration report (calibration.json with projection uncertainty): "
+                            "strain_sigma against --reference-length-mm leaves the calibration error out")
             self._estimator = StereoStrainEstimator(rig, tare_frames=self.tare_frames,
-                                                    reference_length_mm=reference_length_mm)
+                                                    reference_length_mm=reference_length_mm,
+                                                    calibration_sigma_px=cal_sigma or 0.0)
         else:
             self._mono_strain = _MonoStrain(tare_frames=self.tare_frames, reference_length_px=reference_length_px,
                                             one_point=self.one_point, markers=markers)

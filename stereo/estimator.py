@@ -50,7 +50,8 @@ report its across-line precision; measured 0.015-0.03 px RMS on the rendered ``o
 between neighbouring markers); plus ``calibration_sigma_px`` in quadrature (0 by default). The tare
 reference's own noise (a mean of N frames) is included. mrcal's projection uncertainty (from optimisation
 inputs) is NOT propagated: with a tare reference a fixed calibration error largely cancels in the ratio; with an
-absolute ``reference_length_mm`` it does not, and the caller should set ``calibration_sigma_px``.
+absolute ``reference_length_mm`` it does not, and the caller sets ``calibration_sigma_px``: the service pipeline
+uses the calibration report's projection uncertainty at the working distance (``Rig.projection_sigma_px``) there.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """

@@ -169,6 +169,18 @@ class Rig:
                              f"({self.imagersize[0]}x{self.imagersize[1]} px"
                              f"{', ' + self.source if self.source else ''})")
 
+    def projection_sigma_px(self) -> float | None:
+        """The calibration's 1-sigma projection uncertainty at the working distance, px: the larger of the two
+        cameras' values at the image centre in ``calibration.json`` (``cameras.<view>.projection_uncertainty_px
+        .centre``, from mrcal.projection_uncertainty), or None when the rig has no such report."""
+        try:
+            vals = [float(self.calibration["cameras"][v]["projection_uncertainty_px"]["centre"])
+                    for v in ("left", "right")]
+        except (TypeError, KeyError, ValueError):
+            return None
+        vals = [v for v in vals if v == v and v >= 0]  # drop NaN
+        return max(vals) if len(vals) == 2 else None
+
     @property
     def has_optimization_inputs(self) -> bool:
         """True when both models carry mrcal optimisation inputs (projection uncertainty available)."""

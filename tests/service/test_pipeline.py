@@ -167,3 +167,24 @@ def test_pipeline_from_options_with_a_loaded_rig(tmp_path):
         pipeline_from_options(stereo=True, rig=rig, **{**kw, "frame_size": (1280, 1024)})
     with pytest.raises(InputError, match="--one-point is a mono tracking mode"):
         pipeline_from_options(stereo=True, one_point=True, **kw)
+
+
+def test_stereo_absolute_reference_carries_the_calibration_uncertainty(still_stereo, tmp_path):
+    """Against --reference-length-mm a calibration error is a strain error: the report's projection
+    uncertainty enters strain_sigma (in quadrature with the marker noise); with a tare it cancels and is left out."""
+    import json
+
+    from stereo.rig import Rig
+    SMALL.write_cameramodels(tmp_path)
+    truth = still_stereo[0][1]
+    L = float(truth.length_mm)
+    plain = Pipeline(rig=Rig.load(tmp_path), reference_length_mm=L)
+    cams = {v: {"projection_uncertainty_px": {"centre": 0.2}} for v in ("left", "right")}
+    (tmp_path / "calibration.json").write_text(json.dumps({"cameras": cams}))
+    with_cal = Pipeline(rig=Rig.load(tmp_path), reference_length_mm=L)
+    tared = Pipeline(rig=Rig.load(tmp_path), tare_frames=2)
+    s_plain = [plain.process(f).strain_sigma for f, _ in still_stereo[:3]]
+    s_cal = [with_cal.process(f).strain_sigma for f, _ in still_stereo[:3]]
+    assert all(b > 1.5 * a for a, b in zip(s_plain, s_cal))   # 0.2 px dominates the ~0.01-0.03 px marker noise
+    recs = [tared.process(f) for f, _ in still_stereo[:4]]
+    assert recs[-1].status == "ok" and recs[-1].strain_sigma < s_cal[-1]

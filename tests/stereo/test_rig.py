@@ -60,3 +60,12 @@ def test_check_image_size(rig):
     rig.check_image_size(*rig.imagersize, source="video.avi")
     with pytest.raises(InputError, match=r"video.avi: view size 1279x1024"):
         rig.check_image_size(1279, 1024, source="video.avi")
+
+
+def test_projection_sigma_from_the_calibration_report(synth_rig, tmp_path):
+    synth_rig.write_cameramodels(tmp_path)
+    assert Rig.load(tmp_path).projection_sigma_px() is None  # no report: unknown, not zero
+    cams = {v: {"projection_uncertainty_px": {"centre": s, "top_left": 1.0}} for v, s in (("left", 0.02),
+                                                                                           ("right", 0.035))}
+    (tmp_path / "calibration.json").write_text(json.dumps({"cameras": cams}))
+    assert Rig.load(tmp_path).projection_sigma_px() == pytest.approx(0.035)
