@@ -117,10 +117,10 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
         Ridge maximum above the linear background, grey levels.
     """
     K, M = strip.shape
-    finite = np.isfinite(strip).all(axis=0)
-    S = np.where(np.isfinite(strip), strip, -np.inf)
+    fin = np.isfinite(strip)
+    finite = fin.all(axis=0)
     if start is None:
-        k0 = np.argmax(S, axis=0).astype(np.float64)
+        k0 = np.argmax(np.where(fin, strip, -np.inf), axis=0).astype(np.float64)
     else:
         k0 = (np.asarray(start) - t[0]).astype(np.float64)
     hw = int(np.ceil(half_window + 1.0))
@@ -134,17 +134,17 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw - plateau < 0) | (ci + hw + plateau >= K) | ~np.isfinite(c)
         ci = np.where(bad, hw + plateau, ci)
-        ci = np.clip(ci, hw + plateau, K - 1 - hw - plateau)
+        ci = ci.clip(hw + plateau, K - 1 - hw - plateau)
         idx = ci[None, :] + offs[:, None]  # (W, M)
         li = ci[None, :] - hw - 1 - np.arange(plateau)[:, None]
         ri = ci[None, :] + hw + 1 + np.arange(plateau)[:, None]
-        bl = strip[li, cols[None, :]].mean(axis=0)
-        br = strip[ri, cols[None, :]].mean(axis=0)
+        bl = strip[li, cols[None, :]].sum(axis=0) / plateau  # = mean(axis=0)
+        br = strip[ri, cols[None, :]].sum(axis=0) / plateau
         xl = ci - hw - 1 - (plateau - 1) / 2.0
         xr = ci + hw + 1 + (plateau - 1) / 2.0
         base = bl[None, :] + (br - bl)[None, :] / (xr - xl)[None, :] * (idx - xl[None, :])
         v = strip[idx, cols[None, :]] - base
-        a = np.clip(half_window + 0.5 - np.abs(idx - c[None, :]), 0.0, 1.0)
+        a = (half_window + 0.5 - np.abs(idx - c[None, :])).clip(0.0, 1.0)
         av = a * np.maximum(v, 0.0)
         sw = av.sum(axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -264,6 +264,13 @@ def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Cent
                    float(sel.sum()) / max(1, s[(s >= s_lo) & (s <= s_hi)].size))
 
 
+def _median(v: NDArray[np.float64]) -> float:
+    """``np.median`` of a finite 1-D array, without its overhead (same value)."""
+    v = np.sort(v)
+    m = v.size // 2
+    return float(v[m]) if v.size % 2 else float(0.5 * (v[m - 1] + v[m]))
+
+
 def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Centreline, s: NDArray[np.float64],
                  *, search_px: float, width_px: float, min_inlier_frac: float) -> LineFit | str:
     """Tracking variant of :func:`refine_line`: one strip, two centroid passes, one robust quadratic."""
@@ -284,7 +291,7 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     n_good = int(good.sum())
     if n_good < 6:
         return "no suture ridge in the search strip"
-    hmed = float(np.median(height[good]))
+    hmed = _median(height[good])
     ok = good & (height > 0.5 * hmed)
     sc = max(1.0, float(np.abs(s).max()))
     x = s / sc
@@ -299,7 +306,7 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
         coef = np.linalg.solve(W.T @ W, W.T @ d[ok])
         res = cen - V @ coef
         if it == 0:
-            tol = max(0.4, 3.5 * 1.4826 * float(np.median(np.abs(res[ok]))))
+            tol = max(0.4, 3.5 * 1.4826 * _median(np.abs(res[ok])))
             ok = np.abs(res) <= tol
             d = np.where(ok, centre, 0.0)
     ok = np.abs(res) <= tol

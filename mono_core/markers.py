@@ -91,16 +91,16 @@ def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArr
     p = np.asarray(profile, dtype=np.float64)
     t = np.asarray(template, dtype=np.float64)
     T = t.shape[-1]
-    tz = t - t.mean(axis=-1, keepdims=True)
-    tn = np.sqrt(np.einsum("...j,...j->...", tz, tz))
+    tz = t - t.sum(axis=-1, keepdims=True) / T
+    tn = np.sqrt((tz * tz).sum(axis=-1))
     win = np.lib.stride_tricks.sliding_window_view(p, T)[np.asarray(k)]
-    mean = win.mean(axis=-1)
+    mean = win.sum(axis=-1) / T
     dev = win - mean[..., None]
-    var = np.einsum("...j,...j->...", dev, dev)
+    var = (dev * dev).sum(axis=-1)
     if t.ndim == 1:
         num = dev @ tz
     else:
-        num = np.einsum("nkj,nj->nk", dev, tz)
+        num = (dev @ tz[:, :, None])[..., 0]  # (n, K, T) @ (n, T, 1)
         tn = tn[:, None]
     flat = var <= 1e-10 * T * (mean * mean + 1.0)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -254,7 +254,14 @@ def profile_noise(profile: NDArray[np.float64], *, exclude: NDArray[np.bool_] | 
     if okd.sum() < 5:
         return float("nan")
     v = d[okd]
-    return float(1.4826 * np.median(np.abs(v - np.median(v))) / np.sqrt(2.0 * block))
+    return float(1.4826 * _median(np.abs(v - _median(v))) / np.sqrt(2.0 * block))
+
+
+def _median(v: NDArray[np.float64]) -> float:
+    """``np.median`` of a finite 1-D array without its overhead (the same value)."""
+    v = np.sort(v)
+    m = v.size // 2
+    return float(v[m]) if v.size % 2 else float(0.5 * (v[m - 1] + v[m]))
 
 
 def dark_runs(profile: NDArray[np.float64], lo: int, hi: int) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
@@ -358,39 +365,45 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
     unit = np.full(n, np.nan)
     npar = 4 if fit_length else 3
     eye = np.eye(npar)
+    ones = np.ones((n, offs.size))
     for _ in range(max(1, iterations)):
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw < 0) | (ci + hw >= p.size)
-        ci = np.clip(ci, hw, p.size - 1 - hw)
+        ci = ci.clip(hw, p.size - 1 - hw)
         idx = ci[:, None] + offs[None, :]
         x = idx - np.where(bad, ci, c)[:, None]
         h = 0.5 * L + 3.0 * blur_px + 2.0
-        wgt = np.clip(h[:, None] + 0.5 - np.abs(x), 0.0, 1.0)  # symmetric window, fractional ends
+        wgt = (h[:, None] + 0.5 - np.abs(x)).clip(0.0, 1.0)  # symmetric window, fractional ends
         y = p[idx]
         m, g, k = _template_and_slope(x, L[:, None], blur_px)
         # y = B - A m(x - c - d; L + l) ~ B - A m + (A d) g - (A l) k  ->  linear in (B, A, A d, A l)
-        cols = [np.ones_like(m), -m, g] + ([-k] if fit_length else [])
-        J = np.stack(cols, axis=-1) * wgt[..., None]
-        JtJ = np.einsum("nwi,nwj->nij", J, J)
-        Jty = np.einsum("nwi,nw->ni", J, y * wgt)
+        cols = [ones, -m, g] + ([-k] if fit_length else [])
+        J = np.stack(cols, axis=-1) * wgt[..., None]  # (n, W, npar)
+        Jt = J.transpose(0, 2, 1)
+        JtJ = Jt @ J
+        yw = y * wgt
+        Jty = (Jt @ yw[:, :, None])[:, :, 0]
         det = np.linalg.det(JtJ)
-        sing = ~(np.abs(det) > 1e-12 * np.abs(np.einsum("nii->n", JtJ)) ** npar)
+        sing = ~(np.abs(det) > 1e-12 * np.abs(JtJ.trace(axis1=1, axis2=2)) ** npar)
         JtJ[sing] = eye
         inv = np.linalg.inv(JtJ)
-        sol = np.einsum("nij,nj->ni", inv, Jty)
+        sol = (inv @ Jty[:, :, None])[:, :, 0]
         A = sol[:, 1]
-        Ap = np.where(A > 0, A, 1.0)
-        d = np.where(A > 0, sol[:, 2] / Ap, np.nan)
-        unit = np.sqrt(np.maximum(inv[:, 2, 2], 0.0)) / np.where(A > 0, A, np.nan)
+        pos = A > 0
+        Ap = np.where(pos, A, 1.0)
+        d = np.where(pos, sol[:, 2] / Ap, np.nan)
+        unit = np.sqrt(np.maximum(inv[:, 2, 2], 0.0)) / np.where(pos, A, np.nan)
         depth = A
-        bad |= sing | ~(A > 0) | ~np.isfinite(d) | (np.abs(d) > 0.5 * L)
-        c = np.where(bad, np.nan, c + np.clip(np.nan_to_num(d), -2.0, 2.0))
+        fin = np.isfinite(d)
+        bad |= sing | ~pos | ~fin | (np.abs(d) > 0.5 * L)
+        c = np.where(bad, np.nan, c + np.where(fin, d, 0.0).clip(-2.0, 2.0))
         if fit_length:
-            dl = np.clip(np.nan_to_num(sol[:, 3] / Ap), -0.25 * L, 0.25 * L)
-            L = np.clip(L + dl, 0.5 * L0, 1.5 * L0)
-        res = y * wgt - np.einsum("nwi,ni->nw", J, sol)
+            dl = sol[:, 3] / Ap
+            dl = np.minimum(np.maximum(np.where(np.isnan(dl), 0.0, dl), -0.25 * L), 0.25 * L)
+            L = np.minimum(np.maximum(L + dl, 0.5 * L0), 1.5 * L0)
+        res = yw - (J @ sol[:, :, None])[:, :, 0]
         dof = np.maximum(wgt.sum(axis=1) - npar, 1.0)
-        resid_rms = np.sqrt(np.einsum("nw,nw->n", res, res) / dof)
+        resid_rms = np.sqrt((res * res).sum(axis=1) / dof)
     if return_residual:
         return (c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L,
                 np.where(bad, np.nan, resid_rms))

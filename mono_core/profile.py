@@ -105,6 +105,26 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
     nc = 1 if image.ndim == 2 else image.shape[2]
     x = np.asarray(x_px, dtype=np.float64)
     y = np.asarray(y_px, dtype=np.float64)
+    if (x.size and image.itemsize == 1 and image.strides[-1] == 1 and (nc == 1 or image.strides[1] == nc)
+            and x.min() >= 0.0 and y.min() >= 0.0 and x.max() < w - 1 and y.max() < h - 1):
+        # fast path (tracking strips): all samples strictly inside; a flat view of the pixels (also of a
+        # row-strided view such as one half of a side-by-side frame), no clipping, no masks
+        rs = image.strides[0]  # bytes = elements per row (uint8)
+        if image.flags.c_contiguous:
+            flat = image.reshape(-1)
+        else:
+            flat = np.lib.stride_tricks.as_strided(image, shape=((h - 1) * rs + w * nc,), strides=(1,),
+                                                   writeable=False)
+        x0 = x.astype(np.intp)
+        y0 = y.astype(np.intp)
+        fx = x - x0
+        fy = y - y0
+        base = y0 * rs + x0 * nc + (channel if nc > 1 else 0)
+        v00 = flat[base].astype(np.float64)
+        v10 = flat[base + rs].astype(np.float64)
+        top = v00 + fx * (flat[base + nc] - v00)
+        bot = v10 + fx * (flat[base + (rs + nc)] - v10)
+        return top + fy * (bot - top)
     inside = (x >= 0.0) & (x <= w - 1) & (y >= 0.0) & (y <= h - 1)
     xc = np.clip(x, 0.0, w - 1.000001)
     yc = np.clip(y, 0.0, h - 1.000001)
@@ -172,4 +192,4 @@ def line_profile(image: NDArray[np.uint8], channel: int, line: Centreline, s: ND
         Mean grey level; NaN where any of the lines leaves the image.
     """
     t = np.arange(-half_width, half_width + 1, dtype=np.float64) * spacing_px
-    return sample_strip(image, channel, line, s, t, invert=invert).mean(axis=0)
+    return sample_strip(image, channel, line, s, t, invert=invert).sum(axis=0) / t.size  # = mean(axis=0)

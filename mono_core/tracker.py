@@ -410,7 +410,7 @@ class SutureTracker:
         # (clutter behind the thread edges, highlights, partial occlusion)
         # (model mismatch of a clean dip, e.g. its blur, leaves residuals up to ~1.5x the noise but no random
         # error: only larger residuals count)
-        resid = np.nan_to_num(resid, nan=noise)
+        resid = np.where(np.isnan(resid), noise, resid)
         sigma = unit * np.where(resid > 1.5 * noise, resid, noise)
         return s[0] + pos, sigma, rp, depth, lengths
 
