@@ -3,7 +3,13 @@
 Writes a short MJPG video of the ``paper`` (and ``oblique``) scene to /tmp with the synthetic renderer, times
 ``VideoCapture.read()`` per frame, then the tracker on the decoded frames: steady tracking (median over many
 updates) and a full acquisition (``reset()`` + ``update()``). Goals: tracking <= 3.3 ms (>= 300 fps) and <= 0.25x
-the decode time; acquisition <= 20 ms. Figures are printed (not a test).
+the decode time; acquisition <= 20 ms.
+
+Stereo pair: the ``oblique`` scene as a side-by-side 2560x1024 video (MJPG and FFV1); both trackers on the two
+halves (views, not copies) plus the stereo stage (``stereo.estimator.StereoStrainEstimator`` on the true rig),
+against decoding the side-by-side frame. Goal: pair <= 0.25x the sbs decode. All figures are medians of
+``time.perf_counter`` around the update only; the machine is shared, so compare within one run. Figures are
+printed (not a test).
 
 Usage: ``.venv/bin/python bench/bench_mono_speed.py [--frames N] [--repeat R]``
 """
@@ -70,8 +76,51 @@ def main() -> int:
             d, t, a = (np.median(dec) * 1e3, np.median(track_t) * 1e3, np.median(acq_t) * 1e3)
             print(f"{name:8s} {d:10.2f} {t:9.2f} {np.percentile(track_t, 90) * 1e3:6.2f} {1e3 / t:6.0f} "
                   f"{t / d:12.2f} {a:10.1f} {np.percentile(acq_t, 90) * 1e3:6.1f} {n_ok:>2d}/{n_all}")
-    print("goals: track <= 3.3 ms and track/decode <= 0.25; acquire <= 20 ms (medians; 2 shared cores)")
+        stereo_pair(Path(tmp), args.frames, args.repeat)
+    print("goals: track <= 3.3 ms and track/decode <= 0.25; acquire <= 20 ms; pair/decode(sbs) <= 0.25 "
+          "(medians; 2 shared cores)")
     return 0
+
+
+def stereo_pair(tmp: Path, n_frames: int, repeat: int) -> None:
+    """Both trackers on the halves of the side-by-side frame + the stereo stage vs decoding that frame."""
+    from stereo.estimator import StereoStrainEstimator
+    from stereo.rig import Rig
+
+    sc = preset("oblique", n_frames=n_frames, seed=1)
+    dec, frames = {}, None
+    for codec in ("MJPG", "FFV1"):
+        paths = write_scenario(sc, tmp / f"sbs_{codec}", layout="sbs", codec=codec)
+        fr, t = decode_all(paths["video"])
+        dec[codec] = float(np.median(t[1:]))  # open / first-frame cost excluded
+        frames = fr if frames is None else frames
+    sc.rig.write_cameramodels(tmp / "rig")
+    rig = Rig.load(tmp / "rig")
+    W = frames[0].shape[1] // 2
+    tl, tr = SutureTracker(TrackerConfig()), SutureTracker(TrackerConfig())
+    est = StereoStrainEstimator(rig, tare_frames=10)
+    t_trk, t_st, n_ok, n_all, k = [], [], 0, 0, 0
+    for rep in range(repeat):
+        for img in (frames if rep % 2 == 0 else frames[::-1]):
+            left, right = img[:, :W], img[:, W:]
+            t0 = time.perf_counter()
+            ol, orr = tl.update(left), tr.update(right)
+            t1 = time.perf_counter()
+            m = est.update(ol, orr, k / sc.fps)
+            t2 = time.perf_counter()
+            k += 1
+            if k > 12:  # after the first acquisition and the tare
+                t_trk.append(t1 - t0)
+                t_st.append(t2 - t1)
+                n_ok += m.status == "ok"
+                n_all += 1
+    a, b = float(np.median(t_trk)), float(np.median(t_st))
+    pair = a + b
+    print(f"stereo pair (oblique, sbs {2 * W}x{frames[0].shape[0]}, {n_all} pairs, {n_ok} ok): both trackers "
+          f"{a * 1e3:.2f} ms + stereo stage {b * 1e3:.2f} ms = {pair * 1e3:.2f} ms/pair ({1 / pair:.0f} pairs/s)")
+    for codec, d in dec.items():
+        print(f"  decode sbs {codec}: {d * 1e3:.2f} ms/frame; pair/decode = {pair / d:.2f}x (goal <= 0.25x); "
+              f"trackers alone {a / d:.2f}x, stereo stage alone {b / d:.2f}x")
 
 
 if __name__ == "__main__":
