@@ -17,7 +17,6 @@ import argparse
 import contextlib
 import importlib
 import logging
-import math
 import signal
 import sys
 import threading
@@ -25,6 +24,9 @@ import time
 from collections.abc import Sequence
 
 from mono_core.errors import InputError, SutureStrainError
+from service.argtypes import non_negative_float as _non_negative_float
+from service.argtypes import positive_float as _positive_float
+from service.argtypes import positive_int as _positive_int
 
 __all__ = ["build_parser", "main"]
 
@@ -49,34 +51,6 @@ _DELEGATED = {
 
 
 # ---------------------------------------------------------------------------------------- types
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return value
-
-
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return value
 
 
 def _marker_pair(text: str) -> tuple[int, int]:

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from mono_core.errors import InputError
+from service.argtypes import positive_int as _positive_int
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +57,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _positive_int(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:

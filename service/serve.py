@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import queue
 import signal
 import threading
@@ -38,6 +37,8 @@ from typing import Any
 import zenoh
 
 from mono_core.errors import InputError, SutureStrainError
+from service.argtypes import positive_float as _positive_float
+from service.argtypes import positive_int as _positive_int
 from service.publisher import StrainPublisher, key_prefix_for
 from service.zenoh_config import DEFAULT_LISTEN, add_zenoh_arguments, config_from_args
 
@@ -64,26 +65,6 @@ class ServeSummary:
     recorded: int
     end: str  # "source_ended" | "stopped"
     end_reason: str | None
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
