@@ -255,7 +255,10 @@ def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.f
     S_left, S_right : (N, 2, 2) float64
         Whitening matrices.
     n_iter : int
-        At most this many Gauss-Newton steps (>= 1); the covariance and gain come from the last linearisation.
+        At most this many steps (>= 1): one Gauss-Newton step from the seed, then chord steps (the seed's
+        gain applied to the new residual; converge linearly at a rate ~ the seed's relative error). The
+        covariance and gain come from the last linearisation (at the seed, or after the last step > 0.1 mm /
+        rad).
     tol : float
         Stop after a step whose largest component (mm for shifts and abscissae, rad for the tilt) is below this.
 
@@ -271,16 +274,31 @@ def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.f
     S = np.zeros((n, 4, 4))
     S[:, :2, :2] = S_left
     S[:, 2:, 2:] = S_right
+    # a full linearisation at the seed, then chord (simplified Gauss-Newton) steps with the same gain: from a
+    # Lindstrom seed the first step is ~0.01 mm and the next ~1e-5 mm, so re-linearising would change the
+    # Jacobian (and the covariance) by a relative ~1e-4 only, while a chord step costs one projection.
+    # After a large step (> relin, a poor seed) the problem is linearised again.
+    relin = 0.1
+    G = None
     for _ in range(max(n_iter, 1)):
-        pred, J, _ = line_jacobian(R, t, P0, D, s)
-        Jw = S @ J  # (N, 4, P)
-        Jf = Jw.reshape(4 * n, 4 + n)
-        cov = np.linalg.inv(Jf.T @ Jf)
-        gain = np.swapaxes(cov @ (np.swapaxes(Jw, -1, -2) @ S), 0, 1)  # (P, N, 4)
-        step = -(gain.reshape(4 + n, 4 * n) @ (pred - obs).reshape(4 * n))
+        if G is None:
+            pred, J, _ = line_jacobian(R, t, P0, D, s)
+            Jw = S @ J  # (N, 4, P)
+            Jf = Jw.reshape(4 * n, 4 + n)
+            cov = np.linalg.inv(Jf.T @ Jf)
+            gain = np.swapaxes(cov @ (np.swapaxes(Jw, -1, -2) @ S), 0, 1)  # (P, N, 4)
+            G = gain.reshape(4 + n, 4 * n)
+        else:
+            X = P0 + s[:, None] * D
+            Xr = X @ R.T + t
+            pred = np.concatenate([X[:, :2] / X[:, 2:3], Xr[:, :2] / Xr[:, 2:3]], axis=1)
+        step = -(G @ (pred - obs).reshape(4 * n))
         P0, D, s = _apply_step(P0, D, s, step)
-        if float(np.max(np.abs(step))) < tol:
+        big = float(np.max(np.abs(step)))
+        if big < tol:
             break
+        if big > relin:
+            G = None
     return LineSolution(P0, D, s, cov[4:, 4:], cov, gain)
 
 

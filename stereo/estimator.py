@@ -190,8 +190,8 @@ class StereoStrainEstimator:
         Uniform-spacing gate (module docstring), as a two-sided normal level; None disables it (a suture with
         knots / non-uniform material).
     n_iter : int
-        Most Gauss-Newton steps of the line solver (it stops when a step is below 1e-5 mm / rad; from the
-        Lindstrom seed one or two steps are typical).
+        Most steps of the line solver (one Gauss-Newton step from the Lindstrom seed, then chord steps with
+        the same gain; it stops when a step is below 1e-5 mm / rad; two are typical).
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
