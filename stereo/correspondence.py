@@ -19,7 +19,7 @@ import mrcal
 import numpy as np
 from numpy.typing import NDArray
 
-from stereo.geometry import epipolar_distance_px
+from stereo.geometry import epipolar_distance_px, rig_constants
 
 __all__ = ["Correspondence", "match_markers"]
 
@@ -42,6 +42,8 @@ class Correspondence:
         Epipolar distance of each pair (px, right view).
     unmatched_left, unmatched_right : (K,) int64
         Indices of markers seen in that view only.
+    points_mm : (M, 3) float64 or None
+        Lindstrom triangulation of the matched pairs (left frame, mm), when the matcher computed it.
     """
 
     status: str
@@ -52,6 +54,7 @@ class Correspondence:
     epipolar_px: NDArray[np.float64]
     unmatched_left: NDArray[np.int64]
     unmatched_right: NDArray[np.int64]
+    points_mm: NDArray[np.float64] | None = None
 
 
 def _others(n: int, idx: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -89,10 +92,11 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
         return None
     d_px = epipolar_distance_px(rig, xy_left[il_a], xy_right[ir_a])
     thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[il_a], np.asarray(sigma_right_px)[ir_a])
-    v0 = np.concatenate([xy_left[il_a], np.ones((len(il_a), 1))], axis=-1)
-    v1 = np.concatenate([xy_right[ir_a], np.ones((len(il_a), 1))], axis=-1)
-    Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
-    X = mrcal.triangulate_lindstrom(v0, v1, Rt01=Rt01)
+    v0 = np.ones((len(il_a), 3))
+    v0[:, :2] = xy_left[il_a]
+    v1 = np.ones((len(il_a), 3))
+    v1[:, :2] = xy_right[ir_a]
+    X = mrcal.triangulate_lindstrom(v0, v1, Rt01=rig_constants(rig)[2])
     z_r = X @ rig.T_right_left[2, :3] + rig.T_right_left[2, 3]
     if not (np.all(d_px < thr) and np.all((X[:, 2] > 0) & (X[:, 2] < max_depth_mm) & (z_r > 0)
                                             & (z_r < max_depth_mm))):
@@ -102,7 +106,7 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
     reason = ""
     if len(ul) or len(ur):
         reason = f"markers seen in one view only: left {ul.tolist()}, right {ur.tolist()} (indices)"
-    return Correspondence("ok", reason, il_a, ir_a, bool(len(step) and step[0] < 0), d_px, ul, ur)
+    return Correspondence("ok", reason, il_a, ir_a, bool(len(step) and step[0] < 0), d_px, ul, ur, points_mm=X)
 
 
 def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float64],
@@ -155,8 +159,7 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
     thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[:, None], np.asarray(sigma_right_px)[None, :])
     v0 = np.concatenate([np.broadcast_to(xy_left[:, None, :], (nl, nr, 2)), np.ones((nl, nr, 1))], axis=-1)
     v1 = np.concatenate([np.broadcast_to(xy_right[None, :, :], (nl, nr, 2)), np.ones((nl, nr, 1))], axis=-1)
-    Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
-    X = mrcal.triangulate_lindstrom(np.ascontiguousarray(v0), np.ascontiguousarray(v1), Rt01=Rt01)
+    X = mrcal.triangulate_lindstrom(np.ascontiguousarray(v0), np.ascontiguousarray(v1), Rt01=rig_constants(rig)[2])
     z_r = X @ rig.T_right_left[2, :3] + rig.T_right_left[2, 3]
     good_depth = (X[..., 2] > 0) & (X[..., 2] < max_depth_mm) & (z_r > 0) & (z_r < max_depth_mm)
     ok_pair = (d_px < thr) & good_depth
@@ -209,4 +212,4 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
     reason = ""
     if len(ul) or len(ur):
         reason = f"markers seen in one view only: left {ul.tolist()}, right {ur.tolist()} (indices)"
-    return Correspondence("ok", reason, il, ir, bool(rev), d_px[il, ir], ul, ur)
+    return Correspondence("ok", reason, il, ir, bool(rev), d_px[il, ir], ul, ur, points_mm=X[il, ir])

@@ -504,9 +504,11 @@ class StereoStrainEstimator:
         sar, spr = self._sigmas(sig_r[ir])
         Sl = adj.whitening(Jql, dl, sal, spl)
         Sr = adj.whitening(Jqr, dr, sar, spr)
-        v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
-        v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
-        X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
+        X0 = corr.points_mm  # the matcher's Lindstrom triangulation of these pairs
+        if X0 is None:
+            v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
+            v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
+            X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
         if not np.all(np.isfinite(X0)) or not np.all(X0[:, 2] > 0):
             return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
         bad_3d = StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)

@@ -95,6 +95,23 @@ def _essential(T_right_left: NDArray[np.float64]) -> NDArray[np.float64]:
     return tx @ R
 
 
+_RIG_CONSTANTS: dict[int, tuple] = {}
+
+
+def rig_constants(rig: Any) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+    """Per-rig constants, computed once per rig object: the essential matrix ``E`` (right <- left), the right
+    camera's mean focal length (px) and ``Rt01`` (``T_left_right`` as mrcal's (4, 3) ``Rt``)."""
+    got = _RIG_CONSTANTS.get(id(rig))
+    if got is not None and got[0] is rig:
+        return got[1]
+    consts = (_essential(rig.T_right_left), float(np.mean(rig.right.intrinsics()[1][:2])),
+              np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0))
+    if len(_RIG_CONSTANTS) > 16:
+        _RIG_CONSTANTS.clear()
+    _RIG_CONSTANTS[id(rig)] = (rig, consts)  # the reference keeps id(rig) from being reused while cached
+    return consts
+
+
 def epipolar_distance_px(rig: Any, xy_left: NDArray[np.float64], xy_right: NDArray[np.float64]) -> NDArray[np.float64]:
     """Distance (px, right view) of each right observation from the epipolar line of its left one.
 
@@ -111,13 +128,11 @@ def epipolar_distance_px(rig: Any, xy_left: NDArray[np.float64], xy_right: NDArr
     -------
     (...,) float64
     """
-    E = _essential(rig.T_right_left)
-    xl = np.concatenate([xy_left, np.ones(xy_left.shape[:-1] + (1,))], axis=-1)
-    xr = np.concatenate([xy_right, np.ones(xy_right.shape[:-1] + (1,))], axis=-1)
-    line = xl @ E.T
-    num = np.abs(np.sum(line * xr, axis=-1))
+    E, f_px = rig_constants(rig)[:2]
+    # line = E (x_l, y_l, 1): the epipolar line in the right view; distance of (x_r, y_r, 1) from it
+    line = xy_left @ E[:, :2].T + E[:, 2]
+    num = np.abs(line[..., 0] * xy_right[..., 0] + line[..., 1] * xy_right[..., 1] + line[..., 2])
     den = np.hypot(line[..., 0], line[..., 1])
-    f_px = float(np.mean(rig.right.intrinsics()[1][:2]))
     return f_px * num / np.maximum(den, 1e-300)
 
 
