@@ -409,9 +409,9 @@ class StereoStrainEstimator:
         return key
 
     def _residual_px(self, X, xyl, xyr, Jql, Jqr) -> float:
-        pred, _ = adj.point_jacobians(self._R, self._t, X)
-        rl = (Jql @ (pred[:, :2] - xyl)[..., None])[..., 0]
-        rr = (Jqr @ (pred[:, 2:] - xyr)[..., None])[..., 0]
+        Xr = X @ self._R.T + self._t
+        rl = (Jql @ (X[:, :2] / X[:, 2:3] - xyl)[..., None])[..., 0]
+        rr = (Jqr @ (Xr[:, :2] / Xr[:, 2:3] - xyr)[..., None])[..., 0]
         return float(np.sqrt(np.mean(np.concatenate([np.sum(rl ** 2, -1), np.sum(rr ** 2, -1)]))))
 
     def _strain_of(self, sol: _Solution, ids, L0: float, n0: int) -> tuple[float, float] | None:
