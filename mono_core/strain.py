@@ -184,12 +184,15 @@ class VisibleStrainMeter:
 
     Notes
     -----
-    When the tracker re-assigns marker identities (``obs.epoch`` changes) the reference is re-collected
-    (status ``tare``), unless a reference length was given.
+    When the tracker re-assigns marker identities (``obs.epoch`` changes) a tare reference no longer applies:
+    with ``auto_retare`` it is re-collected (status ``tare``); by default the meter reports ``lost`` with the
+    reason until :meth:`retare` (the suture may be loaded by then: a strain relative to that state would be
+    shown as the strain). A given reference length is kept.
     """
 
     def __init__(self, *, marker_ids: tuple[int, int] | None = None, one_point: bool = False,
-                 tare_frames: int = 10, reference_length_px: float | None = None) -> None:
+                 tare_frames: int = 10, reference_length_px: float | None = None,
+                 auto_retare: bool = False) -> None:
         if marker_ids is not None and (len(marker_ids) != 2 or marker_ids[0] == marker_ids[1]
                                        or min(marker_ids) < 0):
             raise InputError(f"marker_ids must be two different ids >= 0, got {marker_ids!r}")
@@ -198,20 +201,33 @@ class VisibleStrainMeter:
         self.tare = Tare(n_frames=tare_frames, reference_length=reference_length_px)
         self._ids: tuple[int, int] | None = self._ids_given
         self._epoch: int | None = None
+        self._given = reference_length_px is not None
+        self.auto_retare = bool(auto_retare)
+        self._retare_needed: str | None = None
 
     def retare(self) -> None:
         """Collect a new reference from the next usable frames."""
         self.tare.reset()
         self._ids = self._ids_given
+        self._retare_needed = None
 
     def update(self, obs) -> VisibleStrain:  # obs: MonoObservation (no import cycle)
         """Visible strain of one observation."""
         if obs.status != "ok":
             return VisibleStrain(obs.status, obs.reason or obs.status)
         if self._epoch is not None and obs.epoch != self._epoch:
-            log.info("marker identities re-assigned (epoch %s -> %s): re-tare", self._epoch, obs.epoch)
-            self.retare()
+            if self._given or self.auto_retare:
+                log.info("marker identities re-assigned (epoch %s -> %s): re-tare", self._epoch, obs.epoch)
+                self.retare()
+            else:
+                self.tare.reset()
+                self._ids = self._ids_given
+                self._retare_needed = ("marker identities changed (re-acquisition): the tare reference no longer "
+                                       "applies; tare again to measure")
+                log.warning("epoch %s -> %s: %s", self._epoch, obs.epoch, self._retare_needed)
         self._epoch = obs.epoch
+        if self._retare_needed is not None:
+            return VisibleStrain("lost", self._retare_needed)
         ids = list(int(v) for v in obs.marker_ids)
         if self._ids is None:
             if len(ids) < 2:

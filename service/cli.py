@@ -113,6 +113,10 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     ref.add_argument("--working-distance-mm", type=_positive_float, metavar="Z",
                      help="mono with --reference-length-mm: distance from the left camera centre to the "
                           "fronto-parallel suture, along the optical axis (mm)")
+    ref.add_argument("--auto-retare", action="store_true",
+                     help="when the tracker re-assigns marker identities after a loss, take a new tare reference "
+                          "automatically (default: frames are 'lost' until a new tare: the suture may be loaded "
+                          "then, and a strain relative to that state would read as the strain)")
     ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
                      help="mono only: reference visible length between the tracked markers (px); with --rig, px of "
                           "the undistorted image")

@@ -243,7 +243,8 @@ class Pipeline:
     def __init__(self, *, rig: Any = None, camera: MonoCamera | None = None, tracker_config: Any = None,
                  tare_frames: int = 10, reference_length_mm: float | None = None,
                  reference_length_px: float | None = None, working_distance_mm: float | None = None,
-                 one_point: bool = False, markers: tuple[int, int] | None = None, fps: float | None = None) -> None:
+                 one_point: bool = False, markers: tuple[int, int] | None = None, fps: float | None = None,
+                 auto_retare: bool = False) -> None:
         if isinstance(tare_frames, bool) or not isinstance(tare_frames, (int, np.integer)) or tare_frames < 1:
             raise InputError(f"tare_frames must be an integer >= 1, got {tare_frames!r}")
         for name, v in (("reference_length_mm", reference_length_mm), ("reference_length_px", reference_length_px),
@@ -316,10 +317,10 @@ class Pipeline:
                             "strain_sigma against --reference-length-mm leaves the calibration error out")
             self._estimator = StereoStrainEstimator(rig, tare_frames=self.tare_frames,
                                                     reference_length_mm=reference_length_mm,
-                                                    calibration_sigma_px=cal_sigma or 0.0)
+                                                    calibration_sigma_px=cal_sigma or 0.0, auto_retare=auto_retare)
         else:
             self._mono_strain = _MonoStrain(tare_frames=self.tare_frames, reference_length_px=reference_length_px,
-                                            one_point=self.one_point, markers=markers)
+                                            one_point=self.one_point, markers=markers, auto_retare=auto_retare)
         self._counts: Counter[str] = Counter()
         self._strain_min: float | None = None
         self._strain_max: float | None = None
@@ -437,11 +438,11 @@ class _MonoStrain:
     """Visible strain of a mono observation: :class:`mono_core.strain.VisibleStrainMeter` (two- or one-point)."""
 
     def __init__(self, *, tare_frames: int, reference_length_px: float | None, one_point: bool,
-                 markers: tuple[int, int] | None) -> None:
+                 markers: tuple[int, int] | None, auto_retare: bool = False) -> None:
         from mono_core.strain import VisibleStrainMeter
 
         self._meter = VisibleStrainMeter(marker_ids=markers, one_point=one_point, tare_frames=tare_frames,
-                                         reference_length_px=reference_length_px)
+                                         reference_length_px=reference_length_px, auto_retare=auto_retare)
         self.reference_px: float | None = reference_length_px
 
     def tare(self) -> None:
@@ -488,7 +489,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
                           reference_length_mm: float | None = None, reference_length_px: float | None = None,
                           working_distance_mm: float | None = None, one_point: bool = False,
                           markers: tuple[int, int] | None = None, subpixel: str | None = None,
-                          fps: float | None = None, rig: Any = None) -> Pipeline:
+                          fps: float | None = None, rig: Any = None, auto_retare: bool = False) -> Pipeline:
     """The :class:`Pipeline` of the command-line options shared by ``measure`` and ``serve``.
 
     Loads the rig directory and checks its image size against the source: stereo,
@@ -542,14 +543,14 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     kwargs: dict[str, Any] = {} if tare_frames is None else {"tare_frames": tare_frames}
     return Pipeline(rig=rig, camera=camera, tracker_config=config, reference_length_mm=reference_length_mm,
                     reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
-                    one_point=one_point, markers=markers, fps=fps, **kwargs)
+                    one_point=one_point, markers=markers, fps=fps, auto_retare=auto_retare, **kwargs)
 
 
 def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
     """:func:`pipeline_from_options` from parsed arguments (missing attributes: defaults) and an open source.
 
     Reads ``args.rig``, ``tare_frames``, ``reference_length_mm``, ``reference_length_px``,
-    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``; and ``source.stereo``,
+    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``, ``auto_retare``; and ``source.stereo``,
     ``source.frame_size``, ``source.describe()``, ``source.fps``. ``rig``: an already loaded stereo rig
     of ``args.rig`` (see :func:`pipeline_from_options`).
     """
@@ -561,4 +562,4 @@ def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
         rig_dir=opt("rig"), tare_frames=opt("tare_frames"), reference_length_mm=opt("reference_length_mm"),
         reference_length_px=opt("reference_length_px"), working_distance_mm=opt("working_distance_mm"),
         one_point=bool(opt("one_point", False)), markers=opt("markers"), subpixel=opt("subpixel"),
-        fps=source.fps, rig=rig)
+        fps=source.fps, rig=rig, auto_retare=bool(opt("auto_retare", False)))

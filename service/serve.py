@@ -89,6 +89,9 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="number of ok frames averaged for the reference length")
     p.add_argument("--reference-length-mm", type=_positive_float, default=None,
                    help="a known unstrained length between the outermost markers (mm) instead of a tare")
+    p.add_argument("--auto-retare", action="store_true",
+                   help="re-take the tare reference automatically when marker identities are re-assigned after a "
+                        "loss (default: samples are 'lost' until a tare request on <prefix>/control/tare)")
     p.add_argument("--stall-timeout-s", type=_positive_float, default=DEFAULT_STALL_TIMEOUT_S,
                    help="seconds without a frame before the status 'source_stalled' (s)")
     p.add_argument("--wait-subscriber", action="store_true",

@@ -200,7 +200,7 @@ class StereoStrainEstimator:
                  strain_estimator: str = "fit", band_correction: bool = True,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
-                 n_iter: int = 3) -> None:
+                 n_iter: int = 3, auto_retare: bool = False) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
@@ -239,6 +239,8 @@ class StereoStrainEstimator:
         self.max_sigma_strain = float(max_sigma_strain)
         self.n_iter = int(n_iter)
         self.segment_gate_n_sigma = None if segment_gate_n_sigma is None else float(segment_gate_n_sigma)
+        self.auto_retare = bool(auto_retare)
+        self._retare_needed: str | None = None
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: set[tuple[int, int]] | None = None
         self._epochs: tuple[int, int] | None = None
@@ -250,6 +252,7 @@ class StereoStrainEstimator:
     def tare(self) -> None:
         """Re-zero: collect a new reference from the next ``tare_frames`` usable frames."""
         self._use_given = False
+        self._retare_needed = None
         self._clear_reference()
 
     def _clear_reference(self) -> None:
@@ -452,11 +455,20 @@ class StereoStrainEstimator:
         if self._epochs is not None and epochs != self._epochs:
             self._prior_pairs = None  # identities were reassigned
             if epochs[0] != self._epochs[0] and (self._n_ref or self._given_span is not None):
-                # the reference is keyed by left identities: collect it again (a given length is kept)
+                # the reference is keyed by left identities: it no longer applies. A given length is re-derived;
+                # a tare reference is NOT silently re-taken (the suture may be loaded now, and a strain relative
+                # to that state would be shown as the strain) unless auto_retare: the caller must tare again.
                 self._clear_reference()
-                note = "left tracker re-acquired the markers: reference restarted"
-                log.info("left tracker epoch %d -> %d: %s", self._epochs[0], epochs[0], note)
+                if self._use_given or self.auto_retare:
+                    note = "left tracker re-acquired the markers: reference restarted"
+                else:
+                    self._retare_needed = (f"marker identities changed at t = {t_s:.3f} s (re-acquisition): the "
+                                           f"tare reference no longer applies; tare again to measure")
+                    note = self._retare_needed
+                log.warning("left tracker epoch %d -> %d: %s", self._epochs[0], epochs[0], note)
         self._epochs = epochs
+        if self._retare_needed is not None:
+            return StereoMeasurement("lost", self._retare_needed, t_s)
         st_l, st_r = obs_left.status, obs_right.status
         if st_l != "ok" or st_r != "ok":
             if "slack" in (st_l, st_r):

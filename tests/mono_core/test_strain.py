@@ -63,7 +63,15 @@ def test_meter_statuses_one_point_and_retare_on_new_epoch():
     assert r.strain == pytest.approx(0.002)
     assert r.strain_sigma == pytest.approx(0.01 / 100.0)
     assert meter.update(_obs(base, status="lost")).strain is None
-    assert meter.update(_obs(base * 1.01, epoch=2)).status == "tare"  # identities re-assigned: re-tare
+    # identities re-assigned: the old reference no longer applies, and a new one is not taken silently
+    r = meter.update(_obs(base * 1.01, epoch=2))
+    assert r.status == "lost" and "tare again" in r.reason and r.strain is None
+    assert meter.update(_obs(base * 1.01, epoch=2)).status == "lost"
+    meter.retare()
+    assert [meter.update(_obs(base * 1.01, epoch=2)).status for _ in range(2)] == ["tare", "ok"]
+    auto = VisibleStrainMeter(tare_frames=2, auto_retare=True)
+    assert [auto.update(_obs(base)).status for _ in range(2)] == ["tare", "ok"]
+    assert auto.update(_obs(base * 1.01, epoch=2)).status == "tare"  # auto_retare: a new reference
 
 
 def test_meter_two_point_with_ids_and_missing_marker():

@@ -188,3 +188,13 @@ def test_stereo_absolute_reference_carries_the_calibration_uncertainty(still_ste
     assert all(b > 1.5 * a for a, b in zip(s_plain, s_cal))   # 0.2 px dominates the ~0.01-0.03 px marker noise
     recs = [tared.process(f) for f, _ in still_stereo[:4]]
     assert recs[-1].status == "ok" and recs[-1].strain_sigma < s_cal[-1]
+
+
+def test_auto_retare_option_reaches_both_meters(tmp_path):
+    from stereo.rig import Rig
+    SMALL.write_cameramodels(tmp_path)
+    rig = Rig.load(tmp_path)
+    assert Pipeline(rig=rig)._estimator.auto_retare is False          # default: no silent re-tare
+    assert Pipeline(rig=rig, auto_retare=True)._estimator.auto_retare is True
+    assert Pipeline()._mono_strain._meter.auto_retare is False
+    assert Pipeline(auto_retare=True)._mono_strain._meter.auto_retare is True

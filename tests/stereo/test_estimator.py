@@ -202,17 +202,26 @@ def test_epipolar_distance_is_pixels(h, rig, synth_rig):
 
 
 def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
-    """A new left epoch (identities reassigned) must not reuse the old reference."""
+    """A new left epoch (identities reassigned) must not reuse the old reference; by default it does not take a
+    new one silently either (the suture may be loaded): lost until tare(); with auto_retare it re-tares."""
     import dataclasses
 
-    est = StereoStrainEstimator(rig, tare_frames=1)
     ql, qr = synth_rig.project(h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0))
     ol, orr = h.make_obs(ql, 0.05), h.make_obs(qr, 0.05)
-    assert [est.update(ol, orr, t).status for t in (0, 1)] == ["tare", "ok"]
     ol2 = dataclasses.replace(ol, epoch=1)
-    m = est.update(ol2, orr, 2)
+    est = StereoStrainEstimator(rig, tare_frames=1)
+    assert [est.update(ol, orr, t).status for t in (0, 1)] == ["tare", "ok"]
+    for t in (2, 3):
+        m = est.update(ol2, orr, t)
+        assert m.status == "lost" and "tare again" in m.reason and m.strain is None
+    est.tare()
+    assert [est.update(ol2, orr, t).status for t in (4, 5)] == ["tare", "ok"]
+
+    auto = StereoStrainEstimator(rig, tare_frames=1, auto_retare=True)
+    assert [auto.update(ol, orr, t).status for t in (0, 1)] == ["tare", "ok"]
+    m = auto.update(ol2, orr, 2)
     assert m.status == "tare" and "re-acquired" in m.reason and m.strain is None
-    assert est.update(ol2, orr, 3).status == "ok"
+    assert auto.update(ol2, orr, 3).status == "ok"
 
 
 def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
