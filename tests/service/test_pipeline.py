@@ -198,3 +198,26 @@ def test_auto_retare_option_reaches_both_meters(tmp_path):
     assert Pipeline(rig=rig, auto_retare=True)._estimator.auto_retare is True
     assert Pipeline()._mono_strain._meter.auto_retare is False
     assert Pipeline(auto_retare=True)._mono_strain._meter.auto_retare is True
+
+
+def test_suture_hidden_in_the_right_view_is_one_view_without_strain(tmp_path):
+    """An instrument hides the whole suture in the right view for a few frames: 'one_view', no number; the
+    measurement resumes (same identities, same reference) when it moves away."""
+    from service.synthetic import Occluder, frame_truth
+    from stereo.rig import Rig
+
+    base = preset("still", rig=SMALL, n_frames=12, seed=5)
+    q = frame_truth(base, 0).markers_px_right
+    centre = tuple(q.mean(axis=0))
+    radius = float(np.linalg.norm(q[-1] - q[0])) / 2 + 60.0  # covers the thread and its ends
+    sc = base.with_(occluders=(Occluder(5, 7, centre, radius, views=("right",)),))
+    SMALL.write_cameramodels(tmp_path)
+    pipe = Pipeline(rig=Rig.load(tmp_path), tare_frames=3)
+    recs = [pipe.process(f) for f, _ in _frames(sc, 12, stereo=True)]
+    for r in recs[5:8]:
+        # the right tracker either loses the suture ('one_view') or, searching the rest of the view, locks on a
+        # vessel, which the epipolar check rejects ('mismatch'): never a number
+        assert r.status in ("one_view", "mismatch") and r.strain is None and r.markers_mm is None, r.reason
+    assert recs[5].status == "one_view" and "right view" in recs[5].reason
+    assert [r.status for r in recs[8:]] == ["ok"] * 4
+    assert recs[8].reference_length_mm == pytest.approx(recs[4].reference_length_mm)   # the same reference
