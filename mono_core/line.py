@@ -129,6 +129,7 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
     c = k0.copy()
     bad = ~finite
     height = np.full(M, np.nan)
+    pl = np.arange(plateau)[:, None]
     for _ in range(iterations):
         bad |= ~np.isfinite(c)
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
@@ -136,8 +137,8 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
         ci = np.where(bad, hw + plateau, ci)
         ci = ci.clip(hw + plateau, K - 1 - hw - plateau)
         idx = ci[None, :] + offs[:, None]  # (W, M)
-        li = ci[None, :] - hw - 1 - np.arange(plateau)[:, None]
-        ri = ci[None, :] + hw + 1 + np.arange(plateau)[:, None]
+        li = ci[None, :] - hw - 1 - pl
+        ri = ci[None, :] + hw + 1 + pl
         bl = strip[li, cols[None, :]].sum(axis=0) / plateau  # = mean(axis=0)
         br = strip[ri, cols[None, :]].sum(axis=0) / plateau
         xl = ci - hw - 1 - (plateau - 1) / 2.0
@@ -147,10 +148,10 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
         a = (half_window + 0.5 - np.abs(idx - c[None, :])).clip(0.0, 1.0)
         av = a * np.maximum(v, 0.0)
         sw = av.sum(axis=0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cn = (av * idx).sum(axis=0) / sw
+        pos = sw > 0  # elsewhere (or NaN) the column is bad: divide by 1 there (no warning, same result)
+        cn = (av * idx).sum(axis=0) / np.where(pos, sw, 1.0)
         height = v.max(axis=0)
-        bad |= ~(sw > 0) | ~np.isfinite(cn)
+        bad |= ~pos | ~np.isfinite(cn)
         c = np.where(bad, np.nan, cn)
     centre = t[0] + c  # t uniformly spaced by 1
     return np.where(bad, np.nan, centre), np.where(bad, np.nan, height)

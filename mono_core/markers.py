@@ -103,8 +103,8 @@ def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArr
         num = (dev @ tz[:, :, None])[..., 0]  # (n, K, T) @ (n, T, 1)
         tn = tn[:, None]
     flat = var <= 1e-10 * T * (mean * mean + 1.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(flat, 0.0, num / np.where(flat, 1.0, np.sqrt(var) * tn))
+    # not flat: var > 0, so the denominator is > 0 (or NaN with a NaN window: quiet, no warning)
+    return np.where(flat, 0.0, num / np.where(flat, 1.0, np.sqrt(var) * tn))
 
 
 def local_maxima(r: NDArray[np.float64], *, min_value: float, min_separation: int) -> NDArray[np.intp]:
@@ -365,8 +365,8 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
     unit = np.full(n, np.nan)
     npar = 4 if fit_length else 3
     eye = np.eye(npar)
-    ones = np.ones((n, offs.size))
-    for _ in range(max(1, iterations)):
+    n_it = max(1, iterations)
+    for it in range(n_it):
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw < 0) | (ci + hw >= p.size)
         ci = ci.clip(hw, p.size - 1 - hw)
@@ -377,8 +377,14 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
         y = p[idx]
         m, g, k = _template_and_slope(x, L[:, None], blur_px)
         # y = B - A m(x - c - d; L + l) ~ B - A m + (A d) g - (A l) k  ->  linear in (B, A, A d, A l)
-        cols = [ones, -m, g] + ([-k] if fit_length else [])
-        J = np.stack(cols, axis=-1) * wgt[..., None]  # (n, W, npar)
+        J = np.empty(wgt.shape + (npar,))  # (n, W, npar): columns (1, -m, g[, -k]) times the window weight
+        J[..., 0] = wgt
+        np.multiply(m, wgt, out=J[..., 1])
+        np.negative(J[..., 1], out=J[..., 1])
+        np.multiply(g, wgt, out=J[..., 2])
+        if fit_length:
+            np.multiply(k, wgt, out=J[..., 3])
+            np.negative(J[..., 3], out=J[..., 3])
         Jt = J.transpose(0, 2, 1)
         JtJ = Jt @ J
         yw = y * wgt
@@ -401,9 +407,10 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
             dl = sol[:, 3] / Ap
             dl = np.minimum(np.maximum(np.where(np.isnan(dl), 0.0, dl), -0.25 * L), 0.25 * L)
             L = np.minimum(np.maximum(L + dl, 0.5 * L0), 1.5 * L0)
-        res = yw - (J @ sol[:, :, None])[:, :, 0]
-        dof = np.maximum(wgt.sum(axis=1) - npar, 1.0)
-        resid_rms = np.sqrt((res * res).sum(axis=1) / dof)
+        if return_residual and it == n_it - 1:  # only the last linearisation's residual is returned
+            res = yw - (J @ sol[:, :, None])[:, :, 0]
+            dof = np.maximum(wgt.sum(axis=1) - npar, 1.0)
+            resid_rms = np.sqrt((res * res).sum(axis=1) / dof)
     if return_residual:
         return (c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L,
                 np.where(bad, np.nan, resid_rms))
