@@ -6,6 +6,8 @@ Geometry: see :mod:`mono_core.profile` and ``docs/conventions.md``.
 
 from __future__ import annotations
 
+import math
+
 import logging
 from dataclasses import dataclass
 
@@ -135,7 +137,7 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw - plateau < 0) | (ci + hw + plateau >= K) | ~np.isfinite(c)
         ci = np.where(bad, hw + plateau, ci)
-        ci = ci.clip(hw + plateau, K - 1 - hw - plateau)
+        ci = np.minimum(np.maximum(ci, hw + plateau), K - 1 - hw - plateau)  # = clip, without its overhead
         idx = ci[None, :] + offs[:, None]  # (W, M)
         li = ci[None, :] - hw - 1 - pl
         ri = ci[None, :] + hw + 1 + pl
@@ -145,7 +147,7 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
         xr = ci + hw + 1 + (plateau - 1) / 2.0
         base = bl[None, :] + (br - bl)[None, :] / (xr - xl)[None, :] * (idx - xl[None, :])
         v = strip[idx, cols[None, :]] - base
-        a = (half_window + 0.5 - np.abs(idx - c[None, :])).clip(0.0, 1.0)
+        a = np.minimum(np.maximum(half_window + 0.5 - np.abs(idx - c[None, :]), 0.0), 1.0)
         av = a * np.maximum(v, 0.0)
         sw = av.sum(axis=0)
         pos = sw > 0  # elsewhere (or NaN) the column is bad: divide by 1 there (no warning, same result)
@@ -296,7 +298,10 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     ok = good & (height > 0.5 * hmed)
     sc = max(1.0, float(np.abs(s).max()))
     x = s / sc
-    V = np.stack([np.ones_like(x), x, x * x], axis=1)
+    V = np.empty((x.size, 3))
+    V[:, 0] = 1.0
+    V[:, 1] = x
+    np.multiply(x, x, out=V[:, 2])
     d = np.where(ok, centre, 0.0)
     coef = np.zeros(3)
     cen = np.where(good, centre, np.inf)
@@ -320,10 +325,12 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     # total curvature (previous centreline + this update), in the scaled coordinate x = s / sc
     q2x = line.quad[2] * sc * sc + coef[2]
     y2 = xo * xo
-    xm = xo - xo.mean()
-    b = float(xm @ (y2 - y2.mean())) / max(float(xm @ xm), 1e-12)
-    curv = q2x * (y2 - y2.mean() - b * xm)  # the quadratic part minus its best straight-line approximation
-    straight = float(np.sqrt(np.mean((r_ok + curv) ** 2)))
+    xm = xo - xo.sum() / xo.size  # = mean (the same value, without its overhead)
+    y2m = y2 - y2.sum() / y2.size
+    b = float(xm @ y2m) / max(float(xm @ xm), 1e-12)
+    curv = q2x * (y2m - b * xm)  # the quadratic part minus its best straight-line approximation
+    rc = r_ok + curv
+    straight = math.sqrt(float((rc * rc).sum()) / rc.size) if rc.size else float("nan")
     coef = coef / np.array([1.0, sc, sc * sc])
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
     half = 0.5 * float(s[-1] - s[0])
