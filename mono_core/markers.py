@@ -10,6 +10,7 @@ Positions are sample indices of the profile (floats; multiply by the sample spac
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -316,6 +317,9 @@ def _template_and_slope(x: NDArray[np.float64], length_px, blur_px: float,
     return m, (ea - eb) * k, 0.5 * (ea + eb) * k
 
 
+_EYE = {3: np.eye(3), 4: np.eye(4)}  # read only
+
+
 def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px,
                  blur_px: float = 1.0, iterations: int = 3, fit_length: bool = True,
                  return_residual: bool = False) -> tuple[NDArray[np.float64], ...]:
@@ -356,24 +360,24 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
     p = np.asarray(profile, dtype=np.float64)
     c = np.asarray(centres, dtype=np.float64).copy()
     n = c.size
-    L = np.broadcast_to(np.asarray(length_px, dtype=np.float64), (n,)).copy()
+    La = np.asarray(length_px, dtype=np.float64)
+    L = np.full(n, float(La)) if La.ndim == 0 else np.broadcast_to(La, (n,)).copy()
     L0 = L.copy()
-    hw = int(np.ceil(np.max(L0, initial=1.0) / 2.0 + 3.0 * blur_px + 2.0))
+    Lmax = float(np.maximum(L0.max(), 1.0)) if n else 1.0  # = np.max(L0, initial=1.0), NaN propagating
+    hw = int(math.ceil(Lmax / 2.0 + 3.0 * blur_px + 2.0))
     offs = np.arange(-hw, hw + 1)
     bad = ~np.isfinite(c) | ~(L > 1.0)
-    depth = np.full(n, np.nan)
-    unit = np.full(n, np.nan)
     npar = 4 if fit_length else 3
-    eye = np.eye(npar)
+    eye = _EYE[npar]
     n_it = max(1, iterations)
     for it in range(n_it):
         ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
         bad |= (ci - hw < 0) | (ci + hw >= p.size)
-        ci = ci.clip(hw, p.size - 1 - hw)
+        ci = np.minimum(np.maximum(ci, hw), p.size - 1 - hw)  # = clip, without its overhead
         idx = ci[:, None] + offs[None, :]
         x = idx - np.where(bad, ci, c)[:, None]
         h = 0.5 * L + 3.0 * blur_px + 2.0
-        wgt = (h[:, None] + 0.5 - np.abs(x)).clip(0.0, 1.0)  # symmetric window, fractional ends
+        wgt = np.minimum(np.maximum(h[:, None] + 0.5 - np.abs(x), 0.0), 1.0)  # symmetric window, fractional ends
         y = p[idx]
         m, g, k = _template_and_slope(x, L[:, None], blur_px)
         # y = B - A m(x - c - d; L + l) ~ B - A m + (A d) g - (A l) k  ->  linear in (B, A, A d, A l)
@@ -402,7 +406,7 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
         depth = A
         fin = np.isfinite(d)
         bad |= sing | ~pos | ~fin | (np.abs(d) > 0.5 * L)
-        c = np.where(bad, np.nan, c + np.where(fin, d, 0.0).clip(-2.0, 2.0))
+        c = np.where(bad, np.nan, c + np.minimum(np.maximum(np.where(fin, d, 0.0), -2.0), 2.0))
         if fit_length:
             dl = sol[:, 3] / Ap
             dl = np.minimum(np.maximum(np.where(np.isnan(dl), 0.0, dl), -0.25 * L), 0.25 * L)
