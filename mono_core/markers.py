@@ -94,7 +94,9 @@ def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArr
     T = t.shape[-1]
     tz = t - t.sum(axis=-1, keepdims=True) / T
     tn = np.sqrt((tz * tz).sum(axis=-1))
-    win = np.lib.stride_tricks.sliding_window_view(p, T)[np.asarray(k)]
+    st = p.strides[0]  # = sliding_window_view(p, T), without its overhead
+    win = np.lib.stride_tricks.as_strided(p, shape=(max(p.size - T + 1, 0), T), strides=(st, st),
+                                          writeable=False)[np.asarray(k)]
     mean = win.sum(axis=-1) / T
     dev = win - mean[..., None]
     var = (dev * dev).sum(axis=-1)

@@ -373,7 +373,7 @@ class SutureTracker:
         if start is None:
             start, iters = centres_idx.astype(np.float64), 3
         else:
-            iters = 1 if np.all(near) else 2
+            iters = 1 if near.all() else 2
         sub_f, depth, unit, lengths, resid = subpixel_fit(prof, start, length_px=start_len, blur_px=blur,
                                                           iterations=iters, return_residual=True)
         if method == "quadratic5":
@@ -400,8 +400,9 @@ class SutureTracker:
             depth = np.where(thread_both, depth, np.nan)
             pos = np.where(thread_both, pos, np.nan)
         hwin = int(np.ceil(length_px / 2 + 4))
-        ii = np.arange(prof.size)
-        excl = np.abs(ii[:, None] - centres_idx[None, :]).min(axis=1) <= hwin
+        excl = np.zeros(prof.size, dtype=bool)  # samples within hwin of a (integer) dip centre
+        for ck in centres_idx.tolist():
+            excl[max(0, ck - hwin): ck + hwin + 1] = True
         noise = profile_noise(prof, exclude=excl)
         if not (np.isfinite(noise) and noise > 0):
             # without a noise estimate there is no honest sigma: not a measurement
@@ -566,7 +567,7 @@ class SutureTracker:
         sm_ok = s_m[ok]
         prev_ok = trk.s_markers[ok]
         if sm_ok.size >= 2:
-            g_new, g_old = np.diff(sm_ok), np.diff(prev_ok)
+            g_new, g_old = sm_ok[1:] - sm_ok[:-1], prev_ok[1:] - prev_ok[:-1]  # = np.diff
             if (g_new <= 0).any():
                 return self._lost("tracking: marker order changed")
             change = float(np.max(np.abs(g_new / g_old - 1.0)))
