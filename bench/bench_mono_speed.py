@@ -29,15 +29,26 @@ from service.synthetic import preset, write_scenario
 
 
 def decode_all(path: Path) -> tuple[list[np.ndarray], list[float]]:
+    """The decoded frames (for the trackers) and the per-frame ``read()`` times of a SEPARATE pass that keeps
+    no frame: keeping every frame makes each read allocate fresh memory, which measured ~2x slower than a frame
+    loop's steady-state decode (5.2 vs 2.5-3.0 ms for 1280x1024 MJPG) and would flatter the ratios."""
     cap = cv2.VideoCapture(str(path))
-    frames, times = [], []
+    frames = []
     while True:
-        t0 = time.perf_counter()
         ok, img = cap.read()
-        dt = time.perf_counter() - t0
         if not ok:
             break
         frames.append(img)
+    cap.release()
+    cap = cv2.VideoCapture(str(path))
+    cap.read()  # open / first-frame cost excluded
+    times = []
+    while True:
+        t0 = time.perf_counter()
+        ok, _ = cap.read()
+        dt = time.perf_counter() - t0
+        if not ok:
+            break
         times.append(dt)
     cap.release()
     return frames, times
@@ -92,7 +103,7 @@ def stereo_pair(tmp: Path, n_frames: int, repeat: int) -> None:
     for codec in ("MJPG", "FFV1"):
         paths = write_scenario(sc, tmp / f"sbs_{codec}", layout="sbs", codec=codec)
         fr, t = decode_all(paths["video"])
-        dec[codec] = float(np.median(t[1:]))  # open / first-frame cost excluded
+        dec[codec] = float(np.median(t))
         frames = fr if frames is None else frames
     sc.rig.write_cameramodels(tmp / "rig")
     rig = Rig.load(tmp / "rig")
