@@ -35,29 +35,30 @@ class ChannelChoice:
     contrast_grey: float = float("nan")
 
 
-def strip_contrast(strip: NDArray[np.float64], *, core: int) -> tuple[float, float]:
-    """Contrast of a ridge in a cross-section strip ``(K, M)`` (K cross offsets x M positions along).
+def strip_contrast(strips: NDArray[np.float64], *, core: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Contrast of a ridge in cross-section strips ``(C, K, M)`` (C channels, K cross offsets x M positions).
 
     The central ``2 core + 1`` rows are the suture region, the outer quarter rows on both sides the
-    surroundings. Returns ``(bright, dark)``: the upper quartile over positions of ``max(core) - median(outer)`` and of
-    ``median(outer) - min(core)``, both divided by the MAD spread of the outer samples (never below 1 grey level).
+    surroundings. Returns ``(bright, dark)`` (C,) each: the upper quartile over positions of
+    ``max(core) - median(outer)`` and of ``median(outer) - min(core)``, both divided by the MAD spread of the
+    outer samples (never below 1 grey level). Positions where a sample is NaN (outside the image, in any
+    channel) are ignored; with fewer than 4 left both are 0.
     """
-    K = strip.shape[0]
+    C, K = strips.shape[:2]
     mid = K // 2
-    c = strip[mid - core: mid + core + 1]
-    q = max(2, K // 4)
-    outer = np.concatenate([strip[:q], strip[-q:]], axis=0)
-    ok = np.isfinite(strip).all(axis=0)
+    ok = np.isfinite(strips).all(axis=(0, 1))
     if ok.sum() < 4:
-        return 0.0, 0.0
-    c, outer = c[:, ok], outer[:, ok]
-    med = np.median(outer, axis=0)
-    spread = max(1.0, 1.4826 * float(np.median(np.abs(outer - med[None, :]))))
+        return np.zeros(C), np.zeros(C)
+    st = strips[:, :, ok]
+    c = st[:, mid - core: mid + core + 1]
+    q = max(2, K // 4)
+    outer = np.concatenate([st[:, :q], st[:, -q:]], axis=1)  # (C, 2q, M)
+    med = np.median(outer, axis=1)  # (C, M)
+    spread = np.maximum(1.0, 1.4826 * np.median(np.abs(outer - med[:, None, :]).reshape(C, -1), axis=1))
     # upper quartile over positions: a thread covering only a quarter of the candidate line (an oblique suture
     # seen short, the rest of the line over tissue) still scores its own contrast
-    bm = np.percentile(np.stack([c.max(axis=0) - med, med - c.min(axis=0)]), 75.0, axis=1)
-    bright, dark = float(bm[0]) / spread, float(bm[1]) / spread
-    return bright, dark
+    bm = np.percentile(np.stack([c.max(axis=1) - med, med - c.min(axis=1)]), 75.0, axis=2)  # (2, C)
+    return bm[0] / spread, bm[1] / spread
 
 
 def choose_channel(image: NDArray[np.uint8], line: Centreline, s: NDArray[np.float64], *, half_width_px: float,
@@ -77,11 +78,10 @@ def choose_channel(image: NDArray[np.uint8], line: Centreline, s: NDArray[np.flo
     r = max(3, int(np.ceil(half_width_px)))
     t = np.arange(-2 * r, 2 * r + 1, dtype=np.float64)
     nch = 1 if image.ndim == 2 else 3
+    bright, dark = strip_contrast(np.stack([sample_strip(image, ch, line, s, t) for ch in range(nch)]), core=r)
     best = ChannelChoice(0, False, -np.inf)
     for ch in range(nch):
-        strip = sample_strip(image, ch, line, s, t)
-        bright, dark = strip_contrast(strip, core=r)
-        for val, inv in ((bright, False), (dark, True)):
+        for val, inv in ((float(bright[ch]), False), (float(dark[ch]), True)):
             if val > best.contrast:
                 best = ChannelChoice(ch, inv, val)
     return best

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _kernels
 from .profile import Centreline, sample_strip, s_range_in_image
 
 log = logging.getLogger(__name__)
@@ -118,45 +119,11 @@ def ridge_centres(strip: NDArray[np.float64], t: NDArray[np.float64], *, half_wi
     height : (M,) float64
         Ridge maximum above the linear background, grey levels.
     """
-    K, M = strip.shape
-    fin = np.isfinite(strip)
-    finite = fin.all(axis=0)
-    if start is None:
-        k0 = np.argmax(np.where(fin, strip, -np.inf), axis=0).astype(np.float64)
-    else:
-        k0 = (np.asarray(start) - t[0]).astype(np.float64)
-    hw = int(np.ceil(half_window + 1.0))
-    offs = np.arange(-hw, hw + 1)
-    cols = np.arange(M)
-    c = k0.copy()
-    bad = ~finite
-    height = np.full(M, np.nan)
-    pl = np.arange(plateau)[:, None]
-    for _ in range(iterations):
-        bad |= ~np.isfinite(c)
-        ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
-        bad |= (ci - hw - plateau < 0) | (ci + hw + plateau >= K) | ~np.isfinite(c)
-        ci = np.where(bad, hw + plateau, ci)
-        ci = np.minimum(np.maximum(ci, hw + plateau), K - 1 - hw - plateau)  # = clip, without its overhead
-        idx = ci[None, :] + offs[:, None]  # (W, M)
-        li = ci[None, :] - hw - 1 - pl
-        ri = ci[None, :] + hw + 1 + pl
-        bl = strip[li, cols[None, :]].sum(axis=0) / plateau  # = mean(axis=0)
-        br = strip[ri, cols[None, :]].sum(axis=0) / plateau
-        xl = ci - hw - 1 - (plateau - 1) / 2.0
-        xr = ci + hw + 1 + (plateau - 1) / 2.0
-        base = bl[None, :] + (br - bl)[None, :] / (xr - xl)[None, :] * (idx - xl[None, :])
-        v = strip[idx, cols[None, :]] - base
-        a = np.minimum(np.maximum(half_window + 0.5 - np.abs(idx - c[None, :]), 0.0), 1.0)
-        av = a * np.maximum(v, 0.0)
-        sw = av.sum(axis=0)
-        pos = sw > 0  # elsewhere (or NaN) the column is bad: divide by 1 there (no warning, same result)
-        cn = (av * idx).sum(axis=0) / np.where(pos, sw, 1.0)
-        height = v.max(axis=0)
-        bad |= ~pos | ~np.isfinite(cn)
-        c = np.where(bad, np.nan, cn)
-    centre = t[0] + c  # t uniformly spaced by 1
-    return np.where(bad, np.nan, centre), np.where(bad, np.nan, height)
+    strip = np.ascontiguousarray(strip, dtype=np.float64)
+    use_start = start is not None
+    st = np.asarray(start, dtype=np.float64) if use_start else np.empty(strip.shape[1])
+    return _kernels.ridge_centres(strip, float(t[0]), float(half_window), st, use_start, int(plateau),
+                                  int(iterations))
 
 
 @dataclass(frozen=True)
@@ -290,48 +257,13 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     if moved.any():
         c2, h2 = ridge_centres(strip[:, moved], t, half_window=min(0.5 * width_px + 1.5, R - 5.0), iterations=2)
         centre[moved], height[moved] = c2, h2
-    good = np.isfinite(centre) & (height > 0)
-    n_good = int(good.sum())
-    if n_good < 6:
+    code, coef, hmed, n_in, straight = _kernels.robust_quadratic(np.ascontiguousarray(s, dtype=np.float64),
+                                                                 centre, height, float(line.quad[2]))
+    if code == 1:
         return "no suture ridge in the search strip"
-    hmed = _median(height[good])
-    ok = good & (height > 0.5 * hmed)
-    sc = max(1.0, float(np.abs(s).max()))
-    x = s / sc
-    V = np.empty((x.size, 3))
-    V[:, 0] = 1.0
-    V[:, 1] = x
-    np.multiply(x, x, out=V[:, 2])
-    d = np.where(ok, centre, 0.0)
-    coef = np.zeros(3)
-    cen = np.where(good, centre, np.inf)
-    for it in range(2):  # fit, reject outliers (markers' shadows, vessels, highlights), refit
-        if ok.sum() < 6:
-            break
-        W = V[ok]
-        coef = np.linalg.solve(W.T @ W, W.T @ d[ok])
-        res = cen - V @ coef
-        if it == 0:
-            tol = max(0.4, 3.5 * 1.4826 * _median(np.abs(res[ok])))
-            ok = np.abs(res) <= tol
-            d = np.where(ok, centre, 0.0)
-    ok = np.abs(res) <= tol
-    frac = float(ok.sum()) / s.size
-    if frac < min_inlier_frac:
+    frac = float(n_in) / s.size
+    if code == 2 or frac < min_inlier_frac:
         return f"suture centre not consistent along the line (inliers {frac:.0%} < {min_inlier_frac:.0%})"
-    # deviation from the straight chord: the quadratic's own curvature plus the residual scatter
-    r_ok = res[ok]
-    xo = x[ok]
-    # total curvature (previous centreline + this update), in the scaled coordinate x = s / sc
-    q2x = line.quad[2] * sc * sc + coef[2]
-    y2 = xo * xo
-    xm = xo - xo.sum() / xo.size  # = mean (the same value, without its overhead)
-    y2m = y2 - y2.sum() / y2.size
-    b = float(xm @ y2m) / max(float(xm @ xm), 1e-12)
-    curv = q2x * (y2m - b * xm)  # the quadratic part minus its best straight-line approximation
-    rc = r_ok + curv
-    straight = math.sqrt(float((rc * rc).sum()) / rc.size) if rc.size else float("nan")
-    coef = coef / np.array([1.0, sc, sc * sc])
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
     half = 0.5 * float(s[-1] - s[0])
     sag = abs(float(new_line.quad[2])) * half * half

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import erf
 
+from . import _kernels
 from .errors import InputError
 
 log = logging.getLogger(__name__)
@@ -92,6 +93,12 @@ def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArr
     p = np.asarray(profile, dtype=np.float64)
     t = np.asarray(template, dtype=np.float64)
     T = t.shape[-1]
+    kk = np.asarray(k)
+    if t.ndim == 2 and kk.ndim == 2 and kk.size and t.shape[0] == kk.shape[0]:
+        if kk.min() < 0 or kk.max() > p.size - T:
+            raise IndexError(f"window starts outside [0, {p.size - T}]")
+        return _kernels.ncc_rows(np.ascontiguousarray(p), np.ascontiguousarray(t),
+                                 np.ascontiguousarray(kk, dtype=np.intp))
     tz = t - t.sum(axis=-1, keepdims=True) / T
     tn = np.sqrt((tz * tz).sum(axis=-1))
     st = p.strides[0]  # = sliding_window_view(p, T), without its overhead
@@ -303,25 +310,6 @@ def dark_runs(profile: NDArray[np.float64], lo: int, hi: int) -> tuple[NDArray[n
     return np.asarray(cs), np.asarray(ls), light, dark
 
 
-def _template_and_slope(x: NDArray[np.float64], length_px, blur_px: float,
-                        ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Dip model ``m(x) = box(x) * Gaussian`` (1 inside the marker), ``dm/dx`` and ``dm/dL`` at offsets ``x``.
-
-    ``length_px`` broadcasts against ``x``.
-    """
-    sg = max(blur_px, 0.3)
-    r2 = sg * np.sqrt(2.0)
-    a = (x + 0.5 * length_px) / r2
-    b = (x - 0.5 * length_px) / r2
-    m = 0.5 * (erf(a) - erf(b))
-    ea, eb = np.exp(-a * a), np.exp(-b * b)
-    k = 1.0 / (sg * np.sqrt(2.0 * np.pi))
-    return m, (ea - eb) * k, 0.5 * (ea + eb) * k
-
-
-_EYE = {3: np.eye(3), 4: np.eye(4)}  # read only
-
-
 def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, length_px,
                  blur_px: float = 1.0, iterations: int = 3, fit_length: bool = True,
                  return_residual: bool = False) -> tuple[NDArray[np.float64], ...]:
@@ -367,57 +355,13 @@ def subpixel_fit(profile: NDArray[np.float64], centres: NDArray[np.float64], *, 
     L0 = L.copy()
     Lmax = float(np.maximum(L0.max(), 1.0)) if n else 1.0  # = np.max(L0, initial=1.0), NaN propagating
     hw = int(math.ceil(Lmax / 2.0 + 3.0 * blur_px + 2.0))
-    offs = np.arange(-hw, hw + 1)
-    bad = ~np.isfinite(c) | ~(L > 1.0)
-    npar = 4 if fit_length else 3
-    eye = _EYE[npar]
-    n_it = max(1, iterations)
-    for it in range(n_it):
-        ci = np.rint(np.where(bad, 0.0, c)).astype(np.intp)
-        bad |= (ci - hw < 0) | (ci + hw >= p.size)
-        ci = np.minimum(np.maximum(ci, hw), p.size - 1 - hw)  # = clip, without its overhead
-        idx = ci[:, None] + offs[None, :]
-        x = idx - np.where(bad, ci, c)[:, None]
-        h = 0.5 * L + 3.0 * blur_px + 2.0
-        wgt = np.minimum(np.maximum(h[:, None] + 0.5 - np.abs(x), 0.0), 1.0)  # symmetric window, fractional ends
-        y = p[idx]
-        m, g, k = _template_and_slope(x, L[:, None], blur_px)
-        # y = B - A m(x - c - d; L + l) ~ B - A m + (A d) g - (A l) k  ->  linear in (B, A, A d, A l)
-        J = np.empty(wgt.shape + (npar,))  # (n, W, npar): columns (1, -m, g[, -k]) times the window weight
-        J[..., 0] = wgt
-        np.multiply(m, wgt, out=J[..., 1])
-        np.negative(J[..., 1], out=J[..., 1])
-        np.multiply(g, wgt, out=J[..., 2])
-        if fit_length:
-            np.multiply(k, wgt, out=J[..., 3])
-            np.negative(J[..., 3], out=J[..., 3])
-        Jt = J.transpose(0, 2, 1)
-        JtJ = Jt @ J
-        yw = y * wgt
-        Jty = (Jt @ yw[:, :, None])[:, :, 0]
-        det = np.linalg.det(JtJ)
-        sing = ~(np.abs(det) > 1e-12 * np.abs(JtJ.trace(axis1=1, axis2=2)) ** npar)
-        JtJ[sing] = eye
-        inv = np.linalg.inv(JtJ)
-        sol = (inv @ Jty[:, :, None])[:, :, 0]
-        A = sol[:, 1]
-        pos = A > 0
-        Ap = np.where(pos, A, 1.0)
-        d = np.where(pos, sol[:, 2] / Ap, np.nan)
-        unit = np.sqrt(np.maximum(inv[:, 2, 2], 0.0)) / np.where(pos, A, np.nan)
-        depth = A
-        fin = np.isfinite(d)
-        bad |= sing | ~pos | ~fin | (np.abs(d) > 0.5 * L)
-        c = np.where(bad, np.nan, c + np.minimum(np.maximum(np.where(fin, d, 0.0), -2.0), 2.0))
-        if fit_length:
-            dl = sol[:, 3] / Ap
-            dl = np.minimum(np.maximum(np.where(np.isnan(dl), 0.0, dl), -0.25 * L), 0.25 * L)
-            L = np.minimum(np.maximum(L + dl, 0.5 * L0), 1.5 * L0)
-        if return_residual and it == n_it - 1:  # only the last linearisation's residual is returned
-            res = yw - (J @ sol[:, :, None])[:, :, 0]
-            dof = np.maximum(wgt.sum(axis=1) - npar, 1.0)
-            resid_rms = np.sqrt((res * res).sum(axis=1) / dof)
+    if p.size < 2 * hw + 1:  # no window fits in the profile
+        nan = np.full(n, np.nan)
+        return (nan, nan.copy(), nan.copy(), L, nan.copy()) if return_residual else (nan, nan.copy(), nan.copy(), L)
+    c_in = np.where(~np.isfinite(c) | ~(L > 1.0), np.nan, c)
+    c, depth, unit, L, resid_rms = _kernels.dip_fit(np.ascontiguousarray(p), c_in, np.ascontiguousarray(L),
+                                                    float(blur_px), hw, max(1, int(iterations)),
+                                                    bool(fit_length))
     if return_residual:
-        return (c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L,
-                np.where(bad, np.nan, resid_rms))
-    return c, np.where(bad, np.nan, depth), np.where(bad, np.nan, unit), L
+        return c, depth, unit, L, resid_rms
+    return c, depth, unit, L

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ._kernels import strip_samples
+
 
 @dataclass(frozen=True)
 class Centreline:
@@ -161,6 +163,13 @@ def sample_strip(image: NDArray[np.uint8], channel: int, line: Centreline, s: ND
     """
     s = np.asarray(s, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
+    if image.dtype == np.uint8 and s.ndim == 1 and t.ndim == 1:
+        # compiled: the same samples as sample_bilinear, one loop instead of ~20 array operations
+        img3 = image[:, :, None] if image.ndim == 2 else image
+        ch = 0 if image.ndim == 2 else int(channel)
+        q0, q1, q2 = (float(v) for v in line.quad)
+        return strip_samples(img3, ch, float(line.origin_px[0]), float(line.origin_px[1]),
+                             float(line.direction[0]), float(line.direction[1]), q0, q1, q2, s, t, bool(invert))
     d = line.offset(s)[None, :] + t[:, None]  # (K, M)
     u, n = line.direction, line.normal
     x = line.origin_px[0] + s[None, :] * u[0] + d * n[0]

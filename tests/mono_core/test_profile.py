@@ -69,3 +69,31 @@ def test_bilinear_on_a_strided_view_equals_the_copy():
     for ch in range(3):
         np.testing.assert_array_equal(sample_bilinear(view, ch, x, y),
                                       sample_bilinear(np.ascontiguousarray(view), ch, x, y))
+
+
+@pytest.mark.parametrize("kind", ["colour", "grey", "sbs_half"])
+def test_compiled_strip_equals_bilinear_everywhere(kind):
+    """sample_strip (compiled loop) gives the array sampler's values, NaN outside, exact borders included."""
+    rng = np.random.default_rng(11)
+    full = rng.integers(0, 256, (60, 160, 3), dtype=np.uint8)
+    img = {"colour": full[:, :80], "grey": np.ascontiguousarray(full[:, :80, 1]),
+           "sbs_half": full[:, 80:]}[kind]
+    if kind == "colour":
+        img = np.ascontiguousarray(img)
+    h, w = img.shape[:2]
+    ch = 2 if img.ndim == 3 else 0
+    # a tilted, curved line that crosses the right and bottom borders, plus samples exactly on them
+    line = Centreline(np.array([40.0, 30.0]), np.array([0.8, 0.6]), np.array([0.3, 0.01, 0.002]))
+    s = np.concatenate([np.linspace(-60.0, 60.0, 97), [0.0]])
+    t = np.linspace(-6.0, 6.0, 13)
+    got = sample_strip(img, ch, line, s, t, invert=True)
+    p = line.points(s[None, :], t[:, None])
+    ref = 255.0 - sample_bilinear(img, ch, p[..., 0], p[..., 1])
+    assert np.array_equal(np.isnan(got), np.isnan(ref)) and np.isnan(got).any() and np.isfinite(got).any()
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9, equal_nan=True)
+    # the last column / row themselves (the array sampler clips them to W - 1.000001)
+    edge = Centreline(np.array([w - 1.0, 0.0]), np.array([0.0, 1.0]), np.zeros(3))
+    sv = np.arange(0.0, h, 1.0)
+    got = sample_strip(img, ch, edge, sv, np.zeros(1))
+    ref = sample_bilinear(img, ch, np.full(sv.size, w - 1.0), sv)[None, :]
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-3)

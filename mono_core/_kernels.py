@@ -1,0 +1,384 @@
+"""Compiled (numba) inner loops of the per-frame tracking path.
+
+Each kernel computes exactly what the array code it replaced computed (same formulas, same order of the
+sums; checked on rendered frames against that code before it was removed, see the commit history), one
+column or one marker at a time instead of through dozens of small numpy calls: at ~2 us per numpy call the
+call overhead, not the arithmetic, was the cost of a tracking frame.
+
+The public functions that use them (:func:`mono_core.profile.sample_strip`,
+:func:`mono_core.line.ridge_centres`, :func:`mono_core.markers.ncc_at`, :func:`mono_core.markers.subpixel_fit`)
+keep their documented contracts; see their docstrings for the meaning of the arguments. Compiled code is
+cached next to this file (``__pycache__``), so only the first run on a machine pays the compilation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_SQRT2 = math.sqrt(2.0)
+_SQRT2PI = math.sqrt(2.0 * math.pi)
+
+
+@njit(cache=True, nogil=True)
+def strip_samples(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert):  # pragma: no cover - compiled
+    """Bilinear samples of ``img`` (H, W, C) uint8 on the grid ``t`` (K,) x ``s`` (M,) around a centreline:
+    ``(K, M)`` float64, NaN outside ``[0, W-1] x [0, H-1]`` (coordinates clipped to ``W - 1.000001`` on the
+    last column/row, like :func:`mono_core.profile.sample_bilinear`)."""
+    h, w = img.shape[0], img.shape[1]
+    K, M = t.size, s.size
+    out = np.empty((K, M))
+    nx, ny = -uy, ux
+    xmax, ymax = w - 1.000001, h - 1.000001
+    for j in range(M):
+        sj = s[j]
+        off = q0 + sj * (q1 + sj * q2)
+        bx = ox + sj * ux
+        by = oy + sj * uy
+        for k in range(K):
+            d = off + t[k]
+            x = bx + d * nx
+            y = by + d * ny
+            if not (x >= 0.0 and y >= 0.0 and x <= w - 1 and y <= h - 1):
+                out[k, j] = np.nan
+                continue
+            x = min(x, xmax)
+            y = min(y, ymax)
+            x0 = int(x)
+            y0 = int(y)
+            fx = x - x0
+            fy = y - y0
+            v00 = float(img[y0, x0, channel])
+            v10 = float(img[y0 + 1, x0, channel])
+            top = v00 + fx * (float(img[y0, x0 + 1, channel]) - v00)
+            bot = v10 + fx * (float(img[y0 + 1, x0 + 1, channel]) - v10)
+            v = top + fy * (bot - top)
+            out[k, j] = 255.0 - v if invert else v
+    return out
+
+
+@njit(cache=True, nogil=True)
+def ridge_centres(strip, t0, half_window, start, use_start, plateau, iterations):  # pragma: no cover
+    """Kernel of :func:`mono_core.line.ridge_centres`: ``(centre (M,), height (M,))``, NaN where not found."""
+    K, M = strip.shape
+    hw = int(math.ceil(half_window + 1.0))
+    lo_ok = hw + plateau
+    centre = np.full(M, np.nan)
+    height = np.full(M, np.nan)
+    for j in range(M):
+        finite = True
+        kmax, vbest = 0, -np.inf
+        for k in range(K):
+            v = strip[k, j]
+            if not math.isfinite(v):
+                finite = False
+            elif v > vbest:
+                vbest, kmax = v, k
+        if not finite:
+            continue
+        c = (start[j] - t0) if use_start else float(kmax)
+        bad = False
+        hj = np.nan
+        for _ in range(iterations):
+            if not math.isfinite(c):
+                bad = True
+                break
+            ci = int(np.rint(c))
+            if ci - hw - plateau < 0 or ci + hw + plateau >= K:
+                bad = True
+                break
+            bl = 0.0
+            br = 0.0
+            for p in range(plateau):
+                bl += strip[ci - hw - 1 - p, j]
+                br += strip[ci + hw + 1 + p, j]
+            bl /= plateau
+            br /= plateau
+            xl = ci - hw - 1 - (plateau - 1) / 2.0
+            xr = ci + hw + 1 + (plateau - 1) / 2.0
+            slope = (br - bl) / (xr - xl)
+            sw = 0.0
+            swx = 0.0
+            vmax = -np.inf
+            for o in range(-hw, hw + 1):
+                idx = ci + o
+                v = strip[idx, j] - (bl + slope * (idx - xl))
+                a = min(max(half_window + 0.5 - abs(idx - c), 0.0), 1.0)
+                av = a * max(v, 0.0)
+                sw += av
+                swx += av * idx
+                if v > vmax:
+                    vmax = v
+            hj = vmax
+            if not sw > 0.0:
+                bad = True
+                break
+            cn = swx / sw
+            if not math.isfinite(cn):
+                bad = True
+                break
+            c = cn
+        if not bad:
+            centre[j] = t0 + c
+            height[j] = hj
+    return centre, height
+
+
+@njit(cache=True, nogil=True)
+def ncc_rows(p, tmpl, k):  # pragma: no cover - compiled
+    """Kernel of :func:`mono_core.markers.ncc_at` with one template per row: ``tmpl`` (n, T), ``k`` (n, K)."""
+    n, T = tmpl.shape
+    nk = k.shape[1]
+    out = np.empty((n, nk))
+    tz = np.empty(T)
+    for i in range(n):
+        ts = 0.0
+        for q in range(T):
+            ts += tmpl[i, q]
+        tm = ts / T
+        tn2 = 0.0
+        for q in range(T):
+            tz[q] = tmpl[i, q] - tm
+            tn2 += tz[q] * tz[q]
+        tn = math.sqrt(tn2)
+        for jj in range(nk):
+            k0 = k[i, jj]
+            ws = 0.0
+            for q in range(T):
+                ws += p[k0 + q]
+            mean = ws / T
+            var = 0.0
+            num = 0.0
+            for q in range(T):
+                dv = p[k0 + q] - mean
+                var += dv * dv
+                num += dv * tz[q]
+            if var <= 1e-10 * T * (mean * mean + 1.0):
+                out[i, jj] = 0.0
+            else:
+                out[i, jj] = num / (math.sqrt(var) * tn)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def dip_fit(p, c_in, L_in, blur_px, hw, iterations, fit_length):  # pragma: no cover - compiled
+    """Kernel of :func:`mono_core.markers.subpixel_fit`: per marker Gauss-Newton on (B, A, c[, L]).
+
+    Returns ``(centre, depth, crlb_unit, length, residual_rms)`` (n,) each, with NaN for failed markers
+    (``length`` is returned as iterated, also for failed markers, like the array code did).
+    """
+    n = c_in.size
+    P = p.size
+    npar = 4 if fit_length else 3
+    sg = max(blur_px, 0.3)
+    r2 = sg * _SQRT2
+    kk = 1.0 / (sg * _SQRT2PI)
+    W = 2 * hw + 1
+    c_out = np.full(n, np.nan)
+    depth_out = np.full(n, np.nan)
+    unit_out = np.full(n, np.nan)
+    L_out = np.empty(n)
+    res_out = np.full(n, np.nan)
+    J = np.empty((W, 4))
+    yw = np.empty(W)
+    JtJ = np.empty((npar, npar))
+    Jty = np.empty(npar)
+    for i in range(n):
+        c = c_in[i]
+        L = L_in[i]
+        L0 = L
+        bad = not math.isfinite(c) or not L > 1.0
+        depth = np.nan
+        unit = np.nan
+        resid = np.nan
+        for it in range(iterations):
+            ci = 0 if bad else int(np.rint(c))
+            if ci - hw < 0 or ci + hw >= P:
+                bad = True
+            ci = min(max(ci, hw), P - 1 - hw)
+            cref = float(ci) if bad else c
+            h = 0.5 * L + 3.0 * blur_px + 2.0
+            for a_ in range(npar):
+                Jty[a_] = 0.0
+                for b_ in range(npar):
+                    JtJ[a_, b_] = 0.0
+            wsum = 0.0
+            for o in range(W):
+                idx = ci - hw + o
+                x = idx - cref
+                wgt = min(max(h + 0.5 - abs(x), 0.0), 1.0)
+                a = (x + 0.5 * L) / r2
+                b = (x - 0.5 * L) / r2
+                m = 0.5 * (math.erf(a) - math.erf(b))
+                ea = math.exp(-a * a)
+                eb = math.exp(-b * b)
+                J[o, 0] = wgt
+                J[o, 1] = -(m * wgt)
+                J[o, 2] = ((ea - eb) * kk) * wgt
+                J[o, 3] = -((0.5 * (ea + eb) * kk) * wgt)
+                yw[o] = p[idx] * wgt
+                wsum += wgt
+                for a_ in range(npar):
+                    Jty[a_] += J[o, a_] * yw[o]
+                    for b_ in range(npar):
+                        JtJ[a_, b_] += J[o, a_] * J[o, b_]
+            tr = 0.0
+            for a_ in range(npar):
+                tr += JtJ[a_, a_]
+            det = np.linalg.det(JtJ)
+            sing = not abs(det) > 1e-12 * abs(tr) ** npar
+            M = np.eye(npar) if sing else JtJ
+            inv = np.linalg.inv(M)
+            sol = inv @ Jty
+            A = sol[1]
+            pos = A > 0.0
+            Ap = A if pos else 1.0
+            d = sol[2] / Ap if pos else np.nan
+            unit = math.sqrt(max(inv[2, 2], 0.0)) / A if pos else np.nan
+            depth = A
+            fin = math.isfinite(d)
+            if sing or not pos or not fin or abs(d) > 0.5 * L:
+                bad = True
+            if bad:
+                c = np.nan
+            else:
+                c = c + min(max(d, -2.0), 2.0)
+            if fit_length:
+                dl = sol[3] / Ap
+                if math.isnan(dl):
+                    dl = 0.0
+                dl = min(max(dl, -0.25 * L), 0.25 * L)
+                L = min(max(L + dl, 0.5 * L0), 1.5 * L0)
+            if it == iterations - 1:
+                rs = 0.0
+                for o in range(W):
+                    f = 0.0
+                    for a_ in range(npar):
+                        f += J[o, a_] * sol[a_]
+                    r = yw[o] - f
+                    rs += r * r
+                resid = math.sqrt(rs / max(wsum - npar, 1.0))
+        L_out[i] = L
+        if not bad:
+            c_out[i] = c
+            depth_out[i] = depth
+            unit_out[i] = unit
+            res_out[i] = resid
+    return c_out, depth_out, unit_out, L_out, res_out
+
+
+@njit(cache=True, nogil=True)
+def _median_sorted(v):  # pragma: no cover - compiled
+    v = np.sort(v)
+    m = v.size // 2
+    return v[m] if v.size % 2 else 0.5 * (v[m - 1] + v[m])
+
+
+@njit(cache=True, nogil=True)
+def robust_quadratic(s, centre, height, q2_prev):  # pragma: no cover - compiled
+    """The centreline update of :func:`mono_core.line.refine_line` in tracking (``fast``) mode.
+
+    Fits ``centre(s) ~ c0 + c1 s + c2 s^2`` to the cross-section centres with a ridge (height > 0 and above
+    half the median height), rejects outliers beyond ``max(0.4, 3.5 x 1.4826 x median |residual|)`` px and
+    refits. Returns ``(code, coef (3,) per px^k, hmed, n_inliers, straightness_px)``: ``code`` 0 = fitted,
+    1 = fewer than 6 ridge centres, 2 = fewer than 6 usable centres for a fit. ``straightness_px`` is the
+    RMS deviation of the inlier centres from a straight chord, counting the total curvature
+    ``q2_prev + c2`` (the previous centreline's plus this update's).
+    """
+    M = s.size
+    coef = np.zeros(3)
+    good = np.empty(M, dtype=np.bool_)
+    n_good = 0
+    for j in range(M):
+        good[j] = math.isfinite(centre[j]) and height[j] > 0.0
+        n_good += good[j]
+    if n_good < 6:
+        return 1, coef, np.nan, 0, np.nan
+    hg = np.empty(n_good)
+    q = 0
+    for j in range(M):
+        if good[j]:
+            hg[q] = height[j]
+            q += 1
+    hmed = _median_sorted(hg)
+    ok = np.empty(M, dtype=np.bool_)
+    for j in range(M):
+        ok[j] = good[j] and height[j] > 0.5 * hmed
+    sc = 1.0
+    for j in range(M):
+        sc = max(sc, abs(s[j]))
+    x = s / sc
+    res = np.empty(M)
+    tol = np.inf
+    for it in range(2):  # fit, reject outliers (markers' shadows, vessels, highlights), refit
+        n_ok = 0
+        for j in range(M):
+            n_ok += ok[j]
+        if n_ok < 6:
+            if it == 0:
+                return 2, coef, hmed, n_ok, np.nan
+            break
+        A = np.zeros((3, 3))
+        b = np.zeros(3)
+        for j in range(M):
+            if ok[j]:
+                v0, v1, v2 = 1.0, x[j], x[j] * x[j]
+                A[0, 0] += v0 * v0
+                A[0, 1] += v0 * v1
+                A[0, 2] += v0 * v2
+                A[1, 1] += v1 * v1
+                A[1, 2] += v1 * v2
+                A[2, 2] += v2 * v2
+                b[0] += v0 * centre[j]
+                b[1] += v1 * centre[j]
+                b[2] += v2 * centre[j]
+        A[1, 0], A[2, 0], A[2, 1] = A[0, 1], A[0, 2], A[1, 2]
+        coef = np.linalg.solve(A, b)
+        for j in range(M):
+            c = centre[j] if good[j] else np.inf
+            res[j] = c - (coef[0] + coef[1] * x[j] + coef[2] * (x[j] * x[j]))
+        if it == 0:
+            ra = np.empty(n_ok)
+            q = 0
+            for j in range(M):
+                if ok[j]:
+                    ra[q] = abs(res[j])
+                    q += 1
+            tol = max(0.4, 3.5 * 1.4826 * _median_sorted(ra))
+            for j in range(M):
+                ok[j] = abs(res[j]) <= tol
+    n_in = 0
+    sx = 0.0
+    sy = 0.0
+    for j in range(M):
+        ok[j] = abs(res[j]) <= tol
+        if ok[j]:
+            n_in += 1
+            sx += x[j]
+            sy += x[j] * x[j]
+    straight = np.nan
+    if n_in:
+        mx, my = sx / n_in, sy / n_in
+        sxy = 0.0
+        sxx = 0.0
+        for j in range(M):
+            if ok[j]:
+                xm = x[j] - mx
+                sxy += xm * (x[j] * x[j] - my)
+                sxx += xm * xm
+        bb = sxy / max(sxx, 1e-12)
+        q2x = q2_prev * sc * sc + coef[2]
+        ss = 0.0
+        for j in range(M):
+            if ok[j]:
+                xm = x[j] - mx
+                rc = res[j] + q2x * ((x[j] * x[j] - my) - bb * xm)
+                ss += rc * rc
+        straight = math.sqrt(ss / n_in)
+    out = np.empty(3)
+    out[0] = coef[0]
+    out[1] = coef[1] / sc
+    out[2] = coef[2] / (sc * sc)
+    return 0, out, hmed, n_in, straight
