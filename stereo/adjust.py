@@ -25,6 +25,8 @@ import mrcal
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _kernels as _k
+
 __all__ = [
     "undistort_with_jacobian",
     "whitening",
@@ -156,12 +158,7 @@ def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64
 
 
 def _basis(D: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    if abs(D[0]) < 0.9:  # e1 = D x (1, 0, 0)
-        e1 = np.array([0.0, D[2], -D[1]])
-    else:  # e1 = D x (0, 1, 0)
-        e1 = np.array([-D[2], 0.0, D[0]])
-    e1 /= math.sqrt(float(e1 @ e1))
-    return e1, cross3(D, e1)
+    return _k.basis(np.ascontiguousarray(D, dtype=np.float64))
 
 
 def line_jacobian(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.float64], D: NDArray[np.float64],
@@ -177,15 +174,7 @@ def line_jacobian(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np
         ``D + a1 e1 + a2 e2`` (module docstring).
     basis : (e1, e2)
     """
-    e1, e2 = _basis(D)
-    n = len(s)
-    X = P0 + s[:, None] * D
-    pred, Jp = point_jacobians(R, t, X)  # (N, 4, 3)
-    Je = Jp @ np.stack([e1, e2], axis=-1)  # (N, 4, 2)
-    J = np.zeros((n, 4, 4 + n))
-    J[:, :, 0:2] = Je
-    J[:, :, 2:4] = Je * s[:, None, None]
-    J[np.arange(n), :, 4 + np.arange(n)] = Jp @ D
+    pred, J, e1, e2 = _k.line_jacobian(*_f64(R, t, P0, D, s))
     return pred, J, (e1, e2)
 
 
@@ -224,14 +213,11 @@ class LineSolution:
 
 
 def _apply_step(P0, D, s, step):
-    e1, e2 = _basis(D)
-    P0 = P0 + step[0] * e1 + step[1] * e2
-    Dn = D + step[2] * e1 + step[3] * e2
-    nd = math.sqrt(float(Dn @ Dn))
-    D = Dn / nd
-    s = (s + step[4:]) * nd
-    shift = float(P0 @ D)  # keep P0 the point of the line nearest the left camera centre
-    return P0 - shift * D, D, s + shift
+    return _k.apply_step(*_f64(P0, D, s, step))
+
+
+def _f64(*arrays):
+    return tuple(np.ascontiguousarray(a, dtype=np.float64) for a in arrays)
 
 
 def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.float64], D: NDArray[np.float64],
@@ -279,26 +265,7 @@ def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.f
     # Jacobian (and the covariance) by a relative ~1e-4 only, while a chord step costs one projection.
     # After a large step (> relin, a poor seed) the problem is linearised again.
     relin = 0.1
-    G = None
-    for _ in range(max(n_iter, 1)):
-        if G is None:
-            pred, J, _ = line_jacobian(R, t, P0, D, s)
-            Jw = S @ J  # (N, 4, P)
-            Jf = Jw.reshape(4 * n, 4 + n)
-            cov = np.linalg.inv(Jf.T @ Jf)
-            gain = np.swapaxes(cov @ (np.swapaxes(Jw, -1, -2) @ S), 0, 1)  # (P, N, 4)
-            G = gain.reshape(4 + n, 4 * n)
-        else:
-            X = P0 + s[:, None] * D
-            Xr = X @ R.T + t
-            pred = np.concatenate([X[:, :2] / X[:, 2:3], Xr[:, :2] / Xr[:, 2:3]], axis=1)
-        step = -(G @ (pred - obs).reshape(4 * n))
-        P0, D, s = _apply_step(P0, D, s, step)
-        big = float(np.max(np.abs(step)))
-        if big < tol:
-            break
-        if big > relin:
-            G = None
+    P0, D, s, cov, gain = _k.adjust_line(*_f64(R, t, P0, D, s, obs, S), int(n_iter), float(tol), relin)
     return LineSolution(P0, D, s, cov[4:, 4:], cov, gain)
 
 

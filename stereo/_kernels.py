@@ -1,0 +1,135 @@
+"""Compiled (numba) core of :func:`stereo.adjust.adjust_line`: the line Jacobian, the parameter update and
+the chord Gauss-Newton loop, in one call instead of ~150 small numpy calls per frame.
+
+The formulas are those documented in :mod:`stereo.adjust` (parametrisation, whitening, gain); the public
+functions there wrap these kernels, so the finite-difference and Monte-Carlo tests of
+``tests/stereo/test_adjust.py`` exercise this code. Compiled code is cached next to this file.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def basis(D):  # pragma: no cover - compiled
+    """Two unit vectors ``e1, e2`` orthogonal to the unit vector ``D`` (and to each other), (3,) each."""
+    e1 = np.empty(3)
+    if abs(D[0]) < 0.9:  # e1 = D x (1, 0, 0)
+        e1[0], e1[1], e1[2] = 0.0, D[2], -D[1]
+    else:  # e1 = D x (0, 1, 0)
+        e1[0], e1[1], e1[2] = -D[2], 0.0, D[0]
+    ne = math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+    e1 /= ne
+    e2 = np.empty(3)
+    e2[0] = D[1] * e1[2] - D[2] * e1[1]
+    e2[1] = D[2] * e1[0] - D[0] * e1[2]
+    e2[2] = D[0] * e1[1] - D[1] * e1[0]
+    return e1, e2
+
+
+@njit(cache=True, nogil=True)
+def predict(R, t, P0, D, s):  # pragma: no cover - compiled
+    """Normalised projections ``(x_l, y_l, x_r, y_r)`` (N, 4) of the markers ``P0 + s_k D``."""
+    n = s.size
+    pred = np.empty((n, 4))
+    for k in range(n):
+        X0 = P0[0] + s[k] * D[0]
+        X1 = P0[1] + s[k] * D[1]
+        X2 = P0[2] + s[k] * D[2]
+        pred[k, 0] = X0 / X2
+        pred[k, 1] = X1 / X2
+        r0 = R[0, 0] * X0 + R[0, 1] * X1 + R[0, 2] * X2 + t[0]
+        r1 = R[1, 0] * X0 + R[1, 1] * X1 + R[1, 2] * X2 + t[1]
+        r2 = R[2, 0] * X0 + R[2, 1] * X1 + R[2, 2] * X2 + t[2]
+        pred[k, 2] = r0 / r2
+        pred[k, 3] = r1 / r2
+    return pred
+
+
+@njit(cache=True, nogil=True)
+def line_jacobian(R, t, P0, D, s):  # pragma: no cover - compiled
+    """``(pred (N, 4), J (N, 4, 4 + N), e1, e2)``: see :func:`stereo.adjust.line_jacobian`."""
+    n = s.size
+    e1, e2 = basis(D)
+    pred = predict(R, t, P0, D, s)
+    J = np.zeros((n, 4, 4 + n))
+    Jp = np.zeros((4, 3))
+    for k in range(n):
+        X = P0 + s[k] * D
+        iz = 1.0 / X[2]
+        Jp[0, 0] = iz
+        Jp[0, 1] = 0.0
+        Jp[0, 2] = -pred[k, 0] * iz
+        Jp[1, 0] = 0.0
+        Jp[1, 1] = iz
+        Jp[1, 2] = -pred[k, 1] * iz
+        Xr2 = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
+        izr = 1.0 / Xr2
+        # right view: d(xy_r)/dXr @ R
+        for c in range(3):
+            Jp[2, c] = izr * R[0, c] - pred[k, 2] * izr * R[2, c]
+            Jp[3, c] = izr * R[1, c] - pred[k, 3] * izr * R[2, c]
+        for r in range(4):
+            a = Jp[r, 0] * e1[0] + Jp[r, 1] * e1[1] + Jp[r, 2] * e1[2]
+            b = Jp[r, 0] * e2[0] + Jp[r, 1] * e2[1] + Jp[r, 2] * e2[2]
+            J[k, r, 0] = a
+            J[k, r, 1] = b
+            J[k, r, 2] = a * s[k]
+            J[k, r, 3] = b * s[k]
+            J[k, r, 4 + k] = Jp[r, 0] * D[0] + Jp[r, 1] * D[1] + Jp[r, 2] * D[2]
+    return pred, J, e1, e2
+
+
+@njit(cache=True, nogil=True)
+def apply_step(P0, D, s, step):  # pragma: no cover - compiled
+    """The update of :func:`stereo.adjust.adjust_line`'s parametrisation: ``(P0, D, s)`` after ``step``."""
+    e1, e2 = basis(D)
+    P = P0 + step[0] * e1 + step[1] * e2
+    Dn = D + step[2] * e1 + step[3] * e2
+    nd = math.sqrt(Dn[0] * Dn[0] + Dn[1] * Dn[1] + Dn[2] * Dn[2])
+    Du = Dn / nd
+    s2 = (s + step[4:]) * nd
+    shift = P[0] * Du[0] + P[1] * Du[1] + P[2] * Du[2]  # keep P0 the point nearest the left camera centre
+    return P - shift * Du, Du, s2 + shift
+
+
+@njit(cache=True, nogil=True)
+def adjust_line(R, t, P0, D, s, obs, S, n_iter, tol, relin):  # pragma: no cover - compiled
+    """Chord Gauss-Newton of :func:`stereo.adjust.adjust_line`; ``obs`` (N, 4), ``S`` (N, 4, 4) block-diagonal
+    whitening. Returns ``(P0, D, s, cov (P, P), gain (P, N, 4))`` with ``P = 4 + N``."""
+    n = s.size
+    P = 4 + n
+    cov = np.zeros((P, P))
+    gain = np.zeros((P, n, 4))
+    G = np.zeros((P, 4 * n))
+    need = True
+    for _ in range(max(n_iter, 1)):
+        if need:
+            pred, J, _, _ = line_jacobian(R, t, P0, D, s)
+            Jw = np.empty((n, 4, P))
+            for k in range(n):
+                Jw[k] = S[k] @ J[k]
+            Jf = Jw.reshape(4 * n, P)
+            cov = np.linalg.inv(Jf.T @ Jf)
+            for k in range(n):
+                gk = cov @ (Jw[k].T @ S[k])  # (P, 4)
+                gain[:, k, :] = gk
+            G = gain.reshape(P, 4 * n).copy()
+            need = False
+        else:
+            pred = predict(R, t, P0, D, s)
+        r = (pred - obs).reshape(4 * n)
+        step = -(G @ r)
+        P0, D, s = apply_step(P0, D, s, step)
+        big = 0.0
+        for v in step:
+            big = max(big, abs(v))
+        if big < tol:
+            break
+        if big > relin:
+            need = True
+    return P0, D, s, cov, gain
