@@ -382,3 +382,38 @@ def robust_quadratic(s, centre, height, q2_prev):  # pragma: no cover - compiled
     out[1] = coef[1] / sc
     out[2] = coef[2] / (sc * sc)
     return 0, out, hmed, n_in, straight
+
+
+@njit(cache=True, nogil=True)
+def ridge_fwhm(strip, t0, centre, height, cols):  # pragma: no cover - compiled
+    """Full width at half maximum (px, linear crossings) of the ridge in columns ``cols`` of ``strip``
+    (K, M) (rows at cross offsets ``t0 + i``), around ``centre`` with ``height`` above the background;
+    NaN for a column whose half-maximum crossing is not inside the strip on both sides."""
+    K = strip.shape[0]
+    out = np.full(cols.size, np.nan)
+    for q in range(cols.size):
+        j = cols[q]
+        c = centre[j]
+        hj = height[j]
+        if not (math.isfinite(c) and math.isfinite(hj)):
+            continue
+        k = 0
+        best = np.inf
+        for i in range(K):
+            dv = abs(t0 + i - c)
+            if dv < best:
+                best, k = dv, i
+        peak = strip[k, j]
+        half = (peak - hj) + 0.5 * hj
+        lo = k
+        while lo > 0 and strip[lo, j] > half:
+            lo -= 1
+        hi = k
+        while hi < K - 1 and strip[hi, j] > half:
+            hi += 1
+        if lo == 0 or hi == K - 1:
+            continue
+        xl = lo + (half - strip[lo, j]) / (strip[lo + 1, j] - strip[lo, j])
+        xr = hi - (half - strip[hi, j]) / (strip[hi - 1, j] - strip[hi, j])
+        out[q] = xr - xl
+    return out

@@ -184,9 +184,9 @@ def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Cent
                 fast: bool = False) -> LineFit | str:
     """Refine a centreline from cross-sections at positions ``s`` (M,) within ``+-search_px`` of ``line``.
 
-    ``fast`` (tracking): the thread is known to span all of ``s`` and ``width_px`` is known; skips the extent
-    search and the width measurement (``s_lo``, ``s_hi`` are the ends of ``s``; ``width_px`` is returned as
-    given).
+    ``fast`` (tracking): the thread is known to span all of ``s`` and ``width_px`` is known (it sizes the
+    centroid window); skips the extent search (``s_lo``, ``s_hi`` are the ends of ``s``); the width is
+    measured again (NaN when no cross-section gives one).
 
     Returns a :class:`LineFit`, or a reason string when no consistent thread is found.
     """
@@ -229,7 +229,10 @@ def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Cent
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef2)
     half = 0.5 * (s_hi - s_lo)
     sag = abs(float(new_line.quad[2])) * half * half
-    width = _ridge_fwhm(strip, t, centre, height, sel)
+    cols = np.flatnonzero(sel)
+    if cols.size > 40:
+        cols = cols[np.linspace(0, cols.size - 1, 40).astype(int)]
+    width = _ridge_fwhm(strip, t, centre, height, cols)
     return LineFit(new_line, s_lo, s_hi, width, float(np.median(height[sel])), straight, sag,
                    float(sel.sum()) / max(1, s[(s >= s_lo) & (s <= s_hi)].size))
 
@@ -267,34 +270,18 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
     half = 0.5 * float(s[-1] - s[0])
     sag = abs(float(new_line.quad[2])) * half * half
-    return LineFit(new_line, float(s[0]), float(s[-1]), width_px, hmed, straight, sag, frac)
+    # the thread width follows the depth (it is used for the profile's lines across the thread)
+    width = _ridge_fwhm(strip, t, centre, height, np.flatnonzero(np.isfinite(centre) & (height > 0)))
+    return LineFit(new_line, float(s[0]), float(s[-1]), width, hmed, straight, sag, frac)
 
 
 def _ridge_fwhm(strip: NDArray[np.float64], t: NDArray[np.float64], centre: NDArray[np.float64],
-                height: NDArray[np.float64], sel: NDArray[np.bool_]) -> float:
-    """Median full width at half maximum of the ridge over the selected columns, px (linear edges)."""
-    widths = []
-    cols = np.flatnonzero(sel)
-    if cols.size > 40:
-        cols = cols[np.linspace(0, cols.size - 1, 40).astype(int)]
-    for j in cols:
-        col = strip[:, j]
-        k = int(np.argmin(np.abs(t - centre[j])))
-        peak = col[k]
-        base = peak - height[j]
-        half = base + 0.5 * height[j]
-        lo = k
-        while lo > 0 and col[lo] > half:
-            lo -= 1
-        hi = k
-        while hi < col.size - 1 and col[hi] > half:
-            hi += 1
-        if lo == 0 or hi == col.size - 1:
-            continue
-        xl = lo + (half - col[lo]) / (col[lo + 1] - col[lo])
-        xr = hi - (half - col[hi]) / (col[hi - 1] - col[hi])
-        widths.append(xr - xl)
-    return float(np.median(widths)) if widths else float("nan")
+                height: NDArray[np.float64], cols: NDArray[np.intp]) -> float:
+    """Median full width at half maximum of the ridge over columns ``cols`` (linear edges), px; NaN if none."""
+    w = _kernels.ridge_fwhm(np.ascontiguousarray(strip, dtype=np.float64), float(t[0]), centre, height,
+                            np.ascontiguousarray(cols, dtype=np.intp))
+    w = w[np.isfinite(w)]
+    return _median(w) if w.size else float("nan")
 
 
 def image_extent(line: Centreline, width: int, height: int, *, margin_px: float = 2.0) -> tuple[float, float]:

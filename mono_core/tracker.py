@@ -8,6 +8,7 @@ All geometry in image px (``docs/conventions.md``). Expected failures are status
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +33,8 @@ class TrackerConfig:
     ----------
     profile_half_width : int or None
         ``N``: the profile averages ``2 N + 1`` lines 1 px apart across the thread. None: the lines that stay
-        1.6 px inside the measured thread edges, ``floor(width / 2 - 1.6)`` (at least 0).
+        1.6 px inside the measured thread edges, ``floor(width / 2 - 1.6)`` (at least 0), following the width
+        while tracking (it changes with the depth; with 0.2 px hysteresis).
     marker_length_px : float or None
         Marker length along the thread; None: measured at acquisition from the profile's dark runs.
     template_blur_px : float
@@ -267,6 +269,17 @@ class SutureTracker:
         return cache[1]
 
 
+    def _half_width(self, width_px: float, current: int | None) -> int:
+        """``N`` of the profile: the configured one, else the lines that stay 1.6 px (2 blur sigma) inside the
+        thread edges, ``floor(width / 2 - 1.6)``; while tracking it changes only once that is 0.2 px past the
+        next integer (hysteresis)."""
+        if self.config.profile_half_width is not None:
+            return int(self.config.profile_half_width)
+        target = width_px / 2.0 - 1.6
+        if current is None or target >= current + 1.2 or target < current - 0.2:
+            return max(0, int(math.floor(target)))
+        return current
+
     def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
         mi = self.config.marker_indices
         need = set(range(self._n_expected or 0)) if mi is None else set(mi)
@@ -461,8 +474,7 @@ class SutureTracker:
         fit = fit2
         width = fit.width_px if np.isfinite(fit.width_px) else width
         # only the thread core: lines within ~1.6 px (2 blur sigma) of the edges mix in the tissue behind
-        half_width = (cfg.profile_half_width if cfg.profile_half_width is not None
-                      else max(0, int(np.floor(width / 2.0 - 1.6))))
+        half_width = self._half_width(width, None)
         # profile along the whole visible thread
         s = np.arange(np.floor(fit.s_lo), np.ceil(fit.s_hi) + 1.0)
         line_chan = chan
@@ -548,11 +560,16 @@ class SutureTracker:
         if shift > cfg.search_px:
             return self._lost(f"tracking: line moved {shift:.1f} px > search_px {cfg.search_px}")
         half = 0.5 * (trk.fit.s_hi - trk.fit.s_lo)  # sagitta over the thread seen at acquisition
-        fit = LineFit(fit.line, trk.fit.s_lo, trk.fit.s_hi, fit.width_px if np.isfinite(fit.width_px) else width,
-                      fit.height, fit.straightness_px, abs(float(fit.line.quad[2])) * half * half, fit.inlier_frac)
+        # the thread width changes with the depth: follow it (smoothed over ~4 frames), and with it the lines
+        # of the profile (with hysteresis, so that the profile does not flip between two widths)
+        if np.isfinite(fit.width_px):
+            width = width + 0.25 * (fit.width_px - width)
+        half_width = self._half_width(width, trk.half_width)
+        fit = LineFit(fit.line, trk.fit.s_lo, trk.fit.s_hi, width, fit.height, fit.straightness_px,
+                      abs(float(fit.line.quad[2])) * half * half, fit.inlier_frac)
         W = cfg.search_px
         res = self._measure_markers(img, trk.chan, fit.line, pred[0] - L - W - 8, pred[-1] + L + W + 8,
-                                    trk.half_width, L, trk.template, pred, W, trk.lengths)
+                                    half_width, L, trk.template, pred, W, trk.lengths)
         if isinstance(res, str):
             return self._lost(f"tracking: {res}")
         s_m, sigma, rp, depth, mlen = res
@@ -577,6 +594,6 @@ class SutureTracker:
         s_new[ok] = s_m[ok]
         vel = np.where(ok, s_new - trk.s_markers, 0.0)
         lengths = np.where(ok, mlen, trk.lengths)
-        self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, trk.half_width, trk.template, vel,
+        self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, half_width, trk.template, vel,
                              lengths)
         return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok], lengths[ok])
