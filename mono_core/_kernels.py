@@ -417,3 +417,99 @@ def ridge_fwhm(strip, t0, centre, height, cols):  # pragma: no cover - compiled
         xr = hi - (half - strip[hi, j]) / (strip[hi - 1, j] - strip[hi, j])
         out[q] = xr - xl
     return out
+
+
+@njit(cache=True, nogil=True)
+def profile_noise(p, exclude, block):  # pragma: no cover - compiled
+    """Kernel of :func:`mono_core.markers.profile_noise` (``exclude`` (M,) bool; NaN when not enough)."""
+    nb = p.size // block
+    if nb < 6:
+        return np.nan
+    B = np.empty(nb)
+    okb = np.empty(nb, dtype=np.bool_)
+    for b in range(nb):
+        acc = 0.0
+        good = True
+        for q in range(block):
+            v = p[b * block + q]
+            if not math.isfinite(v) or exclude[b * block + q]:
+                good = False
+            acc += v
+        B[b] = acc
+        okb[b] = good
+    d = np.empty(nb - 1)
+    n = 0
+    for b in range(nb - 1):
+        if okb[b] and okb[b + 1]:
+            d[n] = B[b + 1] - B[b]
+            n += 1
+    if n < 5:
+        return np.nan
+    v = d[:n]
+    med = _median_sorted(v)
+    return 1.4826 * _median_sorted(np.abs(v - med)) / math.sqrt(2.0 * block)
+
+
+@njit(cache=True, nogil=True)
+def track_markers(prof, tmpl, k_pred, W, p_idx, L_start, blur_px, hw_fit, hwin, block):  # pragma: no cover
+    """The tracking step of :meth:`mono_core.tracker.SutureTracker._measure_markers` (``fit`` estimator):
+    NCC of each marker's template in its search window (``k_pred - W .. k_pred + W`` window starts), the
+    best start, the dip fit from the prediction (1 iteration when every peak is within 1 sample of it, else
+    2), the profile noise away from the markers and the honest sigma.
+
+    Returns ``(noise, pos, sigma, ncc_peak, depth, lengths)``; ``pos`` in profile indices (NaN for a failed
+    fit); ``noise`` NaN or <= 0 means no honest sigma (the caller reports it).
+    """
+    n = k_pred.size
+    P = prof.size
+    T = tmpl.shape[1]
+    T2 = T // 2
+    k = np.empty((n, 2 * W + 1), dtype=np.intp)
+    for i in range(n):
+        for q in range(2 * W + 1):
+            k[i, q] = k_pred[i] - W + q
+    rw = ncc_rows(prof, tmpl, k)
+    start = np.empty(n)
+    centres = np.empty(n, dtype=np.intp)
+    rp = np.empty(n)
+    all_near = True
+    for i in range(n):
+        jb = 0
+        for q in range(1, 2 * W + 1):
+            if rw[i, q] > rw[i, jb]:
+                jb = q
+        rp[i] = rw[i, jb]
+        c = k_pred[i] - W + jb + T2
+        centres[i] = c
+        if abs(p_idx[i] - c) <= 1.0:
+            start[i] = p_idx[i]
+        else:
+            start[i] = float(c)
+            all_near = False
+    iters = 1 if all_near else 2
+    if P < 2 * hw_fit + 1:
+        pos = np.full(n, np.nan)
+        depth = np.full(n, np.nan)
+        unit = np.full(n, np.nan)
+        lengths = L_start.copy()
+        resid = np.full(n, np.nan)
+    else:
+        c_in = start.copy()
+        for i in range(n):
+            if not (math.isfinite(c_in[i]) and L_start[i] > 1.0):
+                c_in[i] = np.nan
+        pos, depth, unit, lengths, resid = dip_fit(prof, c_in, L_start, blur_px, hw_fit, iters, True)
+    excl = np.zeros(P, dtype=np.bool_)
+    for i in range(n):
+        lo = max(0, centres[i] - hwin)
+        hi = min(P, centres[i] + hwin + 1)
+        for q in range(lo, hi):
+            excl[q] = True
+    noise = profile_noise(prof, excl, block)
+    sigma = np.empty(n)
+    for i in range(n):
+        if not math.isfinite(depth[i]):
+            pos[i] = np.nan
+        r = noise if math.isnan(resid[i]) else resid[i]
+        sigma[i] = unit[i] * (r if r > 1.5 * noise else noise)
+    return noise, pos, sigma, rp, depth, lengths

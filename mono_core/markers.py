@@ -249,22 +249,10 @@ def profile_noise(profile: NDArray[np.float64], *, exclude: NDArray[np.bool_] | 
     ``block`` samples (``var(B_{j+1} - B_j) = 2 block sigma^2``), which also removes slow trends.
     ``exclude`` (M,) marks samples (markers, ends) to ignore.
     """
-    p = np.asarray(profile, dtype=np.float64)
-    nb = p.size // block
-    if nb < 6:
-        return float("nan")
-    ok = np.isfinite(p)
-    if exclude is not None:
-        ok &= ~np.asarray(exclude, dtype=bool)
-    P = p[: nb * block].reshape(nb, block)
-    okb = ok[: nb * block].reshape(nb, block).all(axis=1)
-    B = P.sum(axis=1)
-    d = B[1:] - B[:-1]
-    okd = okb[1:] & okb[:-1]
-    if okd.sum() < 5:
-        return float("nan")
-    v = d[okd]
-    return float(1.4826 * _median(np.abs(v - _median(v))) / np.sqrt(2.0 * block))
+    p = np.ascontiguousarray(profile, dtype=np.float64)
+    ex = (np.zeros(p.size, dtype=bool) if exclude is None
+          else np.ascontiguousarray(np.broadcast_to(np.asarray(exclude, dtype=bool), p.shape)))
+    return float(_kernels.profile_noise(p, ex, int(block)))
 
 
 def _median(v: NDArray[np.float64]) -> float:

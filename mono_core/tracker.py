@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _kernels
 from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
@@ -157,6 +158,9 @@ class MonoObservation:
         ``markers_px + L/2 d``; ``markers_px`` is the centre of the band IN THE IMAGE). Under perspective the image
         centre of an oblique band is not the projection of its 3D centre; a stereo consumer corrects that with
         these lengths and the 3D line (``stereo.geometry.band_centre_correction``). Empty when unknown.
+    width_px : float
+        Width of the thread across the suture (median FWHM over the cross-sections between the markers), px;
+        it scales as 1 / depth. NaN when unknown.
     """
 
     status: str
@@ -170,6 +174,7 @@ class MonoObservation:
     epoch: int = 0
     channel: int = -1
     marker_lengths_px: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    width_px: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -304,7 +309,7 @@ class SutureTracker:
             status, reason = "slack", f"suture not straight: sag {fit.sag_px:.1f} px > {self.config.slack_sag_px} px"
         return MonoObservation(status, reason, pts.astype(np.float64), ids.astype(np.int64), sigma, lp, u,
                                fit.straightness_px, self._epoch, trk.chan.index,
-                               np.asarray(lengths, dtype=np.float64).copy())
+                               np.asarray(lengths, dtype=np.float64).copy(), float(fit.width_px))
 
     def _measure_markers(self, img: NDArray[np.uint8], chan: ChannelChoice, line: Centreline,
                          s0: float, s1: float, half_width: int, length_px: float,
@@ -371,6 +376,18 @@ class SutureTracker:
             # one template per marker, with its own (perspective-foreshortened) length
             tmpl = (self._templates(marker_lengths, template.size) if marker_lengths is not None
                     else np.broadcast_to(template, (k_pred.size, template.size)))
+            if method == "fit":
+                # the whole step compiled: correlation windows, dip fit, profile noise, sigma (same values)
+                L_start = (np.asarray(marker_lengths, dtype=np.float64) if marker_lengths is not None
+                           else np.full(k_pred.size, float(length_px)))
+                blur = self.config.template_blur_px
+                hw_fit = int(math.ceil(max(float(L_start.max()), 1.0) / 2.0 + 3.0 * blur + 2.0))
+                noise, pos, sigma, rp, depth, lengths = _kernels.track_markers(
+                    prof, np.ascontiguousarray(tmpl), k_pred, W, p_idx, L_start, blur, hw_fit,
+                    int(np.ceil(length_px / 2 + 4)), 4)
+                if not (np.isfinite(noise) and noise > 0):
+                    return "cannot estimate the profile noise (too little thread between the markers)"
+                return s[0] + pos, sigma, rp, depth, lengths
             rw = ncc_at(prof, tmpl, k_pred[:, None] + np.arange(-W, W + 1)[None, :])
             j = np.argmax(rw, axis=1)
             peaks = k_pred - W + j

@@ -251,3 +251,22 @@ def test_sigma_and_lengths_are_honest_on_a_moving_oblique_suture(make_scene):
     assert 0.7 < np.sqrt(np.mean(z ** 2)) < 1.35, z
     assert 0.88 <= np.mean(np.abs(z) < 2.0) <= 1.0
     assert np.sqrt(np.mean(np.concatenate(len_err) ** 2)) < 0.3  # px, over ~10-20 px long bands
+
+
+def test_thread_width_follows_the_depth(make_scene):
+    """A suture receding from 50 to 70 mm gets thinner in the image as 1 / depth: the tracked width
+    (FWHM, which the profile's lines across the thread follow) scales with it, not frozen at acquisition."""
+    sc = make_scene("rigid", n_frames=30, fps=5.0, seed=5)  # the whole 6 s motion in 30 frames
+    trk = SutureTracker()
+    w, z = [], []
+    for i in range(sc.n_frames):
+        fr = render_frame(sc, i)
+        obs = trk.update(fr.left)
+        assert obs.ok, (i, obs.reason)
+        w.append(obs.width_px)
+        z.append(float(np.median(fr.truth.markers_mm[:, 2])))
+    w, z = np.array(w), np.array(z)
+    assert z[-1] / z[0] > 1.3  # the scene really recedes
+    # FWHM of a blurred band ~ its width for widths >> blur: the ratio to within 6 % (blur, sampling)
+    ratio = (w[-1] / w[0]) / (z[0] / z[-1])
+    assert abs(ratio - 1.0) < 0.06, (w, z)
