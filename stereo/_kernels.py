@@ -133,3 +133,98 @@ def adjust_line(R, t, P0, D, s, obs, S, n_iter, tol, relin):  # pragma: no cover
         if big > relin:
             need = True
     return P0, D, s, cov, gain
+
+
+@njit(cache=True, nogil=True)
+def whitening(dq_dxy, d, sigma_along, sigma_perp):  # pragma: no cover - compiled
+    """``S_k = diag(1/sa_k, 1/sp_k) [d_k; n_k] dq/dxy_k`` (N, 2, 2), ``d`` (N, 2) unit, ``n = (-d_y, d_x)``;
+    see :func:`stereo.adjust.whitening`."""
+    n = dq_dxy.shape[0]
+    S = np.empty((n, 2, 2))
+    for k in range(n):
+        dx, dy = d[k, 0], d[k, 1]
+        b00, b01 = dx / sigma_along[k], dy / sigma_along[k]
+        b10, b11 = -dy / sigma_perp[k], dx / sigma_perp[k]
+        for c in range(2):
+            S[k, 0, c] = b00 * dq_dxy[k, 0, c] + b01 * dq_dxy[k, 1, c]
+            S[k, 1, c] = b10 * dq_dxy[k, 0, c] + b11 * dq_dxy[k, 1, c]
+    return S
+
+
+@njit(cache=True, nogil=True)
+def image_scale(dq_dxy, X, D):  # pragma: no cover - compiled
+    """Image length (px) per mm along the unit direction ``D`` at points ``X`` (N, 3) of one camera's frame:
+    ``|dq/dxy dxy/dX D|`` per point (pinhole Jacobian of ``xy = (x/z, y/z)``, then the lens Jacobian)."""
+    n = X.shape[0]
+    out = np.empty(n)
+    for k in range(n):
+        iz = 1.0 / X[k, 2]
+        gx = iz * D[0] - X[k, 0] * iz * iz * D[2]
+        gy = iz * D[1] - X[k, 1] * iz * iz * D[2]
+        a = dq_dxy[k, 0, 0] * gx + dq_dxy[k, 0, 1] * gy
+        b = dq_dxy[k, 1, 0] * gx + dq_dxy[k, 1, 1] * gy
+        out[k] = math.sqrt(a * a + b * b)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def solve2(A, b):  # pragma: no cover - compiled
+    """``x_k = A_k^-1 b_k`` for (N, 2, 2) ``A`` and (N, 2) ``b`` (Cramer's rule)."""
+    n = A.shape[0]
+    x = np.empty((n, 2))
+    for k in range(n):
+        det = A[k, 0, 0] * A[k, 1, 1] - A[k, 0, 1] * A[k, 1, 0]
+        x[k, 0] = (A[k, 1, 1] * b[k, 0] - A[k, 0, 1] * b[k, 1]) / det
+        x[k, 1] = (A[k, 0, 0] * b[k, 1] - A[k, 1, 0] * b[k, 0]) / det
+    return x
+
+
+@njit(cache=True, nogil=True)
+def residual_rms_px(R, t, X, xyl, xyr, Jql, Jqr):  # pragma: no cover - compiled
+    """RMS over the markers of both views of the reprojection residual (px, through the lens Jacobians)."""
+    n = X.shape[0]
+    ss = 0.0
+    for k in range(n):
+        ex = X[k, 0] / X[k, 2] - xyl[k, 0]
+        ey = X[k, 1] / X[k, 2] - xyl[k, 1]
+        a = Jql[k, 0, 0] * ex + Jql[k, 0, 1] * ey
+        b = Jql[k, 1, 0] * ex + Jql[k, 1, 1] * ey
+        ss += a * a + b * b
+        r0 = R[0, 0] * X[k, 0] + R[0, 1] * X[k, 1] + R[0, 2] * X[k, 2] + t[0]
+        r1 = R[1, 0] * X[k, 0] + R[1, 1] * X[k, 1] + R[1, 2] * X[k, 2] + t[1]
+        r2 = R[2, 0] * X[k, 0] + R[2, 1] * X[k, 1] + R[2, 2] * X[k, 2] + t[2]
+        ex = r0 / r2 - xyr[k, 0]
+        ey = r1 / r2 - xyr[k, 1]
+        a = Jqr[k, 0, 0] * ex + Jqr[k, 0, 1] * ey
+        b = Jqr[k, 1, 0] * ex + Jqr[k, 1, 1] * ey
+        ss += a * a + b * b
+    return math.sqrt(ss / (2 * n))
+
+
+@njit(cache=True, nogil=True)
+def planes_sin(P0, D, c_right):  # pragma: no cover - compiled
+    """Sine of the angle between the planes through the line ``P0 + s D`` and each camera centre (the left
+    one at the origin, the right one at ``c_right``): the conditioning of the two-plane intersection."""
+    nl = np.array([P0[1] * D[2] - P0[2] * D[1], P0[2] * D[0] - P0[0] * D[2], P0[0] * D[1] - P0[1] * D[0]])
+    Q = P0 - c_right
+    nr = np.array([Q[1] * D[2] - Q[2] * D[1], Q[2] * D[0] - Q[0] * D[2], Q[0] * D[1] - Q[1] * D[0]])
+    x0 = nl[1] * nr[2] - nl[2] * nr[1]
+    x1 = nl[2] * nr[0] - nl[0] * nr[2]
+    x2 = nl[0] * nr[1] - nl[1] * nr[0]
+    den = max((nl[0] * nl[0] + nl[1] * nl[1] + nl[2] * nl[2]) * (nr[0] * nr[0] + nr[1] * nr[1] + nr[2] * nr[2]),
+              1e-300)
+    return math.sqrt((x0 * x0 + x1 * x1 + x2 * x2) / den)
+
+
+@njit(cache=True, nogil=True)
+def affine_gls(s, r, C):  # pragma: no cover - compiled
+    """Generalised least squares ``s ~ a + b r`` with covariance ``C`` of ``s``: residuals ``e`` and
+    ``chi2 = e^T C^-1 e``."""
+    m = s.size
+    Ci = np.linalg.inv(C)
+    A = np.ones((m, 2))
+    A[:, 1] = r
+    CiA = Ci @ A
+    beta = np.linalg.solve(A.T @ CiA, CiA.T @ s)
+    e = s - A @ beta
+    return e, float(e @ (Ci @ e))

@@ -71,10 +71,17 @@ def whitening(dq_dxy: NDArray[np.float64], direction_px: NDArray[np.float64], si
     and ``sigma_perp_px`` across it; ``S = diag(1/sa, 1/sp) [d; n] dq/dxy`` maps an xy residual to
     independent unit-variance components.
     """
-    d = np.broadcast_to(np.asarray(direction_px, dtype=np.float64), dq_dxy.shape[:-2] + (2,))
-    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
-    B = np.stack([d / np.asarray(sigma_along_px)[..., None], n / np.asarray(sigma_perp_px)[..., None]], axis=-2)
-    return B @ dq_dxy
+    J = np.ascontiguousarray(dq_dxy, dtype=np.float64)
+    shape = J.shape[:-2]
+    J = J.reshape(-1, 2, 2)
+    m = J.shape[0]
+    d = np.empty(shape + (2,))
+    d[...] = direction_px  # broadcast, (2,) or per point
+    sa = np.empty(shape)
+    sa[...] = sigma_along_px
+    sp = np.empty(shape)
+    sp[...] = sigma_perp_px
+    return _k.whitening(J, d.reshape(m, 2), sa.reshape(m), sp.reshape(m)).reshape(shape + (2, 2))
 
 
 def pinhole_jacobian(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

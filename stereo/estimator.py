@@ -70,6 +70,7 @@ from scipy import special  # not scipy.stats: importing it costs ~2.7 s at every
 
 from mono_core.errors import InputError
 
+from stereo import _kernels as _k
 from stereo import adjust as adj
 from stereo import geometry as geo
 from stereo.correspondence import match_markers
@@ -133,9 +134,11 @@ def _chi2_limit(dof: int, n_sigma: float) -> float:
 
 def _direction(obs: Any, q: NDArray[np.float64]) -> NDArray[np.float64]:
     d = np.asarray(getattr(obs, "direction_px", np.full(2, np.nan)), dtype=np.float64)
-    if d.shape != (2,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
+    nd = math.hypot(d[0], d[1]) if d.shape == (2,) and math.isfinite(d[0]) and math.isfinite(d[1]) else 0.0
+    if not nd >= 1e-9:  # missing, not finite or zero: the chord of the markers
         d = q[-1] - q[0]
-    return d / np.linalg.norm(d)
+        nd = math.hypot(d[0], d[1])
+    return d / nd
 
 
 @dataclass(frozen=True, eq=False)
@@ -327,10 +330,7 @@ class StereoStrainEstimator:
             P0 = c - float(c @ D) * D
             sol = adj.adjust_line(R, t, P0, D, (X_seed - P0) @ D, xyl, xyr, Sl, Sr, n_iter=n_iter)
             # conditioning of the plane intersection: sine of the angle between the planes (line, centre)
-            nl = adj.cross3(sol.P0, sol.D)
-            nr = adj.cross3(sol.P0 - self._c_right, sol.D)
-            x = adj.cross3(nl, nr)
-            sin_a = math.sqrt(float(x @ x) / max(float(nl @ nl) * float(nr @ nr), 1e-300))
+            sin_a = float(_k.planes_sin(sol.P0, sol.D, self._c_right))
         else:
             sol, sin_a = line
         X = sol.P0 + sol.s[:, None] * sol.D
@@ -350,8 +350,8 @@ class StereoStrainEstimator:
         Xr = X @ R.T + t
         Dr = R @ D
         # the 3D band length: image length / local scale (px per mm along the suture), median over markers/views
-        scale_l = np.linalg.norm(Jql @ (adj.pinhole_jacobian(X)[1] @ D)[..., None], axis=(1, 2))
-        scale_r = np.linalg.norm(Jqr @ (adj.pinhole_jacobian(Xr)[1] @ Dr)[..., None], axis=(1, 2))
+        scale_l = _k.image_scale(Jql, X, D)
+        scale_r = _k.image_scale(Jqr, np.ascontiguousarray(Xr), Dr)
         ell = np.concatenate([len_l / scale_l, len_r / scale_r])
         ell = ell[np.isfinite(ell) & (ell > 0)]
         if ell.size == 0:
@@ -361,7 +361,7 @@ class StereoStrainEstimator:
         h = 0.5 * float(ell[m] if ell.size % 2 else 0.5 * (ell[m - 1] + ell[m]))
         bl = adj.band_centre_bias_px(self.rig.left, X, D, h)
         br = adj.band_centre_bias_px(self.rig.right, Xr, Dr, h)
-        return np.linalg.solve(Jql, bl[..., None])[..., 0], np.linalg.solve(Jqr, br[..., None])[..., 0], 2.0 * h
+        return _k.solve2(Jql, bl), _k.solve2(Jqr, br), 2.0 * h
 
     def _uniformity_gate(self, sol: _Solution, ids, n0: int) -> str | None:
         """Reason when the markers are not uniformly spaced relative to the reference, else None.
@@ -376,13 +376,8 @@ class StereoStrainEstimator:
         if r is None:
             return None
         m = len(r)
-        A = np.stack([np.ones(m), r], axis=1)
         C = sol.cov_s * (1.0 + (1.0 / n0 if n0 else 0.0))
-        Ci = np.linalg.inv(C)
-        CiA = Ci @ A
-        beta = np.linalg.solve(A.T @ CiA, CiA.T @ sol.s)  # generalised least squares s ~ a + b r
-        e = sol.s - A @ beta
-        chi2 = float(e @ Ci @ e)
+        e, chi2 = _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(C))  # s ~ a + b r
         lim = _chi2_limit(m - 2, self.segment_gate_n_sigma)
         if chi2 <= lim:
             return None
@@ -412,10 +407,8 @@ class StereoStrainEstimator:
         return key
 
     def _residual_px(self, X, xyl, xyr, Jql, Jqr) -> float:
-        Xr = X @ self._R.T + self._t
-        rl = (Jql @ (X[:, :2] / X[:, 2:3] - xyl)[..., None])[..., 0]
-        rr = (Jqr @ (Xr[:, :2] / Xr[:, 2:3] - xyr)[..., None])[..., 0]
-        return float(np.sqrt(np.mean(np.concatenate([np.sum(rl ** 2, -1), np.sum(rr ** 2, -1)]))))
+        """RMS reprojection residual (px) of the markers in both views."""
+        return float(_k.residual_rms_px(self._R, self._t, *(np.ascontiguousarray(a) for a in (X, xyl, xyr, Jql, Jqr))))
 
     def _strain_of(self, sol: _Solution, ids, L0: float, n0: int) -> tuple[float, float] | None:
         """Strain and its sigma with the configured estimator; None when the reference is incomplete."""
