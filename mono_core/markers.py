@@ -255,13 +255,6 @@ def profile_noise(profile: NDArray[np.float64], *, exclude: NDArray[np.bool_] | 
     return float(_kernels.profile_noise(p, ex, int(block)))
 
 
-def _median(v: NDArray[np.float64]) -> float:
-    """``np.median`` of a finite 1-D array without its overhead (the same value)."""
-    v = np.sort(v)
-    m = v.size // 2
-    return float(v[m]) if v.size % 2 else float(0.5 * (v[m - 1] + v[m]))
-
-
 def dark_runs(profile: NDArray[np.float64], lo: int, hi: int) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
     """Dark runs of a light profile between indices ``lo`` and ``hi`` (exclusive), by the mid-level threshold.
 

@@ -2,8 +2,8 @@
 
 All solvers work on UNDISTORTED normalised observations ``xy = (x/z, y/z)`` (``geometry.unproject_xy``) with
 their information (inverse covariance) carried over from pixels through the lens Jacobian ``dq/dxy`` (exact to
-first order), so that each Gauss-Newton step is a few small dense numpy products (no projection through the
-lens model inside the loop). Every solver returns the Gauss-Newton covariance ``H^-1`` of its parameters,
+first order), so that each Gauss-Newton step is a few small dense products (no projection through the lens
+model inside the loop; the line solver's loop is compiled, :mod:`stereo._kernels`). Every solver returns the Gauss-Newton covariance ``H^-1`` of its parameters,
 which is the linear propagation of the observation covariances (``tests/stereo/test_adjust.py`` checks the
 analytic Jacobians against finite differences and the covariances against Monte-Carlo).
 
@@ -30,7 +30,6 @@ from . import _kernels as _k
 __all__ = [
     "undistort_with_jacobian",
     "whitening",
-    "pinhole_jacobian",
     "point_jacobians",
     "adjust_points",
     "line_jacobian",
@@ -82,16 +81,6 @@ def whitening(dq_dxy: NDArray[np.float64], direction_px: NDArray[np.float64], si
     sp = np.empty(shape)
     sp[...] = sigma_perp_px
     return _k.whitening(J, d.reshape(m, 2), sa.reshape(m), sp.reshape(m)).reshape(shape + (2, 2))
-
-
-def pinhole_jacobian(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``xy = (x/z, y/z)`` of points ``P`` (..., 3) and ``dxy/dP`` (..., 2, 3)."""
-    iz = 1.0 / P[..., 2:3]
-    xy = P[..., :2] * iz
-    J = np.zeros(P.shape[:-1] + (2, 3))
-    J[..., 0, 0] = J[..., 1, 1] = iz[..., 0]
-    J[..., :, 2] = -xy * iz
-    return xy, J
 
 
 def point_jacobians(R: NDArray[np.float64], t: NDArray[np.float64], X: NDArray[np.float64]
@@ -157,15 +146,6 @@ def adjust_points(R: NDArray[np.float64], t: NDArray[np.float64], X0: NDArray[np
         gain = cov @ JwT @ S
         X = X - (gain @ (pred - obs)[..., None])[..., 0]
     return X, cov, gain
-
-
-def cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Cross product of two (3,) vectors (``np.cross`` costs ~20 us of overhead)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _basis(D: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    return _k.basis(np.ascontiguousarray(D, dtype=np.float64))
 
 
 def line_jacobian(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.float64], D: NDArray[np.float64],
