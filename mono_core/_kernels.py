@@ -513,3 +513,82 @@ def track_markers(prof, tmpl, k_pred, W, p_idx, L_start, blur_px, hw_fit, hwin, 
         r = noise if math.isnan(resid[i]) else resid[i]
         sigma[i] = unit[i] * (r if r > 1.5 * noise else noise)
     return noise, pos, sigma, rp, depth, lengths
+
+
+@njit(cache=True, nogil=True)
+def refine_fast(img, channel, invert, ox, oy, ux, uy, q0, q1, q2, s, R, width_px):  # pragma: no cover
+    """The tracking refit of :func:`mono_core.line.refine_line` (``fast``) in one call: the cross-section strip
+    (offsets ``-R..R``), one centroid pass around the prediction (a second one only where the ridge moved
+    by more than 1 px), the robust quadratic and the thread width.
+
+    Returns ``(code, coef (3,), hmed, n_inliers, straightness_px, width_px)``; ``code`` 0 = fitted,
+    1 = no ridge, 2 = too few usable centres, 3 = strip too narrow (see :func:`robust_quadratic`).
+    """
+    t = np.arange(-R, R + 1).astype(np.float64)
+    strip = strip_samples(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert)
+    hw = min(0.5 * width_px + 3.0, R - 4.0)
+    M = s.size
+    if hw < 1.0:
+        return 3, np.zeros(3), np.nan, 0, np.nan, np.nan
+    centre, height = ridge_centres(strip, -float(R), hw, np.zeros(M), True, 3, 1)
+    n_moved = 0
+    for j in range(M):
+        if not math.isfinite(centre[j]) or abs(centre[j]) > 1.0:
+            n_moved += 1
+    if n_moved:
+        idx = np.empty(n_moved, dtype=np.intp)
+        q = 0
+        for j in range(M):
+            if not math.isfinite(centre[j]) or abs(centre[j]) > 1.0:
+                idx[q] = j
+                q += 1
+        sub = np.empty((strip.shape[0], n_moved))
+        for q in range(n_moved):
+            sub[:, q] = strip[:, idx[q]]
+        c2, h2 = ridge_centres(sub, -float(R), min(0.5 * width_px + 1.5, R - 5.0), np.zeros(n_moved), False, 3, 2)
+        for q in range(n_moved):
+            centre[idx[q]] = c2[q]
+            height[idx[q]] = h2[q]
+    code, coef, hmed, n_in, straight = robust_quadratic(s, centre, height, q2)
+    if code != 0:
+        return code, coef, hmed, n_in, straight, np.nan
+    n_c = 0
+    for j in range(M):
+        if math.isfinite(centre[j]) and height[j] > 0.0:
+            n_c += 1
+    cols = np.empty(n_c, dtype=np.intp)
+    q = 0
+    for j in range(M):
+        if math.isfinite(centre[j]) and height[j] > 0.0:
+            cols[q] = j
+            q += 1
+    w = ridge_fwhm(strip, -float(R), centre, height, cols)
+    n_w = 0
+    for v in w:
+        if math.isfinite(v):
+            n_w += 1
+    width = np.nan
+    if n_w:
+        wf = np.empty(n_w)
+        q = 0
+        for v in w:
+            if math.isfinite(v):
+                wf[q] = v
+                q += 1
+        width = _median_sorted(wf)
+    return 0, coef, hmed, n_in, straight, width
+
+
+@njit(cache=True, nogil=True)
+def profile_mean(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert):  # pragma: no cover - compiled
+    """Mean over the rows ``t`` of :func:`strip_samples` (the multi-line profile), (M,); NaN where a line
+    leaves the image."""
+    strip = strip_samples(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert)
+    K, M = strip.shape
+    out = np.empty(M)
+    for j in range(M):
+        acc = 0.0
+        for k in range(K):
+            acc += strip[k, j]
+        out[j] = acc / K
+    return out

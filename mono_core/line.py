@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _kernels
+from .errors import InputError
 from .profile import Centreline, sample_strip, s_range_in_image
 
 log = logging.getLogger(__name__)
@@ -248,20 +249,16 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
                  *, search_px: float, width_px: float, min_inlier_frac: float) -> LineFit | str:
     """Tracking variant of :func:`refine_line`: one strip, two centroid passes, one robust quadratic."""
     R = int(np.ceil(search_px))
-    t = np.arange(-R, R + 1, dtype=np.float64)
-    strip = sample_strip(image, channel, line, s, t, invert=invert)
-    # one centroid pass in a window around the prediction that holds the whole ridge (unbiased wherever the
-    # ridge sits inside it); a second pass only where the ridge moved by more than 1 px
-    hw = min(0.5 * width_px + 3.0, R - 4.0)
-    if hw < 1.0:
+    if image.dtype != np.uint8:
+        raise InputError(f"image must be uint8, got {image.dtype}")
+    img3 = image[:, :, None] if image.ndim == 2 else image
+    q0, q1, q2 = (float(v) for v in line.quad)
+    code, coef, hmed, n_in, straight, width = _kernels.refine_fast(
+        img3, 0 if image.ndim == 2 else int(channel), bool(invert), float(line.origin_px[0]),
+        float(line.origin_px[1]), float(line.direction[0]), float(line.direction[1]), q0, q1, q2,
+        np.ascontiguousarray(s, dtype=np.float64), R, float(width_px))
+    if code == 3:
         return "search strip too narrow"
-    centre, height = ridge_centres(strip, t, half_window=hw, iterations=1, start=np.zeros(s.size))
-    moved = ~np.isfinite(centre) | (np.abs(centre) > 1.0)
-    if moved.any():
-        c2, h2 = ridge_centres(strip[:, moved], t, half_window=min(0.5 * width_px + 1.5, R - 5.0), iterations=2)
-        centre[moved], height[moved] = c2, h2
-    code, coef, hmed, n_in, straight = _kernels.robust_quadratic(np.ascontiguousarray(s, dtype=np.float64),
-                                                                 centre, height, float(line.quad[2]))
     if code == 1:
         return "no suture ridge in the search strip"
     frac = float(n_in) / s.size
@@ -270,9 +267,8 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
     half = 0.5 * float(s[-1] - s[0])
     sag = abs(float(new_line.quad[2])) * half * half
-    # the thread width follows the depth (it is used for the profile's lines across the thread)
-    width = _ridge_fwhm(strip, t, centre, height, np.flatnonzero(np.isfinite(centre) & (height > 0)))
-    return LineFit(new_line, float(s[0]), float(s[-1]), width, hmed, straight, sag, frac)
+    # the width (measured again: it follows the depth) sizes the profile's lines across the thread
+    return LineFit(new_line, float(s[0]), float(s[-1]), float(width), float(hmed), float(straight), sag, frac)
 
 
 def _ridge_fwhm(strip: NDArray[np.float64], t: NDArray[np.float64], centre: NDArray[np.float64],

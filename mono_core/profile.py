@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ._kernels import strip_samples
+from ._kernels import profile_mean, strip_samples
 
 
 @dataclass(frozen=True)
@@ -201,4 +201,11 @@ def line_profile(image: NDArray[np.uint8], channel: int, line: Centreline, s: ND
         Mean grey level; NaN where any of the lines leaves the image.
     """
     t = np.arange(-half_width, half_width + 1, dtype=np.float64) * spacing_px
+    s = np.asarray(s, dtype=np.float64)
+    if image.dtype == np.uint8 and s.ndim == 1:
+        img3 = image[:, :, None] if image.ndim == 2 else image
+        q0, q1, q2 = (float(v) for v in line.quad)
+        return profile_mean(img3, 0 if image.ndim == 2 else int(channel), float(line.origin_px[0]),
+                            float(line.origin_px[1]), float(line.direction[0]), float(line.direction[1]), q0, q1,
+                            q2, np.ascontiguousarray(s), t, bool(invert))
     return sample_strip(image, channel, line, s, t, invert=invert).sum(axis=0) / t.size  # = mean(axis=0)
