@@ -7,7 +7,8 @@ the decode time; acquisition <= 20 ms.
 
 Stereo pair: the ``oblique`` scene as a side-by-side 2560x1024 video (MJPG and FFV1); both trackers on the two
 halves (views, not copies) plus the stereo stage (``stereo.estimator.StereoStrainEstimator`` on the true rig),
-against decoding the side-by-side frame. Goal: pair <= 0.25x the sbs decode. All figures are medians of
+against decoding the side-by-side frame. Goal: pair <= 0.25x the sbs decode. Also the production loop (read a
+frame, measure it, next), both timed in the same pass. All figures are medians of
 ``time.perf_counter`` around the update only; the machine is shared, so compare within one run. Figures are
 printed (not a test).
 
@@ -58,6 +59,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20, help="frames rendered per scene")
     ap.add_argument("--repeat", type=int, default=5, help="passes over the frames for the tracking timing")
+    ap.add_argument("--loop-frames", type=int, default=120, help="frames of the decode-then-measure loop")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(f"cv2 {cv2.__version__}, numpy {np.__version__}; cv2 threads 1")
@@ -88,6 +90,7 @@ def main() -> int:
             print(f"{name:8s} {d:10.2f} {t:9.2f} {np.percentile(track_t, 90) * 1e3:6.2f} {1e3 / t:6.0f} "
                   f"{t / d:12.2f} {a:10.1f} {np.percentile(acq_t, 90) * 1e3:6.1f} {n_ok:>2d}/{n_all}")
         stereo_pair(Path(tmp), args.frames, args.repeat)
+        stereo_loop(Path(tmp), args.loop_frames)
     print("goals: track <= 3.3 ms and track/decode <= 0.25; acquire <= 20 ms; pair/decode(sbs) <= 0.25 "
           "(medians; 2 shared cores)")
     return 0
@@ -132,6 +135,47 @@ def stereo_pair(tmp: Path, n_frames: int, repeat: int) -> None:
     for codec, d in dec.items():
         print(f"  decode sbs {codec}: {d * 1e3:.2f} ms/frame; pair/decode = {pair / d:.2f}x (goal <= 0.25x); "
               f"trackers alone {a / d:.2f}x, stereo stage alone {b / d:.2f}x")
+
+
+def stereo_loop(tmp: Path, n_frames: int) -> None:
+    """The production loop, as ``measure``/``serve`` run it: frames from ``service.sources.open_source``
+    (a side-by-side MJPG file; the reader thread decodes the next frame on the other core while this one is
+    measured), both trackers + the stereo stage on each, one pass. Beside it the same loop decoding in the
+    caller's thread (``prefetch=0``): there the decoder evicts the tracker's working set from the caches
+    and the same work takes ~1.5x longer. Decode time: a separate pass that keeps no frame. Medians after
+    the first acquisition and the tare."""
+    from service.sources import Source, _open_stream, open_source
+    from stereo.estimator import StereoStrainEstimator
+    from stereo.rig import Rig
+
+    sc = preset("oblique", n_frames=n_frames, seed=2)
+    paths = write_scenario(sc, tmp / "loop", layout="sbs", codec="MJPG")
+    sc.rig.write_cameramodels(tmp / "loop_rig")
+    rig = Rig.load(tmp / "loop_rig")
+    _, dec = decode_all(paths["video"])
+    d = float(np.median(dec))
+    for label, prefetch in (("reader thread", None), ("decode in the loop", 0)):
+        src = (open_source(sbs=str(paths["video"])) if prefetch is None else
+               Source([_open_stream(str(paths["video"]), None)], sbs=True, realtime=False, prefetch=0))
+        tl, tr = SutureTracker(TrackerConfig()), SutureTracker(TrackerConfig())
+        est = StereoStrainEstimator(rig, tare_frames=10)
+        t_pair, t_wait, n_ok = [], [], 0
+        with src:
+            t_prev = time.perf_counter()
+            for fr in src:
+                t1 = time.perf_counter()
+                m = est.update(tl.update(fr.left), tr.update(fr.right), fr.t_s)
+                t2 = time.perf_counter()
+                if fr.index >= 12:
+                    t_pair.append(t2 - t1)
+                    t_wait.append(t1 - t_prev)
+                    n_ok += m.status == "ok"
+                t_prev = t2
+        p = float(np.median(t_pair))
+        per_frame = float(np.median(np.asarray(t_pair) + np.asarray(t_wait)))
+        print(f"production loop, {label} ({len(t_pair)} sbs MJPG frames, {n_ok} ok): trackers + stereo "
+              f"{p * 1e3:.2f} ms (p90 {np.percentile(t_pair, 90) * 1e3:.2f}) = {p / d:.2f}x the decode "
+              f"({d * 1e3:.2f} ms; goal <= 0.25x); {1 / per_frame:.0f} frames/s end to end")
 
 
 if __name__ == "__main__":

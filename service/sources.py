@@ -24,6 +24,8 @@ import glob as globmod
 import logging
 import math
 import os
+import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -45,6 +47,8 @@ DEFAULT_FPS = 30.0
 CAMERA_MAX_FAILURES = 30
 #: Extra reads tried after a failed video read before deciding the file has ended.
 VIDEO_RETRIES = 2
+#: Frames a file source decodes ahead in its reader thread (0: decode in the caller's thread).
+PREFETCH_FRAMES = 2
 
 
 @dataclass(frozen=True)
@@ -287,8 +291,11 @@ class Source:
     shorter stream, camera stopped).
     """
 
-    def __init__(self, streams: list[_Stream], *, sbs: bool, realtime: bool) -> None:
+    def __init__(self, streams: list[_Stream], *, sbs: bool, realtime: bool,
+                 prefetch: int = PREFETCH_FRAMES) -> None:
         self._streams = streams
+        self._prefetch = max(0, int(prefetch))
+        self._reader: tuple[threading.Thread, threading.Event, queue.Queue] | None = None
         self._sbs = sbs
         self.realtime = realtime
         self.stereo = sbs or len(streams) == 2
@@ -323,18 +330,87 @@ class Source:
         self.close()
 
     def close(self) -> None:
-        """Release the decoders (idempotent)."""
+        """Stop the reader thread, release the decoders (idempotent)."""
         if not self._closed:
             self._closed = True
+            self._stop_reader()
             for s in self._streams:
                 s.close()
+
+    # ------------------------------------------------------------------ decoding
+    def _read_all(self) -> list:
+        return [s.read() for s in self._streams]
+
+    def _reader_loop(self, stop: threading.Event, q: queue.Queue) -> None:
+        """Reader thread (file sources): decode ahead into the bounded queue ``q``; OpenCV releases the GIL
+        while decoding, so the next frame is decoded on the other core while the caller measures this one."""
+        try:
+            while not stop.is_set():
+                items = self._read_all()
+                while not stop.is_set():
+                    try:
+                        q.put(items, timeout=0.05)
+                        break
+                    except queue.Full:
+                        continue
+                if any(it[0] == "end" for it in items):
+                    return
+        except BaseException as e:  # handed to the caller, raised there
+            while not stop.is_set():
+                try:
+                    q.put(("exception", e), timeout=0.05)
+                    return
+                except queue.Full:
+                    continue
+
+    def _items(self) -> Iterator[list]:
+        """The streams' read() results, one list per frame (decoded ahead in a thread for file sources)."""
+        if self.live or self._prefetch == 0:  # a camera: always its newest frame, nothing buffered
+            while True:
+                yield self._read_all()
+        q: queue.Queue = queue.Queue(maxsize=self._prefetch)
+        stop = threading.Event()
+        th = threading.Thread(target=self._reader_loop, args=(stop, q), name="suture-strain-decode", daemon=True)
+        self._reader = (th, stop, q)
+        th.start()
+        try:
+            while True:
+                got = q.get()
+                if isinstance(got, tuple) and got[0] == "exception":
+                    raise got[1]
+                yield got
+        finally:
+            self._stop_reader()
+
+    def _stop_reader(self) -> None:
+        """Stop and join the reader thread (before the decoders are released: it may be inside a read)."""
+        if self._reader is None:
+            return
+        th, stop, q = self._reader
+        self._reader = None
+        stop.set()
+        while th.is_alive():
+            try:  # unblock a put
+                while True:
+                    q.get_nowait()
+            except queue.Empty:
+                pass
+            th.join(timeout=0.05)
 
     def __iter__(self) -> Iterator[Frame]:
         # time and pacing start with the first frame delivered (not when the source was opened: a caller may
         # build its pipeline or wait for subscribers in between)
         self._t0_mono = time.monotonic()
-        while not self._closed:
-            items = [s.read() for s in self._streams]
+        reads = self._items()
+        try:
+            yield from self._frames(reads)
+        finally:
+            reads.close()
+
+    def _frames(self, reads: Iterator[list]) -> Iterator[Frame]:
+        for items in reads:
+            if self._closed:
+                return
             ends = [it for it in items if it[0] == "end"]
             if ends:
                 self._finish(items)

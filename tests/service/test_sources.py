@@ -261,3 +261,58 @@ def test_camera_that_stops_delivering_ends_with_a_reason(monkeypatch):
     ts = [f.t_s for f in frames]
     assert all(b >= a for a, b in zip(ts, ts[1:]))   # wall-clock source time, monotonic
     assert "camera 2 stopped delivering" in src.end_reason
+
+
+def _reader_threads():
+    import threading
+    return [t for t in threading.enumerate() if t.name == "suture-strain-decode"]
+
+
+def test_file_sources_decode_ahead_in_a_thread_and_stop_it(tmp_path):
+    """A file source decodes the next frames in a reader thread (bounded); the frames are those of the
+    sequential read; a caller that stops early, or closes, leaves no reader behind."""
+    import service.sources as sources
+    path = _write_video(tmp_path / "v.avi", 30)
+    with open_source(left=path) as src:
+        it = iter(src)
+        first = next(it)
+        assert len(_reader_threads()) == 1
+        rest = [f for _, f in zip(range(4), it)]
+    assert not _reader_threads()  # closed while the reader was ahead
+    assert [f.index for f in [first] + rest] == list(range(5))
+    assert all(_bright_column(f.left) == f.index for f in [first] + rest)
+    with open_source(left=path) as src:
+        ahead = [(f.index, _bright_column(f.left)) for f in src]
+    with sources.Source([sources._open_stream(path, None)], sbs=False, realtime=False, prefetch=0) as seq:
+        plain = []
+        for f in seq:
+            assert not _reader_threads()  # prefetch=0: decoded in the caller's thread
+            plain.append((f.index, _bright_column(f.left)))
+    assert ahead == plain == [(i, i) for i in range(30)]
+    assert not _reader_threads()
+
+
+def test_reader_thread_exception_is_raised_in_the_caller(tmp_path, monkeypatch):
+    import service.sources as sources
+    path = _write_video(tmp_path / "v.avi", 10)
+
+    class Boom(RuntimeError):
+        pass
+
+    with open_source(left=path) as src:
+        real = src._streams[0].read
+        n = {"k": 0}
+
+        def read():
+            n["k"] += 1
+            if n["k"] == 4:
+                raise Boom("decoder crashed")
+            return real()
+
+        monkeypatch.setattr(src._streams[0], "read", read)
+        got = []
+        with pytest.raises(Boom, match="decoder crashed"):
+            for f in src:
+                got.append(f.index)
+    assert got == [0, 1, 2]
+    assert not _reader_threads()
