@@ -40,6 +40,7 @@ from mono_core.errors import InputError, SutureStrainError
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
 from service.publisher import StrainPublisher, key_prefix_for
+from service.sources import put_until_stopped
 from service.zenoh_config import DEFAULT_LISTEN, add_zenoh_arguments, config_from_args
 
 log = logging.getLogger(__name__)
@@ -184,15 +185,6 @@ class _TareBridge:
 _END = object()
 
 
-def _put(out: queue.Queue, item: Any, stop: threading.Event) -> None:
-    while not stop.is_set():
-        try:
-            out.put(item, timeout=0.1)
-            return
-        except queue.Full:
-            pass
-
-
 def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live: bool) -> None:
     """Feed frames into ``out`` (drop the oldest when ``live`` and full); ``_END`` at the end."""
     try:
@@ -211,8 +203,8 @@ def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live
                 break
     except Exception as exc:  # a source failing mid-way: end the run with a reason
         log.warning("source failed: %s", exc)
-        _put(out, ("__source_failed__", f"{type(exc).__name__}: {exc}"), stop)
-    _put(out, _END, stop)
+        put_until_stopped(out, ("__source_failed__", f"{type(exc).__name__}: {exc}"), stop, timeout_s=0.1)
+    put_until_stopped(out, _END, stop, timeout_s=0.1)
 
 
 # ------------------------------------------------------------------------------------- the loop
@@ -511,7 +503,8 @@ def run_serve(args: argparse.Namespace) -> int:
     calibration.setdefault("baseline_mm", getattr(rig, "baseline_mm", None))
     calibration.setdefault("imagersize", list(getattr(rig, "imagersize", ()) or ()))
     source = open_source(left=args.left, right=args.right, sbs=args.sbs, camera=args.camera,
-                         camera_right=args.camera_right, realtime=args.realtime, fps=args.fps)
+                         camera_right=args.camera_right, realtime=args.realtime, fps=args.fps,
+                         prefetch=0)  # the frame loop runs its own reader thread (_reader)
     try:
         pipeline = pipeline_from_args(args, source, rig=rig)  # checks the rig's image size against the source
     except BaseException:

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError, SourceError
 
-__all__ = ["DEFAULT_FPS", "Frame", "Source", "open_source", "parse_src"]
+__all__ = ["DEFAULT_FPS", "Frame", "Source", "open_source", "parse_src", "put_until_stopped"]
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +109,17 @@ def parse_src(src: str | int) -> tuple[str, str | int]:
         raise SourceError(f"source {src!r}: is a directory (give a video file or an image glob such as "
                           f"'{os.path.join(src, '*.png')}')")
     return "video", src
+
+
+def put_until_stopped(q: queue.Queue, item, stop: threading.Event, *, timeout_s: float = 0.05) -> bool:
+    """``q.put(item)`` that gives up when ``stop`` is set (a bounded queue between threads); True if put."""
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=timeout_s)
+            return True
+        except queue.Full:
+            continue
+    return False
 
 
 # ---------------------------------------------------------------------------------------- streams
@@ -347,21 +358,11 @@ class Source:
         try:
             while not stop.is_set():
                 items = self._read_all()
-                while not stop.is_set():
-                    try:
-                        q.put(items, timeout=0.05)
-                        break
-                    except queue.Full:
-                        continue
+                put_until_stopped(q, items, stop)
                 if any(it[0] == "end" for it in items):
                     return
         except BaseException as e:  # handed to the caller, raised there
-            while not stop.is_set():
-                try:
-                    q.put(("exception", e), timeout=0.05)
-                    return
-                except queue.Full:
-                    continue
+            put_until_stopped(q, ("exception", e), stop)
 
     def _items(self) -> Iterator[list]:
         """The streams' read() results, one list per frame (decoded ahead in a thread for file sources)."""
@@ -454,7 +455,7 @@ class Source:
 
 def open_source(*, left: str | int | None = None, right: str | int | None = None, sbs: str | int | None = None,
                 camera: int | None = None, camera_right: int | None = None, realtime: bool = False,
-                fps: float | None = None) -> Source:
+                fps: float | None = None, prefetch: int = PREFETCH_FRAMES) -> Source:
     """Open a mono or stereo frame source.
 
     Parameters
@@ -471,6 +472,9 @@ def open_source(*, left: str | int | None = None, right: str | int | None = None
         Pace file sources at their frame rate (cameras are always live).
     fps : float, optional
         Frame rate of image globs (default :data:`DEFAULT_FPS`) and of videos that state none (frames/s).
+    prefetch : int
+        Frames a file source decodes ahead in a reader thread (0: in the caller's thread, e.g. when the
+        caller runs its own reader thread). Cameras never buffer.
 
     Returns
     -------
@@ -528,6 +532,6 @@ def open_source(*, left: str | int | None = None, right: str | int | None = None
         for s in streams:
             s.close()
         raise
-    src = Source(streams, sbs=sbs is not None, realtime=realtime)
+    src = Source(streams, sbs=sbs is not None, realtime=realtime, prefetch=prefetch)
     log.info("opened %s", src.describe())
     return src
