@@ -7,7 +7,8 @@ A. geometry only (no images): the renderer's ground-truth marker projections of 
 B. end to end: render ``oblique`` (421 frames) and ``rigid`` (181 frames) -> mono_core trackers -> estimator,
    against truth, on the TRUE rig; variants of the estimator on the same tracker observations (no band-centre
    correction, points only, chord strain); the mono visible strain of the same frames beside it.
-C. the same tracker observations on a rig CALIBRATED by ``calib`` from rendered chessboards (1280x1024).
+C. the same tracker observations on a rig CALIBRATED by ``calib`` from rendered chessboards (1280x1024); also
+   against an absolute reference length (no tare: the calibration's error is not cancelled).
 D. speed: both trackers + the stereo stage per pair vs decoding the side-by-side frame with cv2.VideoCapture
    (MJPG and FFV1), measured in the same run.
 
@@ -245,6 +246,15 @@ def main() -> None:
             for name in ("oblique", "rigid"):
                 rows, _ = run_estimator(crig, data[name])
                 _report(f"{name} calibrated rig", rows)
+            # an absolute reference (spacing x intervals) instead of the tare: the calibration's own error is no
+            # longer cancelled; its projection uncertainty enters strain_sigma (as measure/serve set it)
+            spec = preset("oblique").spec
+            L_ref = spec.spacing_mm * (spec.n_markers - 1)
+            cs = crig.projection_sigma_px() or 0.0
+            rows, _ = run_estimator(crig, data["oblique"], reference_length_mm=L_ref, calibration_sigma_px=cs)
+            err = [m.strain - t.strain for m, t in rows if m.status == "ok"]
+            _report(f"oblique calibrated, --reference-length-mm {L_ref:g} (calibration sigma {cs:.4f} px)", rows,
+                    extra=f"  mean error {100 * np.mean(err):+.4f} %")
     print("\n== D. speed (median per pair, steady tracking) ==")
     dec = {codec: decode_time(sc, 40, codec) for codec in ("MJPG", "FFV1")}
     t_pair = res["oblique"]["t_trk"] + res["oblique"]["t_st"]
