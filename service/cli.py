@@ -253,6 +253,7 @@ def run_measure(args: argparse.Namespace) -> int:
     from service.outputs import Outputs
     from service.pipeline import check_pipeline_options, pipeline_from_args
     from service.sources import open_source
+    from service.warmup import warm_up
 
     if args.sbs is not None and (args.left is not None or args.right is not None):
         raise InputError("--sbs excludes --left/--right")
@@ -268,6 +269,7 @@ def run_measure(args: argparse.Namespace) -> int:
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
+        warm_up(stereo=src.stereo)  # the compiled kernels before the first frame (compiled on a first run)
         with Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                      title=f"suture strain: {name}") as outs:
             total = src.frame_count

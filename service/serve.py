@@ -41,6 +41,7 @@ from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
 from service.publisher import StrainPublisher, key_prefix_for
 from service.sources import put_until_stopped
+from service.warmup import warm_up
 from service.zenoh_config import DEFAULT_LISTEN, add_zenoh_arguments, config_from_args
 
 log = logging.getLogger(__name__)
@@ -419,6 +420,8 @@ def run_service(
         try:
             publisher = StrainPublisher(session, key_prefix, rig_id=rig_id, calibration=calibration,
                                         queue_size=queue_size)
+            # the kernels before the first frame (with the session already open: peers can connect meanwhile)
+            warm_up(stereo=bool(getattr(frames, "stereo", True)))
             summary = None
             try:
                 summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop, **loop_options)

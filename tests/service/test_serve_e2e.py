@@ -337,8 +337,11 @@ def test_source_ended_comes_after_the_last_sample_of_the_source():
 
     th = threading.Thread(target=watch)
     th.start()
+    # a hand-off that holds every sample: this test is about the order of the events, not about throughput
+    # (with the default 256, a loaded machine legitimately drops some of the 500 instant samples)
     summary = run_service((_Frame(i) for i in range(n)), _InstantPipeline(), conf=build_config(listen=[ep]),
-                          key_prefix=key_prefix_for(RIG_ID), rig_id=RIG_ID, wait_subscriber_s=10.0)
+                          key_prefix=key_prefix_for(RIG_ID), rig_id=RIG_ID, wait_subscriber_s=10.0,
+                          queue_size=n + 8)
     th.join(25)
     assert done.is_set() and summary.published == n
     ended = next(e for e in status if e["event"] == "source_ended")

@@ -1,0 +1,70 @@
+"""Load (or, on a machine's first run, compile) the per-frame kernels before the first real frame.
+
+The inner loops of ``mono_core`` and ``stereo`` are numba kernels, compiled on their first call for each
+argument type and cached in ``__pycache__``. Without a warm-up that first call happens on the first frame
+a service measures: 20-30 s on a fresh machine (the compilation), ~0.5 s with the cache (loading), during
+which frames queue up and their capture -> publish latency is that long. :func:`warm_up` runs the trackers
+and the stereo estimator on a few frames of a tiny rendered scene, in every image layout a source delivers
+(colour, grey, and the strided halves of a side-by-side frame), so that every signature the real frames
+need is ready; ``measure`` and ``serve`` call it before their first frame (``serve`` once its Zenoh session is open).
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+_DONE = False
+
+
+def warm_up(*, stereo: bool = True) -> float:
+    """Run the tracking (and, with ``stereo``, the stereo) code paths once on synthetic frames.
+
+    Idempotent (the second call returns at once). Returns the time it took (s). Nothing it computes is kept.
+    """
+    global _DONE
+    if _DONE:
+        return 0.0
+    t0 = time.perf_counter()
+    from mono_core.tracker import SutureTracker
+    from service.synthetic import SyntheticRig, preset, render_frame
+
+    rig = SyntheticRig.endoscope(width_px=320, height_px=256, f_px=350.0)
+    sc = preset("oblique", rig=rig, n_frames=3, n_markers=4, spacing_mm=8.0, diameter_mm=0.6, seed=0)
+    frames = [render_frame(sc, i) for i in range(sc.n_frames)]
+    layouts = {
+        "colour": [(f.left, f.right) for f in frames],
+        "grey": [(np.ascontiguousarray(f.left[..., 1]), np.ascontiguousarray(f.right[..., 1])) for f in frames],
+    }
+    sbs = [np.concatenate([f.left, f.right], axis=1) for f in frames]
+    w = frames[0].left.shape[1]
+    layouts["side-by-side"] = [(img[:, :w], img[:, w:]) for img in sbs]
+    est_rig = None
+    if stereo:
+        from stereo.rig import Rig
+
+        with tempfile.TemporaryDirectory(prefix="suture_strain_warmup_") as d:
+            sc.rig.write_cameramodels(d)
+            est_rig = Rig.load(Path(d))
+    for name, pairs in layouts.items():
+        tl, tr = SutureTracker(), SutureTracker()
+        est = None
+        if est_rig is not None:
+            from stereo.estimator import StereoStrainEstimator
+
+            est = StereoStrainEstimator(est_rig, tare_frames=1)
+        for k, (a, b) in enumerate(pairs):
+            ol, orr = tl.update(a), tr.update(b)
+            if est is not None:
+                est.update(ol, orr, k / sc.fps)
+        log.debug("warm-up %s: last left status %s", name, ol.status)
+    _DONE = True
+    dt = time.perf_counter() - t0
+    log.info("kernels ready in %.1f s", dt)
+    return dt

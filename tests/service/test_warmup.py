@@ -1,0 +1,45 @@
+"""The kernel warm-up: after it, measuring real frames needs no further compilation (no new signature)."""
+
+import numpy as np
+
+from mono_core import _kernels as mono_kernels
+from mono_core.tracker import SutureTracker
+from service.synthetic import preset, render_frame
+from service.warmup import warm_up
+from stereo import _kernels as stereo_kernels
+from stereo.estimator import StereoStrainEstimator
+from stereo.rig import Rig
+
+
+def _signatures() -> dict[str, int]:
+    out = {}
+    for mod in (mono_kernels, stereo_kernels):
+        for name, obj in vars(mod).items():
+            if hasattr(obj, "signatures"):
+                out[f"{mod.__name__}.{name}"] = len(obj.signatures)
+    return out
+
+
+def test_after_warm_up_real_frames_need_no_compilation(tmp_path):
+    warm_up()
+    before = _signatures()
+    assert before["mono_core._kernels.track_markers"] >= 1 and before["stereo._kernels.adjust_line"] >= 1
+    assert warm_up() == 0.0  # idempotent
+    # full-size frames, side-by-side halves and separate views, through the trackers and the estimator
+    sc = preset("oblique", n_frames=6, seed=4)
+    sc.rig.write_cameramodels(tmp_path)
+    rig = Rig.load(tmp_path)
+    for sbs in (True, False):
+        tl, tr = SutureTracker(), SutureTracker()
+        est = StereoStrainEstimator(rig, tare_frames=2)
+        for i in range(sc.n_frames):
+            f = render_frame(sc, i)
+            if sbs:
+                img = np.concatenate([f.left, f.right], axis=1)
+                a, b = img[:, : f.left.shape[1]], img[:, f.left.shape[1]:]
+            else:
+                a, b = f.left, f.right
+            m = est.update(tl.update(a), tr.update(b), f.truth.t_s)
+        assert m.status == "ok", m.reason
+    after = _signatures()
+    assert {k: (before[k], after[k]) for k in after if after[k] != before[k]} == {}
