@@ -98,10 +98,19 @@ def apply_step(P0, D, s, step):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def adjust_line(R, t, P0, D, s, obs, S, n_iter, tol, relin):  # pragma: no cover - compiled
-    """Chord Gauss-Newton of :func:`stereo.adjust.adjust_line`; ``obs`` (N, 4), ``S`` (N, 4, 4) block-diagonal
-    whitening. Returns ``(P0, D, s, cov (P, P), gain (P, N, 4))`` with ``P = 4 + N``."""
+def adjust_line(R, t, P0, D, s, xy_left, xy_right, S_left, S_right, n_iter, tol, relin):  # pragma: no cover
+    """Chord Gauss-Newton of :func:`stereo.adjust.adjust_line` (observations (N, 2) and whitening (N, 2, 2)
+    per view). Returns ``(P0, D, s, cov (P, P), gain (P, N, 4))`` with ``P = 4 + N``."""
     n = s.size
+    obs = np.empty((n, 4))
+    S = np.zeros((n, 4, 4))
+    for k in range(n):
+        obs[k, 0], obs[k, 1] = xy_left[k, 0], xy_left[k, 1]
+        obs[k, 2], obs[k, 3] = xy_right[k, 0], xy_right[k, 1]
+        for a in range(2):
+            for b in range(2):
+                S[k, a, b] = S_left[k, a, b]
+                S[k, 2 + a, 2 + b] = S_right[k, a, b]
     P = 4 + n
     cov = np.zeros((P, P))
     gain = np.zeros((P, n, 4))

@@ -240,19 +240,15 @@ def adjust_line(R: NDArray[np.float64], t: NDArray[np.float64], P0: NDArray[np.f
     LineSolution
     """
     P0 = np.array(P0, dtype=np.float64)
-    D = np.array(D, dtype=np.float64) / np.linalg.norm(D)
-    s = np.array(s0, dtype=np.float64)
-    n = len(s)
-    obs = np.concatenate([xy_left, xy_right], axis=-1)
-    S = np.zeros((n, 4, 4))
-    S[:, :2, :2] = S_left
-    S[:, 2:, 2:] = S_right
+    D = np.array(D, dtype=np.float64)
+    D = D / math.sqrt(float(D @ D))
     # a full linearisation at the seed, then chord (simplified Gauss-Newton) steps with the same gain: from a
     # Lindstrom seed the first step is ~0.01 mm and the next ~1e-5 mm, so re-linearising would change the
     # Jacobian (and the covariance) by a relative ~1e-4 only, while a chord step costs one projection.
     # After a large step (> relin, a poor seed) the problem is linearised again.
     relin = 0.1
-    P0, D, s, cov, gain = _k.adjust_line(*_f64(R, t, P0, D, s, obs, S), int(n_iter), float(tol), relin)
+    P0, D, s, cov, gain = _k.adjust_line(*_f64(R, t, P0, D, s0, xy_left, xy_right, S_left, S_right), int(n_iter),
+                                         float(tol), relin)
     return LineSolution(P0, D, s, cov[4:, 4:], cov, gain)
 
 

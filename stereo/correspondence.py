@@ -58,7 +58,9 @@ class Correspondence:
 
 
 def _others(n: int, idx: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Indices in ``range(n)`` not in ``idx``."""
+    """Indices in ``range(n)`` not in ``idx`` (``idx`` holds distinct indices)."""
+    if len(idx) == n:
+        return np.zeros(0, dtype=np.int64)
     keep = np.ones(n, dtype=bool)
     keep[idx] = False
     return np.flatnonzero(keep).astype(np.int64)
@@ -86,21 +88,25 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
             ir.append(j)
     if len(il) < max(min_pairs, min(nl, nr)):
         return None
-    il_a, ir_a = np.asarray(il, dtype=np.int64), np.asarray(ir, dtype=np.int64)
-    step = np.diff(ir_a)
-    if not (np.all(step == 1) or np.all(step == -1)):
+    steps = {b - a for a, b in zip(ir, ir[1:])}
+    if not (steps <= {1} or steps <= {-1}):  # = np.diff(ir) all 1 or all -1 (vacuous for one pair)
         return None
-    d_px = epipolar_distance_px(rig, xy_left[il_a], xy_right[ir_a])
+    il_a, ir_a = np.asarray(il, dtype=np.int64), np.asarray(ir, dtype=np.int64)
+    xl, xr = xy_left[il_a], xy_right[ir_a]
+    d_px = epipolar_distance_px(rig, xl, xr)
     thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[il_a], np.asarray(sigma_right_px)[ir_a])
+    if not (d_px < thr).all():
+        return None
     v0 = np.ones((len(il_a), 3))
-    v0[:, :2] = xy_left[il_a]
+    v0[:, :2] = xl
     v1 = np.ones((len(il_a), 3))
-    v1[:, :2] = xy_right[ir_a]
+    v1[:, :2] = xr
     X = mrcal.triangulate_lindstrom(v0, v1, Rt01=rig_constants(rig)[2])
     z_r = X @ rig.T_right_left[2, :3] + rig.T_right_left[2, 3]
-    if not (np.all(d_px < thr) and np.all((X[:, 2] > 0) & (X[:, 2] < max_depth_mm) & (z_r > 0)
-                                            & (z_r < max_depth_mm))):
+    z = X[:, 2]
+    if not ((z > 0) & (z < max_depth_mm) & (z_r > 0) & (z_r < max_depth_mm)).all():
         return None
+    step = ir_a[1:] - ir_a[:-1]
     ul = _others(nl, il_a)
     ur = _others(nr, ir_a)
     reason = ""
