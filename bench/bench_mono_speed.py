@@ -138,44 +138,54 @@ def stereo_pair(tmp: Path, n_frames: int, repeat: int) -> None:
 
 
 def stereo_loop(tmp: Path, n_frames: int) -> None:
-    """The production loop, as ``measure``/``serve`` run it: frames from ``service.sources.open_source``
-    (a side-by-side MJPG file; the reader thread decodes the next frame on the other core while this one is
-    measured), both trackers + the stereo stage on each, one pass. Beside it the same loop decoding in the
-    caller's thread (``prefetch=0``): there the decoder evicts the tracker's working set from the caches
-    and the same work takes ~1.5x longer. Decode time: a separate pass that keeps no frame. Medians after
-    the first acquisition and the tare."""
+    """The production loop, as ``measure``/``serve`` run it, on one sequence of ``n_frames`` side-by-side MJPG
+    frames: (a) frames from ``service.sources.open_source`` (its reader thread decodes the next frame on the
+    other core while this one is measured), (b) the same loop decoding in the caller's thread
+    (``prefetch=0``), (c) the same frames decoded beforehand into memory. Each: both trackers + the stereo
+    stage per frame, one pass in order; medians after the first acquisition and the tare. The decode time is
+    a separate pass that keeps no frame."""
     from service.sources import Source, _open_stream, open_source
     from stereo.estimator import StereoStrainEstimator
     from stereo.rig import Rig
 
-    sc = preset("oblique", n_frames=n_frames, seed=2)
+    sc = preset("oblique", n_frames=n_frames, seed=1)
     paths = write_scenario(sc, tmp / "loop", layout="sbs", codec="MJPG")
     sc.rig.write_cameramodels(tmp / "loop_rig")
     rig = Rig.load(tmp / "loop_rig")
-    _, dec = decode_all(paths["video"])
+    decoded, dec = decode_all(paths["video"])
     d = float(np.median(dec))
-    for label, prefetch in (("reader thread", None), ("decode in the loop", 0)):
-        src = (open_source(sbs=str(paths["video"])) if prefetch is None else
-               Source([_open_stream(str(paths["video"]), None)], sbs=True, realtime=False, prefetch=0))
+    W = decoded[0].shape[1] // 2
+
+    def measure(frames) -> tuple[list[float], list[float], int]:
         tl, tr = SutureTracker(TrackerConfig()), SutureTracker(TrackerConfig())
         est = StereoStrainEstimator(rig, tare_frames=10)
-        t_pair, t_wait, n_ok = [], [], 0
+        t_pair, t_frame, n_ok = [], [], 0
+        t_prev = time.perf_counter()
+        for k, (left, right) in enumerate(frames):
+            t1 = time.perf_counter()
+            m = est.update(tl.update(left), tr.update(right), k / sc.fps)
+            t2 = time.perf_counter()
+            if k >= 12:
+                t_pair.append(t2 - t1)
+                t_frame.append(t2 - t_prev)
+                n_ok += m.status == "ok"
+            t_prev = t2
+        return t_pair, t_frame, n_ok
+
+    runs = {}
+    for label, prefetch in (("(a) reader thread", None), ("(b) decode in the loop", 0)):
+        src = (open_source(sbs=str(paths["video"])) if prefetch is None else
+               Source([_open_stream(str(paths["video"]), None)], sbs=True, realtime=False, prefetch=0))
         with src:
-            t_prev = time.perf_counter()
-            for fr in src:
-                t1 = time.perf_counter()
-                m = est.update(tl.update(fr.left), tr.update(fr.right), fr.t_s)
-                t2 = time.perf_counter()
-                if fr.index >= 12:
-                    t_pair.append(t2 - t1)
-                    t_wait.append(t1 - t_prev)
-                    n_ok += m.status == "ok"
-                t_prev = t2
+            runs[label] = measure((fr.left, fr.right) for fr in src)
+    runs["(c) decoded beforehand"] = measure((img[:, :W], img[:, W:]) for img in decoded)
+    print(f"production loop on one {n_frames}-frame sbs MJPG sequence (decode {d * 1e3:.2f} ms per frame):")
+    for label, (t_pair, t_frame, n_ok) in runs.items():
         p = float(np.median(t_pair))
-        per_frame = float(np.median(np.asarray(t_pair) + np.asarray(t_wait)))
-        print(f"production loop, {label} ({len(t_pair)} sbs MJPG frames, {n_ok} ok): trackers + stereo "
-              f"{p * 1e3:.2f} ms (p90 {np.percentile(t_pair, 90) * 1e3:.2f}) = {p / d:.2f}x the decode "
-              f"({d * 1e3:.2f} ms; goal <= 0.25x); {1 / per_frame:.0f} frames/s end to end")
+        rate = ("" if label.startswith("(c)") else
+                f"; {1 / float(np.median(t_frame)):.0f} frames/s end to end (decode included)")
+        print(f"  {label:24s} trackers + stereo {p * 1e3:.2f} ms (p90 {np.percentile(t_pair, 90) * 1e3:.2f}) = "
+              f"{p / d:.2f}x the decode (goal <= 0.25x); {n_ok}/{len(t_pair)} ok{rate}")
 
 
 if __name__ == "__main__":
