@@ -243,14 +243,15 @@ def main() -> None:
             f_cal = float(crig.left.intrinsics()[1][0])
             print(f"  calibrated: baseline {crig.baseline_mm:.4f} mm (true {rig.baseline_mm:.4f}), left fx {f_cal:.2f} px "
                   f"(true {f_true:.2f})")
+            cs = crig.projection_sigma_px() or 0.0
             for name in ("oblique", "rigid"):
-                rows, _ = run_estimator(crig, data[name])
-                _report(f"{name} calibrated rig", rows)
+                # as measure/serve: the calibration's projection uncertainty in strain_sigma
+                rows, _ = run_estimator(crig, data[name], calibration_sigma_px=cs)
+                _report(f"{name} calibrated rig (calibration sigma {cs:.4f} px)", rows)
             # an absolute reference (spacing x intervals) instead of the tare: the calibration's own error is no
             # longer cancelled; its projection uncertainty enters strain_sigma (as measure/serve set it)
             spec = preset("oblique").spec
             L_ref = spec.spacing_mm * (spec.n_markers - 1)
-            cs = crig.projection_sigma_px() or 0.0
             rows, _ = run_estimator(crig, data["oblique"], reference_length_mm=L_ref, calibration_sigma_px=cs)
             err = [m.strain - t.strain for m, t in rows if m.status == "ok"]
             _report(f"oblique calibrated, --reference-length-mm {L_ref:g} (calibration sigma {cs:.4f} px)", rows,

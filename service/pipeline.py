@@ -307,14 +307,15 @@ class Pipeline:
             from stereo.estimator import StereoStrainEstimator
 
             self._right = SutureTracker(tracker_config)
-            # Calibration uncertainty: against an absolute reference length a calibration error is a strain
-            # error, so the calibration's projection uncertainty enters strain_sigma; against a tare reference
-            # a fixed calibration error largely cancels in the ratio (measured: the oblique preset on a rig
-            # calibrated from 18 rendered boards gives the true rig's RMSE within 2 %), so it is left out.
-            cal_sigma = rig.projection_sigma_px() if reference_length_mm is not None else None
-            if reference_length_mm is not None and cal_sigma is None:
+            # Calibration uncertainty: the calibration's projection uncertainty enters strain_sigma. Against an
+            # absolute reference length a calibration error is a strain error; against a tare reference a
+            # fixed calibration error largely cancels in the ratio, but not entirely at the estimator's
+            # precision (the demo's rig from 8 rendered boards: 78 % of frames within 2 sigma without it,
+            # 93 % with it).
+            cal_sigma = rig.projection_sigma_px()
+            if cal_sigma is None:
                 log.warning("the rig has no calibration report (calibration.json with projection uncertainty): "
-                            "strain_sigma against --reference-length-mm leaves the calibration error out")
+                            "strain_sigma leaves the calibration error out")
             self._estimator = StereoStrainEstimator(rig, tare_frames=self.tare_frames,
                                                     reference_length_mm=reference_length_mm,
                                                     calibration_sigma_px=cal_sigma or 0.0, auto_retare=auto_retare)

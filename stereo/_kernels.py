@@ -234,6 +234,7 @@ def affine_gls(s, r, C):  # pragma: no cover - compiled
     A = np.ones((m, 2))
     A[:, 1] = r
     CiA = Ci @ A
-    beta = np.linalg.solve(A.T @ CiA, CiA.T @ s)
+    cov_beta = np.linalg.inv(A.T @ CiA)
+    beta = cov_beta @ (CiA.T @ s)
     e = s - A @ beta
-    return e, float(e @ (Ci @ e))
+    return beta, cov_beta, e, float(e @ (Ci @ e))

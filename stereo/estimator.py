@@ -30,10 +30,11 @@ What ``strain`` is. Markers are at abscissae ``s_k`` (mm) along the suture's 3D 
 on the fitted line; ``points``: projected on the outermost chord). The reference gives each marker id a
 reference abscissa ``r_k`` (mm, relative to the first marker present): from the tare frames (mean pairwise
 3D distances) or, with ``reference_length_mm``, ``(id_k - id_0) * reference_length_mm / intervals``.
-With ``strain_estimator="fit"`` (default) the strain is the least-squares scale of the markers' positions
-against their reference positions, ``s_k ~ a + (1 + strain) r_k`` over ALL matched markers: exact for a
-uniformly stretched thread (the same tension all along, which the gate below checks) and ~10-20 % less noisy
-than the outermost pair alone. With ``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost
+With ``strain_estimator="fit"`` (default) the strain is the generalised least-squares scale of the markers'
+positions against their reference positions, ``s_k ~ a + (1 + strain) r_k`` over ALL matched markers, weighted
+by the full covariance of the abscissae (the joint adjustment's, strongly correlated through the line's own
+uncertainty): exact for a uniformly stretched thread (the same tension all along, which the gate below
+checks); on the rendered presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With ``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost
 pair only). ``length_mm`` is always the 3D chord between the two outermost matched markers and
 ``reference_length_mm`` its reference; ``segment_strains`` are per consecutive pair.
 
@@ -47,11 +48,11 @@ and Monte-Carlo in ``tests/stereo/test_adjust.py``): along the suture ``sigma_px
 rendered oblique frames: RMS of error / sigma ~1.05 against the band centres), not below ``sigma_floor_px``;
 across it ``perp_sigma_px``, or by default ``max(sigma_px, perp_floor_px = 0.03 px)`` (the tracker does not
 report its across-line precision; measured 0.015-0.03 px RMS on the rendered ``oblique`` preset, correlated
-between neighbouring markers); plus ``calibration_sigma_px`` in quadrature (0 by default). The tare
-reference's own noise (a mean of N frames) is included. mrcal's projection uncertainty (from optimisation
-inputs) is NOT propagated: with a tare reference a fixed calibration error largely cancels in the ratio; with an
-absolute ``reference_length_mm`` it does not, and the caller sets ``calibration_sigma_px``: the service pipeline
-uses the calibration report's projection uncertainty at the working distance (``Rig.projection_sigma_px``) there.
+between neighbouring markers); plus, in quadrature, ``model_sigma_px`` (a per-marker model error, 0.008 px)
+and ``calibration_sigma_px`` (0 by default; the service pipeline sets the calibration report's projection
+uncertainty at the working distance, ``Rig.projection_sigma_px``: with a tare a fixed calibration error
+largely, but at this precision not entirely, cancels in the ratio). The tare reference's own noise (a mean
+of N frames) is included.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
@@ -183,6 +184,11 @@ class StereoStrainEstimator:
         Remove the perspective bias of the band centres (needs ``marker_lengths_px`` in the observations).
     calibration_sigma_px : float
         Extra isotropic pixel sigma for calibration error, added in quadrature (px).
+    model_sigma_px : float
+        Per-marker model error, isotropic, added in quadrature (px): what the tracker's random ``sigma_px``
+        does not hold (the band-centre correction's residual, clutter biases). Set, on rendered scenes, so
+        that the strain's sigma covers its errors: 0 gives 90 % within 2 sigma on ``oblique``, 0.008 px
+        gives 96 % (``rigid`` 98 %, the demo's calibrated rig 93 %).
     epipolar_n_sigma, epipolar_floor_px : float
         Correspondence gate: ``floor + n_sigma * hypot(sigma_left, sigma_right)`` px.
     min_line_sin : float
@@ -199,7 +205,7 @@ class StereoStrainEstimator:
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
                  method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.005,
-                 perp_floor_px: float = 0.03, calibration_sigma_px: float = 0.0,
+                 perp_floor_px: float = 0.03, calibration_sigma_px: float = 0.0, model_sigma_px: float = 0.008,
                  strain_estimator: str = "fit", band_correction: bool = True,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
@@ -216,6 +222,9 @@ class StereoStrainEstimator:
             raise InputError(f"perp_sigma_px must be > 0, got {perp_sigma_px!r}")
         if not calibration_sigma_px >= 0:
             raise InputError(f"calibration_sigma_px must be >= 0, got {calibration_sigma_px!r}")
+        if not model_sigma_px >= 0:
+            raise InputError(f"model_sigma_px must be >= 0, got {model_sigma_px!r}")
+        self.model_sigma_px = float(model_sigma_px)
         if strain_estimator not in STRAIN_ESTIMATORS:
             raise InputError(f"strain_estimator must be one of {STRAIN_ESTIMATORS}, got {strain_estimator!r}")
         if not perp_floor_px >= 0:
@@ -297,7 +306,8 @@ class StereoStrainEstimator:
         obs_sig = np.maximum(obs_sig, self.sigma_floor_px)
         sp = (np.maximum(obs_sig, self.perp_floor_px) if self.perp_sigma_px is None
               else np.full_like(obs_sig, self.perp_sigma_px))
-        return np.hypot(obs_sig, self.calibration_sigma_px), np.hypot(sp, self.calibration_sigma_px)
+        extra = math.hypot(self.calibration_sigma_px, self.model_sigma_px)
+        return np.hypot(obs_sig, extra), np.hypot(sp, extra)
 
     def _solve(self, method: str, xyl, xyr, Sl, Sr, X_seed, *, n_iter: int,
                line: tuple | None = None, done: _Solution | None = None) -> _Solution | None:
@@ -377,7 +387,7 @@ class StereoStrainEstimator:
             return None
         m = len(r)
         C = sol.cov_s * (1.0 + (1.0 / n0 if n0 else 0.0))
-        e, chi2 = _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(C))  # s ~ a + b r
+        _, _, e, chi2 = _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(C))  # s ~ a + b r
         lim = _chi2_limit(m - 2, self.segment_gate_n_sigma)
         if chi2 <= lim:
             return None
@@ -396,16 +406,6 @@ class StereoStrainEstimator:
             r.append(v)
         return np.asarray(r)
 
-    def _sigma_key(self, ids):
-        """Sort key for ``method="auto"``: the strain sigma the solution would give (reference ~ itself)."""
-        def key(sol: _Solution) -> float:
-            if self.strain_estimator == "chord":
-                return sol.length_sigma_mm / sol.length_mm
-            sc = sol.s - sol.s.mean()
-            c = sc / float(sc @ sc) * float(np.ptp(sol.s))
-            return float(c @ sol.cov_s @ c) / float(np.ptp(sol.s)) ** 2
-        return key
-
     def _residual_px(self, X, xyl, xyr, Jql, Jqr) -> float:
         """RMS reprojection residual (px) of the markers in both views."""
         return float(_k.residual_rms_px(self._R, self._t, *(np.ascontiguousarray(a) for a in (X, xyl, xyr, Jql, Jqr))))
@@ -419,10 +419,9 @@ class StereoStrainEstimator:
             r = self._ref_abscissae(ids)
             if r is None:
                 return None
-            rc = r - r.mean()
-            c = rc / float(rc @ rc)
-            strain = float(c @ sol.s) - 1.0
-            var = float(c @ sol.cov_s @ c)
+            beta, cov_beta, _, _ = _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(sol.cov_s))
+            strain = float(beta[1]) - 1.0
+            var = float(cov_beta[1, 1])
         var *= 1.0 + (1.0 / n0 if n0 else 0.0)  # the tare reference is a mean of n0 such measurements
         return float(strain), math.sqrt(var)
 

@@ -170,24 +170,26 @@ def test_pipeline_from_options_with_a_loaded_rig(tmp_path):
 
 
 def test_stereo_absolute_reference_carries_the_calibration_uncertainty(still_stereo, tmp_path):
-    """Against --reference-length-mm a calibration error is a strain error: the report's projection
-    uncertainty enters strain_sigma (in quadrature with the marker noise); with a tare it cancels and is left out."""
+    """The report's projection uncertainty enters strain_sigma (in quadrature with the marker noise): against
+    --reference-length-mm a calibration error is a strain error; with a tare it largely cancels, but not
+    entirely at the estimator's precision, so it is kept there too."""
     import json
 
     from stereo.rig import Rig
-    SMALL.write_cameramodels(tmp_path)
-    truth = still_stereo[0][1]
-    L = float(truth.length_mm)
-    plain = Pipeline(rig=Rig.load(tmp_path), reference_length_mm=L)
+    bare, reported = tmp_path / "bare", tmp_path / "reported"
+    for d in (bare, reported):
+        SMALL.write_cameramodels(d)
     cams = {v: {"projection_uncertainty_px": {"centre": 0.2}} for v in ("left", "right")}
-    (tmp_path / "calibration.json").write_text(json.dumps({"cameras": cams}))
-    with_cal = Pipeline(rig=Rig.load(tmp_path), reference_length_mm=L)
-    tared = Pipeline(rig=Rig.load(tmp_path), tare_frames=2)
-    s_plain = [plain.process(f).strain_sigma for f, _ in still_stereo[:3]]
-    s_cal = [with_cal.process(f).strain_sigma for f, _ in still_stereo[:3]]
-    assert all(b > 1.5 * a for a, b in zip(s_plain, s_cal))   # 0.2 px dominates the ~0.01-0.03 px marker noise
-    recs = [tared.process(f) for f, _ in still_stereo[:4]]
-    assert recs[-1].status == "ok" and recs[-1].strain_sigma < s_cal[-1]
+    (reported / "calibration.json").write_text(json.dumps({"cameras": cams}))
+    L = float(still_stereo[0][1].length_mm)
+    for kw, n in ((dict(reference_length_mm=L), 3), (dict(tare_frames=2), 4)):
+        recs = {d.name: [Pipeline(rig=Rig.load(d), **kw)] for d in (bare, reported)}
+        sig = {}
+        for name, (pipe,) in recs.items():
+            out = [pipe.process(f) for f, _ in still_stereo[:n]]
+            assert out[-1].status == "ok", (kw, out[-1].reason)
+            sig[name] = out[-1].strain_sigma
+        assert sig["reported"] > 1.5 * sig["bare"], (kw, sig)  # 0.2 px dominates the ~0.01-0.03 px marker noise
 
 
 def test_auto_retare_option_reaches_both_meters(tmp_path):
