@@ -237,3 +237,25 @@ def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
     q[0] += 6.0 * orr.direction_px
     m = est.update(ol, h.make_obs(q, 0.05), t_s=7)
     assert m.status == "mismatch" and "not uniformly spaced" in m.reason and m.strain is None
+
+
+def test_generalised_least_squares_strain_beats_the_outermost_pair(h, rig, synth_rig):
+    """The default strain, a generalised least-squares fit over all markers with the abscissae's full
+    covariance, is markedly less noisy than the outermost pair (chord) and its sigma matches its error, on
+    white noise of known sigma (no model error term: the estimator's statistics alone)."""
+    rms, pred = {}, {}
+    for estimator in ("fit", "chord"):
+        rng = np.random.default_rng(12)
+        est = StereoStrainEstimator(rig, reference_length_mm=40.0, strain_estimator=estimator, perp_sigma_px=0.02,
+                                    model_sigma_px=0.0, sigma_floor_px=0.0)
+        e, s = [], []
+        for i in range(200):
+            P = h.suture_points(angle_deg=rng.uniform(25, 55), depth_mm=rng.uniform(55, 70),
+                                azimuth_deg=rng.uniform(20, 70))
+            m = est.update(*pair(h, synth_rig, P, rng, 0.011, 0.02), t_s=i)
+            assert m.status == "ok", m.reason
+            e.append(m.strain)
+            s.append(m.strain_sigma)
+        rms[estimator], pred[estimator] = float(np.sqrt(np.mean(np.square(e)))), float(np.sqrt(np.mean(np.square(s))))
+        assert rms[estimator] == pytest.approx(pred[estimator], rel=0.2)  # 200 frames: the RMS to ~5 %
+    assert rms["fit"] < 0.6 * rms["chord"], rms  # measured 0.011 % vs 0.028 %
