@@ -257,6 +257,7 @@ class StereoStrainEstimator:
         self._prior_pairs: set[tuple[int, int]] | None = None
         self._epochs: tuple[int, int] | None = None
         self._given_intervals: int | None = None
+        self._fit_cache: tuple | None = None  # (solution, its affine fit): see _affine_fit
         self.tare()
         self._use_given = self.reference_length_mm is not None
 
@@ -382,19 +383,32 @@ class StereoStrainEstimator:
         two-sided ``segment_gate_n_sigma`` quantile. A marker mislocalised along the epipolar direction
         passes the epipolar test but fails this one.
         """
-        r = self._ref_abscissae(ids)
-        if r is None:
+        fit = self._affine_fit(sol, ids)
+        if fit is None:
             return None
-        m = len(r)
-        C = sol.cov_s * (1.0 + (1.0 / n0 if n0 else 0.0))
-        _, _, e, chi2 = _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(C))  # s ~ a + b r
+        _, _, e, chi2_s = fit
+        m = len(e)
+        inflate = 1.0 + (1.0 / n0 if n0 else 0.0)  # C = cov_s * inflate: same fit and residuals, chi2 / inflate
+        chi2 = chi2_s / inflate
         lim = _chi2_limit(m - 2, self.segment_gate_n_sigma)
         if chi2 <= lim:
             return None
-        k = int(np.argmax(np.abs(e) / np.sqrt(np.maximum(np.diag(C), 1e-30))))
+        k = int(np.argmax(np.abs(e) / np.sqrt(np.maximum(np.diag(sol.cov_s) * inflate, 1e-30))))
         return (f"markers not uniformly spaced: chi-square {chi2:.1f} > {lim:.1f} ({m - 2} dof, "
                 f"{self.segment_gate_n_sigma:g} sigma); worst marker id {int(ids[k])} off by {1e3 * e[k]:.1f} um "
                 "along the suture: a marker mislocalised in one view?")
+
+    def _affine_fit(self, sol: _Solution, ids) -> tuple | None:
+        """The generalised least-squares fit ``s ~ a + b r`` of the solution's abscissae on their reference
+        (``(beta, cov_beta, e, chi2)`` with covariance ``cov_s``), or None when the reference is incomplete;
+        computed once per solution (the strain and the uniformity gate share it)."""
+        cached = self._fit_cache
+        if cached is not None and cached[0] is sol:
+            return cached[1]
+        r = self._ref_abscissae(ids)
+        fit = None if r is None else _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(sol.cov_s))
+        self._fit_cache = (sol, fit)
+        return fit
 
     def _ref_abscissae(self, ids) -> NDArray[np.float64] | None:
         """Reference abscissae of markers ``ids`` relative to the first (mm), or None when not all known."""
@@ -416,10 +430,10 @@ class StereoStrainEstimator:
             strain = sol.length_mm / L0 - 1.0
             var = (sol.length_sigma_mm / L0) ** 2
         else:
-            r = self._ref_abscissae(ids)
-            if r is None:
+            fit = self._affine_fit(sol, ids)
+            if fit is None:
                 return None
-            beta, cov_beta, _, _ = _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(sol.cov_s))
+            beta, cov_beta, _, _ = fit
             strain = float(beta[1]) - 1.0
             var = float(cov_beta[1, 1])
         var *= 1.0 + (1.0 / n0 if n0 else 0.0)  # the tare reference is a mean of n0 such measurements
