@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from . import _kernels
 from .errors import InputError
-from .profile import Centreline, sample_strip, s_range_in_image
+from .profile import Centreline, kernel_line_args, sample_strip, s_range_in_image
 
 log = logging.getLogger(__name__)
 
@@ -251,12 +251,10 @@ def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Cen
     R = int(np.ceil(search_px))
     if image.dtype != np.uint8:
         raise InputError(f"image must be uint8, got {image.dtype}")
-    img3 = image[:, :, None] if image.ndim == 2 else image
-    q0, q1, q2 = (float(v) for v in line.quad)
+    img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(image, channel, line)
     code, coef, hmed, n_in, straight, width = _kernels.refine_fast(
-        img3, 0 if image.ndim == 2 else int(channel), bool(invert), float(line.origin_px[0]),
-        float(line.origin_px[1]), float(line.direction[0]), float(line.direction[1]), q0, q1, q2,
-        np.ascontiguousarray(s, dtype=np.float64), R, float(width_px))
+        img3, ch, bool(invert), ox, oy, ux, uy, q0, q1, q2, np.ascontiguousarray(s, dtype=np.float64), R,
+        float(width_px))
     if code == 3:
         return "search strip too narrow"
     if code == 1:

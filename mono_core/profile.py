@@ -155,6 +155,16 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
     return out
 
 
+def kernel_line_args(image: NDArray[np.uint8], channel: int, line: Centreline) -> tuple:
+    """The leading arguments of the compiled strip kernels (:mod:`mono_core._kernels`): the image as
+    (H, W, C) (a view; a grey image gets C = 1), the channel, then the centreline's origin, direction and
+    quadratic offset as floats."""
+    grey = image.ndim == 2
+    q0, q1, q2 = (float(v) for v in line.quad)
+    return (image[:, :, None] if grey else image, 0 if grey else int(channel), float(line.origin_px[0]),
+            float(line.origin_px[1]), float(line.direction[0]), float(line.direction[1]), q0, q1, q2)
+
+
 def sample_strip(image: NDArray[np.uint8], channel: int, line: Centreline, s: NDArray[np.float64],
                  t: NDArray[np.float64], *, invert: bool = False) -> NDArray[np.float64]:
     """Samples on the grid ``t`` (K,) x ``s`` (M,) around a centreline: ``(K, M)`` float64 grey levels.
@@ -165,11 +175,7 @@ def sample_strip(image: NDArray[np.uint8], channel: int, line: Centreline, s: ND
     t = np.asarray(t, dtype=np.float64)
     if image.dtype == np.uint8 and s.ndim == 1 and t.ndim == 1:
         # compiled: the same samples as sample_bilinear, one loop instead of ~20 array operations
-        img3 = image[:, :, None] if image.ndim == 2 else image
-        ch = 0 if image.ndim == 2 else int(channel)
-        q0, q1, q2 = (float(v) for v in line.quad)
-        return strip_samples(img3, ch, float(line.origin_px[0]), float(line.origin_px[1]),
-                             float(line.direction[0]), float(line.direction[1]), q0, q1, q2, s, t, bool(invert))
+        return strip_samples(*kernel_line_args(image, channel, line), s, t, bool(invert))
     d = line.offset(s)[None, :] + t[:, None]  # (K, M)
     u, n = line.direction, line.normal
     x = line.origin_px[0] + s[None, :] * u[0] + d * n[0]
@@ -203,9 +209,5 @@ def line_profile(image: NDArray[np.uint8], channel: int, line: Centreline, s: ND
     t = np.arange(-half_width, half_width + 1, dtype=np.float64) * spacing_px
     s = np.asarray(s, dtype=np.float64)
     if image.dtype == np.uint8 and s.ndim == 1:
-        img3 = image[:, :, None] if image.ndim == 2 else image
-        q0, q1, q2 = (float(v) for v in line.quad)
-        return profile_mean(img3, 0 if image.ndim == 2 else int(channel), float(line.origin_px[0]),
-                            float(line.origin_px[1]), float(line.direction[0]), float(line.direction[1]), q0, q1,
-                            q2, np.ascontiguousarray(s), t, bool(invert))
+        return profile_mean(*kernel_line_args(image, channel, line), np.ascontiguousarray(s), t, bool(invert))
     return sample_strip(image, channel, line, s, t, invert=invert).sum(axis=0) / t.size  # = mean(axis=0)
