@@ -1,9 +1,12 @@
-"""Compiled (numba) core of :func:`stereo.adjust.adjust_line`: the line Jacobian, the parameter update and
-the chord Gauss-Newton loop, in one call instead of ~150 small numpy calls per frame.
+"""Compiled (numba) core of the stereo stage: the line Jacobian, the parameter update and the chord
+Gauss-Newton loop of :func:`stereo.adjust.adjust_line`, the estimator's whole line solution from its seed
+points (:func:`line_from_points`, :func:`line_summary`, :func:`line_shifted`), the band-centre correction
+(:func:`band_half_length`, :func:`band_points`, :func:`band_xy`), whitening, residual and the uniformity GLS:
+a few calls per frame instead of ~150 small numpy calls.
 
-The formulas are those documented in :mod:`stereo.adjust` (parametrisation, whitening, gain); the public
-functions there wrap these kernels, so the finite-difference and Monte-Carlo tests of
-``tests/stereo/test_adjust.py`` exercise this code. Compiled code is cached next to this file.
+The formulas are those documented in :mod:`stereo.adjust` and :mod:`stereo.estimator` (parametrisation,
+whitening, gain); the public functions there wrap these kernels, so the finite-difference and Monte-Carlo
+tests of ``tests/stereo/test_adjust.py`` exercise this code. Compiled code is cached next to this file.
 """
 
 from __future__ import annotations
@@ -238,3 +241,121 @@ def affine_gls(s, r, C):  # pragma: no cover - compiled
     beta = cov_beta @ (CiA.T @ s)
     e = s - A @ beta
     return beta, cov_beta, e, float(e @ (Ci @ e))
+
+
+@njit(cache=True, nogil=True)
+def line_from_points(R, t, c_right, X_seed, xy_left, xy_right, S_left, S_right, n_iter, tol, relin):  # pragma: no cover
+    """The estimator's line solution from seed points ``X_seed`` (M, 3): the chord's direction through their
+    centroid, its point nearest the left camera centre, the seed abscissae, then :func:`adjust_line`; with the
+    plane conditioning and :func:`line_summary`. Returns ``(P0, D, s, cov, gain, sin_angle, X, in_front,
+    var_chord, seg_var)``."""
+    m = X_seed.shape[0]
+    u = X_seed[m - 1] - X_seed[0]
+    D = u / math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    c = np.zeros(3)
+    for k in range(m):
+        c += X_seed[k]
+    c /= m
+    P0 = c - (c[0] * D[0] + c[1] * D[1] + c[2] * D[2]) * D
+    D = D / math.sqrt(D[0] * D[0] + D[1] * D[1] + D[2] * D[2])  # adjust.adjust_line normalises again
+    s0 = np.empty(m)
+    for k in range(m):
+        s0[k] = (X_seed[k, 0] - P0[0]) * D[0] + (X_seed[k, 1] - P0[1]) * D[1] + (X_seed[k, 2] - P0[2]) * D[2]
+    P0, D, s, cov, gain = adjust_line(R, t, P0, D, s0, xy_left, xy_right, S_left, S_right, n_iter, tol, relin)
+    sin_a = planes_sin(P0, D, c_right)
+    X, in_front, var_chord, seg_var = line_summary(R, t, P0, D, s, cov)
+    return P0, D, s, cov, gain, sin_a, X, in_front, var_chord, seg_var
+
+
+@njit(cache=True, nogil=True)
+def line_summary(R, t, P0, D, s, cov):  # pragma: no cover - compiled
+    """Markers ``X = P0 + s D`` (M, 3), whether all are in front of both cameras, the variance of the outermost
+    chord and of each segment (mm^2) from the abscissae's covariance ``cov[4:, 4:]``."""
+    m = s.size
+    X = np.empty((m, 3))
+    in_front = True
+    for k in range(m):
+        for a in range(3):
+            X[k, a] = P0[a] + s[k] * D[a]
+        zr = R[2, 0] * X[k, 0] + R[2, 1] * X[k, 1] + R[2, 2] * X[k, 2] + t[2]
+        if not (X[k, 2] > 0.0 and zr > 0.0):
+            in_front = False
+    o = 4
+    var_chord = cov[o, o] + cov[o + m - 1, o + m - 1] - 2.0 * cov[o, o + m - 1]
+    seg_var = np.empty(m - 1)
+    for k in range(m - 1):
+        seg_var[k] = cov[o + k, o + k] + cov[o + k + 1, o + k + 1] - 2.0 * cov[o + k, o + k + 1]
+    return X, in_front, var_chord, seg_var
+
+
+@njit(cache=True, nogil=True)
+def line_shifted(P0, D, s, gain, d_left, d_right):  # pragma: no cover - compiled
+    """``(P0, D, s)`` for observations moved by ``d_left``, ``d_right`` (M, 2): first order through ``gain``
+    (P, M, 4); :meth:`stereo.adjust.LineSolution.shifted`."""
+    p, m = gain.shape[0], gain.shape[1]
+    step = np.zeros(p)
+    for i in range(p):
+        acc = 0.0
+        for k in range(m):
+            acc += (gain[i, k, 0] * d_left[k, 0] + gain[i, k, 1] * d_left[k, 1]
+                    + gain[i, k, 2] * d_right[k, 0] + gain[i, k, 3] * d_right[k, 1])
+        step[i] = acc
+    return apply_step(P0, D, s, step)
+
+
+@njit(cache=True, nogil=True)
+def band_half_length(R, t, X, D, dq_dxy_left, dq_dxy_right, len_left, len_right):  # pragma: no cover - compiled
+    """Half the 3D marker band length (mm): the median over markers and views of the tracker's image band
+    lengths (px) over the local image scale (px per mm along the suture, :func:`image_scale`); NaN when no
+    length is usable. Also the markers and the direction in the right camera's frame."""
+    m = X.shape[0]
+    Xr = np.empty((m, 3))
+    for k in range(m):
+        for a in range(3):
+            Xr[k, a] = R[a, 0] * X[k, 0] + R[a, 1] * X[k, 1] + R[a, 2] * X[k, 2] + t[a]
+    Dr = R @ D
+    sl = image_scale(dq_dxy_left, X, D)
+    sr = image_scale(dq_dxy_right, Xr, Dr)
+    ell = np.empty(2 * m)
+    n = 0
+    for k in range(m):
+        v = len_left[k] / sl[k]
+        if math.isfinite(v) and v > 0.0:
+            ell[n] = v
+            n += 1
+    for k in range(m):
+        v = len_right[k] / sr[k]
+        if math.isfinite(v) and v > 0.0:
+            ell[n] = v
+            n += 1
+    if n == 0:
+        return np.nan, Xr, Dr
+    e = np.sort(ell[:n])
+    h = n // 2
+    med = e[h] if n % 2 else 0.5 * (e[h - 1] + e[h])
+    return 0.5 * med, Xr, Dr
+
+
+@njit(cache=True, nogil=True)
+def band_points(X, D, h):  # pragma: no cover - compiled
+    """The band ends and centres ``[X - h D; X + h D; X]`` (3M, 3) of markers ``X`` along ``D``."""
+    m = X.shape[0]
+    P = np.empty((3 * m, 3))
+    for k in range(m):
+        for a in range(3):
+            P[k, a] = X[k, a] - h * D[a]
+            P[m + k, a] = X[k, a] + h * D[a]
+            P[2 * m + k, a] = X[k, a]
+    return P
+
+
+@njit(cache=True, nogil=True)
+def band_xy(q, dq_dxy):  # pragma: no cover - compiled
+    """Normalised-coordinate correction of each band centre from the projections ``q`` (3M, 2) of
+    :func:`band_points`: ``dq/dxy^-1 ((q_- + q_+) / 2 - q_0)``."""
+    m = q.shape[0] // 3
+    b = np.empty((m, 2))
+    for k in range(m):
+        for a in range(2):
+            b[k, a] = 0.5 * (q[k, a] + q[m + k, a]) - q[2 * m + k, a]
+    return solve2(dq_dxy, b)

@@ -1,6 +1,6 @@
 """Fast two-view adjustment with analytic Jacobians: points, the 3D suture line, and the band-centre correction.
 
-All solvers work on UNDISTORTED normalised observations ``xy = (x/z, y/z)`` (``geometry.unproject_xy``) with
+All solvers work on UNDISTORTED normalised observations ``xy = (x/z, y/z)`` (``stereo.lens.Lens.undistort``) with
 their information (inverse covariance) carried over from pixels through the lens Jacobian ``dq/dxy`` (exact to
 first order), so that each Gauss-Newton step is a few small dense products (no projection through the lens
 model inside the loop; the line solver's loop is compiled, :mod:`stereo._kernels`). Every solver returns the Gauss-Newton covariance ``H^-1`` of its parameters,
@@ -28,7 +28,6 @@ from numpy.typing import NDArray
 from . import _kernels as _k
 
 __all__ = [
-    "undistort_with_jacobian",
     "whitening",
     "point_jacobians",
     "adjust_points",
@@ -37,29 +36,6 @@ __all__ = [
     "adjust_line",
     "band_centre_bias_px",
 ]
-
-
-def undistort_with_jacobian(model: Any, q_px: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Undistort pixels to normalised coordinates, and the lens Jacobian ``dq/dxy`` there.
-
-    Parameters
-    ----------
-    model : mrcal.cameramodel
-    q_px : (N, 2) float64
-
-    Returns
-    -------
-    xy : (N, 2) float64
-        Normalised coordinates ``(x/z, y/z)``.
-    dq_dxy : (N, 2, 2) float64
-        Jacobian of the pixel projection with respect to ``xy`` (px per unit normalised coordinate).
-    """
-    lens = model.intrinsics()
-    v = mrcal.unproject(np.ascontiguousarray(q_px, dtype=np.float64), *lens)
-    xy = v[..., :2] / v[..., 2:3]
-    p = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
-    _, dq_dp, _ = mrcal.project(p, *lens, get_gradients=True)
-    return xy, dq_dp[..., :2]
 
 
 def whitening(dq_dxy: NDArray[np.float64], direction_px: NDArray[np.float64], sigma_along_px: NDArray[np.float64],

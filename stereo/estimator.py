@@ -4,7 +4,8 @@
 
 1. statuses of the two views (``lost`` / ``one_view`` / ``slack``);
 2. marker correspondence (``stereo.correspondence``; ``mismatch`` when the views disagree);
-3. observations undistorted to normalised coordinates once (``stereo.adjust.undistort_with_jacobian``; every
+3. observations undistorted to normalised coordinates once (``stereo.lens.Lens.undistort``: compiled for
+   the OpenCV-family lens models, mrcal otherwise; every
    solver then works on undistorted observations, with the pixel covariances carried through the lens
    Jacobian); 3D markers (left camera frame, mm) by
    - ``points``: each marker on its own (Lindstrom seed, one weighted Gauss-Newton step), or
@@ -75,6 +76,7 @@ from stereo import _kernels as _k
 from stereo import adjust as adj
 from stereo import geometry as geo
 from stereo.correspondence import match_markers
+from stereo.lens import Lens
 from stereo.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -236,6 +238,7 @@ class StereoStrainEstimator:
         self._R = np.ascontiguousarray(rig.T_right_left[:3, :3])
         self._t = np.ascontiguousarray(rig.T_right_left[:3, 3])
         self._c_right = np.ascontiguousarray(rig.T_left_right[:3, 3])  # right camera centre, left frame
+        self._lens_l, self._lens_r = Lens.of(rig.left), Lens.of(rig.right)
         self._Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
         self.tare_frames = max(int(tare_frames), 1)
         self.reference_length_mm = None if reference_length_mm is None else float(reference_length_mm)
@@ -334,45 +337,33 @@ class StereoStrainEstimator:
                              cov_s, seg_var, gain=G, cov_X=C)
         if line is None:
             # seed: the points' chord (the joint adjustment does not need the two image-line planes to intersect
-            # well: the markers' along-line disparities fix the depth where the planes nearly coincide)
-            u = X_seed[-1] - X_seed[0]
-            D = u / math.sqrt(float(u @ u))
-            c = X_seed.mean(axis=0)
-            P0 = c - float(c @ D) * D
-            sol = adj.adjust_line(R, t, P0, D, (X_seed - P0) @ D, xyl, xyr, Sl, Sr, n_iter=n_iter)
-            # conditioning of the plane intersection: sine of the angle between the planes (line, centre)
-            sin_a = float(_k.planes_sin(sol.P0, sol.D, self._c_right))
-        else:
-            sol, sin_a = line
-        X = sol.P0 + sol.s[:, None] * sol.D
-        if not (float(X[:, 2].min()) > 0 and float((X @ R[2]).min()) + t[2] > 0):
+            # well: the markers' along-line disparities fix the depth where the planes nearly coincide); then
+            # the sine of the angle between the planes (line, camera centre): the conditioning of their
+            # intersection
+            P0, D, s, cov, gain, sin_a, X, in_front, var_chord, seg_var = _k.line_from_points(
+                R, t, self._c_right, np.ascontiguousarray(X_seed, dtype=np.float64), xyl, xyr, Sl, Sr,
+                int(n_iter), 1e-5, 0.1)
+        else:  # line = (P0, D, s, cov, gain, sin_angle): the same covariance at new observations
+            P0, D, s, cov, gain, sin_a = line
+            X, in_front, var_chord, seg_var = _k.line_summary(R, t, P0, D, s, cov)
+        if not in_front:
             return None
-        cs = sol.cov_s
-        var_chord = float(cs[0, 0] + cs[-1, -1] - 2.0 * cs[0, -1])
-        k = np.arange(len(X) - 1)
-        seg_var = cs[k, k] + cs[k + 1, k + 1] - 2.0 * cs[k, k + 1]
-        return _Solution("line", X, float(abs(sol.s[-1] - sol.s[0])), math.sqrt(max(var_chord, 0.0)), sol.D,
-                         float(sin_a), sol.s, cs, seg_var, sol.P0, gain=sol)
+        ls = adj.LineSolution(P0, D, s, cov[4:, 4:], cov, gain)
+        return _Solution("line", X, float(abs(s[-1] - s[0])), math.sqrt(max(float(var_chord), 0.0)), D,
+                         float(sin_a), s, ls.cov_s, seg_var, P0, gain=ls)
 
     def _band_corrections(self, sol: _Solution, len_l, len_r, Jql, Jqr):
         """xy corrections (band image centre -> projection of the 3D centre) for both views, or None."""
         X, D = sol.X, sol.direction
-        R, t = self._R, self._t
-        Xr = X @ R.T + t
-        Dr = R @ D
         # the 3D band length: image length / local scale (px per mm along the suture), median over markers/views
-        scale_l = _k.image_scale(Jql, X, D)
-        scale_r = _k.image_scale(Jqr, np.ascontiguousarray(Xr), Dr)
-        ell = np.concatenate([len_l / scale_l, len_r / scale_r])
-        ell = ell[np.isfinite(ell) & (ell > 0)]
-        if ell.size == 0:
+        h, Xr, Dr = _k.band_half_length(self._R, self._t, X, D, Jql, Jqr, np.ascontiguousarray(len_l),
+                                        np.ascontiguousarray(len_r))
+        if not math.isfinite(h):
             return None
-        ell = np.sort(ell)
-        m = ell.size // 2
-        h = 0.5 * float(ell[m] if ell.size % 2 else 0.5 * (ell[m - 1] + ell[m]))
-        bl = adj.band_centre_bias_px(self.rig.left, X, D, h)
-        br = adj.band_centre_bias_px(self.rig.right, Xr, Dr, h)
-        return _k.solve2(Jql, bl), _k.solve2(Jqr, br), 2.0 * h
+        # the exact bias (q(X - h D) + q(X + h D)) / 2 - q(X) through each full lens model
+        cl = _k.band_xy(self._lens_l.project(_k.band_points(X, D, h)), Jql)
+        cr = _k.band_xy(self._lens_r.project(_k.band_points(Xr, Dr, h)), Jqr)
+        return cl, cr, 2.0 * float(h)
 
     def _uniformity_gate(self, sol: _Solution, ids, n0: int) -> str | None:
         """Reason when the markers are not uniformly spaced relative to the reference, else None.
@@ -502,8 +493,8 @@ class StereoStrainEstimator:
         if len(ql_all) < 2 or len(qr_all) < 2:
             return StereoMeasurement("lost", f"fewer than 2 markers (left {len(ql_all)}, right {len(qr_all)})", t_s)
 
-        xyl_all, Jql_all = adj.undistort_with_jacobian(self.rig.left, ql_all)
-        xyr_all, Jqr_all = adj.undistort_with_jacobian(self.rig.right, qr_all)
+        xyl_all, Jql_all = self._lens_l.undistort(ql_all)
+        xyr_all, Jqr_all = self._lens_r.undistort(qr_all)
         corr = match_markers(self.rig, xyl_all, xyr_all, sig_l, sig_r, n_sigma=self.epipolar_n_sigma,
                              floor_px=self.epipolar_floor_px, prior_pairs=self._prior_pairs,
                              ids_left=ids_l, ids_right=ids_r)
@@ -550,8 +541,10 @@ class StereoStrainEstimator:
                 xyl, xyr = xyl - corr_xy[0], xyr - corr_xy[1]
                 band_mm = corr_xy[2]
                 if sol.method == "line":
+                    g = sol.gain
+                    P0, D, s = _k.line_shifted(g.P0, g.D, g.s, g.gain, -corr_xy[0], -corr_xy[1])
                     sol = self._solve("line", xyl, xyr, Sl, Sr, None, n_iter=0,
-                                      line=(sol.gain.shifted(-corr_xy[0], -corr_xy[1]), sol.sin_angle))
+                                      line=(P0, D, s, g.cov, g.gain, sol.sin_angle))
                 else:
                     dX = -(sol.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
                     sol = self._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)

@@ -7,13 +7,14 @@ from mono_core.tracker import SutureTracker
 from service.synthetic import preset, render_frame
 from service.warmup import warm_up
 from stereo import _kernels as stereo_kernels
+from stereo import lens as stereo_lens
 from stereo.estimator import StereoStrainEstimator
 from stereo.rig import Rig
 
 
 def _signatures() -> dict[str, int]:
     out = {}
-    for mod in (mono_kernels, stereo_kernels):
+    for mod in (mono_kernels, stereo_kernels, stereo_lens):
         for name, obj in vars(mod).items():
             if hasattr(obj, "signatures"):
                 out[f"{mod.__name__}.{name}"] = len(obj.signatures)
@@ -23,7 +24,8 @@ def _signatures() -> dict[str, int]:
 def test_after_warm_up_real_frames_need_no_compilation(tmp_path):
     warm_up()
     before = _signatures()
-    assert before["mono_core._kernels.track_markers"] >= 1 and before["stereo._kernels.adjust_line"] >= 1
+    assert before["mono_core._kernels.track_markers"] >= 1 and before["stereo._kernels.line_from_points"] >= 1
+    assert before["stereo.lens.undistort"] >= 1
     assert warm_up() == 0.0  # idempotent
     # full-size frames, side-by-side halves and separate views, through the trackers and the estimator
     sc = preset("oblique", n_frames=6, seed=4)
