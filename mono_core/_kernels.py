@@ -592,3 +592,17 @@ def profile_mean(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert):  # pra
             acc += strip[k, j]
         out[j] = acc / K
     return out
+
+
+@njit(cache=True, nogil=True)
+def dip_templates(lengths, size, sg):  # pragma: no cover - compiled
+    """:func:`mono_core.markers.dip_templates`: ``1 - (erf((x + L/2) / sg) - erf((x - L/2) / sg)) / 2`` on
+    ``x = -size//2 .. size//2``, one row per length."""
+    half = size // 2
+    out = np.empty((lengths.size, 2 * half + 1))
+    for i in range(lengths.size):
+        h = lengths[i] / 2.0
+        for j in range(2 * half + 1):
+            x = float(j - half)
+            out[i, j] = 1.0 - 0.5 * (math.erf((x + h) / sg) - math.erf((x - h) / sg))
+    return out

@@ -78,11 +78,8 @@ def ncc(profile: NDArray[np.float64], template: NDArray[np.float64]) -> NDArray[
 def dip_templates(lengths_px: NDArray[np.float64], size: int, *, blur_sigma_px: float = 1.0,
                   ) -> NDArray[np.float64]:
     """Templates like :func:`dip_template` for several marker lengths, all of odd ``size``: ``(n, size)``."""
-    half = size // 2
-    x = np.arange(-half, half + 1, dtype=np.float64)[None, :]
-    L = np.asarray(lengths_px, dtype=np.float64)[:, None]
-    sg = max(blur_sigma_px, 0.3) * np.sqrt(2.0)
-    return 1.0 - 0.5 * (erf((x + L / 2.0) / sg) - erf((x - L / 2.0) / sg))
+    sg = max(blur_sigma_px, 0.3) * math.sqrt(2.0)
+    return _kernels.dip_templates(np.ascontiguousarray(lengths_px, dtype=np.float64), int(size), float(sg))
 
 
 def ncc_at(profile: NDArray[np.float64], template: NDArray[np.float64], k: NDArray[np.intp]) -> NDArray[np.float64]:

@@ -11,6 +11,7 @@ image is never copied or converted, which keeps tracking cost proportional to th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,19 +52,25 @@ class Centreline:
         """Image points (..., 2) px at arc parameter ``s`` and cross offset ``t`` (broadcast)."""
         s = np.asarray(s, dtype=np.float64)
         d = self.offset(s) + t
-        return self.origin_px + s[..., None] * self.direction + np.asarray(d)[..., None] * self.normal
+        (ox, oy), (ux, uy) = self.origin_px.tolist(), self.direction.tolist()
+        d, s = np.broadcast_arrays(d, s)
+        out = np.empty(s.shape + (2,))
+        out[..., 0] = ox + s * ux + d * -uy  # origin + s u + d n, n = (-u_y, u_x)
+        out[..., 1] = oy + s * uy + d * ux
+        return out
 
     def line_px(self) -> NDArray[np.float64]:
         """(3,) ``(a, b, c)`` of the best straight line ``a x + b y + c = 0`` with ``a^2 + b^2 = 1``.
 
         The straight part ``q0 + q1 s`` of the offset is folded in; the curvature ``q2`` is ignored.
         """
-        q0, q1, _ = self.quad
-        u = self.direction + q1 * self.normal
-        u = u / np.hypot(*u)
-        n = np.array([-u[1], u[0]])
-        p = self.origin_px + q0 * self.normal
-        return np.array([n[0], n[1], -float(n @ p)])
+        q0, q1, _ = self.quad.tolist()
+        (ox, oy), (dx, dy) = self.origin_px.tolist(), self.direction.tolist()
+        ux, uy = dx + q1 * -dy, dy + q1 * dx  # u = d + q1 n
+        h = math.hypot(ux, uy)
+        ux, uy = ux / h, uy / h
+        px, py = ox + q0 * -dy, oy + q0 * dx  # origin + q0 n
+        return np.array([-uy, ux, -(-uy * px + ux * py)])
 
 
 def s_range_in_image(origin_px: NDArray[np.float64], direction: NDArray[np.float64], width: int, height: int,
@@ -160,9 +167,8 @@ def kernel_line_args(image: NDArray[np.uint8], channel: int, line: Centreline) -
     (H, W, C) (a view; a grey image gets C = 1), the channel, then the centreline's origin, direction and
     quadratic offset as floats."""
     grey = image.ndim == 2
-    q0, q1, q2 = (float(v) for v in line.quad)
-    return (image[:, :, None] if grey else image, 0 if grey else int(channel), float(line.origin_px[0]),
-            float(line.origin_px[1]), float(line.direction[0]), float(line.direction[1]), q0, q1, q2)
+    (ox, oy), (ux, uy), (q0, q1, q2) = line.origin_px.tolist(), line.direction.tolist(), line.quad.tolist()
+    return (image[:, :, None] if grey else image, 0 if grey else int(channel), ox, oy, ux, uy, q0, q1, q2)
 
 
 def sample_strip(image: NDArray[np.uint8], channel: int, line: Centreline, s: NDArray[np.float64],

@@ -26,6 +26,15 @@ from .profile import Centreline, line_profile
 log = logging.getLogger(__name__)
 
 
+def _linspace(start: float, stop: float, num: int) -> NDArray[np.float64]:
+    """``np.linspace(start, stop, num)`` for ``num >= 2`` (the same operations, without its ~10 us overhead)."""
+    y = np.arange(num, dtype=np.float64)
+    y *= (stop - start) / (num - 1)
+    y += start
+    y[-1] = stop
+    return y
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """Options of :class:`SutureTracker` (all lengths in image px).
@@ -563,7 +572,7 @@ class SutureTracker:
         pred = trk.s_markers + trk.velocity
         # cross-sections between markers, across the marker span
         margin = 2.0 * L
-        s_cs = np.linspace(pred[0] - margin, pred[-1] + margin, self.config.cross_sections)
+        s_cs = _linspace(pred[0] - margin, pred[-1] + margin, self.config.cross_sections)
         near = np.abs(s_cs[:, None] - pred[None, :]).min(axis=1) < 0.5 * L + 3.0
         s_cs = s_cs[~near]
         width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
@@ -573,7 +582,8 @@ class SutureTracker:
         if isinstance(fit, str):
             return self._lost(f"tracking: {fit}")
         # the offset of the line must not jump
-        shift = float(np.abs(fit.line.offset(pred) - trk.fit.line.offset(pred)).max())
+        dq0, dq1, dq2 = (fit.line.quad - trk.fit.line.quad).tolist()  # same reference line: offsets subtract
+        shift = float(np.abs(dq0 + pred * (dq1 + pred * dq2)).max())
         if shift > cfg.search_px:
             return self._lost(f"tracking: line moved {shift:.1f} px > search_px {cfg.search_px}")
         half = 0.5 * (trk.fit.s_hi - trk.fit.s_lo)  # sagitta over the thread seen at acquisition
