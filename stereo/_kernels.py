@@ -359,3 +359,32 @@ def band_xy(q, dq_dxy):  # pragma: no cover - compiled
         for a in range(2):
             b[k, a] = 0.5 * (q[k, a] + q[m + k, a]) - q[2 * m + k, a]
     return solve2(dq_dxy, b)
+
+
+@njit(cache=True, nogil=True)
+def epipolar_px(E, f_px, xy_left, xy_right):  # pragma: no cover - compiled
+    """Distance (px) of each right observation (N, 2) from the epipolar line ``E (x_l, y_l, 1)`` of its left
+    one, scaled by ``f_px``: :func:`stereo.geometry.epipolar_distance_px`."""
+    n = xy_left.shape[0]
+    out = np.empty(n)
+    for k in range(n):
+        x, y = xy_left[k, 0], xy_left[k, 1]
+        a = E[0, 0] * x + E[0, 1] * y + E[0, 2]
+        b = E[1, 0] * x + E[1, 1] * y + E[1, 2]
+        c = E[2, 0] * x + E[2, 1] * y + E[2, 2]
+        num = abs(a * xy_right[k, 0] + b * xy_right[k, 1] + c)
+        out[k] = f_px * num / max(math.hypot(a, b), 1e-300)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def segment_lengths(X):  # pragma: no cover - compiled
+    """Lengths (M-1,) of the segments between consecutive points ``X`` (M, 3), and their sum (mm)."""
+    m = X.shape[0]
+    seg = np.empty(max(m - 1, 0))
+    total = 0.0
+    for k in range(m - 1):
+        dx, dy, dz = X[k + 1, 0] - X[k, 0], X[k + 1, 1] - X[k, 1], X[k + 1, 2] - X[k, 2]
+        seg[k] = math.sqrt(dx * dx + dy * dy + dz * dz)
+        total += seg[k]
+    return seg, total

@@ -488,7 +488,7 @@ class StereoStrainEstimator:
                            ("obs_left.sigma_px", sig_l, len(ql_all)), ("obs_right.sigma_px", sig_r, len(qr_all))):
             if a.shape != (n,):
                 raise InputError(f"{name} must have shape ({n},), got {a.shape}")
-        if np.any(~(sig_l > 0)) or np.any(~(sig_r > 0)):
+        if not ((sig_l > 0).all() and (sig_r > 0).all()):  # NaN fails too
             raise InputError("sigma_px must be finite and > 0 for every marker")
         if len(ql_all) < 2 or len(qr_all) < 2:
             return StereoMeasurement("lost", f"fewer than 2 markers (left {len(ql_all)}, right {len(qr_all)})", t_s)
@@ -518,7 +518,7 @@ class StereoStrainEstimator:
             v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
             v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
             X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
-        if not np.all(np.isfinite(X0)) or not np.all(X0[:, 2] > 0):
+        if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
             return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
         bad_3d = StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
         sol = None
@@ -553,8 +553,7 @@ class StereoStrainEstimator:
         self._prior_pairs = {(int(a), int(b)) for a, b in zip(ids, ids_r[ir])}
 
         X = sol.X
-        seg = np.linalg.norm(np.diff(X, axis=0), axis=-1)
-        poly = float(np.sum(seg))
+        seg, poly = _k.segment_lengths(X)
         angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
         common = dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=ql,
                       markers_px_right=qr, residual_px=self._residual_px(X, xyl, xyr, Jql, Jqr), method=sol.method,
@@ -576,8 +575,10 @@ class StereoStrainEstimator:
         key = (int(ids[0]), int(ids[-1]))
         vis_l = vis_r = None
         if not collecting and self._ref_count.get(key, 0):
-            vis_l = float(np.linalg.norm(ql[-1] - ql[0]) / self._ref(self._ref_l, key) - 1.0)
-            vis_r = float(np.linalg.norm(qr[-1] - qr[0]) / self._ref(self._ref_r, key) - 1.0)
+            (xl0, yl0), (xl1, yl1) = ql[0].tolist(), ql[-1].tolist()
+            (xr0, yr0), (xr1, yr1) = qr[0].tolist(), qr[-1].tolist()
+            vis_l = math.hypot(xl1 - xl0, yl1 - yl0) / self._ref(self._ref_l, key) - 1.0
+            vis_r = math.hypot(xr1 - xr0, yr1 - yr0) / self._ref(self._ref_r, key) - 1.0
         common.update(visible_strain_left=vis_l, visible_strain_right=vis_r)
         if collecting and not self._use_given:
             return StereoMeasurement("tare", "; ".join(r for r in (f"collecting reference {self._n_ref}/"

@@ -28,6 +28,8 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 
+from stereo import _kernels as _k
+
 __all__ = [
     "unproject_xy",
     "project",
@@ -129,11 +131,11 @@ def epipolar_distance_px(rig: Any, xy_left: NDArray[np.float64], xy_right: NDArr
     (...,) float64
     """
     E, f_px = rig_constants(rig)[:2]
-    # line = E (x_l, y_l, 1): the epipolar line in the right view; distance of (x_r, y_r, 1) from it
-    line = xy_left @ E[:, :2].T + E[:, 2]
-    num = np.abs(line[..., 0] * xy_right[..., 0] + line[..., 1] * xy_right[..., 1] + line[..., 2])
-    den = np.hypot(line[..., 0], line[..., 1])
-    return f_px * num / np.maximum(den, 1e-300)
+    # line = E (x_l, y_l, 1): the epipolar line in the right view; distance of (x_r, y_r, 1) from it (compiled)
+    a, b = np.broadcast_arrays(np.asarray(xy_left, dtype=np.float64), np.asarray(xy_right, dtype=np.float64))
+    shape = a.shape[:-1]
+    d = _k.epipolar_px(E, f_px, np.ascontiguousarray(a.reshape(-1, 2)), np.ascontiguousarray(b.reshape(-1, 2)))
+    return d.reshape(shape)
 
 
 def _gn_points(rig: Any, X: NDArray[np.float64], q_left: NDArray[np.float64], q_right: NDArray[np.float64],
