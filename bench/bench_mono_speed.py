@@ -172,20 +172,35 @@ def stereo_loop(tmp: Path, n_frames: int) -> None:
             t_prev = t2
         return t_pair, t_frame, n_ok
 
-    runs = {}
+    runs, in_loop = {}, {}
     for label, prefetch in (("(a) reader thread", None), ("(b) decode in the loop", 0)):
         src = (open_source(sbs=str(paths["video"])) if prefetch is None else
                Source([_open_stream(str(paths["video"]), None)], sbs=True, realtime=False, prefetch=0))
+        # the stream's own read() timed where it runs (the reader thread in (a)): the decode in the same loop
+        stream, reads = src._streams[0], []
+        plain_read = stream.read
+
+        def timed_read(plain_read=plain_read, reads=reads):
+            t0 = time.perf_counter()
+            item = plain_read()
+            reads.append(time.perf_counter() - t0)
+            return item
+
+        stream.read = timed_read
         with src:
             runs[label] = measure((fr.left, fr.right) for fr in src)
+        in_loop[label] = float(np.median(reads[12:]))
     runs["(c) decoded beforehand"] = measure((img[:, :W], img[:, W:]) for img in decoded)
-    print(f"production loop on one {n_frames}-frame sbs MJPG sequence (decode {d * 1e3:.2f} ms per frame):")
+    print(f"production loop on one {n_frames}-frame sbs MJPG sequence (decode {d * 1e3:.2f} ms per frame in a "
+          "separate pass):")
     for label, (t_pair, t_frame, n_ok) in runs.items():
         p = float(np.median(t_pair))
         rate = ("" if label.startswith("(c)") else
                 f"; {1 / float(np.median(t_frame)):.0f} frames/s end to end (decode included)")
+        same = ("" if label not in in_loop else
+                f"; decode in this loop {in_loop[label] * 1e3:.2f} ms -> {p / in_loop[label]:.2f}x")
         print(f"  {label:24s} trackers + stereo {p * 1e3:.2f} ms (p90 {np.percentile(t_pair, 90) * 1e3:.2f}) = "
-              f"{p / d:.2f}x the decode (goal <= 0.25x); {n_ok}/{len(t_pair)} ok{rate}")
+              f"{p / d:.2f}x the decode (goal <= 0.25x){same}; {n_ok}/{len(t_pair)} ok{rate}")
 
 
 if __name__ == "__main__":

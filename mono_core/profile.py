@@ -53,7 +53,8 @@ class Centreline:
         s = np.asarray(s, dtype=np.float64)
         d = self.offset(s) + t
         (ox, oy), (ux, uy) = self.origin_px.tolist(), self.direction.tolist()
-        d, s = np.broadcast_arrays(d, s)
+        if d.shape != s.shape:
+            d, s = np.broadcast_arrays(d, s)
         out = np.empty(s.shape + (2,))
         out[..., 0] = ox + s * ux + d * -uy  # origin + s u + d n, n = (-u_y, u_x)
         out[..., 1] = oy + s * uy + d * ux

@@ -132,7 +132,9 @@ def epipolar_distance_px(rig: Any, xy_left: NDArray[np.float64], xy_right: NDArr
     """
     E, f_px = rig_constants(rig)[:2]
     # line = E (x_l, y_l, 1): the epipolar line in the right view; distance of (x_r, y_r, 1) from it (compiled)
-    a, b = np.broadcast_arrays(np.asarray(xy_left, dtype=np.float64), np.asarray(xy_right, dtype=np.float64))
+    a, b = np.asarray(xy_left, dtype=np.float64), np.asarray(xy_right, dtype=np.float64)
+    if a.shape != b.shape:
+        a, b = np.broadcast_arrays(a, b)
     shape = a.shape[:-1]
     d = _k.epipolar_px(E, f_px, np.ascontiguousarray(a.reshape(-1, 2)), np.ascontiguousarray(b.reshape(-1, 2)))
     return d.reshape(shape)
