@@ -606,3 +606,53 @@ def dip_templates(lengths, size, sg):  # pragma: no cover - compiled
             x = float(j - half)
             out[i, j] = 1.0 - 0.5 * (math.erf((x + h) / sg) - math.erf((x - h) / sg))
     return out
+
+
+@njit(cache=True, nogil=True)
+def cross_sections(start, stop, num, pred, min_dist):  # pragma: no cover - compiled
+    """``np.linspace(start, stop, num)`` (the same operations) without the positions closer than ``min_dist``
+    to a predicted marker ``pred`` (the tracker's cross-sections between the markers)."""
+    step = (stop - start) / (num - 1)
+    out = np.empty(num)
+    n = 0
+    for i in range(num):
+        v = stop if i == num - 1 else float(i) * step + start
+        d = np.inf
+        for p in pred:
+            d = min(d, abs(v - p))
+        if not d < min_dist:
+            out[n] = v
+            n += 1
+    return out[:n].copy()
+
+
+@njit(cache=True, nogil=True)
+def step_gate(s_m, rp, depth, ncc_min, depth_min, s_prev, len_prev, lengths):  # pragma: no cover - compiled
+    """The tracker's per-step bookkeeping: which markers are usable (finite, correlation >= ``ncc_min``, dip
+    deeper than ``depth_min``), whether the usable ones changed order, the largest relative change of their
+    gaps, and the new positions, velocities and band lengths (the previous ones where a marker is unusable).
+    Returns ``(ok, n_ok, order_changed, change, s_new, velocity, lengths_new)``."""
+    n = s_m.size
+    ok = np.empty(n, dtype=np.bool_)
+    s_new = s_prev.copy()
+    vel = np.zeros(n)
+    len_new = len_prev.copy()
+    n_ok = 0
+    order_changed = False
+    change = 0.0
+    j = -1
+    for k in range(n):
+        ok[k] = math.isfinite(s_m[k]) and rp[k] >= ncc_min and depth[k] > depth_min
+        if not ok[k]:
+            continue
+        n_ok += 1
+        s_new[k] = s_m[k]
+        vel[k] = s_m[k] - s_prev[k]
+        len_new[k] = lengths[k]
+        if j >= 0:
+            g_new = s_m[k] - s_m[j]
+            if g_new <= 0.0:
+                order_changed = True
+            change = max(change, abs(g_new / (s_prev[k] - s_prev[j]) - 1.0))
+        j = k
+    return ok, n_ok, order_changed, change, s_new, vel, len_new

@@ -26,15 +26,6 @@ from .profile import Centreline, line_profile
 log = logging.getLogger(__name__)
 
 
-def _linspace(start: float, stop: float, num: int) -> NDArray[np.float64]:
-    """``np.linspace(start, stop, num)`` for ``num >= 2`` (the same operations, without its ~10 us overhead)."""
-    y = np.arange(num, dtype=np.float64)
-    y *= (stop - start) / (num - 1)
-    y += start
-    y[-1] = stop
-    return y
-
-
 @dataclass(frozen=True)
 class TrackerConfig:
     """Options of :class:`SutureTracker` (all lengths in image px).
@@ -310,13 +301,13 @@ class SutureTracker:
         fit = trk.fit
         pts = fit.line.points(s_m)
         lp = fit.line.line_px()
-        u = np.array([lp[1], -lp[0]])
-        if u @ fit.line.direction < 0:
-            u = -u
+        a, b = float(lp[0]), float(lp[1])
+        dx, dy = fit.line.direction.tolist()
+        u = np.array([b, -a] if b * dx - a * dy >= 0 else [-b, a])  # along the line, in the marker order
         status, reason = "ok", ""
         if fit.sag_px > self.config.slack_sag_px:
             status, reason = "slack", f"suture not straight: sag {fit.sag_px:.1f} px > {self.config.slack_sag_px} px"
-        return MonoObservation(status, reason, pts.astype(np.float64), ids.astype(np.int64), sigma, lp, u,
+        return MonoObservation(status, reason, pts, ids.astype(np.int64), sigma, lp, u,  # pts: a new float64 array
                                fit.straightness_px, self._epoch, trk.chan.index,
                                np.asarray(lengths, dtype=np.float64).copy(), float(fit.width_px))
 
@@ -572,9 +563,8 @@ class SutureTracker:
         pred = trk.s_markers + trk.velocity
         # cross-sections between markers, across the marker span
         margin = 2.0 * L
-        s_cs = _linspace(pred[0] - margin, pred[-1] + margin, self.config.cross_sections)
-        near = np.abs(s_cs[:, None] - pred[None, :]).min(axis=1) < 0.5 * L + 3.0
-        s_cs = s_cs[~near]
+        s_cs = _kernels.cross_sections(float(pred[0] - margin), float(pred[-1] + margin), self.config.cross_sections,
+                                       pred, 0.5 * L + 3.0)
         width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
         fit = refine_line(img, trk.line_chan.index, trk.line_chan.invert, trk.fit.line, s_cs,
                           search_px=cfg.search_px + width / 2 + 4, width_px=width, min_inlier_frac=0.6,
@@ -600,27 +590,21 @@ class SutureTracker:
         if isinstance(res, str):
             return self._lost(f"tracking: {res}")
         s_m, sigma, rp, depth, mlen = res
-        ok = np.isfinite(s_m) & (rp >= cfg.ncc_min) & (depth > 0.35 * trk.chan.contrast_grey)
-        if not ok.all():
+        ok, n_ok, order_changed, change, s_new, vel, lengths = _kernels.step_gate(
+            s_m, rp, depth, float(cfg.ncc_min), 0.35 * trk.chan.contrast_grey, trk.s_markers, trk.lengths, mlen)
+        if n_ok < ok.size:
             bad = np.flatnonzero(~ok)
-            ids_ok = trk.ids[ok]
-            good, why = self._required(ids_ok)
+            good, why = self._required(trk.ids[ok])
             if not good:
                 return self._lost(f"tracking: {why} (correlation {np.nanmin(rp[bad]):.2f})")
-        # gaps between consecutive markers must be consistent with the previous frame
-        sm_ok = s_m[ok]
-        prev_ok = trk.s_markers[ok]
-        if sm_ok.size >= 2:
-            g_new, g_old = sm_ok[1:] - sm_ok[:-1], prev_ok[1:] - prev_ok[:-1]  # = np.diff
-            if (g_new <= 0).any():
+        # gaps between consecutive usable markers must be consistent with the previous frame
+        if n_ok >= 2:
+            if order_changed:
                 return self._lost("tracking: marker order changed")
-            change = float(np.max(np.abs(g_new / g_old - 1.0)))
             if change > cfg.max_spacing_change:
                 return self._lost(f"tracking: marker gaps changed by {change:.1%} in one frame (jump?)")
-        s_new = trk.s_markers.copy()
-        s_new[ok] = s_m[ok]
-        vel = np.where(ok, s_new - trk.s_markers, 0.0)
-        lengths = np.where(ok, mlen, trk.lengths)
         self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, half_width, trk.template, vel,
                              lengths)
+        if n_ok == ok.size:
+            return self._observation(self._track, s_m, trk.ids, sigma, lengths)
         return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok], lengths[ok])
