@@ -656,3 +656,101 @@ def step_gate(s_m, rp, depth, ncc_min, depth_min, s_prev, len_prev, lengths):  #
             change = max(change, abs(g_new / (s_prev[k] - s_prev[j]) - 1.0))
         j = k
     return ok, n_ok, order_changed, change, s_new, vel, len_new
+
+
+@njit(cache=True, nogil=True)
+def track_line(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, pred, L, n_cs, search_px, width_prev, half_width_prev,
+               half_width_fixed, s_lo, s_hi, min_inlier_frac):  # pragma: no cover - compiled
+    """The line half of a tracking step (:meth:`mono_core.tracker.SutureTracker._track_frame`), with the same
+    operations as the Python it replaces: the cross-sections between the predicted markers ``pred``, the
+    refit (:func:`refine_fast`), the line-shift gate, the width follow-up (smoothed over ~4 frames) and the
+    profile half-width (``half_width_fixed`` >= 0, else from the width with 0.2 px hysteresis).
+
+    Returns ``(code, value, quad (3,), height, straightness_px, inlier_frac, width_px, half_width, sag_px)``;
+    ``code`` 0 = refitted, 1 = strip too narrow, 2 = no ridge, 3 = centre not consistent (``value`` = the
+    inlier fraction), 4 = the line moved more than ``search_px`` (``value`` = the shift, px).
+    """
+    n = pred.size
+    margin = 2.0 * L
+    s_cs = cross_sections(pred[0] - margin, pred[n - 1] + margin, n_cs, pred, 0.5 * L + 3.0)
+    R = int(math.ceil(search_px + width_prev / 2 + 4))
+    code, coef, hmed, n_in, straight, w_raw = refine_fast(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s_cs, R,
+                                                          width_prev)
+    frac = float(n_in) / s_cs.size
+    quad = np.array([q0 + coef[0], q1 + coef[1], q2 + coef[2]])
+    if code == 3:
+        return 1, 0.0, quad, hmed, straight, frac, np.nan, 0, 0.0
+    if code == 1:
+        return 2, 0.0, quad, hmed, straight, frac, np.nan, 0, 0.0
+    if code == 2 or frac < min_inlier_frac:
+        return 3, frac, quad, hmed, straight, frac, np.nan, 0, 0.0
+    d0, d1, d2 = quad[0] - q0, quad[1] - q1, quad[2] - q2  # same reference line: the offsets subtract
+    shift = 0.0
+    for k in range(n):
+        shift = max(shift, abs(d0 + pred[k] * (d1 + pred[k] * d2)))
+    if shift > search_px:
+        return 4, shift, quad, hmed, straight, frac, np.nan, 0, 0.0
+    width = width_prev
+    if math.isfinite(w_raw):
+        width = width + 0.25 * (w_raw - width)
+    if half_width_fixed >= 0:
+        hw = half_width_fixed
+    else:  # the lines that stay 1.6 px (2 blur sigma) inside the thread edges
+        target = width / 2.0 - 1.6
+        hw = half_width_prev
+        if target >= half_width_prev + 1.2 or target < half_width_prev - 0.2:
+            hw = max(0, int(math.floor(target)))
+    half = 0.5 * (s_hi - s_lo)  # sagitta over the thread seen at acquisition
+    return 0, 0.0, quad, hmed, straight, frac, width, hw, abs(quad[2]) * half * half
+
+
+@njit(cache=True, nogil=True)
+def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L, search_px, half_width, tmpl_size,
+                      len_prev, cache_len, cache_tmpl, blur):  # pragma: no cover - compiled
+    """The marker half of a tracking step with the ``fit`` estimator, as
+    :meth:`mono_core.tracker.SutureTracker._measure_markers` computes it: the multi-line profile along the
+    refitted line over ``[s0, s1]`` (integer samples; trimmed to its finite run), each
+    marker's template (``cache_tmpl`` unless a band length changed by > 1 % since ``cache_len``), then
+    :func:`track_markers`.
+
+    Returns ``(code, s_m, sigma, ncc_peak, depth, lengths, templates, rebuilt)``; ``code`` 0 = measured,
+    5 = the profile leaves the image, 6 = a marker is predicted outside the profile, 7 = no profile noise.
+    """
+    n = pred.size
+    e1 = np.empty(0)
+    s = np.arange(math.floor(s0), math.ceil(s1) + 1.0)
+    t = np.arange(-half_width, half_width + 1).astype(np.float64)
+    prof = profile_mean(img, ch, ox, oy, ux, uy, q0, q1, q2, s, t, inv)
+    n_good, first, last = 0, -1, -1
+    for j in range(prof.size):
+        if math.isfinite(prof[j]):
+            n_good += 1
+            if first < 0:
+                first = j
+            last = j
+    if n_good < prof.size:  # keep the finite middle run
+        if n_good < tmpl_size + 8 or last - first + 1 != n_good:
+            return 5, e1, e1, e1, e1, e1, cache_tmpl, False
+        s = s[first: last + 1].copy()
+        prof = prof[first: last + 1].copy()
+    T2 = tmpl_size // 2
+    n_r = prof.size - tmpl_size + 1
+    p_idx = pred - s[0]
+    k_pred = np.empty(n, dtype=np.intp)
+    for k in range(n):
+        k_pred[k] = int(np.rint(p_idx[k])) - T2
+    W = int(math.ceil(search_px))
+    if k_pred.min() - W < 2 or k_pred.max() + W >= n_r - 2:
+        return 6, e1, e1, e1, e1, e1, cache_tmpl, False
+    rebuilt = cache_len.size != n or cache_tmpl.shape[1] != tmpl_size
+    if not rebuilt:
+        for k in range(n):
+            if abs(len_prev[k] / cache_len[k] - 1.0) > 0.01:
+                rebuilt = True
+    tmpl = dip_templates(len_prev, tmpl_size, max(blur, 0.3) * _SQRT2) if rebuilt else cache_tmpl
+    hw_fit = int(math.ceil(max(len_prev.max(), 1.0) / 2.0 + 3.0 * blur + 2.0))
+    noise, pos, sigma, rp, depth, lengths = track_markers(prof, tmpl, k_pred, W, p_idx, len_prev, blur, hw_fit,
+                                                          int(math.ceil(L / 2 + 4)), 4)
+    if not (math.isfinite(noise) and noise > 0):
+        return 7, e1, e1, e1, e1, e1, tmpl, rebuilt
+    return 0, s[0] + pos, sigma, rp, depth, lengths, tmpl, rebuilt

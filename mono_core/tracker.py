@@ -21,9 +21,11 @@ from .errors import InputError
 from .line import LineFit, hough_candidates, refine_line, image_extent
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
-from .profile import Centreline, line_profile
+from .profile import Centreline, kernel_line_args, line_profile
 
 log = logging.getLogger(__name__)
+
+_TRACK_MIN_INLIERS = 0.6  # fewest cross-sections (fraction) whose centre agrees with the tracking refit
 
 
 @dataclass(frozen=True)
@@ -320,6 +322,25 @@ class SutureTracker:
 
         Returns (s_markers, sigma, ncc_peak, depth, marker_lengths) or a reason.
         """
+        method = self.config.subpixel
+        if predicted is not None and method == "fit" and marker_lengths is not None:
+            # tracking with the fit estimator, compiled (the same steps as below): the profile, the correlation
+            # in each marker's search window with its own (perspective-foreshortened) template, the dip fit,
+            # the profile noise and the sigma
+            cache = getattr(self, "_tmpl_cache", None)
+            c_len, c_tmpl = cache if cache is not None else (np.empty(0), np.empty((0, 0)))
+            img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, chan.index, line)
+            code, s_m, sigma, rp, depth, lengths, tmpl, rebuilt = _kernels.track_markers_fit(
+                img3, ch, bool(chan.invert), ox, oy, ux, uy, q0, q1, q2, float(s0), float(s1), predicted,
+                float(length_px), float(window), int(half_width), int(template.size),
+                np.ascontiguousarray(marker_lengths, dtype=np.float64), c_len, c_tmpl,
+                float(self.config.template_blur_px))
+            if rebuilt:
+                self._tmpl_cache = (np.array(marker_lengths, dtype=np.float64), tmpl)
+            if code:
+                return {5: "suture profile leaves the image", 6: "a marker is predicted outside the profile",
+                        7: "cannot estimate the profile noise (too little thread between the markers)"}[code]
+            return s_m, sigma, rp, depth, lengths
         s = np.arange(np.floor(s0), np.ceil(s1) + 1.0)
         prof = line_profile(img, chan.index, line, s, half_width=half_width, invert=chan.invert)
         if not np.isfinite(prof).all():
@@ -333,7 +354,6 @@ class SutureTracker:
                 return "suture profile leaves the image"
         T2 = template.size // 2
         n_r = prof.size - template.size + 1
-        method = self.config.subpixel
         start = None
         start_len = length_px if marker_lengths is None else marker_lengths
         if predicted is None:
@@ -376,18 +396,6 @@ class SutureTracker:
             # one template per marker, with its own (perspective-foreshortened) length
             tmpl = (self._templates(marker_lengths, template.size) if marker_lengths is not None
                     else np.broadcast_to(template, (k_pred.size, template.size)))
-            if method == "fit":
-                # the whole step compiled: correlation windows, dip fit, profile noise, sigma (same values)
-                L_start = (np.asarray(marker_lengths, dtype=np.float64) if marker_lengths is not None
-                           else np.full(k_pred.size, float(length_px)))
-                blur = self.config.template_blur_px
-                hw_fit = int(math.ceil(max(float(L_start.max()), 1.0) / 2.0 + 3.0 * blur + 2.0))
-                noise, pos, sigma, rp, depth, lengths = _kernels.track_markers(
-                    prof, np.ascontiguousarray(tmpl), k_pred, W, p_idx, L_start, blur, hw_fit,
-                    int(np.ceil(length_px / 2 + 4)), 4)
-                if not (np.isfinite(noise) and noise > 0):
-                    return "cannot estimate the profile noise (too little thread between the markers)"
-                return s[0] + pos, sigma, rp, depth, lengths
             rw = ncc_at(prof, tmpl, k_pred[:, None] + np.arange(-W, W + 1)[None, :])
             j = np.argmax(rw, axis=1)
             peaks = k_pred - W + j
@@ -561,29 +569,25 @@ class SutureTracker:
         assert trk is not None  # internal invariant, not input validation
         L = trk.length_px
         pred = trk.s_markers + trk.velocity
-        # cross-sections between markers, across the marker span
-        margin = 2.0 * L
-        s_cs = _kernels.cross_sections(float(pred[0] - margin), float(pred[-1] + margin), self.config.cross_sections,
-                                       pred, 0.5 * L + 3.0)
+        # the line (compiled, _kernels.track_line): cross-sections between the markers, across the marker span,
+        # the refit, its offset must not jump; the thread width changes with the depth: it is followed
+        # (smoothed over ~4 frames), and with it the lines of the profile (with hysteresis, so that the profile
+        # does not flip between two widths)
         width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
-        fit = refine_line(img, trk.line_chan.index, trk.line_chan.invert, trk.fit.line, s_cs,
-                          search_px=cfg.search_px + width / 2 + 4, width_px=width, min_inlier_frac=0.6,
-                          fast=True)
-        if isinstance(fit, str):
-            return self._lost(f"tracking: {fit}")
-        # the offset of the line must not jump
-        dq0, dq1, dq2 = (fit.line.quad - trk.fit.line.quad).tolist()  # same reference line: offsets subtract
-        shift = float(np.abs(dq0 + pred * (dq1 + pred * dq2)).max())
-        if shift > cfg.search_px:
-            return self._lost(f"tracking: line moved {shift:.1f} px > search_px {cfg.search_px}")
-        half = 0.5 * (trk.fit.s_hi - trk.fit.s_lo)  # sagitta over the thread seen at acquisition
-        # the thread width changes with the depth: follow it (smoothed over ~4 frames), and with it the lines
-        # of the profile (with hysteresis, so that the profile does not flip between two widths)
-        if np.isfinite(fit.width_px):
-            width = width + 0.25 * (fit.width_px - width)
-        half_width = self._half_width(width, trk.half_width)
-        fit = LineFit(fit.line, trk.fit.s_lo, trk.fit.s_hi, width, fit.height, fit.straightness_px,
-                      abs(float(fit.line.quad[2])) * half * half, fit.inlier_frac)
+        fixed = -1 if cfg.profile_half_width is None else int(cfg.profile_half_width)
+        img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, trk.line_chan.index, trk.fit.line)
+        code, value, quad, height, straight, frac, width, half_width, sag = _kernels.track_line(
+            img3, ch, bool(trk.line_chan.invert), ox, oy, ux, uy, q0, q1, q2, pred, float(L), cfg.cross_sections,
+            float(cfg.search_px), float(width), int(trk.half_width), fixed, float(trk.fit.s_lo),
+            float(trk.fit.s_hi), _TRACK_MIN_INLIERS)
+        if code:
+            return self._lost("tracking: " + (
+                "search strip too narrow", "no suture ridge in the search strip",
+                f"suture centre not consistent along the line (inliers {value:.0%} < {_TRACK_MIN_INLIERS:.0%})",
+                f"line moved {value:.1f} px > search_px {cfg.search_px}")[code - 1])
+        line = trk.fit.line
+        fit = LineFit(Centreline(line.origin_px, line.direction, quad), trk.fit.s_lo, trk.fit.s_hi, float(width),
+                      float(height), float(straight), float(sag), float(frac))
         W = cfg.search_px
         res = self._measure_markers(img, trk.chan, fit.line, pred[0] - L - W - 8, pred[-1] + L + W + 8,
                                     half_width, L, trk.template, pred, W, trk.lengths)
