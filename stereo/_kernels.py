@@ -388,3 +388,49 @@ def segment_lengths(X):  # pragma: no cover - compiled
         seg[k] = math.sqrt(dx * dx + dy * dy + dz * dz)
         total += seg[k]
     return seg, total
+
+
+@njit(cache=True, nogil=True)
+def prior_pairs_gate(ids_left, ids_right, prior_left, prior_right, E, f_px, xy_left, xy_right, sigma_left,
+                     sigma_right, n_sigma, floor_px):  # pragma: no cover - compiled
+    """The previous frame's pairing (``prior_left[k] <-> prior_right[k]`` identities) applied to this frame's
+    markers: the index pairs ``(il, ir)`` in left order, whether the right indices run by steps of +1 (or all
+    -1), and whether every pair passes the epipolar gate ``floor + n_sigma hypot(sigma_l, sigma_r)``
+    (:func:`epipolar_px`). Returns ``(il, ir, monotone, gate_ok, d_px)``."""
+    nl, nr, npr = ids_left.size, ids_right.size, prior_left.size
+    il = np.empty(nl, dtype=np.int64)
+    ir = np.empty(nl, dtype=np.int64)
+    m = 0
+    for i in range(nl):
+        want, found = 0, False
+        for k in range(npr):
+            if prior_left[k] == ids_left[i]:
+                want, found = prior_right[k], True
+                break
+        if not found:
+            continue
+        for j in range(nr):
+            if ids_right[j] == want:
+                il[m] = i
+                ir[m] = j
+                m += 1
+                break
+    il, ir = il[:m].copy(), ir[:m].copy()
+    up = True
+    down = True
+    for k in range(m - 1):
+        step = ir[k + 1] - ir[k]
+        up = up and step == 1
+        down = down and step == -1
+    xl = np.empty((m, 2))
+    xr = np.empty((m, 2))
+    for k in range(m):
+        xl[k] = xy_left[il[k]]
+        xr[k] = xy_right[ir[k]]
+    d_px = epipolar_px(E, f_px, xl, xr)
+    gate_ok = True
+    for k in range(m):
+        thr = floor_px + n_sigma * math.hypot(sigma_left[il[k]], sigma_right[ir[k]])
+        if not d_px[k] < thr:
+            gate_ok = False
+    return il, ir, up or down, gate_ok, d_px

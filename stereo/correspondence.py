@@ -19,6 +19,7 @@ import mrcal
 import numpy as np
 from numpy.typing import NDArray
 
+from stereo import _kernels as _k
 from stereo.geometry import epipolar_distance_px, rig_constants
 
 __all__ = ["Correspondence", "match_markers"]
@@ -78,25 +79,17 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
     previous frame's identities, which only this hypothesis matches entirely), at a fraction of the cost.
     """
     nl, nr = len(xy_left), len(xy_right)
-    right_of = {int(a): int(b) for a, b in prior_pairs}
-    pos_r = {int(v): j for j, v in enumerate(np.asarray(ids_right).tolist())}
-    il, ir = [], []
-    for i, v in enumerate(np.asarray(ids_left).tolist()):
-        j = pos_r.get(right_of.get(int(v), -1))
-        if j is not None:
-            il.append(i)
-            ir.append(j)
-    if len(il) < max(min_pairs, min(nl, nr)):
+    prior = np.array(sorted(prior_pairs), dtype=np.int64).reshape(-1, 2)
+    E, f_px = rig_constants(rig)[:2]
+    il_a, ir_a, monotone, gate_ok, d_px = _k.prior_pairs_gate(
+        np.ascontiguousarray(ids_left, dtype=np.int64), np.ascontiguousarray(ids_right, dtype=np.int64),
+        np.ascontiguousarray(prior[:, 0]), np.ascontiguousarray(prior[:, 1]), E, f_px,
+        np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
+        np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
+        float(n_sigma), float(floor_px))
+    if len(il_a) < max(min_pairs, min(nl, nr)) or not monotone or not gate_ok:
         return None
-    steps = {b - a for a, b in zip(ir, ir[1:])}
-    if not (steps <= {1} or steps <= {-1}):  # = np.diff(ir) all 1 or all -1 (vacuous for one pair)
-        return None
-    il_a, ir_a = np.asarray(il, dtype=np.int64), np.asarray(ir, dtype=np.int64)
     xl, xr = xy_left[il_a], xy_right[ir_a]
-    d_px = epipolar_distance_px(rig, xl, xr)
-    thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[il_a], np.asarray(sigma_right_px)[ir_a])
-    if not (d_px < thr).all():
-        return None
     v0 = np.ones((len(il_a), 3))
     v0[:, :2] = xl
     v1 = np.ones((len(il_a), 3))

@@ -12,6 +12,7 @@ import pytest
 from mono_core.errors import InputError
 from stereo import geometry as geo
 from stereo.estimator import StereoStrainEstimator
+from stereo.lens import Lens
 
 F_PX, B_MM = 1100.0, 5.5
 
@@ -259,3 +260,44 @@ def test_generalised_least_squares_strain_beats_the_outermost_pair(h, rig, synth
         rms[estimator], pred[estimator] = float(np.sqrt(np.mean(np.square(e)))), float(np.sqrt(np.mean(np.square(s))))
         assert rms[estimator] == pytest.approx(pred[estimator], rel=0.2)  # 200 frames: the RMS to ~5 %
     assert rms["fit"] < 0.6 * rms["chord"], rms  # measured 0.011 % vs 0.028 %
+
+
+def test_previous_pairing_shortcut_equals_the_full_search(h, rig, synth_rig):
+    """``match_markers`` with the previous frame's pairs (the per-frame shortcut) gives the full search's answer:
+    same direction, one-view markers at either end, reversed right order; a pairing that no longer passes the
+    epipolar gate falls back to the search."""
+    from stereo.correspondence import match_markers
+
+    rng = np.random.default_rng(11)
+    P = h.suture_points(angle_deg=35.0, depth_mm=60.0, azimuth_deg=60.0)
+    ql, qr = synth_rig.project(P)
+    ql, qr = noisy(ql, rng, 0.05, 0.05), noisy(qr, rng, 0.05, 0.05)
+    xl, _ = Lens.of(rig.left).undistort(ql)
+    xr, _ = Lens.of(rig.right).undistort(qr)
+    sig = np.full(5, 0.05)
+    cases = {
+        "all": (slice(None), slice(None), False),
+        "first hidden right": (slice(None), slice(1, None), False),
+        "last hidden left": (slice(0, 4), slice(None), False),
+        "reversed right": (slice(None), slice(None, None, -1), True),
+    }
+    for name, (sl, sr, rev) in cases.items():
+        ids_l = np.arange(5)[sl]
+        ids_r = (np.arange(5) + 20)[sr]
+        a, b = xl[sl], xr[sr]
+        full = match_markers(rig, a, b, sig[sl], sig[sr], ids_left=ids_l, ids_right=ids_r)
+        prior = {(int(i), int(i) + 20) for i in range(5)}
+        fast = match_markers(rig, a, b, sig[sl], sig[sr], prior_pairs=prior, ids_left=ids_l, ids_right=ids_r)
+        assert full.status == fast.status == "ok", name
+        assert full.reversed == fast.reversed == rev, name
+        np.testing.assert_array_equal(fast.idx_left, full.idx_left, err_msg=name)
+        np.testing.assert_array_equal(fast.idx_right, full.idx_right, err_msg=name)
+        np.testing.assert_allclose(fast.epipolar_px, full.epipolar_px, rtol=0, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(fast.points_mm, full.points_mm, rtol=0, atol=1e-9, err_msg=name)
+        assert fast.reason == full.reason, name
+    # a stale pairing (complete and in order, but reversed) fails the epipolar gate: the search answers
+    stale = {(int(i), 24 - int(i)) for i in range(5)}
+    ids_r = np.arange(5) + 20
+    got = match_markers(rig, xl, xr, sig, sig, prior_pairs=stale, ids_left=np.arange(5), ids_right=ids_r)
+    assert got.status == "ok" and not got.reversed
+    np.testing.assert_array_equal(got.idx_right, np.arange(5))
