@@ -24,7 +24,8 @@ def _signatures() -> dict[str, int]:
 def test_after_warm_up_real_frames_need_no_compilation(tmp_path):
     warm_up()
     before = _signatures()
-    assert before["mono_core._kernels.track_markers"] >= 1 and before["stereo._kernels.line_from_points"] >= 1
+    assert before["mono_core._kernels.track_markers_fit"] >= 1 and before["mono_core._kernels.track_line"] >= 1
+    assert before["stereo._kernels.line_from_points"] >= 1 and before["stereo._kernels.prior_pairs_gate"] >= 1
     assert before["stereo.lens.undistort"] >= 1
     assert warm_up() == 0.0  # idempotent
     # full-size frames, side-by-side halves and separate views, through the trackers and the estimator
