@@ -434,3 +434,20 @@ def prior_pairs_gate(ids_left, ids_right, prior_left, prior_right, E, f_px, xy_l
         if not d_px[k] < thr:
             gate_ok = False
     return il, ir, up or down, gate_ok, d_px
+
+
+@njit(cache=True, nogil=True)
+def marker_whitening(dq_dxy, d, sigma_px, sigma_floor, perp_floor, perp_fixed, extra):  # pragma: no cover
+    """The estimator's whitening of each marker (:func:`whitening`) from the tracker's ``sigma_px``: along the
+    suture ``hypot(max(sigma, sigma_floor), extra)``, across it ``hypot(perp_fixed or max(sigma, sigma_floor,
+    perp_floor), extra)`` (``perp_fixed`` <= 0: none); ``d`` (2,) the unit image direction."""
+    n = sigma_px.size
+    sa = np.empty(n)
+    sp = np.empty(n)
+    dd = np.empty((n, 2))
+    for k in range(n):
+        s = max(sigma_px[k], sigma_floor)
+        sa[k] = math.hypot(s, extra)
+        sp[k] = math.hypot(perp_fixed if perp_fixed > 0 else max(s, perp_floor), extra)
+        dd[k, 0], dd[k, 1] = d[0], d[1]
+    return whitening(dq_dxy, dd, sa, sp)

@@ -306,12 +306,15 @@ class StereoStrainEstimator:
         return self._ref(self._ref3d, key), self._ref_count.get(key, 0)
 
     # ------------------------------------------------------------------ solvers
-    def _sigmas(self, obs_sig: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        obs_sig = np.maximum(obs_sig, self.sigma_floor_px)
-        sp = (np.maximum(obs_sig, self.perp_floor_px) if self.perp_sigma_px is None
-              else np.full_like(obs_sig, self.perp_sigma_px))
+    def _whitening(self, dq_dxy, direction_px, sigma_px) -> NDArray[np.float64]:
+        """Whitening matrices of the markers' normalised coordinates (``adjust.whitening``): along the suture the
+        tracker's ``sigma_px`` (not below ``sigma_floor_px``), across it ``perp_sigma_px`` or
+        ``max(sigma, perp_floor_px)``, each with ``calibration_sigma_px`` and ``model_sigma_px`` in
+        quadrature."""
         extra = math.hypot(self.calibration_sigma_px, self.model_sigma_px)
-        return np.hypot(obs_sig, extra), np.hypot(sp, extra)
+        perp = -1.0 if self.perp_sigma_px is None else float(self.perp_sigma_px)
+        return _k.marker_whitening(dq_dxy, np.ascontiguousarray(direction_px, dtype=np.float64), sigma_px,
+                                   self.sigma_floor_px, self.perp_floor_px, perp, extra)
 
     def _solve(self, method: str, xyl, xyr, Sl, Sr, X_seed, *, n_iter: int,
                line: tuple | None = None, done: _Solution | None = None) -> _Solution | None:
@@ -509,10 +512,8 @@ class StereoStrainEstimator:
         dr = _direction(obs_right, qr)  # right markers are in left order now
         if corr.reversed:
             dr = _direction(None, qr)
-        sal, spl = self._sigmas(sig_l[il])
-        sar, spr = self._sigmas(sig_r[ir])
-        Sl = adj.whitening(Jql, dl, sal, spl)
-        Sr = adj.whitening(Jqr, dr, sar, spr)
+        Sl = self._whitening(Jql, dl, sig_l[il])
+        Sr = self._whitening(Jqr, dr, sig_r[ir])
         X0 = corr.points_mm  # the matcher's Lindstrom triangulation of these pairs
         if X0 is None:
             v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
