@@ -124,6 +124,8 @@ class StereoMeasurement:
     band_length_mm: float | None = None
 
 
+_BEHIND = "markers do not triangulate in front of both cameras"
+
 _CHI2_CACHE: dict[tuple[int, float], float] = {}
 
 
@@ -520,8 +522,7 @@ class StereoStrainEstimator:
             v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
             X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
         if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
-            return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
-        bad_3d = StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
+            return StereoMeasurement("mismatch", _BEHIND, t_s)
         sol = None
         if self.method != "points" and len(xyl) >= 3:
             # seeded by the Lindstrom points directly (the points' own Gauss-Newton is not needed)
@@ -531,7 +532,7 @@ class StereoStrainEstimator:
         if sol is None:
             sol = self._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=1)
             if sol is None:
-                return bad_3d
+                return StereoMeasurement("mismatch", _BEHIND, t_s)
         band_mm = None
         len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
         len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
@@ -550,7 +551,7 @@ class StereoStrainEstimator:
                     dX = -(sol.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
                     sol = self._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)
                 if sol is None:
-                    return bad_3d
+                    return StereoMeasurement("mismatch", _BEHIND, t_s)
         self._prior_pairs = {(int(a), int(b)) for a, b in zip(ids, ids_r[ir])}
 
         X = sol.X
