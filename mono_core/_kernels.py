@@ -278,7 +278,7 @@ def _median_sorted(v):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def robust_quadratic(s, centre, height, q2_prev):  # pragma: no cover - compiled
-    """The centreline update of :func:`mono_core.line.refine_line` in tracking (``fast``) mode.
+    """The centreline update of the tracking refit (:func:`refine_fast`).
 
     Fits ``centre(s) ~ c0 + c1 s + c2 s^2`` to the cross-section centres with a ridge (height > 0 and above
     half the median height), rejects outliers beyond ``max(0.4, 3.5 x 1.4826 x median |residual|)`` px and
@@ -517,7 +517,8 @@ def track_markers(prof, tmpl, k_pred, W, p_idx, L_start, blur_px, hw_fit, hwin, 
 
 @njit(cache=True, nogil=True)
 def refine_fast(img, channel, invert, ox, oy, ux, uy, q0, q1, q2, s, R, width_px):  # pragma: no cover
-    """The tracking refit of :func:`mono_core.line.refine_line` (``fast``) in one call: the cross-section strip
+    """The tracking refit (the tracking counterpart of :func:`mono_core.line.refine_line`, called by
+    :func:`track_line`) in one call: the cross-section strip
     (offsets ``-R..R``), one centroid pass around the prediction (a second one only where the ridge moved
     by more than 1 px), the robust quadratic and the thread width.
 

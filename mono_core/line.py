@@ -16,8 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _kernels
-from .errors import InputError
-from .profile import Centreline, kernel_line_args, sample_strip, s_range_in_image
+from .profile import Centreline, sample_strip, s_range_in_image
 
 log = logging.getLogger(__name__)
 
@@ -182,18 +181,11 @@ def _robust_polyfit(s: NDArray[np.float64], d: NDArray[np.float64], deg: int, *,
 
 def refine_line(image: NDArray[np.uint8], channel: int, invert: bool, line: Centreline, s: NDArray[np.float64],
                 *, search_px: float, width_px: float | None = None, min_inlier_frac: float = 0.35,
-                fast: bool = False) -> LineFit | str:
+                ) -> LineFit | str:
     """Refine a centreline from cross-sections at positions ``s`` (M,) within ``+-search_px`` of ``line``.
-
-    ``fast`` (tracking): the thread is known to span all of ``s`` and ``width_px`` is known (it sizes the
-    centroid window); skips the extent search (``s_lo``, ``s_hi`` are the ends of ``s``); the width is
-    measured again (NaN when no cross-section gives one).
 
     Returns a :class:`LineFit`, or a reason string when no consistent thread is found.
     """
-    if fast:
-        return _refine_fast(image, channel, invert, line, s, search_px=search_px, width_px=float(width_px),
-                            min_inlier_frac=min_inlier_frac)
     R = int(np.ceil(search_px))
     t = np.arange(-R, R + 1, dtype=np.float64)
     strip = sample_strip(image, channel, line, s, t, invert=invert)
@@ -243,30 +235,6 @@ def _median(v: NDArray[np.float64]) -> float:
     v = np.sort(v)
     m = v.size // 2
     return float(v[m]) if v.size % 2 else float(0.5 * (v[m - 1] + v[m]))
-
-
-def _refine_fast(image: NDArray[np.uint8], channel: int, invert: bool, line: Centreline, s: NDArray[np.float64],
-                 *, search_px: float, width_px: float, min_inlier_frac: float) -> LineFit | str:
-    """Tracking variant of :func:`refine_line`: one strip, two centroid passes, one robust quadratic."""
-    R = int(np.ceil(search_px))
-    if image.dtype != np.uint8:
-        raise InputError(f"image must be uint8, got {image.dtype}")
-    img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(image, channel, line)
-    code, coef, hmed, n_in, straight, width = _kernels.refine_fast(
-        img3, ch, bool(invert), ox, oy, ux, uy, q0, q1, q2, np.ascontiguousarray(s, dtype=np.float64), R,
-        float(width_px))
-    if code == 3:
-        return "search strip too narrow"
-    if code == 1:
-        return "no suture ridge in the search strip"
-    frac = float(n_in) / s.size
-    if code == 2 or frac < min_inlier_frac:
-        return f"suture centre not consistent along the line (inliers {frac:.0%} < {min_inlier_frac:.0%})"
-    new_line = Centreline(line.origin_px, line.direction, line.quad + coef)
-    half = 0.5 * float(s[-1] - s[0])
-    sag = abs(float(new_line.quad[2])) * half * half
-    # the width (measured again: it follows the depth) sizes the profile's lines across the thread
-    return LineFit(new_line, float(s[0]), float(s[-1]), float(width), float(hmed), float(straight), sag, frac)
 
 
 def _ridge_fwhm(strip: NDArray[np.float64], t: NDArray[np.float64], centre: NDArray[np.float64],
