@@ -500,6 +500,11 @@ class StereoStrainEstimator:
 
         xyl_all, Jql_all = self._lens_l.undistort(ql_all)
         xyr_all, Jqr_all = self._lens_r.undistort(qr_all)
+        for side, xy, q in (("left", xyl_all, ql_all), ("right", xyr_all, qr_all)):
+            if not np.isfinite(xy).all():  # the lens model has no inverse there (e.g. past its fold-over radius)
+                k = int(np.flatnonzero(~np.isfinite(xy).all(axis=1))[0])
+                return StereoMeasurement("mismatch", f"{side} marker {k} at ({q[k, 0]:.1f}, {q[k, 1]:.1f}) px cannot "
+                                         "be undistorted: outside the valid region of the lens model", t_s)
         corr = match_markers(self.rig, xyl_all, xyr_all, sig_l, sig_r, n_sigma=self.epipolar_n_sigma,
                              floor_px=self.epipolar_floor_px, prior_pairs=self._prior_pairs,
                              ids_left=ids_l, ids_right=ids_r)

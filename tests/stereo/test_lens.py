@@ -66,3 +66,30 @@ def test_undistort_reports_nan_where_the_lens_has_no_inverse():
     assert np.allclose(xy[0], 0.0, atol=1e-15)
     assert abs(xy[1, 0] * (1 - 0.5 * xy[1, 0] ** 2) - 0.5) < 1e-12  # inside the fold: solved
     assert np.isnan(xy[2]).all()
+
+
+def test_estimator_reports_a_marker_the_lens_cannot_undistort(tmp_path):
+    """A marker beyond the lens model's fold-over radius: a ``mismatch`` naming the view and the marker, no
+    strain (never a strain from a NaN position)."""
+    from types import SimpleNamespace
+
+    from stereo.estimator import StereoStrainEstimator
+    from stereo.rig import Rig
+
+    left, _ = _model("LENSMODEL_OPENCV4", [-0.5, 0.0, 0.0, 0.0])  # no inverse past |x_d| = 0.544
+    right, _ = _model("LENSMODEL_OPENCV4", [-0.5, 0.0, 0.0, 0.0])
+    rt = np.array([0.0, 0.0, 0.0, -5.5, 0.0, 0.0])  # right camera 5.5 mm along +x of the left
+    right.extrinsics_rt_fromref(rt)
+    left.write(str(tmp_path / "left.cameramodel"))
+    right.write(str(tmp_path / "right.cameramodel"))
+    rig = Rig.load(tmp_path)
+    q = np.array([[600.0, 500.0], [700.0, 500.0], [1240.0, 500.0]])  # the last: x_d = 0.545
+    u = np.array([1.0, 0.0])
+
+    def obs(qq):
+        return SimpleNamespace(status="ok", reason="", markers_px=qq, marker_ids=np.arange(3), sigma_px=np.full(3, 0.05),
+                               direction_px=u, epoch=1)
+
+    m = StereoStrainEstimator(rig, reference_length_mm=20.0).update(obs(q), obs(q - [30.0, 0.0]), 0.0)
+    assert m.status == "mismatch" and m.strain is None
+    assert "left marker 2" in m.reason and "lens model" in m.reason
