@@ -660,6 +660,35 @@ def step_gate(s_m, rp, depth, ncc_min, depth_min, s_prev, len_prev, lengths):  #
 
 
 @njit(cache=True, nogil=True)
+def profile_half_width(width_px, current, fixed):  # pragma: no cover - compiled
+    """``N`` of the multi-line profile: ``fixed`` when >= 0, else the lines that stay 1.6 px (2 blur sigma)
+    inside the thread edges, ``floor(width / 2 - 1.6)`` (>= 0); with a ``current`` N (>= 0; -1 = none) it
+    changes only once that is 0.2 px past the next integer (hysteresis)."""
+    if fixed >= 0:
+        return fixed
+    target = width_px / 2.0 - 1.6
+    if current < 0 or target >= current + 1.2 or target < current - 0.2:
+        return max(0, int(math.floor(target)))
+    return current
+
+
+@njit(cache=True, nogil=True)
+def marker_templates(lengths, size, blur_px, cache_len, cache_tmpl):  # pragma: no cover - compiled
+    """Per-marker templates of odd ``size`` for band ``lengths`` (:func:`dip_templates`): ``cache_tmpl``
+    (made for ``cache_len``) unless the count or size differs or a length changed by more than 1 %.
+    Returns ``(templates, rebuilt)``."""
+    n = lengths.size
+    rebuilt = cache_len.size != n or cache_tmpl.shape[1] != size
+    if not rebuilt:
+        for k in range(n):
+            if abs(lengths[k] / cache_len[k] - 1.0) > 0.01:
+                rebuilt = True
+    if rebuilt:
+        return dip_templates(lengths, size, max(blur_px, 0.3) * _SQRT2), True
+    return cache_tmpl, False
+
+
+@njit(cache=True, nogil=True)
 def track_line(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, pred, L, n_cs, search_px, width_prev, half_width_prev,
                half_width_fixed, s_lo, s_hi, min_inlier_frac):  # pragma: no cover - compiled
     """The line half of a tracking step (:meth:`mono_core.tracker.SutureTracker._track_frame`), with the same
@@ -694,30 +723,24 @@ def track_line(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, pred, L, n_cs, search_p
     width = width_prev
     if math.isfinite(w_raw):
         width = width + 0.25 * (w_raw - width)
-    if half_width_fixed >= 0:
-        hw = half_width_fixed
-    else:  # the lines that stay 1.6 px (2 blur sigma) inside the thread edges
-        target = width / 2.0 - 1.6
-        hw = half_width_prev
-        if target >= half_width_prev + 1.2 or target < half_width_prev - 0.2:
-            hw = max(0, int(math.floor(target)))
+    hw = profile_half_width(width, half_width_prev, half_width_fixed)
     half = 0.5 * (s_hi - s_lo)  # sagitta over the thread seen at acquisition
     return 0, 0.0, quad, hmed, straight, frac, width, hw, abs(quad[2]) * half * half
 
 
 @njit(cache=True, nogil=True)
-def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L, search_px, half_width, tmpl_size,
-                      len_prev, cache_len, cache_tmpl, blur):  # pragma: no cover - compiled
+def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L, search_px, half_width, tmpl,
+                      len_prev, blur):  # pragma: no cover - compiled
     """The marker half of a tracking step with the ``fit`` estimator, as
     :meth:`mono_core.tracker.SutureTracker._measure_markers` computes it: the multi-line profile along the
-    refitted line over ``[s0, s1]`` (integer samples; trimmed to its finite run), each
-    marker's template (``cache_tmpl`` unless a band length changed by > 1 % since ``cache_len``), then
-    :func:`track_markers`.
+    refitted line over ``[s0, s1]`` (integer samples; trimmed to its finite run), then :func:`track_markers`
+    with each marker's template ``tmpl`` (n, T) (:func:`marker_templates`).
 
-    Returns ``(code, s_m, sigma, ncc_peak, depth, lengths, templates, rebuilt)``; ``code`` 0 = measured,
+    Returns ``(code, s_m, sigma, ncc_peak, depth, lengths)``; ``code`` 0 = measured,
     5 = the profile leaves the image, 6 = a marker is predicted outside the profile, 7 = no profile noise.
     """
     n = pred.size
+    tmpl_size = tmpl.shape[1]
     e1 = np.empty(0)
     s = np.arange(math.floor(s0), math.ceil(s1) + 1.0)
     t = np.arange(-half_width, half_width + 1).astype(np.float64)
@@ -731,7 +754,7 @@ def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L,
             last = j
     if n_good < prof.size:  # keep the finite middle run
         if n_good < tmpl_size + 8 or last - first + 1 != n_good:
-            return 5, e1, e1, e1, e1, e1, cache_tmpl, False
+            return 5, e1, e1, e1, e1, e1
         s = s[first: last + 1].copy()
         prof = prof[first: last + 1].copy()
     T2 = tmpl_size // 2
@@ -742,16 +765,10 @@ def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L,
         k_pred[k] = int(np.rint(p_idx[k])) - T2
     W = int(math.ceil(search_px))
     if k_pred.min() - W < 2 or k_pred.max() + W >= n_r - 2:
-        return 6, e1, e1, e1, e1, e1, cache_tmpl, False
-    rebuilt = cache_len.size != n or cache_tmpl.shape[1] != tmpl_size
-    if not rebuilt:
-        for k in range(n):
-            if abs(len_prev[k] / cache_len[k] - 1.0) > 0.01:
-                rebuilt = True
-    tmpl = dip_templates(len_prev, tmpl_size, max(blur, 0.3) * _SQRT2) if rebuilt else cache_tmpl
+        return 6, e1, e1, e1, e1, e1
     hw_fit = int(math.ceil(max(len_prev.max(), 1.0) / 2.0 + 3.0 * blur + 2.0))
     noise, pos, sigma, rp, depth, lengths = track_markers(prof, tmpl, k_pred, W, p_idx, len_prev, blur, hw_fit,
                                                           int(math.ceil(L / 2 + 4)), 4)
     if not (math.isfinite(noise) and noise > 0):
-        return 7, e1, e1, e1, e1, e1, tmpl, rebuilt
-    return 0, s[0] + pos, sigma, rp, depth, lengths, tmpl, rebuilt
+        return 7, e1, e1, e1, e1, e1
+    return 0, s[0] + pos, sigma, rp, depth, lengths

@@ -220,6 +220,8 @@ class SutureTracker:
         if not isinstance(config, TrackerConfig):
             raise InputError(f"config must be a TrackerConfig, got {type(config).__name__}")
         self.config = config
+        # per-marker templates and the band lengths they were made for (kept across resets: keyed by the lengths)
+        self._tmpl_cache: tuple[NDArray[np.float64], NDArray[np.float64]] = (np.empty(0), np.empty((0, 0)))
         self.reset()
 
     def reset(self) -> None:
@@ -267,25 +269,22 @@ class SutureTracker:
 
     # ------------------------------------------------------------------------------------------ helpers
     def _templates(self, lengths: NDArray[np.float64], size: int) -> NDArray[np.float64]:
-        """Per-marker templates, rebuilt only when a length changed by more than 1 %."""
-        cache = getattr(self, "_tmpl_cache", None)
-        if (cache is None or cache[0].shape != lengths.shape or cache[1].shape[1] != size
-                or np.any(np.abs(lengths / cache[0] - 1.0) > 0.01)):
-            cache = (lengths.copy(), dip_templates(lengths, size, blur_sigma_px=self.config.template_blur_px))
-            self._tmpl_cache = cache
-        return cache[1]
-
+        """Per-marker templates, rebuilt only when a length changed by more than 1 %
+        (:func:`mono_core._kernels.marker_templates`, which the compiled tracking step uses too)."""
+        lengths = np.ascontiguousarray(lengths, dtype=np.float64)
+        c_len, c_tmpl = self._tmpl_cache
+        tmpl, rebuilt = _kernels.marker_templates(lengths, int(size), float(self.config.template_blur_px), c_len,
+                                                  c_tmpl)
+        if rebuilt:
+            self._tmpl_cache = (lengths.copy(), tmpl)
+        return tmpl
 
     def _half_width(self, width_px: float, current: int | None) -> int:
         """``N`` of the profile: the configured one, else the lines that stay 1.6 px (2 blur sigma) inside the
         thread edges, ``floor(width / 2 - 1.6)``; while tracking it changes only once that is 0.2 px past the
-        next integer (hysteresis)."""
-        if self.config.profile_half_width is not None:
-            return int(self.config.profile_half_width)
-        target = width_px / 2.0 - 1.6
-        if current is None or target >= current + 1.2 or target < current - 0.2:
-            return max(0, int(math.floor(target)))
-        return current
+        next integer (hysteresis). :func:`mono_core._kernels.profile_half_width` (the tracking step's too)."""
+        fixed = -1 if self.config.profile_half_width is None else int(self.config.profile_half_width)
+        return int(_kernels.profile_half_width(float(width_px), -1 if current is None else int(current), fixed))
 
     def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
         mi = self.config.marker_indices
@@ -327,16 +326,12 @@ class SutureTracker:
             # tracking with the fit estimator, compiled (the same steps as below): the profile, the correlation
             # in each marker's search window with its own (perspective-foreshortened) template, the dip fit,
             # the profile noise and the sigma
-            cache = getattr(self, "_tmpl_cache", None)
-            c_len, c_tmpl = cache if cache is not None else (np.empty(0), np.empty((0, 0)))
             img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, chan.index, line)
-            code, s_m, sigma, rp, depth, lengths, tmpl, rebuilt = _kernels.track_markers_fit(
+            ml = np.ascontiguousarray(marker_lengths, dtype=np.float64)
+            code, s_m, sigma, rp, depth, lengths = _kernels.track_markers_fit(
                 img3, ch, bool(chan.invert), ox, oy, ux, uy, q0, q1, q2, float(s0), float(s1), predicted,
-                float(length_px), float(window), int(half_width), int(template.size),
-                np.ascontiguousarray(marker_lengths, dtype=np.float64), c_len, c_tmpl,
+                float(length_px), float(window), int(half_width), self._templates(ml, template.size), ml,
                 float(self.config.template_blur_px))
-            if rebuilt:
-                self._tmpl_cache = (np.array(marker_lengths, dtype=np.float64), tmpl)
             if code:
                 return {5: "suture profile leaves the image", 6: "a marker is predicted outside the profile",
                         7: "cannot estimate the profile noise (too little thread between the markers)"}[code]

@@ -79,11 +79,10 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
     previous frame's identities, which only this hypothesis matches entirely), at a fraction of the cost.
     """
     nl, nr = len(xy_left), len(xy_right)
-    prior = np.array(sorted(prior_pairs), dtype=np.int64).reshape(-1, 2)
     E, f_px = rig_constants(rig)[:2]
     il_a, ir_a, monotone, gate_ok, d_px = _k.prior_pairs_gate(
         np.ascontiguousarray(ids_left, dtype=np.int64), np.ascontiguousarray(ids_right, dtype=np.int64),
-        np.ascontiguousarray(prior[:, 0]), np.ascontiguousarray(prior[:, 1]), E, f_px,
+        np.ascontiguousarray(prior_pairs[:, 0]), np.ascontiguousarray(prior_pairs[:, 1]), E, f_px,
         np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
         np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
         float(n_sigma), float(floor_px))
@@ -99,20 +98,20 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
     z = X[:, 2]
     if not ((z > 0) & (z < max_depth_mm) & (z_r > 0) & (z_r < max_depth_mm)).all():
         return None
-    step = ir_a[1:] - ir_a[:-1]
     ul = _others(nl, il_a)
     ur = _others(nr, ir_a)
     reason = ""
     if len(ul) or len(ur):
         reason = f"markers seen in one view only: left {ul.tolist()}, right {ur.tolist()} (indices)"
-    return Correspondence("ok", reason, il_a, ir_a, bool(len(step) and step[0] < 0), d_px, ul, ur, points_mm=X)
+    return Correspondence("ok", reason, il_a, ir_a, bool(len(ir_a) > 1 and ir_a[1] < ir_a[0]), d_px, ul, ur,
+                          points_mm=X)
 
 
 def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float64],
                   sigma_left_px: NDArray[np.float64], sigma_right_px: NDArray[np.float64], *,
                   n_sigma: float = 4.0, floor_px: float = 1.0, min_pairs: int = 2,
                   max_depth_mm: float = 1e4,
-                  prior_pairs: set[tuple[int, int]] | None = None,
+                  prior_pairs: NDArray[np.int64] | set[tuple[int, int]] | None = None,
                   ids_left: NDArray[np.int64] | None = None,
                   ids_right: NDArray[np.int64] | None = None) -> Correspondence:
     """Match markers of the two views by order along the suture and the epipolar constraint.
@@ -134,8 +133,9 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
         Fewest pairs a hypothesis needs.
     max_depth_mm : float
         Pairs must triangulate at 0 < z < max_depth_mm in both cameras.
-    prior_pairs : set of (int, int), optional
-        ``(left id, right id)`` pairs accepted in the previous frame, to break ties.
+    prior_pairs : (M, 2) int64 array or set of (int, int), optional
+        ``(left id, right id)`` pairs accepted in the previous frame: tried first (when they still hold, the
+        search's answer at a fraction of its cost), and used to break ties.
     ids_left, ids_right : (Nl,), (Nr,) int64, optional
         Marker identities (needed with ``prior_pairs``).
 
@@ -147,7 +147,12 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
     if nl < min_pairs or nr < min_pairs:
         return Correspondence("mismatch", f"too few markers to match (left {nl}, right {nr}; need {min_pairs})",
                               _empty_int(), _empty_int(), False, np.zeros(0), np.arange(nl), np.arange(nr))
-    if prior_pairs and ids_left is not None and ids_right is not None:
+    if prior_pairs is not None and ids_left is not None and ids_right is not None:
+        prior_pairs = np.asarray(list(prior_pairs) if isinstance(prior_pairs, (set, frozenset)) else prior_pairs,
+                                 dtype=np.int64).reshape(-1, 2)
+    else:
+        prior_pairs = None
+    if prior_pairs is not None and len(prior_pairs):
         fast = _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
                                  floor_px=floor_px, min_pairs=min_pairs, max_depth_mm=max_depth_mm,
                                  prior_pairs=prior_pairs, ids_left=ids_left, ids_right=ids_right)
@@ -190,9 +195,10 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
     top = sorted([c for c in cands if c[0] == n_best], key=lambda c: c[1])
     chosen = top[0]
     if len(top) > 1:
-        if prior_pairs and ids_left is not None and ids_right is not None:
+        if prior_pairs is not None and len(prior_pairs):
+            prior = {(int(a), int(b)) for a, b in prior_pairs}
             consistent = [c for c in top
-                          if all((int(ids_left[a]), int(ids_right[b])) in prior_pairs for a, b in zip(c[3], c[4]))]
+                          if all((int(ids_left[a]), int(ids_right[b])) in prior for a, b in zip(c[3], c[4]))]
             if len(consistent) != 1:
                 return Correspondence("mismatch", f"{len(top)} marker correspondences fit the epipolar constraint "
                                       "and the previous frame does not single one out (suture along the "

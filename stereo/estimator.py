@@ -259,7 +259,7 @@ class StereoStrainEstimator:
         self.auto_retare = bool(auto_retare)
         self._retare_needed: str | None = None
         self._use_given = self.reference_length_mm is not None
-        self._prior_pairs: set[tuple[int, int]] | None = None
+        self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
         self._epochs: tuple[int, int] | None = None
         self._given_intervals: int | None = None
         self._fit_cache: tuple | None = None  # (solution, its affine fit): see _affine_fit
@@ -557,7 +557,7 @@ class StereoStrainEstimator:
                     sol = self._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)
                 if sol is None:
                     return StereoMeasurement("mismatch", _BEHIND, t_s)
-        self._prior_pairs = {(int(a), int(b)) for a, b in zip(ids, ids_r[ir])}
+        self._prior_pairs = np.stack([ids, ids_r[ir]], axis=1)
 
         X = sol.X
         seg, poly = _k.segment_lengths(X)

@@ -4,7 +4,7 @@
 ``LENSMODEL_OPENCV4/5/8/12``: the formulas of OpenCV's ``projectPoints``) the work is done by compiled kernels
 (one call per view and frame instead of mrcal's Python wrappers, ~10x less overhead on the ~10 markers of a
 frame); any other lens model goes through ``mrcal.project`` / ``mrcal.unproject`` (the same answers, slower).
-Both paths are checked against mrcal in ``tests/stereo/test_lens.py`` (undistortion to 1e-12, Jacobians to
+Both paths are checked against mrcal in ``tests/stereo/test_lens.py`` (undistortion to 1e-10, Jacobians to
 1e-9 relative, projections to 1e-9 px).
 
 Frames, units and names: ``docs/conventions.md``. ``xy`` are normalised (undistorted, pinhole, unit focal
@@ -21,6 +21,8 @@ import mrcal
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
+
+from stereo import geometry as geo
 
 __all__ = ["Lens", "OPENCV_MODELS"]
 
@@ -127,11 +129,8 @@ class Lens:
         q = np.ascontiguousarray(q_px, dtype=np.float64)
         if self.coeffs is not None:
             return undistort(self.coeffs, q)
-        lens = self.model.intrinsics()
-        v = mrcal.unproject(q, *lens)
-        xy = v[..., :2] / v[..., 2:3]
-        p = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
-        _, dq_dp, _ = mrcal.project(p, *lens, get_gradients=True)
+        xy = geo.unproject_xy(self.model, q)
+        _, dq_dp = geo.project(self.model, np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1))
         return xy, dq_dp[..., :2]
 
     def project(self, p: NDArray[np.float64]) -> NDArray[np.float64]:

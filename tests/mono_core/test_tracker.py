@@ -9,6 +9,17 @@ from service.synthetic import Occluder, render_frame
 NOISE = 2.0  # grey levels, the small scenes' default
 
 
+def _tracked_left_view(sc):
+    """``(i, rendered frame, observation)`` of one tracker on the left view of every frame of ``sc``; every
+    observation must be ``ok``."""
+    trk = SutureTracker()
+    for i in range(sc.n_frames):
+        fr = render_frame(sc, i)
+        obs = trk.update(fr.left)
+        assert obs.ok, (i, obs.reason)
+        yield i, fr, obs
+
+
 def _along_errors(obs: MonoObservation, truth_px: np.ndarray) -> np.ndarray:
     d = obs.markers_px - truth_px[obs.marker_ids]
     return d @ obs.direction_px, d @ np.array([-obs.direction_px[1], obs.direction_px[0]])
@@ -218,11 +229,7 @@ def test_tracking_a_moving_oblique_suture(make_scene):
     The image centre of an oblique marker band is not the projection of its 3D centre (perspective): up to
     ~0.1 px here, so the bound is 0.15 px rather than a few sigma."""
     sc = make_scene("oblique", n_frames=12, fps=6.0, seed=13)
-    trk = SutureTracker()
-    for i in range(sc.n_frames):
-        fr = render_frame(sc, i)
-        obs = trk.update(fr.left)
-        assert obs.ok, (i, obs.reason)
+    for i, fr, obs in _tracked_left_view(sc):
         np.testing.assert_array_equal(obs.marker_ids, np.arange(sc.spec.n_markers))
         d = obs.markers_px - fr.truth.markers_px_left
         assert np.abs(d).max() < 0.15, (i, d)
@@ -234,12 +241,8 @@ def test_sigma_and_lengths_are_honest_on_a_moving_oblique_suture(make_scene):
     marker_lengths_px match the projected band lengths."""
     sc = make_scene("oblique", n_frames=24, fps=12.0, seed=21)
     spec = sc.spec
-    trk = SutureTracker()
     z, len_err = [], []
-    for i in range(sc.n_frames):
-        fr = render_frame(sc, i)
-        obs = trk.update(fr.left)
-        assert obs.ok, (i, obs.reason)
+    for i, fr, obs in _tracked_left_view(sc):
         h = spec.marker_length_mm / 2
         qa = sc.rig.project(sc.material_points_mm(i, spec.u_markers_mm - h))[0]
         qb = sc.rig.project(sc.material_points_mm(i, spec.u_markers_mm + h))[0]
@@ -257,12 +260,8 @@ def test_thread_width_follows_the_depth(make_scene):
     """A suture receding from 50 to 70 mm gets thinner in the image as 1 / depth: the tracked width
     (FWHM, which the profile's lines across the thread follow) scales with it, not frozen at acquisition."""
     sc = make_scene("rigid", n_frames=30, fps=5.0, seed=5)  # the whole 6 s motion in 30 frames
-    trk = SutureTracker()
     w, z = [], []
-    for i in range(sc.n_frames):
-        fr = render_frame(sc, i)
-        obs = trk.update(fr.left)
-        assert obs.ok, (i, obs.reason)
+    for i, fr, obs in _tracked_left_view(sc):
         w.append(obs.width_px)
         z.append(float(np.median(fr.truth.markers_mm[:, 2])))
     w, z = np.array(w), np.array(z)
