@@ -12,8 +12,16 @@ Example (a running ``suture-strain serve --rig-id rig1`` on this machine)::
                 print(f"{sample['frame']}: strain {100 * sample['strain']:.3f} %")
 
 Samples are the ``suture_strain/v1`` records (strain is a *fraction*; ``None`` unless
-``status == "ok"``) plus ``seq``, ``t_capture_ns``, ``t_publish_ns``; the client adds ``rig_id``
-(from the key) and ``t_receive_ns``. See ``docs/zenoh.md``.
+``status == "ok"``) plus ``seq``, ``t_capture_ns``, ``t_publish_ns``; the client adds ``received``
+(``{"key", "rig_id", "t_receive_ns"}``, a field the schema knows) and, for convenience, ``rig_id`` (from
+the key) and ``t_receive_ns`` at the top level (:func:`record_of` drops those two: a valid record).
+
+History and gaps (default ``history=True``): strain samples are received through a zenoh-ext
+``AdvancedSubscriber`` with history (a late joiner first gets the samples still in the publisher's cache,
+``serve --history-s``, then the live ones) and recovery (a sample missed while a router restarted is
+fetched from the cache), each ``seq`` once, in order. A sample that could not be recovered (older than
+the cache) is counted in :attr:`StrainClient.missed` and reported to ``on_miss``. ``history=False``: a
+plain subscriber (live samples only). See ``docs/zenoh.md``.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+import zenoh.ext as zext
 
 from mono_core.errors import InputError, SutureStrainError
 from service.publisher import _RIG_ID_RE
@@ -38,8 +47,17 @@ log = logging.getLogger(__name__)
 Sample = dict[str, Any]
 
 
+#: Fields a client adds to a received sample at the top level, for convenience (not in the schema).
+CONVENIENCE_FIELDS = ("rig_id", "t_receive_ns")
+
+
 class ClientError(SutureStrainError):
     """A request to a rig failed (no reply, or the rig replied with an error)."""
+
+
+def record_of(sample: Sample) -> Sample:
+    """A received strain sample as a valid ``suture_strain/v1`` record (without :data:`CONVENIENCE_FIELDS`)."""
+    return {k: v for k, v in sample.items() if k not in CONVENIENCE_FIELDS}
 
 
 def _rig_from_key(key: str, root: str) -> str | None:
@@ -69,6 +87,12 @@ class StrainClient:
         A full Zenoh configuration (e.g. TLS ``root_ca_certificate``), options layered on top.
     queue_size : int
         Samples buffered for :meth:`samples`; when full, the oldest are dropped.
+    history : bool
+        Strain through an advanced subscriber with history and recovery (see the module docstring);
+        ``False``: a plain subscriber, live samples only.
+    on_miss : callable, optional
+        ``on_miss(rig_id, n)``: ``n`` strain samples of ``rig_id`` were missed and could not be recovered
+        (called on a Zenoh thread; with ``history`` only).
     """
 
     def __init__(
@@ -81,6 +105,8 @@ class StrainClient:
         zenoh_config: str | Path | None = None,
         queue_size: int = 4096,
         connect_timeout_s: float = 5.0,
+        history: bool = True,
+        on_miss: Callable[[str | None, int], None] | None = None,
     ) -> None:
         if rig_id != "*" and not _RIG_ID_RE.match(rig_id):
             raise InputError(f"rig_id: expected a rig name or '*', got {rig_id!r}")
@@ -94,6 +120,10 @@ class StrainClient:
         self._queue: queue.Queue[Sample] = queue.Queue(maxsize=queue_size)
         self._iter_sub: Any = None
         self._lock = threading.Lock()
+        self.history = bool(history)
+        self._on_miss = on_miss
+        self._missed: dict[str | None, int] = {}
+        self._sources: dict[tuple[str, int], str | None] = {}  # advanced publisher id -> rig
 
     # ------------------------------------------------------------------ lifetime
     def open(self) -> StrainClient:
@@ -131,8 +161,15 @@ class StrainClient:
             raise ClientError("the client is not open (use 'with StrainClient(...) as c:')")
         return self._session
 
+    @property
+    def missed(self) -> dict[str | None, int]:
+        """Strain samples missed and not recovered so far, per rig (advanced subscribers only)."""
+        with self._lock:
+            return dict(self._missed)
+
     # ------------------------------------------------------------------ decoding
-    def _decode(self, sample: zenoh.Sample) -> Sample | None:
+    def _decode(self, sample: zenoh.Sample, *, record: bool = False) -> Sample | None:
+        t_receive_ns = time.time_ns()
         key = str(sample.key_expr)
         try:
             data = json.loads(sample.payload.to_bytes().decode("utf-8"))
@@ -142,9 +179,41 @@ class StrainClient:
         if not isinstance(data, dict):
             log.warning("sample on %s is not a JSON object", key)
             return None
-        data["t_receive_ns"] = time.time_ns()
-        data.setdefault("rig_id", _rig_from_key(key, self._root))
+        rig = _rig_from_key(key, self._root)
+        data["t_receive_ns"] = t_receive_ns
+        data.setdefault("rig_id", rig)
+        if record:
+            data["received"] = {"key": key, "rig_id": rig, "t_receive_ns": t_receive_ns}
+            info = sample.source_info
+            if info is not None:  # an advanced publisher: remember whose misses are whose
+                sid = info.source_id
+                self._sources[(str(sid.zid), int(sid.eid))] = data["rig_id"]
         return data
+
+    def _miss(self, miss: Any) -> None:  # on a Zenoh thread
+        sid = miss.source
+        rig = self._sources.get((str(sid.zid), int(sid.eid)))
+        with self._lock:
+            self._missed[rig] = self._missed.get(rig, 0) + int(miss.nb)
+        log.warning("%d strain sample(s) of rig %s missed and not recoverable (older than its history)",
+                    miss.nb, rig or "?")
+        if self._on_miss is not None:
+            try:
+                self._on_miss(rig, int(miss.nb))
+            except Exception:  # a user bug must not kill the Zenoh thread silently
+                log.exception("on_miss callback raised")
+
+    def _declare(self, topic: str, handler: Callable[[zenoh.Sample], None]) -> list[Any]:
+        """Declare a subscriber of ``<prefix>/<topic>``; returns what to undeclare, in order."""
+        key = f"{self.prefix}/{topic}"
+        if topic == "strain" and self.history:
+            sub = zext.declare_advanced_subscriber(
+                self.session, key, handler,
+                history=zext.HistoryConfig(detect_late_publishers=True),
+                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            )
+            return [sub.sample_miss_listener(self._miss), sub]
+        return [self.session.declare_subscriber(key, handler)]
 
     # ------------------------------------------------------------------ subscribe
     def subscribe(self, callback: Callable[[Sample], None], *, topic: str = "strain") -> None:
@@ -158,16 +227,16 @@ class StrainClient:
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
-            data = self._decode(sample)
+            data = self._decode(sample, record=topic == "strain")
             if data is not None:
                 try:
                     callback(data)
                 except Exception:  # a user bug must not kill the Zenoh thread silently
                     log.exception("strain callback raised")
 
-        sub = self.session.declare_subscriber(f"{self.prefix}/{topic}", on_sample)
+        declared = self._declare(topic, on_sample)
         with self._lock:
-            self._subs.append(sub)
+            self._subs.extend(declared)
 
     def _enqueue(self, data: Sample) -> None:
         while True:
@@ -196,13 +265,11 @@ class StrainClient:
         with self._lock:
             need = self._iter_sub is None
         if need:
-            sub = self.session.declare_subscriber(
-                f"{self.prefix}/{topic}",
-                lambda s: (d := self._decode(s)) is not None and self._enqueue(d),
-            )
+            declared = self._declare(
+                topic, lambda s: (d := self._decode(s, record=topic == "strain")) is not None and self._enqueue(d))
             with self._lock:
-                self._iter_sub = sub
-                self._subs.append(sub)
+                self._iter_sub = declared[-1]
+                self._subs.extend(declared)
         return self._drain(timeout_s)
 
     def _drain(self, timeout_s: float | None) -> Iterator[Sample]:
@@ -218,7 +285,7 @@ class StrainClient:
         out, errors = [], []
         for reply in replies:
             if reply.ok is not None:
-                data = self._decode(reply.ok)
+                data = self._decode(reply.ok, record=suffix == "latest")
                 if data is not None:
                     out.append(data)
             else:
@@ -295,14 +362,24 @@ class StrainClient:
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
         """Call ``callback(rig, alive)`` when a rig appears (``True``) or disappears (``False``).
 
-        Rigs present at the time of the call are reported at once.
+        Rigs present at the time of the call are reported at once; each change is reported once (a token
+        declared while the subscriber's history query runs is delivered by both: the second is dropped).
         """
+        alive: set[str] = set()
 
         def on_token(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             rig = _rig_from_key(key, self._root) or key.removesuffix("/alive")
+            up = sample.kind == zenoh.SampleKind.PUT
+            with self._lock:
+                if (key in alive) == up:
+                    return
+                if up:
+                    alive.add(key)
+                else:
+                    alive.discard(key)
             try:
-                callback(rig, sample.kind == zenoh.SampleKind.PUT)
+                callback(rig, up)
             except Exception:
                 log.exception("liveliness callback raised")
 

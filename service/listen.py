@@ -1,9 +1,15 @@
 """``suture-strain listen``: print the strain samples of one rig (or all) as they arrive.
 
-One line per sample: ``--format json`` prints the sample as received (strain as a fraction), ``--format
-table`` a human line with the strain in **percent**. Status events are printed too (``--status``) as
-``# <rig> <event> ...`` lines in the table format, or as JSON objects with ``"event"`` in JSON.
-Runnable as ``python -m service.listen``.
+One line per sample: ``--format json`` prints the sample as a valid ``suture_strain/v1`` record (strain as
+a fraction; where and when it was received in its ``received`` field), ``--format table`` a human line with
+the strain in **percent**. Status events are printed too (``--status``) as ``# <rig> <event> ...`` lines in
+the table format, or as JSON objects with ``"event"`` in JSON.
+
+By default samples come through an advanced subscriber with history and recovery (``StrainClient``): a
+listener started late first prints the samples still in the publisher's history (``serve --history-s``),
+and samples missed while a router restarted are recovered, each ``seq`` once and in order. Samples that
+could not be recovered are reported on stderr (and with ``--status`` as a ``samples_missed`` event line of
+this listener). ``--no-history``: live samples only. Runnable as ``python -m service.listen``.
 """
 
 from __future__ import annotations
@@ -16,8 +22,8 @@ import threading
 import time
 from typing import IO, Any
 
-from service.client import StrainClient
-from service.zenoh_config import DEFAULT_CONNECT, endpoint
+from service.client import StrainClient, record_of
+from service.zenoh_config import DEFAULT_CONNECT, endpoint, seconds_or_forever
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +54,8 @@ def format_status_row(event: dict[str, Any]) -> str:
 
 
 TABLE_HEADER = "# strain in percent (records keep fractions); latency = receive - capture"
+#: Schema of the events this listener itself prints (``samples_missed``), not the rig's.
+LISTEN_EVENT_SCHEMA = "suture_strain/listen/v1"
 
 
 def add_listen_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,7 +65,7 @@ def add_listen_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", type=endpoint, default=None, metavar="ENDPOINT",
                    help=f"router or serve endpoint, repeatable (default {DEFAULT_CONNECT[0]})")
     p.add_argument("--mode", choices=("peer", "client"), default="client", help="Zenoh session mode (default client)")
-    p.add_argument("--connect-timeout-s", type=float, default=10.0, metavar="S",
+    p.add_argument("--connect-timeout-s", type=seconds_or_forever, default=10.0, metavar="S",
                    help="how long to wait for the endpoint at start (s; -1 forever)")
     p.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
                    help="full Zenoh configuration (e.g. TLS root_ca_certificate); options are applied on top")
@@ -66,11 +74,15 @@ def add_listen_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--count", type=int, default=None, metavar="N", help="exit after N samples")
     p.add_argument("--timeout-s", type=float, default=None, metavar="S",
                    help="exit when no sample arrived for S seconds (default: run until interrupted)")
-    p.add_argument("--latest", action="store_true", help="first print the latest sample of each rig (late joiner)")
+    p.add_argument("--latest", action="store_true",
+                   help="with --no-history: first print the latest sample of each rig (late joiner)")
+    p.add_argument("--no-history", dest="history", action="store_false",
+                   help="a plain subscriber: live samples only (default: the samples still in each rig's history "
+                        "first, and samples missed during a reconnection recovered)")
 
 
 def run_listen(args: argparse.Namespace, *, out: IO[str] | None = None) -> int:
-    """Run ``suture-strain listen``; returns 0 (also on Ctrl-C)."""
+    """Run ``suture-strain listen``; returns 0, or 130 when interrupted (Ctrl-C)."""
     out = out or sys.stdout
     lock = threading.Lock()
 
@@ -83,19 +95,35 @@ def run_listen(args: argparse.Namespace, *, out: IO[str] | None = None) -> int:
         emit(json.dumps(event, separators=(",", ":")) if args.format == "json" else format_status_row(event))
 
     def on_sample(sample: dict[str, Any]) -> None:
-        emit(json.dumps(sample, separators=(",", ":")) if args.format == "json" else format_table_row(sample))
+        if args.format == "json":
+            emit(json.dumps(record_of(sample), separators=(",", ":")))
+        else:
+            emit(format_table_row(sample))
+
+    def on_miss(rig_id: str | None, n_missed: int) -> None:
+        if not args.status:
+            return  # StrainClient logs it on stderr
+        if args.format == "json":
+            emit(json.dumps({"schema": LISTEN_EVENT_SCHEMA, "event": "samples_missed", "rig_id": rig_id,
+                             "missed_samples": n_missed, "t_ns": time.time_ns()}, separators=(",", ":")))
+        else:
+            emit(f"# {rig_id or '?'} samples_missed {n_missed} (not recoverable)")
 
     n = 0
+    history = getattr(args, "history", True)
     connect = args.connect or list(DEFAULT_CONNECT)
     try:
         with StrainClient(args.rig_id, connect, key_prefix=args.key_prefix, mode=args.mode,
-                          zenoh_config=args.zenoh_config, connect_timeout_s=args.connect_timeout_s) as client:
+                          zenoh_config=args.zenoh_config, connect_timeout_s=args.connect_timeout_s,
+                          history=history, on_miss=on_miss) as client:
             if args.format == "table":
                 emit(TABLE_HEADER)
             if args.status:
                 client.subscribe(on_status, topic="status")
             it = client.samples(timeout_s=args.timeout_s)
-            if args.latest:
+            if args.latest and history:
+                log.info("--latest: the history already delivers the latest samples")
+            elif args.latest:
                 for sample in client.latest_all():
                     on_sample(sample)
             start = time.monotonic()
@@ -106,7 +134,7 @@ def run_listen(args: argparse.Namespace, *, out: IO[str] | None = None) -> int:
                     break
             log.info("listen: %d samples in %.1f s", n, time.monotonic() - start)
     except KeyboardInterrupt:
-        pass
+        return 130
     return 0
 
 

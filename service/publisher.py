@@ -6,7 +6,11 @@ Key layout (v1), under a prefix (default ``suture_strain/<rig_id>/v1``, see :fun
     One sample per processed frame: the ``suture_strain/v1`` record plus ``seq`` (0, 1, 2, ...
     per publisher: a gap means a dropped sample), ``t_capture_ns`` (wall clock, ns, when the frame
     was captured) and ``t_publish_ns`` (wall clock, ns, just before it was handed to Zenoh).
-    UTF-8 JSON, ``Encoding.APPLICATION_JSON``; reliable.
+    UTF-8 JSON, ``Encoding.APPLICATION_JSON``; reliable, congestion control DROP. Published through a
+    zenoh-ext ``AdvancedPublisher``: a cache of the last samples (history for late joiners and recovery of
+    missed samples), sample-miss detection (Zenoh's source sequence number equals ``seq``; a sporadic
+    heartbeat lets subscribers detect a missed last sample) and publisher detection (a liveliness token
+    under ``<prefix>/strain/@adv/pub/...``). Plain subscribers receive the same samples.
 ``<prefix>/status``
     Events (schema ``suture_strain/status/v1``): ``started``, ``tracking_acquired``,
     ``tracking_lost``, ``tare_done``, ``frame_error``, ``source_stalled``, ``source_ended``,
@@ -21,9 +25,12 @@ Key layout (v1), under a prefix (default ``suture_strain/<rig_id>/v1``, see :fun
 ``<prefix>/alive`` (liveliness token)
     Present while the service runs; subscribers discover rigs and notice a dead one.
 
-The frame loop calls :meth:`StrainPublisher.publish`, which only appends to a bounded queue;
-a worker thread serialises and puts. When the queue is full the *oldest* pending strain sample is
-dropped (the newest is the one a surgeon needs) and counted; the count appears in status events.
+Latency: the frame loop calls :meth:`StrainPublisher.publish`, which encodes the record, stamps
+``t_publish_ns`` and puts it *on the calling thread* (measured: a hand-off to a publishing thread waited
+for the GIL, i.e. for the frame loop, 2.6-4.8 ms at p90; ``docs/zenoh.md``). The put never blocks for
+long: congestion control DROP waits at most Zenoh's ``wait_before_drop`` (1 ms by default) when the
+transmission queue is full, and a dropped sample is a gap in ``seq`` that advanced subscribers recover
+from the cache. Status events are rare and must not be lost: a worker thread puts them (BLOCK).
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+import zenoh.ext as zext
 
 from mono_core.errors import InputError
 
@@ -48,7 +56,10 @@ log = logging.getLogger(__name__)
 STRAIN_SCHEMA = "suture_strain/v1"
 STATUS_SCHEMA = "suture_strain/status/v1"
 TARE_SCHEMA = "suture_strain/tare/v1"
-DEFAULT_QUEUE_SIZE = 256
+#: Samples kept for late joiners and recovery when the caller gives no history (10 s at 30 frames/s).
+DEFAULT_HISTORY_SAMPLES = 300
+#: Period of the sporadic heartbeat that lets advanced subscribers detect a missed last sample (s).
+HEARTBEAT_PERIOD_S = 0.5
 _RIG_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 #: Status events the service emits (others may be added; consumers must ignore unknown ones).
@@ -117,9 +128,16 @@ def _clean(value: Any) -> Any:
 
 
 def encode_json(obj: Mapping[str, Any]) -> bytes:
-    """UTF-8 strict JSON (NaN/inf become ``null``) of a mapping."""
-    data = json.loads(json.dumps(obj, default=_json_default))  # numpy -> python first
-    return json.dumps(_clean(data), allow_nan=False, separators=(",", ":")).encode("utf-8")
+    """UTF-8 strict JSON (NaN/inf become ``null``) of a mapping.
+
+    One ``json.dumps`` for the usual record (plain floats, ~30 us); only a mapping holding a non-finite
+    number takes the slower cleaning path (numpy converted first, then NaN/inf replaced).
+    """
+    try:
+        return json.dumps(obj, default=_json_default, allow_nan=False, separators=(",", ":")).encode("utf-8")
+    except ValueError:  # a NaN or inf somewhere
+        data = json.loads(json.dumps(obj, default=_json_default))  # numpy -> python first
+        return json.dumps(_clean(data), allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
 def _finalising(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
@@ -141,7 +159,13 @@ def _finalising(handler: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query
 
 @dataclass(frozen=True)
 class PublisherStats:
-    """Counts of a :class:`StrainPublisher` (samples of the ``strain`` key)."""
+    """Counts of a :class:`StrainPublisher`.
+
+    ``submitted``: strain samples given a ``seq``; ``published``: handed to Zenoh; ``dropped``: whose put
+    failed (a Zenoh error; a sample Zenoh itself drops under congestion is not seen here: subscribers see
+    it as a gap in ``seq``, advanced subscribers recover it from the cache); ``pending``: status events not
+    put yet; ``status_events``: status events queued so far.
+    """
 
     submitted: int
     published: int
@@ -167,12 +191,16 @@ class StrainPublisher:
         ``() -> float | None``: re-zeros the reference and returns the new reference length (mm),
         or ``None`` when the reference will be collected from the next frames. May raise
         (the error is sent to the querier). ``None``: the tare control replies with an error.
-    queue_size : int
-        Bound of the hand-off queue of strain samples.
+    history_samples : int
+        Strain samples the advanced publisher's cache keeps for late joiners and recovery (``serve``
+        passes ``--history-s`` x the source's frame rate); 0: no cache (misses are still detected).
+    heartbeat_s : float
+        Period of the sporadic heartbeat (s) that lets advanced subscribers detect a missed last sample.
 
     Notes
     -----
-    Thread-safe: :meth:`publish` and :meth:`status` may be called from any thread.
+    Thread-safe: :meth:`publish` and :meth:`status` may be called from any thread; samples are put
+    in ``seq`` order (a lock spans the numbering and the put).
     """
 
     def __init__(
@@ -183,19 +211,22 @@ class StrainPublisher:
         rig_id: str | None = None,
         calibration: Mapping[str, Any] | None = None,
         tare_callback: Callable[[], float | None] | None = None,
-        queue_size: int = DEFAULT_QUEUE_SIZE,
+        history_samples: int = DEFAULT_HISTORY_SAMPLES,
+        heartbeat_s: float = HEARTBEAT_PERIOD_S,
     ) -> None:
-        if queue_size < 1:
-            raise InputError(f"queue_size: expected >= 1, got {queue_size!r}")
+        if not isinstance(history_samples, int) or history_samples < 0:
+            raise InputError(f"history_samples: expected an int >= 0, got {history_samples!r}")
+        if not heartbeat_s > 0:
+            raise InputError(f"heartbeat_s: expected > 0, got {heartbeat_s!r}")
         self.key_prefix = key_prefix.strip("/")
         self.rig_id = rig_id
+        self.history_samples = history_samples
         self._session = session
         self._calibration = dict(calibration) if calibration is not None else None
         self._tare_callback = tare_callback
-        self._queue_size = int(queue_size)
 
-        self._cond = threading.Condition()
-        self._strain: collections.deque[tuple[dict[str, Any], int]] = collections.deque()
+        self._lock = threading.Lock()  # strain samples: seq numbering, put, counts
+        self._cond = threading.Condition()  # status events
         self._status: collections.deque[dict[str, Any]] = collections.deque()
         self._closing = False
         self._closed = False
@@ -205,16 +236,22 @@ class StrainPublisher:
         self._dropped = 0
         self._in_flight = 0
         self._latest: bytes | None = None
-        self._latest_lock = threading.Lock()
 
         k = self.key_prefix
-        self._pub_strain = session.declare_publisher(
+        self._pub_strain = zext.declare_advanced_publisher(
+            session,
             f"{k}/strain",
             encoding=zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=zenoh.CongestionControl.DROP,
             reliability=zenoh.Reliability.RELIABLE,
             express=True,
+            cache=zext.CacheConfig(history_samples) if history_samples else None,
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=heartbeat_s),
+            publisher_detection=True,
         )
+        # zenoh-python's AdvancedPublisher has no matching status: a plain publisher declared on the same key,
+        # never put on, tells whether a subscriber (plain or advanced) matches
+        self._matching = session.declare_publisher(f"{k}/strain")
         self._pub_status = session.declare_publisher(
             f"{k}/status",
             encoding=zenoh.Encoding.APPLICATION_JSON,
@@ -226,12 +263,26 @@ class StrainPublisher:
         self._q_calibration = session.declare_queryable(f"{k}/calibration", _finalising(self._on_calibration))
         self._q_tare = session.declare_queryable(f"{k}/control/tare", _finalising(self._on_tare))
         self._token = session.liveliness().declare_token(f"{k}/alive")
-        self._thread = threading.Thread(target=self._run, name=f"zenoh-pub:{k}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"zenoh-status:{k}", daemon=True)
         self._thread.start()
 
     # ----------------------------------------------------------------- frame-loop side
     def publish(self, record: Mapping[str, Any], *, t_capture_ns: int) -> int:
-        """Hand a record to the publishing thread; never blocks.
+        """Put a record on ``<prefix>/strain`` now, on the calling thread (see :meth:`publish_line`).
+
+        Returns
+        -------
+        int
+            The ``seq`` given to the sample.
+        """
+        return self.publish_line(record, t_capture_ns=t_capture_ns)[0]
+
+    def publish_line(self, record: Mapping[str, Any], *, t_capture_ns: int) -> tuple[int, bytes]:
+        """Encode a record, stamp ``t_publish_ns`` and put it, on the calling thread.
+
+        The stamp is spliced into the encoded record just before the put, so that ``t_publish_ns`` is
+        the time the sample was handed to Zenoh. The put waits at most Zenoh's ``wait_before_drop``
+        (congestion control DROP); a put that fails is counted in ``dropped`` and logged.
 
         Parameters
         ----------
@@ -242,27 +293,42 @@ class StrainPublisher:
 
         Returns
         -------
-        int
+        seq : int
             The ``seq`` given to the sample.
+        line : bytes
+            The sample as a JSON object without ``t_publish_ns`` (what ``serve --record`` writes).
+
+        Raises
+        ------
+        InputError
+            After :meth:`close`.
+        TypeError
+            If the record holds a value JSON cannot represent (no ``seq`` is used up then).
         """
         sample = dict(record)
         sample.setdefault("schema", STRAIN_SCHEMA)
-        with self._cond:
+        sample.pop("t_publish_ns", None)
+        with self._lock:
             if self._closing:
                 raise InputError("publish: the publisher is closed")
             seq = self._seq
-            self._seq += 1
             sample["seq"] = seq
             sample["t_capture_ns"] = int(t_capture_ns)
-            if len(self._strain) >= self._queue_size:
-                self._strain.popleft()
+            line = encode_json(sample)
+            self._seq += 1
+            payload = b"".join((line[:-1], b',"t_publish_ns":', str(time.time_ns()).encode(), b"}"))
+            try:
+                self._pub_strain.put(payload)
+            except Exception as exc:  # a failed put must not stop the frame loop
                 self._dropped += 1
-            self._strain.append((sample, seq))
-            self._cond.notify()
-        return seq
+                log.warning("zenoh put on %s/strain failed (seq %d): %s", self.key_prefix, seq, exc)
+            else:
+                self._published += 1
+                self._latest = payload
+        return seq, line
 
     def status(self, event: str, **fields: Any) -> None:
-        """Queue a status event (never dropped, never blocks).
+        """Queue a status event (never dropped, never blocks; a worker thread puts it).
 
         Parameters
         ----------
@@ -290,14 +356,15 @@ class StrainPublisher:
 
     def has_subscriber(self) -> bool:
         """Whether at least one subscriber matches ``<prefix>/strain`` now (Zenoh matching status)."""
-        return bool(self._pub_strain.matching_status.matching)
+        return bool(self._matching.matching_status.matching)
 
     def wait_for_subscriber(self, timeout_s: float, *, stop: threading.Event | None = None,
                             period_s: float = 0.01) -> bool:
         """Wait until a subscriber matches ``<prefix>/strain`` (Zenoh matching status).
 
         Zenoh reports *whether* some subscriber matches, not how many. Once it matches, every
-        sample put afterwards reaches that subscriber (reliable, congestion control BLOCK).
+        sample put afterwards reaches that subscriber (reliable; one that Zenoh drops under congestion
+        is recovered by an advanced subscriber).
 
         Parameters
         ----------
@@ -323,25 +390,25 @@ class StrainPublisher:
     @property
     def stats(self) -> PublisherStats:
         """Current counts."""
+        with self._lock:
+            submitted, published, dropped = self._seq, self._published, self._dropped
         with self._cond:
-            return PublisherStats(
-                submitted=self._seq,
-                published=self._published,
-                dropped=self._dropped,
-                pending=len(self._strain) + self._in_flight,
-                status_events=self._status_seq,
-            )
+            return PublisherStats(submitted=submitted, published=published, dropped=dropped,
+                                  pending=len(self._status) + self._in_flight, status_events=self._status_seq)
 
     def latest(self) -> dict[str, Any] | None:
         """The last published strain sample (as sent), or ``None``."""
-        with self._latest_lock:
-            return None if self._latest is None else json.loads(self._latest)
+        payload = self._latest
+        return None if payload is None else json.loads(payload)
 
     def flush(self, timeout_s: float = 2.0) -> bool:
-        """Wait until everything queued so far has been put; ``True`` if it was within the timeout."""
+        """Wait until every status event queued so far has been put (samples are put at once).
+
+        Returns ``True`` if it was within the timeout.
+        """
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._strain or self._status or self._in_flight:
+            while self._status or self._in_flight:
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._thread.is_alive():
                     return False
@@ -349,31 +416,31 @@ class StrainPublisher:
         return True
 
     def close(self, *, timeout_s: float = 2.0) -> PublisherStats:
-        """Flush (up to ``timeout_s``), stop the thread, undeclare everything. Idempotent.
+        """Flush the status events (up to ``timeout_s``), stop the thread, undeclare everything. Idempotent.
 
         Returns
         -------
         PublisherStats
-            The final counts (``pending`` > 0 means samples were left unsent at the deadline).
+            The final counts (``pending`` > 0 means status events were left unsent at the deadline).
         """
         if self._closed:
             return self.stats
-        with self._cond:
+        with self._lock:
             self._closing = True
-            self._cond.notify_all()
         self.flush(timeout_s)
         with self._cond:
             self._closed = True
             self._cond.notify_all()
         self._thread.join(timeout=max(timeout_s, 0.1))
-        for obj in (self._token, self._q_tare, self._q_calibration, self._q_latest, self._pub_status, self._pub_strain):
+        for obj in (self._token, self._q_tare, self._q_calibration, self._q_latest, self._pub_status,
+                    self._matching, self._pub_strain):
             try:
                 obj.undeclare()
             except zenoh.ZError as exc:  # session already closed: nothing left to undeclare
                 log.debug("undeclare: %s", exc)
         stats = self.stats
         log.info(
-            "publisher %s closed: %d published, %d dropped, %d unsent",
+            "publisher %s closed: %d published, %d dropped, %d status events unsent",
             self.key_prefix,
             stats.published,
             stats.dropped,
@@ -387,48 +454,30 @@ class StrainPublisher:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ----------------------------------------------------------------- worker side
+    # ----------------------------------------------------------------- worker side (status events)
     def _run(self) -> None:
         while True:
             with self._cond:
-                while not (self._strain or self._status or self._closed):
+                while not (self._status or self._closed):
                     self._cond.wait()
-                if self._closed and not (self._strain or self._status):
+                if not self._status:  # closed, nothing left
                     return
-                if self._status:
-                    kind, item = "status", self._status.popleft()
-                    item["dropped_samples"] = self._dropped
-                    item["published_samples"] = self._published
-                else:
-                    kind, item = "strain", self._strain.popleft()[0]
+                item = self._status.popleft()
                 self._in_flight = 1
+            with self._lock:
+                item["dropped_samples"] = self._dropped
+                item["published_samples"] = self._published
             try:
-                if kind == "status":
-                    self._pub_status.put(encode_json(item))
-                else:
-                    item["t_publish_ns"] = time.time_ns()
-                    payload = encode_json(item)
-                    self._pub_strain.put(payload)
-                    with self._latest_lock:
-                        self._latest = payload
+                self._pub_status.put(encode_json(item))
             except Exception as exc:  # a failed put must not kill the thread (and the service)
-                log.warning("zenoh put on %s/%s failed: %s", self.key_prefix, kind, exc)
-                ok = False
-            else:
-                ok = True
+                log.warning("zenoh put on %s/status failed: %s", self.key_prefix, exc)
             with self._cond:
                 self._in_flight = 0
-                if kind == "strain":
-                    if ok:
-                        self._published += 1
-                    else:
-                        self._dropped += 1
                 self._cond.notify_all()
 
     # ----------------------------------------------------------------- queryables
     def _on_latest(self, query: zenoh.Query) -> None:
-        with self._latest_lock:
-            payload = self._latest
+        payload = self._latest
         if payload is None:
             query.reply_err(encode_json({"error": "no sample published yet"}), encoding=zenoh.Encoding.APPLICATION_JSON)
         else:

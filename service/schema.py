@@ -15,6 +15,10 @@ Validation rules (enforced by :class:`StrainRecord` on construction, hence also 
 - every number is finite (JSON has no NaN); lengths are > 0, sigmas and residuals >= 0;
 - ``markers_mm`` is a list of ``[x, y, z]`` (mm, left camera frame), ``markers_px*`` lists of ``[x, y]``
   (px, each view's own coordinates), all ordered along the suture;
+- ``seq``, ``t_capture_ns``, ``t_publish_ns`` (added by the Zenoh publisher) are ints >= 0;
+- ``received`` (added by a subscriber, e.g. ``suture-strain listen --format json``: where and when the
+  sample was received) is an object with ``key`` (the Zenoh key, a non-empty string), ``t_receive_ns``
+  (wall clock, an int >= 0) and optionally ``rig_id`` (a string or null), nothing else;
 - unknown fields are rejected (a new field means a new schema version).
 
 Every violation raises :class:`mono_core.errors.InputError` naming the field and the bad value.
@@ -56,6 +60,7 @@ _NON_NEGATIVE = frozenset({"strain_sigma", "residual_px"})
 _POINT_FIELDS = {"markers_mm": 3, "markers_px": 2, "markers_px_left": 2, "markers_px_right": 2}
 _OK_ONLY = ("strain", "strain_sigma", "segment_strains")
 _ZENOH_INT_FIELDS = ("seq", "t_capture_ns", "t_publish_ns")
+_RECEIVED_KEYS = frozenset({"key", "rig_id", "t_receive_ns"})
 
 
 def _is_int(value: Any) -> bool:
@@ -74,6 +79,25 @@ def _float(name: str, value: Any) -> float:
     if not math.isfinite(out):
         raise InputError(f"record field {name!r}: expected a finite number, got {value!r}")
     return out
+
+
+def _received(value: Any) -> dict[str, Any]:
+    """Validate the ``received`` field (see the module docstring); a plain dict."""
+    if not isinstance(value, Mapping):
+        raise InputError(f"record field 'received': expected an object, got {value!r}")
+    unknown = sorted(set(value) - _RECEIVED_KEYS)
+    if unknown:
+        raise InputError(f"record field 'received.{unknown[0]}': unknown in schema {SCHEMA}")
+    key = value.get("key")
+    if not isinstance(key, str) or not key:
+        raise InputError(f"record field 'received.key': expected a non-empty string, got {key!r}")
+    t_ns = value.get("t_receive_ns")
+    if not _is_int(t_ns) or t_ns < 0:
+        raise InputError(f"record field 'received.t_receive_ns': expected an int >= 0, got {t_ns!r}")
+    rig_id = value.get("rig_id")
+    if rig_id is not None and not isinstance(rig_id, str):
+        raise InputError(f"record field 'received.rig_id': expected a string or null, got {rig_id!r}")
+    return {"key": key, "rig_id": rig_id, "t_receive_ns": int(t_ns)}
 
 
 def _points(name: str, value: Any, dim: int) -> tuple[tuple[float, ...], ...]:
@@ -131,6 +155,8 @@ class StrainRecord:
         RMS reprojection residual of the triangulated markers (px).
     seq, t_capture_ns, t_publish_ns : int or None
         Added by the Zenoh publisher only (sequence number, capture and publish wall-clock times in ns).
+    received : dict or None
+        Added by a subscriber only: ``{"key": str, "rig_id": str | None, "t_receive_ns": int}``.
     """
 
     frame: int
@@ -154,6 +180,7 @@ class StrainRecord:
     seq: int | None = None
     t_capture_ns: int | None = None
     t_publish_ns: int | None = None
+    received: Mapping[str, Any] | None = None
     schema: str = SCHEMA
 
     def __post_init__(self) -> None:
@@ -196,6 +223,8 @@ class StrainRecord:
                 if not _is_int(value) or value < 0:
                     raise InputError(f"record field {name!r}: expected an int >= 0, got {value!r}")
                 set_(name, int(value))
+        if self.received is not None:
+            set_("received", _received(self.received))
         if self.status == "ok":
             if self.strain is None:
                 raise InputError("record field 'strain': status is 'ok' but strain is null")
@@ -209,15 +238,17 @@ class StrainRecord:
     def to_dict(self) -> dict[str, Any]:
         """The record as a JSON-ready dict (lists, floats, ``None``).
 
-        The Zenoh-only fields (``seq``, ``t_capture_ns``, ``t_publish_ns``) appear only when set.
+        The Zenoh-only fields (``seq``, ``t_capture_ns``, ``t_publish_ns``, ``received``) appear only when set.
         """
         out: dict[str, Any] = {"schema": self.schema}
         for f in dataclasses.fields(self):
             if f.name == "schema":
                 continue
             value = getattr(self, f.name)
-            if f.name in _ZENOH_INT_FIELDS and value is None:
+            if (f.name in _ZENOH_INT_FIELDS or f.name == "received") and value is None:
                 continue
+            if f.name == "received":
+                value = dict(value)
             if f.name in _POINT_FIELDS and value is not None:
                 value = [list(p) for p in value]
             elif f.name == "segment_strains" and value is not None:

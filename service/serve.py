@@ -1,9 +1,14 @@
 """``suture-strain serve``: measure from a stereo source and publish over Zenoh, surviving faults.
 
 The frame loop (:func:`serve_frames`) runs in the calling thread; frames are read by a reader thread
-(so a camera that hangs cannot freeze the loop or the shutdown), records go to ``--record`` (flushed per
-frame: measured samples are never lost) and to a :class:`service.publisher.StrainPublisher` (a bounded
-hand-off to a publishing thread: the loop never waits on the network).
+(so a camera that hangs cannot freeze the loop or the shutdown), each record is published at once by the
+frame loop itself through a :class:`service.publisher.StrainPublisher` (an advanced publisher with a
+history cache; the put never waits on the network for more than Zenoh's ``wait_before_drop``), then
+written to ``--record`` (flushed per frame: measured samples are never lost).
+
+Latency (``docs/zenoh.md``, ``bench/bench_latency.py``): the reader decodes the next frame only once the
+current one is published (or after a frame period at most), because a decode running on the other core
+while the frame loop put its sample delayed the put by 2-5 ms on a loaded 2-core machine.
 
 ``--wait-subscriber`` holds the first frame until a subscriber matches ``<prefix>/strain`` (Zenoh
 matching status; at most ``--wait-timeout-s``, then ``no_subscriber`` and the run goes on): a
@@ -16,7 +21,9 @@ or wrong-size frame of a run), ``source_stalled`` (no frame for ``--stall-timeou
 ``error``, the loop goes on), ``dropped`` (samples dropped by the hand-off so far), ``stopped``.
 
 SIGINT / SIGTERM stop the loop after the current frame: the status ``stopped`` is published, files are
-flushed and closed, the session is closed, exit code 0. A second signal aborts waiting for the reader.
+flushed and closed, the session is closed, exit code 130 (as ``measure``). A second signal aborts waiting
+for the reader. A failed start (the listen port taken, no router within ``--connect-timeout-s``) exits
+with 2 and leaves an existing ``--record`` file untouched: it is opened only once the session is up.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import os
 import queue
 import signal
 import threading
@@ -37,12 +46,13 @@ from typing import Any
 import zenoh
 
 from mono_core.errors import InputError, SutureStrainError
+from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
-from service.publisher import StrainPublisher, key_prefix_for
+from service.publisher import DEFAULT_HISTORY_SAMPLES, StrainPublisher, key_prefix_for
 from service.sources import put_until_stopped
 from service.warmup import warm_up
-from service.zenoh_config import DEFAULT_LISTEN, add_zenoh_arguments, config_from_args
+from service.zenoh_config import DEFAULT_LISTEN, _get, add_zenoh_arguments, config_from_args, seconds_or_forever
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +62,12 @@ DEFAULT_STALL_TIMEOUT_S = 2.0
 TARE_TIMEOUT_S = 3.0
 #: Seconds ``--wait-subscriber`` waits for a subscriber before starting anyway.
 DEFAULT_WAIT_TIMEOUT_S = 30.0
+#: Seconds ``serve --connect`` waits for its router at start (client mode) before giving up.
+DEFAULT_CONNECT_TIMEOUT_S = 10.0
+#: Seconds of strain samples the advanced publisher keeps for late joiners and recovery.
+DEFAULT_HISTORY_S = 10.0
+#: Exit code of a run stopped by SIGINT / SIGTERM (everything measured so far is recorded).
+EXIT_INTERRUPTED = 130
 _DROPPED_REPORT_PERIOD_S = 1.0
 
 
@@ -83,10 +99,22 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="rig name in the keys suture_strain/<NAME>/v1/... (letters, digits, _ . -)")
     p.add_argument("--key-prefix", metavar="P", help="replace the key prefix suture_strain/<NAME>/v1")
     add_zenoh_arguments(p)
+    p.add_argument("--connect-timeout-s", type=seconds_or_forever, default=DEFAULT_CONNECT_TIMEOUT_S, metavar="S",
+                   help="with --connect (client of a router): how long to wait for the router at start before "
+                        "exiting with 2 (s; -1 waits forever; default %(default)s). Once connected, a restarted "
+                        "router is reconnected to without limit")
+    p.add_argument("--history-s", type=_non_negative_float, default=DEFAULT_HISTORY_S, metavar="S",
+                   help="seconds of strain samples kept for late joiners and for subscribers that missed some "
+                        "(zenoh-ext advanced publisher cache, at the source's frame rate; 0: none; "
+                        "default %(default)s)")
     p.add_argument("--realtime", action="store_true", help="pace file sources at their frame rate")
     p.add_argument("--fps", type=_positive_float, default=None,
                    help="frame rate of image globs / videos without one (frames/s)")
-    p.add_argument("--record", metavar="FILE.jsonl", help="also write every record here (flushed per frame)")
+    from service.cli import _suffix  # the same rule as measure --out
+
+    p.add_argument("--record", metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson"),
+                   help="also write every record here (flushed per frame; opened, and an existing file replaced, "
+                        "only once the Zenoh session is up)")
     p.add_argument("--tare-frames", type=_positive_int, default=None,
                    help="number of ok frames averaged for the reference length")
     p.add_argument("--reference-length-mm", type=_positive_float, default=None,
@@ -100,8 +128,6 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="hold the first frame until a subscriber matches <prefix>/strain (so that it gets every sample)")
     p.add_argument("--wait-timeout-s", type=_positive_float, default=DEFAULT_WAIT_TIMEOUT_S,
                    help="with --wait-subscriber: start anyway after this many seconds (default %(default)s s)")
-    p.add_argument("--queue-size", type=_positive_int, default=256,
-                   help="bound of the publishing hand-off queue (samples); the oldest is dropped when full")
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -116,14 +142,49 @@ def _error_record(frame: Any, reason: str) -> Any:
     return StrainRecord(frame=int(frame.index), t_s=float(frame.t_s), status="error", reason=reason)
 
 
+def check_record_path(path: str | Path, inputs: Iterable[str | None] = ()) -> None:
+    """Refuse a ``--record`` path that cannot be written, without creating or truncating anything.
+
+    Parameters
+    ----------
+    path : str or Path
+        The record file.
+    inputs : iterable of str or None
+        The source paths (a record must not overwrite its own input).
+
+    Raises
+    ------
+    InputError
+        Naming the path and the problem (a directory, an input source, not writable).
+    """
+    # a minimal check of serve's own (a shared check/replace helper for output files is to replace it)
+    text = str(path)
+    target = Path(text)
+    if target.is_dir():
+        raise InputError(f"--record {text!r} is a directory")
+    real = os.path.realpath(text)
+    for src in inputs:
+        if src and os.path.exists(src) and os.path.realpath(src) == real:
+            raise InputError(f"--record {text!r} is also an input source: refusing to overwrite it")
+    if target.exists():
+        if not os.access(text, os.W_OK):
+            raise InputError(f"--record {text!r}: cannot be written (permission denied)")
+        return
+    parent = Path(os.path.abspath(text)).parent
+    while not parent.exists():  # the directories are created when the record is opened
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"--record {text!r}: cannot be created ({str(parent)!r} is not a writable directory)")
+
+
 class _JsonlRecorder:
-    """One JSON object per line, flushed per record (accepts records or dicts)."""
+    """One JSON object per line, flushed per record (accepts records, dicts or encoded lines)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = str(path)
         try:
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
+            self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise InputError(f"--record {self.path!r}: cannot be written ({exc.strerror})") from None
         self.count = 0
@@ -131,7 +192,11 @@ class _JsonlRecorder:
     def write(self, data: Mapping[str, Any]) -> None:
         from service.publisher import encode_json
 
-        self._f.write(encode_json(data).decode("utf-8") + "\n")
+        self.write_line(encode_json(data))
+
+    def write_line(self, line: bytes) -> None:
+        """Write one encoded JSON object (no newline) and flush."""
+        self._f.write(line + b"\n")
         self._f.flush()
         self.count += 1
 
@@ -184,12 +249,37 @@ class _TareBridge:
 
 
 _END = object()
+#: Seconds the reader waits for the frame loop to publish the previous frame before reading the next one.
+_GATE_TIMEOUT_S = 0.05
 
 
-def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live: bool) -> None:
-    """Feed frames into ``out`` (drop the oldest when ``live`` and full); ``_END`` at the end."""
+def _gated(frames: Iterable[Any], gate: threading.Event | None, stop: threading.Event) -> Iterable[Any]:
+    """``frames``, each next one read only once ``gate`` is set (the previous frame was published).
+
+    The wait is bounded (:data:`_GATE_TIMEOUT_S`): a frame loop slower than the source does not hold the
+    reader back for longer than that (a live camera keeps delivering its newest frame).
+    """
+    it = iter(frames)
+    while not stop.is_set():
+        if gate is not None:
+            gate.wait(timeout=_GATE_TIMEOUT_S)
+            gate.clear()
+        try:
+            frame = next(it)
+        except StopIteration:
+            return
+        yield frame
+
+
+def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live: bool,
+            gate: threading.Event | None = None) -> None:
+    """Feed frames into ``out`` (drop the oldest when ``live`` and full); ``_END`` at the end.
+
+    With ``gate``, the next frame is read (decoded) only once the frame loop set it, after publishing the
+    previous one (see the module docstring), or after :data:`_GATE_TIMEOUT_S`.
+    """
     try:
-        for frame in frames:
+        for frame in _gated(frames, gate, stop):
             while not stop.is_set():
                 try:
                     out.put(frame, timeout=0.1)
@@ -259,7 +349,10 @@ def serve_frames(
     publisher._tare_callback = bridge.request  # noqa: SLF001 - the loop owns the pipeline
     inbox: queue.Queue = queue.Queue(maxsize=2)
     reader_stop = threading.Event()
-    reader = threading.Thread(target=_reader, args=(frames, inbox, reader_stop, live), name="frame-reader", daemon=True)
+    gate = threading.Event()  # set after each published frame: the reader decodes the next one then
+    gate.set()
+    reader = threading.Thread(target=_reader, args=(frames, inbox, reader_stop, live, gate), name="frame-reader",
+                              daemon=True)
 
     n = n_ok = n_err = 0
     was_ok: bool | None = None
@@ -301,6 +394,7 @@ def serve_frames(
                 break
             if isinstance(item, tuple) and item and item[0] == "__source_failed__":
                 end_reason = item[1]
+                gate.set()
                 continue
             frame = item
             last_frame_t = time.monotonic()
@@ -339,9 +433,10 @@ def serve_frames(
             if ref is not None and ref != ref_seen:
                 publisher.status("tare_done", frame=int(frame.index), reference_length_mm=ref)
             ref_seen = ref if ref is not None else ref_seen
-            seq = publisher.publish(data, t_capture_ns=int(frame.t_capture_ns))
+            _seq, line = publisher.publish_line(data, t_capture_ns=int(frame.t_capture_ns))
+            gate.set()  # published: the reader may decode the next frame now
             if recorder is not None:
-                recorder.write({**data, "seq": seq, "t_capture_ns": int(frame.t_capture_ns)})
+                recorder.write_line(line)  # the sample as published, without t_publish_ns
             now = time.monotonic()
             if now - last_drop_report[0] > _DROPPED_REPORT_PERIOD_S:
                 dropped = publisher.stats.dropped
@@ -399,27 +494,39 @@ def run_service(
     calibration: Mapping[str, Any] | None = None,
     record_path: str | Path | None = None,
     stop: threading.Event | None = None,
-    queue_size: int = 256,
+    history_samples: int = DEFAULT_HISTORY_SAMPLES,
+    connect_timeout_s: float | None = None,
     **loop_options: Any,
 ) -> ServeSummary:
     """Open the session, publish, run :func:`serve_frames`, then shut everything down cleanly.
 
     Status ``stopped`` is always published last (with the summary), the record file is closed and
-    the session is closed, also when the loop raises.
+    the session is closed, also when the loop raises. The record file is opened (an existing one
+    replaced) only once the session is open: a failed start leaves it as it was.
+
+    Parameters
+    ----------
+    history_samples : int
+        Strain samples kept by the advanced publisher's cache (:class:`StrainPublisher`).
+    connect_timeout_s : float, optional
+        The connect timeout ``conf`` was built with (only used in the error message).
+    **loop_options
+        Passed to :func:`serve_frames`.
 
     Raises
     ------
     InputError
-        When the Zenoh session cannot be opened (e.g. the listen port is taken).
+        When the Zenoh session cannot be opened (the listen port is taken, no router answered).
     """
-    recorder = _JsonlRecorder(record_path) if record_path else None
+    recorder = None
     try:
-        session = _open_session(conf, stop)
+        session = _open_session(conf, stop, connect_timeout_s=connect_timeout_s)
         if session is None:  # stopped while waiting for a router
             return ServeSummary(0, 0, 0, 0, 0, 0, "stopped", "stopped before the Zenoh session was open")
         try:
+            recorder = _JsonlRecorder(record_path) if record_path else None
             publisher = StrainPublisher(session, key_prefix, rig_id=rig_id, calibration=calibration,
-                                        queue_size=queue_size)
+                                        history_samples=history_samples)
             # the kernels before the first frame (with the session already open: peers can connect meanwhile)
             warm_up(stereo=bool(getattr(frames, "stereo", True)))
             summary = None
@@ -441,15 +548,17 @@ def run_service(
     return ServeSummary(**{**summary.__dict__, "published": stats.published, "dropped": stats.dropped})
 
 
-def _open_session(conf: zenoh.Config, stop: threading.Event | None) -> zenoh.Session | None:
+def _open_session(conf: zenoh.Config, stop: threading.Event | None, *,
+                  connect_timeout_s: float | None = None) -> zenoh.Session | None:
     """Open a session in a helper thread so that a signal can interrupt waiting for a router.
 
-    Returns ``None`` when ``stop`` was set first.
+    Returns ``None`` when ``stop`` was set first. In client mode Zenoh itself bounds the wait for the
+    router (``connect/timeout_ms``, from ``--connect-timeout-s``).
 
     Raises
     ------
     InputError
-        When Zenoh refuses the configuration (e.g. the listen port is taken).
+        When Zenoh refuses the configuration (the listen port is taken) or no router answered in time.
     """
     box: dict[str, Any] = {}
 
@@ -471,7 +580,13 @@ def _open_session(conf: zenoh.Config, stop: threading.Event | None) -> zenoh.Ses
             warned = True
             log.info("waiting for the Zenoh router (connect endpoints)...")
     if "error" in box:
-        raise InputError(f"cannot open the Zenoh session (listen/connect endpoints): {box['error']}") from None
+        error = str(box["error"]).split(" at /", 1)[0]  # Zenoh appends its source location
+        connect = _get(conf, "connect/endpoints") or []
+        if "Unable to connect" in error and connect:
+            waited = "" if connect_timeout_s is None else f" within {connect_timeout_s:g} s"
+            raise InputError(f"no Zenoh router answered at {', '.join(connect)}{waited} (--connect; raise "
+                             f"--connect-timeout-s, -1 waits forever): {error}") from None
+        raise InputError(f"cannot open the Zenoh session (listen/connect endpoints): {error}") from None
     return box["session"]
 
 
@@ -490,16 +605,25 @@ def load_calibration_summary(rigdir: str | Path) -> dict[str, Any] | None:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    """Run ``suture-strain serve`` from parsed arguments; returns the exit code (0 on a clean stop)."""
+    """Run ``suture-strain serve`` from parsed arguments.
+
+    Returns
+    -------
+    int
+        0 when the source ended, :data:`EXIT_INTERRUPTED` (130) when a signal stopped it.
+    """
     from service.pipeline import pipeline_from_args
     from service.sources import open_source
     from stereo.rig import Rig
 
     key_prefix = key_prefix_for(args.rig_id, args.key_prefix)
-    # as a client of a router: wait for it (interruptible, see _open_session), then reconnect on restarts
-    conf = config_from_args(args, default_listen=DEFAULT_LISTEN, connect_timeout_s=-1)
+    # as a client of a router: wait for it at most --connect-timeout-s (interruptible, see _open_session),
+    # then reconnect on restarts without limit
+    conf = config_from_args(args, default_listen=DEFAULT_LISTEN, connect_timeout_s=args.connect_timeout_s)
     if (args.right is not None) != (args.left is not None):
         raise InputError("--left and --right go together")
+    if args.record:
+        check_record_path(args.record, (args.left, args.right, args.sbs))
     rig = Rig.load(args.rig)
     calibration = load_calibration_summary(args.rig) or {}
     calibration.setdefault("rig_id", args.rig_id)
@@ -515,22 +639,23 @@ def run_serve(args: argparse.Namespace) -> int:
         raise
     stop = threading.Event()
     restore = install_signal_handlers(stop)
-    log.info("serving %s as %s", source.describe(), key_prefix)
+    history_samples = math.ceil(args.history_s * float(source.fps)) if args.history_s > 0 else 0
+    log.info("serving %s as %s (history %d samples)", source.describe(), key_prefix, history_samples)
     try:
         with source:
             summary = run_service(
                 source, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id,
-                calibration=calibration, record_path=args.record, stop=stop, queue_size=args.queue_size,
-                stall_timeout_s=args.stall_timeout_s, live=source.live,
+                calibration=calibration, record_path=args.record, stop=stop, history_samples=history_samples,
+                connect_timeout_s=args.connect_timeout_s, stall_timeout_s=args.stall_timeout_s, live=source.live,
                 wait_subscriber_s=args.wait_timeout_s if args.wait_subscriber else None,
                 source_end_reason=lambda: source.end_reason,
                 started_info={"source": source.describe(), "key_prefix": key_prefix})
     except KeyboardInterrupt:
         log.warning("interrupted twice: exiting")
-        return 0
+        return EXIT_INTERRUPTED
     finally:
         restore()
     log.info("%s: %d frames (%d ok, %d error), %d published, %d dropped%s", summary.end, summary.frames,
              summary.frames_ok, summary.frames_error, summary.published, summary.dropped,
              f"; {summary.end_reason}" if summary.end_reason else "")
-    return 0
+    return EXIT_INTERRUPTED if stop.is_set() else 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,23 @@ def endpoint(value: str) -> str:
             f"bad Zenoh endpoint {value!r}: expected <protocol>/<address>, protocol one of {_PROTOCOLS}"
         )
     return value
+
+
+def seconds_or_forever(text: str) -> float:
+    """A timeout for argparse: a finite number of seconds > 0, or ``-1`` (wait forever).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        For anything else (0, other negative numbers, inf, NaN, not a number).
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0 or -1 (forever), got {text!r}") from None
+    if value == -1 or (math.isfinite(value) and value > 0):
+        return value
+    raise argparse.ArgumentTypeError(f"expected seconds > 0 or -1 (forever), got {text!r}")
 
 
 def _get(conf: zenoh.Config, key: str) -> Any:

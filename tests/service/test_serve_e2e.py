@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 RIG_ID = "e2e"
 #: Keys of a received sample that its record line does not have (or has as null).
-_TRANSPORT_KEYS = ("t_publish_ns", "t_receive_ns", "rig_id")
+_TRANSPORT_KEYS = ("t_publish_ns", "t_receive_ns", "rig_id", "received")
 
 
 def free_port() -> int:
@@ -146,8 +146,10 @@ def test_every_sample_of_a_300_frame_file_reaches_a_listener_there_from_the_star
     assert [s["seq"] for s in samples] == list(range(300))
     assert [s["frame"] for s in samples] == list(range(300))
     assert [r["seq"] for r in records] == list(range(300))
-    assert all(s["rig_id"] == RIG_ID and s["t_capture_ns"] <= s["t_publish_ns"] <= s["t_receive_ns"]
-               for s in samples)
+    assert all(s["received"]["rig_id"] == RIG_ID and s["received"]["key"] == f"suture_strain/{RIG_ID}/v1/strain"
+               and s["t_capture_ns"] <= s["t_publish_ns"] <= s["received"]["t_receive_ns"] for s in samples)
+    # listen --format json prints records the project's own validator accepts (it used to add unknown fields)
+    assert [StrainRecord.from_dict(s).seq for s in samples] == list(range(300))
     assert all(same_as_record(s, r) for s, r in zip(samples, records, strict=True))
     assert "300 frames" in log_of(tmp_path, "serve") and "300 published, 0 dropped" in log_of(tmp_path, "serve")
 
@@ -186,25 +188,26 @@ def test_two_serve_processes_through_a_router_one_wildcard_listen(clip_png, tmp_
             assert finished(b, 60, tmp_path, "serveB") == 0, log_of(tmp_path, "serveB")
             assert finished(listener, 30, tmp_path, "listen") == 0, log_of(tmp_path, "listen")
     samples = read_jsonl(tmp_path / "listen.out")
-    assert sorted({s["rig_id"] for s in samples}) == ["rigA", "rigB"]
+    assert sorted({s["received"]["rig_id"] for s in samples}) == ["rigA", "rigB"]
     for rig_id, path in recs.items():
-        mine = [s for s in samples if s["rig_id"] == rig_id]
+        mine = [s for s in samples if s["received"]["rig_id"] == rig_id]
         assert [s["seq"] for s in mine] == list(range(n)), rig_id  # per rig: all, in order
         assert all(same_as_record(s, r) for s, r in zip(mine, read_jsonl(path), strict=True))
 
 
 # ------------------------------------------------------------------------------------------ 3
 def test_a_subscriber_that_leaves_and_comes_back_after_a_router_restart(clip300, tmp_path):
-    """``serve --connect`` to a router. The subscriber leaves, the router goes down and comes back: serve
-    keeps measuring and recording all along, reconnects, the returning subscriber gets samples again (seq
-    continuous), ``latest`` answers; SIGTERM then stops the real pipeline cleanly."""
+    """``serve --connect`` to a router. A plain subscriber leaves, the router goes down and comes back: serve
+    keeps measuring and recording all along, reconnects; the returning subscriber (with history, the default)
+    gets every sample from seq 0 once, including those measured while nobody listened, then the live ones;
+    ``latest`` answers; SIGTERM then stops the real pipeline cleanly (exit 130)."""
     ep, rec = loopback(), tmp_path / "rec.jsonl"
     first, second, status = [], [], []
     router = zenoh.open(build_config(mode="router", listen=[ep]))
     try:
         with cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
                  "--rig-id", RIG_ID, "--connect", ep, "--record", str(rec), "--realtime") as server:
-            with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
+            with StrainClient(RIG_ID, [ep], connect_timeout_s=10, history=False) as c:  # plain: live only
                 c.subscribe(first.append)
                 assert wait_until(lambda: len(first) >= 10, 30), log_of(tmp_path, "serve")
             router.close()  # the subscriber has left, then the router goes down
@@ -214,10 +217,11 @@ def test_a_subscriber_that_leaves_and_comes_back_after_a_router_restart(clip300,
             with StrainClient(RIG_ID, [ep], connect_timeout_s=10) as c:
                 c.subscribe(status.append, topic="status")
                 c.subscribe(second.append)
-                assert wait_until(lambda: len(second) >= 10, 20), "serve did not reconnect to the restarted router"
+                assert wait_until(lambda: len(second) >= left_at + 30, 20), \
+                    "serve did not reconnect to the restarted router"
                 latest = c.latest(timeout_s=5)
                 server.send_signal(signal.SIGTERM)
-                assert finished(server, 10, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+                assert finished(server, 10, tmp_path, "serve") == 130, log_of(tmp_path, "serve")
                 assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
     finally:
         router.close()
@@ -227,10 +231,10 @@ def test_a_subscriber_that_leaves_and_comes_back_after_a_router_restart(clip300,
     assert [r["frame"] for r in records] == list(range(n)) and n < 300  # stopped by the signal
     seq1, seq2 = [s["seq"] for s in first], [s["seq"] for s in second]
     assert seq1 == list(range(seq1[0], seq1[0] + len(seq1)))  # no gap while subscribed
-    assert seq2 == list(range(seq2[0], seq2[-1] + 1))
-    assert seq2[0] >= left_at + 20 > seq1[-1]  # measured (and recorded) while nobody listened
+    assert seq1[-1] < left_at  # the plain subscriber left before the router went down
+    assert seq2 == list(range(len(seq2))) and len(seq2) >= left_at + 30  # history: all, once, in order
     assert all(same_as_record(s, records[s["seq"]]) for s in first + second)
-    assert latest is not None and latest["rig_id"] == RIG_ID and seq2[0] <= latest["seq"] < n
+    assert latest is not None and latest["rig_id"] == RIG_ID and left_at + 20 <= latest["seq"] < n
     assert same_as_record(latest, records[latest["seq"]])
     stopped = next(e for e in status if e["event"] == "stopped")
     assert (stopped["frames"], stopped["end"], stopped["published_samples"], stopped["dropped_samples"]) == \
@@ -251,7 +255,7 @@ def test_sigint_stops_a_real_serve_cleanly(clip300, tmp_path):
             tare = c.tare(timeout_s=5)  # the real pipeline re-zeros on the frame-loop thread
             t_signal = time.monotonic()
             server.send_signal(signal.SIGINT)
-            assert finished(server, 10, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+            assert finished(server, 10, tmp_path, "serve") == 130, log_of(tmp_path, "serve")  # as README says
             t_exit = time.monotonic() - t_signal
             assert wait_until(lambda: any(e["event"] == "stopped" for e in status), 5)
     records = read_jsonl(rec)
@@ -337,12 +341,66 @@ def test_source_ended_comes_after_the_last_sample_of_the_source():
 
     th = threading.Thread(target=watch)
     th.start()
-    # a hand-off that holds every sample: this test is about the order of the events, not about throughput
-    # (with the default 256, a loaded machine legitimately drops some of the 500 instant samples)
     summary = run_service((_Frame(i) for i in range(n)), _InstantPipeline(), conf=build_config(listen=[ep]),
-                          key_prefix=key_prefix_for(RIG_ID), rig_id=RIG_ID, wait_subscriber_s=10.0,
-                          queue_size=n + 8)
+                          key_prefix=key_prefix_for(RIG_ID), rig_id=RIG_ID, wait_subscriber_s=10.0)
     th.join(25)
     assert done.is_set() and summary.published == n
     ended = next(e for e in status if e["event"] == "source_ended")
     assert ended["frames"] == ended["published_samples"] == n
+
+
+# ------------------------------------------------------------------------------------------ failed starts
+EXISTING = '{"schema": "suture_strain/v1", "frame": 0, "t_s": 0.0, "status": "lost", "reason": "earlier run"}\n'
+
+
+def test_a_failed_start_leaves_an_existing_record_untouched(clip_png, tmp_path):
+    """The listen port is taken: serve exits with 2 naming the problem, and the record of an earlier run is
+    still there (it used to be truncated to 0 bytes before the session was opened)."""
+    rec = tmp_path / "existing.jsonl"
+    rec.write_text(EXISTING)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        ep = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        with cli(tmp_path, "serve", "serve", *png_args(clip_png), "--rig-id", RIG_ID, "--listen", ep,
+                 "--record", str(rec)) as server:
+            assert finished(server, 60, tmp_path, "serve") == 2, log_of(tmp_path, "serve")
+    err = log_of(tmp_path, "serve")
+    assert "cannot open the Zenoh session" in err and "Address already in use" in err and "Traceback" not in err
+    assert rec.read_text() == EXISTING
+
+
+def test_serve_gives_up_on_a_missing_router_after_the_connect_timeout(clip_png, tmp_path):
+    """``serve --connect`` with no router used to wait forever: now at most --connect-timeout-s, then exit 2
+    with a message naming the endpoint and the option; the record of an earlier run is untouched."""
+    ep, rec = loopback(), tmp_path / "existing.jsonl"  # a free port: nobody listens there
+    rec.write_text(EXISTING)
+    t0 = time.monotonic()
+    with cli(tmp_path, "serve", "serve", *png_args(clip_png), "--rig-id", RIG_ID, "--connect", ep,
+             "--connect-timeout-s", "2", "--record", str(rec)) as server:
+        assert finished(server, 60, tmp_path, "serve") == 2, log_of(tmp_path, "serve")
+    assert time.monotonic() - t0 >= 2.0
+    err = log_of(tmp_path, "serve")
+    assert f"no Zenoh router answered at {ep} within 2 s" in err and "--connect-timeout-s" in err, err
+    assert "Traceback" not in err and rec.read_text() == EXISTING
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--record", "out.txt"], "expected a file name ending in .jsonl or .json or .ndjson"),  # as measure --out
+    (["--connect-timeout-s", "0"], "expected seconds > 0 or -1 (forever)"),
+    (["--history-s", "-1"], "expected a finite number >= 0"),
+])
+def test_serve_refuses_bad_options_with_exit_2(clip_png, tmp_path, args, message):
+    with cli(tmp_path, "serve", "serve", *png_args(clip_png), "--rig-id", RIG_ID, *args) as server:
+        assert finished(server, 60, tmp_path, "serve") == 2
+    assert message in log_of(tmp_path, "serve")
+
+
+def test_serve_refuses_to_record_over_its_own_input(clip_png, tmp_path):
+    video = tmp_path / "in.jsonl"  # a source named like a record: never overwritten
+    video.write_bytes((clip_png["left"] / "000000.png").read_bytes())
+    with cli(tmp_path, "serve", "serve", "--rig", str(clip_png["rig"]), "--left", str(video), "--right",
+             str(clip_png["right"] / "*.png"), "--rig-id", RIG_ID, "--record", str(video)) as server:
+        code = finished(server, 60, tmp_path, "serve")
+    assert code == 2 and "is also an input source" in log_of(tmp_path, "serve")
+    assert video.read_bytes() == (clip_png["left"] / "000000.png").read_bytes()

@@ -128,31 +128,30 @@ def test_300_samples_all_arrive_in_order_with_timestamps(endpoint_):
     assert [s["event"] for s in status] == ["started"]
 
 
-def test_full_queue_drops_oldest_never_blocks_and_counts(endpoint_):
+def test_publish_stamps_and_puts_on_the_calling_thread(endpoint_):
+    """No hand-off to a publishing thread (which waited for the GIL, i.e. for the frame loop): each sample
+    is stamped and put before ``publish`` returns, so its ``t_publish_ns`` lies within the call; a burst
+    of 2000 is neither queued nor dropped."""
+    n = 2000
+    calls = []
     with zenoh.open(build_config(listen=[endpoint_])) as session:
-        pub = StrainPublisher(session, key_prefix_for("rig1"), rig_id="rig1", queue_size=4)
-        with StrainClient("rig1", [endpoint_]) as client:
+        pub = StrainPublisher(session, key_prefix_for("rig1"), rig_id="rig1")
+        with StrainClient("rig1", [endpoint_], history=False) as client:
             got: list[dict] = []
-            status: list[dict] = []
             client.subscribe(got.append)
-            client.subscribe(status.append, topic="status")
-            assert wait_until(lambda: client.alive_rigs() == ["rig1"])
-            t0 = time.perf_counter()
-            for i in range(2000):
-                pub.publish(record(i), t_capture_ns=time.time_ns())
-            per_call_s = (time.perf_counter() - t0) / 2000
-            assert pub.flush(5.0)
-            pub.status("stopped")
-            assert pub.flush(5.0)
-            assert wait_until(lambda: len(status) == 1)
-            assert wait_until(lambda: len(got) >= pub.stats.published)
+            assert wait_until(pub.has_subscriber)
+            for i in range(n):
+                t0 = time.time_ns()
+                seq = pub.publish(record(i), t_capture_ns=t0)
+                calls.append((seq, t0, time.time_ns()))
+            assert pub.stats.pending == 0  # nothing left to hand over
+            assert wait_until(lambda: len(got) >= n, 10.0)
             stats = pub.close()
-    assert per_call_s < 200e-6  # a hand-off, not a network call
-    assert stats.dropped > 0 and stats.published + stats.dropped == 2000
-    seqs = [g["seq"] for g in got]
-    assert len(seqs) == stats.published and seqs == sorted(set(seqs))
-    assert seqs[-1] == 1999  # the newest sample is never the one dropped
-    assert status[0]["dropped_samples"] == stats.dropped
+    assert stats.dropped == 0 and stats.published == stats.submitted == n
+    assert [g["seq"] for g in got] == list(range(n))
+    assert all(t0 <= g["t_publish_ns"] <= t1 for g, (_, t0, t1) in zip(got, calls, strict=True))
+    per_call_ms = sorted((t1 - t0) / 1e6 for _, t0, t1 in calls)
+    assert per_call_ms[n // 2] < 1.0  # encode + put, no wait (median; the machine is shared)
 
 
 def test_queryables_latest_calibration_tare(endpoint_):
@@ -214,10 +213,11 @@ def test_liveliness_appear_and_disappear(endpoint_):
             client.watch_alive(lambda rig, alive: events.append((rig, alive)))
             pub = StrainPublisher(session, key_prefix_for("rigA"), rig_id="rigA")
             assert wait_until(lambda: ("rigA", True) in events)
-            assert client.alive_rigs() == ["rigA"]
+            # a liveliness get right after the token's appearance may not see it yet (2 of 6 runs did not)
+            assert wait_until(lambda: client.alive_rigs() == ["rigA"])
             pub.close()
             assert wait_until(lambda: ("rigA", False) in events)
-            assert client.alive_rigs() == []
+            assert wait_until(lambda: client.alive_rigs() == [])
     assert events == [("rigA", True), ("rigA", False)]
 
 
@@ -295,3 +295,106 @@ def test_publisher_keeps_going_and_reconnects_after_router_restart(endpoint_):
         router.close()
     assert seq >= 20
     assert reconnect_s < 5.0  # retry period is 0.2 .. 2 s
+
+
+# ----------------------------------------------------------------------------------- history and recovery
+def _publish_in_thread(pub: StrainPublisher, n: int, period_s: float, published: list[int]) -> threading.Thread:
+    def run() -> None:
+        for i in range(n):
+            published.append(pub.publish(record(i), t_capture_ns=time.time_ns()))
+            time.sleep(period_s)
+
+    th = threading.Thread(target=run)
+    th.start()
+    return th
+
+
+def test_a_late_joiner_gets_every_seq_exactly_once(endpoint_):
+    """A subscriber joining after 60 of 150 samples (a subscriber that started 6 s after ``serve`` used to get
+    294 of 400): the advanced subscriber first gets the history, then the live samples, each once, in order;
+    a plain subscriber joining at the same time keeps working (the live samples only)."""
+    n, published, plain = 150, [], []
+    with zenoh.open(build_config(listen=[endpoint_])) as session:
+        pub = StrainPublisher(session, key_prefix_for("rig1"), rig_id="rig1", history_samples=300)
+        th = _publish_in_thread(pub, n, 0.01, published)
+        assert wait_until(lambda: len(published) >= 60)
+        with StrainClient("rig1", [endpoint_]) as late, StrainClient("rig1", [endpoint_], history=False) as c_plain:
+            joined_at = len(published)
+            got: list[dict] = []
+            late.subscribe(got.append)
+            c_plain.subscribe(plain.append)
+            th.join(10)
+            assert wait_until(lambda: len(got) >= n and len(plain) >= 1, 10.0)
+            time.sleep(0.2)  # nothing more (no duplicate) may come
+            missed = late.missed
+        pub.close()
+    assert [g["seq"] for g in got] == list(range(n)) and missed == {}
+    seq_plain = [p["seq"] for p in plain]
+    assert seq_plain == list(range(seq_plain[0], n)) and seq_plain[0] >= joined_at  # live only, no gap
+
+
+def test_a_subscriber_whose_router_restarts_mid_stream_gets_every_seq_exactly_once(endpoint_):
+    """Publisher and subscriber are clients of a router that goes down for 0.5 s while 100 samples/s are
+    published: the advanced subscriber recovers the missed ones from the publisher's cache (each seq once,
+    in order); a plain subscriber beside it has a gap."""
+    n, published, got, plain = 300, [], [], []
+    router = zenoh.open(router_config(endpoint_))
+    try:
+        with zenoh.open(build_config(connect=[endpoint_])) as s_pub, StrainClient("rig1", [endpoint_]) as client, \
+                StrainClient("rig1", [endpoint_], history=False) as c_plain:
+            pub = StrainPublisher(s_pub, key_prefix_for("rig1"), rig_id="rig1", history_samples=300)
+            client.subscribe(got.append)
+            c_plain.subscribe(plain.append)
+            assert wait_until(pub.has_subscriber)
+            th = _publish_in_thread(pub, n, 0.01, published)
+            assert wait_until(lambda: len(got) >= 50)
+            router.close()
+            down_at = len(published)
+            time.sleep(0.5)
+            router = zenoh.open(router_config(endpoint_))
+            th.join(20)
+            assert wait_until(lambda: len(got) >= n, 15.0), f"{len(got)} of {n} after the restart"
+            time.sleep(0.2)
+            missed = client.missed
+            pub.close()
+    finally:
+        router.close()
+    assert [g["seq"] for g in got] == list(range(n)) and missed == {}
+    seq_plain = [p["seq"] for p in plain]
+    assert seq_plain == sorted(set(seq_plain)) and len(seq_plain) < n and down_at < n  # plain: a gap
+
+
+def test_samples_older_than_the_history_are_reported_missed(endpoint_):
+    """A cache of 5 samples and a subscriber cut off (router down) while ~50 are published: it recovers the
+    last ones the cache still holds and reports the others as missed; received + missed = published."""
+    n_before, n_down, n_after = 20, 50, 20
+    got, misses = [], []
+    router = zenoh.open(router_config(endpoint_))
+    try:
+        with zenoh.open(build_config(connect=[endpoint_])) as s_pub, \
+                StrainClient("rig1", [endpoint_], on_miss=lambda rig, k: misses.append((rig, k))) as client:
+            pub = StrainPublisher(s_pub, key_prefix_for("rig1"), rig_id="rig1", history_samples=5)
+            client.subscribe(got.append)
+            assert wait_until(pub.has_subscriber)
+            for i in range(n_before):
+                pub.publish(record(i), t_capture_ns=time.time_ns())
+            assert wait_until(lambda: len(got) == n_before)
+            router.close()
+            for i in range(n_down):  # nobody receives these, the cache keeps the last 5
+                pub.publish(record(n_before + i), t_capture_ns=time.time_ns())
+            router = zenoh.open(router_config(endpoint_))
+            assert wait_until(lambda: pub.has_subscriber() and client.alive_rigs() == ["rig1"], 10.0)
+            for i in range(n_after):
+                pub.publish(record(n_before + n_down + i), t_capture_ns=time.time_ns())
+                time.sleep(0.01)
+            total = n_before + n_down + n_after
+            assert wait_until(lambda: got and got[-1]["seq"] == total - 1, 10.0)
+            time.sleep(0.2)
+            pub.close()
+    finally:
+        router.close()
+    seqs = [g["seq"] for g in got]
+    assert seqs == sorted(set(seqs))  # in order, never twice
+    n_missed = sum(k for _, k in misses)
+    assert {rig for rig, _ in misses} == {"rig1"} and client.missed == {"rig1": n_missed}
+    assert len(seqs) + n_missed == total and n_missed >= n_down - 5
