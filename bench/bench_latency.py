@@ -1,18 +1,28 @@
-"""Latency of the Zenoh layer on loopback, publisher and subscriber in separate processes.
+"""Zenoh latency of the real ``serve`` under its frame loop, against a minimal publisher measured in the same run.
 
-For 30 and 60 frames/s: the publisher process stamps ``t_capture_ns`` (a fake frame is "captured" at the
-frame clock), hands the record to :class:`service.publisher.StrainPublisher` (the frame loop's side), the
-publishing thread stamps ``t_publish_ns`` and puts; a subscriber process (``StrainClient``) stamps
-``t_receive_ns``. Processing time is excluded (the record is ready at capture), so capture -> publish is the
-hand-off overhead "beyond the processing time". Reports p50 / p99 / max in ms and lost samples.
+What runs (separate processes, loopback, scouting off):
 
-    .venv/bin/python bench/bench_latency.py [--seconds 10]
+- ``serve``: ``suture-strain serve --realtime --wait-subscriber`` on a rendered 1280x1024-per-eye stereo clip
+  (the ``oblique`` preset, side-by-side MJPG, its true rig): the real source, decoder, trackers, stereo stage and
+  publisher, at the clip's frame rate (``--fps``, default 30).
+- ``minimal``: a minimal zenoh-python publisher (``declare_publisher`` + ``put`` of a JSON of the same size,
+  express, nothing else in the process) at the same rate: the baseline.
+- ``minimal+serve``: the minimal publisher again, *while* ``serve`` runs (same machine load, another process).
+
+Each publisher is read by an independent subscriber process (a plain Zenoh subscriber that stamps
+``time.time_ns()`` in its callback). Printed per scenario: publish -> receive (``t_publish_ns`` -> receive) and,
+for ``serve``, capture -> publish (``t_capture_ns`` -> ``t_publish_ns``: the processing of the frame included),
+p50 / p90 / p99 / max in ms, lost samples, the machine's load average before and after, and the ratio of the
+p99s to the minimal publisher's of the same repeat. The machine is shared: repeat (``--repeats``) and read ranges.
+
+    ./dev run python bench/bench_latency.py [--frames 300] [--fps 30] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -23,6 +33,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+KEY = "suture_strain/*/v1/strain"
+#: A record of the size serve publishes (6 markers, stereo), for the minimal publisher.
+_RECORD = {"schema": "suture_strain/v1", "frame": 0, "t_s": 0.0, "status": "ok", "reason": "", "strain": 0.0123,
+           "strain_sigma": 0.0002, "segment_strains": [0.0123] * 5, "length_mm": 20.2, "reference_length_mm": 20.0,
+           "angle_deg": 31.5, "markers_mm": [[1.234567, -2.345678, 61.23456]] * 6,
+           "markers_px_left": [[612.345678, 498.765432]] * 6, "markers_px_right": [[503.456789, 498.876543]] * 6,
+           "visible_strain_left": -0.1, "visible_strain_right": -0.1, "residual_px": 0.05}
 
 
 def _free_port() -> int:
@@ -31,64 +48,177 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def publisher_main(ep: str, fps: float, n: int) -> None:
-    import zenoh
+def _load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
-    from service.publisher import StrainPublisher, key_prefix_for
+
+def _conf(*, listen: str | None = None, connect: str | None = None):
     from service.zenoh_config import build_config
 
-    rec = {"schema": "suture_strain/v1", "t_s": 0.0, "status": "ok", "reason": "", "strain": 0.01,
-           "length_mm": 20.2, "reference_length_mm": 20.0, "markers_mm": [[0.0, 0.0, 40.0]] * 6,
-           "markers_px_left": [[600.0, 500.0]] * 6, "markers_px_right": [[500.0, 500.0]] * 6}
-    with zenoh.open(build_config(listen=[ep])) as s:
-        pub = StrainPublisher(s, key_prefix_for("bench"), rig_id="bench")
-        time.sleep(2.0)  # let the subscriber connect and declare
+    return build_config(listen=[listen] if listen else None, connect=[connect] if connect else None,
+                        connect_timeout_s=30.0)
+
+
+# ------------------------------------------------------------------------------------------ roles
+def subscriber_main(ep: str, n: int, out: str, timeout_s: float) -> None:
+    """Receive ``n`` samples (or give up after ``timeout_s``), write ``[{seq, t_rx, ...}]`` as JSON."""
+    import zenoh
+
+    got: list[tuple[int, bytes]] = []
+    with zenoh.open(_conf(connect=ep)) as s:
+        s.declare_subscriber(KEY, lambda x: got.append((time.time_ns(), x.payload.to_bytes())))
+        deadline = time.monotonic() + timeout_s
+        while len(got) < n and time.monotonic() < deadline:
+            time.sleep(0.05)
+    rows = []
+    for t_rx, payload in got:
+        d = json.loads(payload)
+        rows.append({"seq": d["seq"], "t_rx": t_rx, "t_publish_ns": d["t_publish_ns"],
+                     "t_capture_ns": d["t_capture_ns"]})
+    Path(out).write_text(json.dumps(rows))
+
+
+def minimal_main(ep: str, n: int, fps: float) -> None:
+    """The baseline: declare a publisher, wait for the subscriber, put ``n`` JSON records at ``fps``."""
+    import zenoh
+
+    with zenoh.open(_conf(listen=ep)) as s:
+        pub = s.declare_publisher("suture_strain/minimal/v1/strain", express=True)
+        deadline = time.monotonic() + 30
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
         t0 = time.monotonic()
         for i in range(n):
             delay = t0 + i / fps - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            pub.publish({**rec, "frame": i, "t_s": i / fps}, t_capture_ns=time.time_ns())
-        pub.flush(5.0)
+            t = time.time_ns()
+            pub.put(json.dumps({**_RECORD, "frame": i, "seq": i, "t_capture_ns": t, "t_publish_ns": t}))
         time.sleep(0.5)
-        pub.close()
+
+
+# ------------------------------------------------------------------------------------------ driver
+def _stats(values_ms: list[float]) -> dict[str, float]:
+    v = np.asarray(values_ms, float)
+    if v.size == 0:
+        return {}
+    return {k: round(float(np.percentile(v, q)), 3) for k, q in (("p50", 50), ("p90", 90), ("p99", 99))} | \
+        {"max": round(float(v.max()), 3)}
+
+
+def _spawn(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, **kw)
+
+
+def _subscriber(ep: str, n: int, out: Path, timeout_s: float) -> subprocess.Popen:
+    return _spawn(__file__, "--role", "sub", "--ep", ep, "--n", str(n), "--out", str(out),
+                  "--timeout-s", str(timeout_s))
+
+
+def _result(name: str, rows_path: Path, n: int, load_before: str) -> dict:
+    rows = json.loads(rows_path.read_text()) if rows_path.exists() else []
+    out = {"scenario": name, "samples": n, "received": len(rows), "lost": n - len({r["seq"] for r in rows}),
+           "load_before": load_before, "load_after": _load(),
+           "publish_to_receive_ms": _stats([(r["t_rx"] - r["t_publish_ns"]) / 1e6 for r in rows])}
+    if name == "serve":
+        out["capture_to_publish_ms"] = _stats([(r["t_publish_ns"] - r["t_capture_ns"]) / 1e6 for r in rows])
+    return out
+
+
+def run_minimal(tmp: Path, n: int, fps: float, tag: str) -> tuple[subprocess.Popen, subprocess.Popen]:
+    """A minimal publisher and its subscriber (processes); results in ``tmp/<tag>.json``."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    sub = _subscriber(ep, n, tmp / f"{tag}.json", timeout_s=n / fps + 60)
+    pub = _spawn(__file__, "--role", "minimal", "--ep", ep, "--n", str(n), "--fps", str(fps))
+    return sub, pub
+
+
+def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool) -> list[dict]:
+    """``serve`` with its subscriber (and optionally a minimal publisher with its own subscriber meanwhile)."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    load = _load()
+    sub = _subscriber(ep, n, tmp / "serve.json", timeout_s=n / fps + 120)
+    time.sleep(0.5)
+    log = open(tmp / "serve.log", "w")  # noqa: SIM115 - closed below
+    serve = _spawn("-m", "service.cli", "serve", "--rig", str(clip["rig"]), "--sbs", str(clip["video"]),
+                   "--rig-id", "bench", "--listen", ep, "--realtime", "--wait-subscriber", "--fps", str(fps),
+                   stdout=log, stderr=log)
+    extra = []
+    if with_minimal:  # once serve streams (after its start-up and warm-up), for 60 % of its run
+        deadline = time.monotonic() + 120
+        while "kernels ready" not in (tmp / "serve.log").read_text() and serve.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
+        extra = [run_minimal(tmp, int(0.6 * n), fps, "minimal_serve")]
+    for p in (serve, sub, *[q for pair in extra for q in pair]):
+        p.wait(timeout=n / fps + 180)
+    log.close()
+    results = [_result("serve", tmp / "serve.json", n, load)]
+    if with_minimal:
+        results.append(_result("minimal+serve", tmp / "minimal_serve.json", int(0.6 * n), load))
+    return results
+
+
+def _clip(work: Path, frames: int, fps: float) -> dict:
+    from service.synthetic import preset, write_scenario
+
+    d = work / f"oblique_{frames}_{fps:g}"
+    if not (d / "sbs.avi").exists():
+        print(f"# rendering {frames} frames of the oblique preset (1280x1024 per eye, MJPG) into {d} ...",
+              file=sys.stderr, flush=True)
+        write_scenario(preset("oblique", n_frames=frames, fps=fps), d, layout="sbs", codec="MJPG")
+    return {"rig": d / "rig", "video": d / "sbs.avi"}
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--frames", type=int, default=300, help="frames of the clip (default 300 = 10 s at 30 frames/s)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
+    p.add_argument("--repeats", type=int, default=1, help="repeat the scenarios (the machine is shared)")
+    p.add_argument("--work", default="/tmp/suture_strain_bench_latency", help="where the clip is rendered (kept)")
     p.add_argument("--role", default="main", help=argparse.SUPPRESS)
     p.add_argument("--ep", help=argparse.SUPPRESS)
-    p.add_argument("--fps", type=float, default=30.0, help=argparse.SUPPRESS)
     p.add_argument("--n", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--out", help=argparse.SUPPRESS)
+    p.add_argument("--timeout-s", type=float, default=60.0, help=argparse.SUPPRESS)
     a = p.parse_args()
-    if a.role == "publisher":
-        publisher_main(a.ep, a.fps, a.n)
+    if a.role == "sub":
+        subscriber_main(a.ep, a.n, a.out, a.timeout_s)
         return 0
-    from service.client import StrainClient
+    if a.role == "minimal":
+        minimal_main(a.ep, a.n, a.fps)
+        return 0
 
-    for fps in (30.0, 60.0):
-        n = int(a.seconds * fps)
-        ep = f"tcp/127.0.0.1:{_free_port()}"
-        proc = subprocess.Popen([sys.executable, __file__, "--role", "publisher", "--ep", ep, "--fps", str(fps),
-                                 "--n", str(n)])
-        got = []
-        with StrainClient("bench", [ep], connect_timeout_s=10) as c:
-            for s in c.samples(timeout_s=5.0):
-                got.append(s)
-                if len(got) == n:
-                    break
-        proc.wait(timeout=30)
-        cap_pub = np.array([(s["t_publish_ns"] - s["t_capture_ns"]) / 1e6 for s in got])
-        pub_rx = np.array([(s["t_receive_ns"] - s["t_publish_ns"]) / 1e6 for s in got])
-        seqs = [s["seq"] for s in got]
-        lost = n - len(set(seqs))
-        out = {"fps": fps, "samples": n, "received": len(got), "lost": lost}
-        for name, v in (("capture_to_publish_ms", cap_pub), ("publish_to_receive_ms", pub_rx)):
-            if len(v):
-                out[name] = {"p50": round(float(np.percentile(v, 50)), 3), "p99": round(float(np.percentile(v, 99)), 3),
-                             "max": round(float(v.max()), 3)}
-        print(json.dumps(out))
+    import tempfile
+
+    clip = _clip(Path(a.work), a.frames, a.fps)
+    summary = []
+    for rep in range(a.repeats):
+        with tempfile.TemporaryDirectory() as d:
+            tmp = Path(d)
+            load = _load()
+            sub, pub = run_minimal(tmp, a.frames, a.fps, "minimal")
+            pub.wait(timeout=a.frames / a.fps + 60)
+            sub.wait(timeout=60)
+            results = [_result("minimal", tmp / "minimal.json", a.frames, load)]
+            results += run_serve(tmp, clip, a.frames, a.fps, with_minimal=True)
+        base = results[0]["publish_to_receive_ms"].get("p99")
+        for r in results:
+            r["repeat"] = rep
+            p99 = r["publish_to_receive_ms"].get("p99")
+            r["p99_vs_minimal"] = round(p99 / base, 2) if base and p99 else None
+            print(json.dumps(r), flush=True)
+        summary.append(results)
+    print("# repeat scenario        publish->receive p50 / p90 / p99 / max ms  (p99 / minimal p99)   "
+          "capture->publish p50 / p99 ms   lost   load before -> after")
+    for results in summary:
+        for r in results:
+            pr, cp = r["publish_to_receive_ms"], r.get("capture_to_publish_ms", {})
+            cap = f"{cp['p50']:.2f} / {cp['p99']:.2f}" if cp else "-"
+            print(f"# {r['repeat']:>6} {r['scenario']:<15} {pr.get('p50', 0):.3f} / {pr.get('p90', 0):.3f} / "
+                  f"{pr.get('p99', 0):.3f} / {pr.get('max', 0):.3f}  ({r['p99_vs_minimal']}x)   {cap:>14}   "
+                  f"{r['lost']}/{r['samples']}   {r['load_before']} -> {r['load_after']}")
     return 0
 
 
