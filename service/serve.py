@@ -35,6 +35,7 @@ import math
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -251,6 +252,20 @@ class _TareBridge:
 _END = object()
 #: Seconds the reader waits for the frame loop to publish the previous frame before reading the next one.
 _GATE_TIMEOUT_S = 0.05
+#: Nice increment of the reader (decoder) thread, Linux only: a woken frame loop or Zenoh I/O thread runs before
+#: the next frame's decode (a per-thread nice is relative to the process's other threads; 0: unchanged).
+READER_NICE = 5
+
+
+def _lower_reader_priority() -> None:
+    """Make the calling thread (the reader: decoding) yield to the frame loop and Zenoh's threads (Linux)."""
+    if READER_NICE <= 0 or not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    try:  # on Linux, PRIO_PROCESS with a thread id sets that thread's nice value only
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + READER_NICE)
+    except OSError as exc:  # e.g. not permitted in a container: latency suffers, nothing else
+        log.debug("could not lower the reader thread's priority: %s", exc)
 
 
 def _gated(frames: Iterable[Any], gate: threading.Event | None, stop: threading.Event) -> Iterable[Any]:
@@ -276,8 +291,10 @@ def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live
     """Feed frames into ``out`` (drop the oldest when ``live`` and full); ``_END`` at the end.
 
     With ``gate``, the next frame is read (decoded) only once the frame loop set it, after publishing the
-    previous one (see the module docstring), or after :data:`_GATE_TIMEOUT_S`.
+    previous one (see the module docstring), or after :data:`_GATE_TIMEOUT_S`; the thread runs at a lower
+    priority (:data:`READER_NICE`).
     """
+    _lower_reader_priority()
     try:
         for frame in _gated(frames, gate, stop):
             while not stop.is_set():

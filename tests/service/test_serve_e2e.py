@@ -404,3 +404,58 @@ def test_serve_refuses_to_record_over_its_own_input(clip_png, tmp_path):
         code = finished(server, 60, tmp_path, "serve")
     assert code == 2 and "is also an input source" in log_of(tmp_path, "serve")
     assert video.read_bytes() == (clip_png["left"] / "000000.png").read_bytes()
+
+
+# ------------------------------------------------------------------------------------------ soak
+SOAK_RIGS = ("soakA", "soakB", "soakC")
+
+
+@pytest.mark.slow
+def test_soak_three_serve_two_listen_router_restarted_twice_every_seq_accounted_for(clip300, tmp_path):
+    """3 ``serve`` (the 300-frame clip in real time, ``--history-s 4``: 120 samples) and 2 ``listen --rig-id '*'``
+    processes through a router-mode Zenoh session (what ``zenohd`` runs; the ``eclipse-zenoh`` package ships no
+    router binary) that goes down twice mid-stream for ~1 s. Every ``seq`` of every rig is accounted for in each
+    listener: received (once, in order) or reported missed (``samples_missed``)."""
+    n = 300
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    listeners = ("listen1", "listen2")
+    recs = {r: tmp_path / f"{r}.jsonl" for r in SOAK_RIGS}
+    router = zenoh.open(build_config(mode="router", listen=[ep]))
+    outages = []
+    try:
+        with contextlib.ExitStack() as stack:
+            procs = {name: stack.enter_context(cli(
+                tmp_path, name, "listen", "--rig-id", "*", "--format", "json", "--status", "--connect", ep,
+                "--connect-timeout-s", "30", "--count", str(len(SOAK_RIGS) * n), "--timeout-s", "60"))
+                for name in listeners}
+            procs |= {r: stack.enter_context(cli(
+                tmp_path, r, "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]), "--rig-id", r,
+                "--connect", ep, "--realtime", "--history-s", "4", "--record", str(recs[r]))) for r in SOAK_RIGS}
+            logs = lambda: "".join(f"--- {name}:\n{log_of(tmp_path, name)}" for name in procs)  # noqa: E731
+            # every rig streaming (after its start-up: imports, kernels) before the first outage
+            assert wait_until(lambda: all(n_lines(recs[r]) >= 30 for r in SOAK_RIGS), 90), logs()
+            for _ in range(2):
+                at = {r: n_lines(recs[r]) for r in SOAK_RIGS}
+                router.close()
+                time.sleep(1.0)
+                router = zenoh.open(build_config(mode="router", listen=[ep]))
+                outages.append(at)
+                # serve kept measuring meanwhile; each rig moves on before the next outage
+                assert wait_until(lambda a=at: all(n_lines(recs[r]) >= min(a[r] + 60, n) for r in SOAK_RIGS), 30), \
+                    logs()
+            assert all(0 < at[r] < n - 30 for at in outages for r in SOAK_RIGS), outages  # mid-stream
+            for name in (*SOAK_RIGS, *listeners):
+                assert finished(procs[name], 60, tmp_path, name) == 0, logs()
+    finally:
+        router.close()
+    for r in SOAK_RIGS:
+        assert [x["seq"] for x in read_jsonl(recs[r])] == list(range(n)), r
+    for name in listeners:
+        out = read_jsonl(tmp_path / f"{name}.out")
+        records = [StrainRecord.from_dict(x) for x in out if x.get("schema") == "suture_strain/v1"]
+        missed = [x for x in out if x.get("event") == "samples_missed"]
+        for r in SOAK_RIGS:
+            seqs = [rec.seq for rec in records if rec.received["rig_id"] == r]
+            n_missed = sum(x["missed_samples"] for x in missed if x["rig_id"] == r)
+            assert seqs == sorted(set(seqs)), f"{name} {r}: a seq twice or out of order"
+            assert len(seqs) + n_missed == n, f"{name} {r}: {len(seqs)} received, {n_missed} reported missed"

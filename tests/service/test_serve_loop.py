@@ -229,3 +229,42 @@ def test_wait_subscriber_times_out_with_a_status_event():
     events = [s["event"] for s in status]
     assert events[:2] == ["no_subscriber", "started"] and events[-1] == "stopped"
     assert "no subscriber of suture_strain/rig1/v1/strain within 1.5 s" in status[0]["reason"]
+
+
+def test_the_reader_decodes_the_next_frame_only_after_the_current_one_is_published():
+    """A decode running while the frame loop put its sample delayed the put by 2-5 ms (docs/zenoh.md): the
+    reader pulls frame i+1 from the source only once frame i was published, at a lower priority (Linux)."""
+    import service.serve as serve_mod
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    pulled, published, reader_nice = {}, {}, []
+
+    def source():
+        for f in frames([10] * 30, sleep_s=0.002):
+            if not reader_nice:
+                reader_nice.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+            pulled[f.index] = time.monotonic_ns()
+            yield f
+
+    class Timed(FakePipeline):
+        def process(self, frame):
+            time.sleep(0.003)  # the measurement takes a while: a reader running ahead would pull meanwhile
+            return super().process(frame)
+
+    orig = serve_mod.StrainPublisher.publish_line
+
+    def publish_line(self, record, *, t_capture_ns):
+        out = orig(self, record, t_capture_ns=t_capture_ns)
+        published[record["frame"]] = time.monotonic_ns()
+        return out
+
+    serve_mod.StrainPublisher.publish_line = publish_line
+    try:
+        summary = run_service(source(), Timed(), conf=build_config(listen=[ep]), key_prefix=key_prefix_for("rig1"),
+                              rig_id="rig1")
+    finally:
+        serve_mod.StrainPublisher.publish_line = orig
+    assert summary.published == 30
+    assert all(pulled[i + 1] > published[i] for i in range(29)), "the reader read ahead of the publish"
+    if sys.platform.startswith("linux"):
+        assert reader_nice[0] == os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + serve_mod.READER_NICE
