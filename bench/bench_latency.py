@@ -107,7 +107,10 @@ def _stats(values_ms: list[float]) -> dict[str, float]:
 
 
 def _spawn(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, **kw)
+    """A child in its own session, like an independent program (Linux autogroups: its own CPU share, not the
+    bench's or serve's)."""
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            start_new_session=True, **kw)
 
 
 def _subscriber(ep: str, n: int, out: Path, timeout_s: float) -> subprocess.Popen:

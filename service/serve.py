@@ -7,8 +7,8 @@ history cache; the put never waits on the network for more than Zenoh's ``wait_b
 written to ``--record`` (flushed per frame: measured samples are never lost).
 
 Latency (``docs/zenoh.md``, ``bench/bench_latency.py``): the reader decodes the next frame only once the
-current one is published (or after a frame period at most), because a decode running on the other core
-while the frame loop put its sample delayed the put by 2-5 ms on a loaded 2-core machine.
+current one is published (or after 50 ms at most), at a lower priority (nice +5), because a decode starting
+just before the frame loop put its sample delayed the put by 2-5 ms on a loaded 2-core machine.
 
 ``--wait-subscriber`` holds the first frame until a subscriber matches ``<prefix>/strain`` (Zenoh
 matching status; at most ``--wait-timeout-s``, then ``no_subscriber`` and the run goes on): a
@@ -18,7 +18,7 @@ Status events (``<prefix>/status``): ``no_subscriber``, ``started``, ``tracking_
 status enters / leaves ``ok``), ``tare_done`` (a reference length is set), ``frame_error`` (first corrupt
 or wrong-size frame of a run), ``source_stalled`` (no frame for ``--stall-timeout-s``), ``source_ended``
 (with the source's reason), ``error`` (the pipeline raised on a frame: the frame is recorded as
-``error``, the loop goes on), ``dropped`` (samples dropped by the hand-off so far), ``stopped``.
+``error``, the loop goes on), ``dropped`` (samples whose put failed so far), ``stopped``.
 
 SIGINT / SIGTERM stop the loop after the current frame: the status ``stopped`` is published, files are
 flushed and closed, the session is closed, exit code 130 (as ``measure``). A second signal aborts waiting
