@@ -26,7 +26,7 @@ import numpy as np
 from mono_core.errors import CalibrationError, InputError
 
 from . import io as cio
-from .detect import DEFAULT_DETECTOR, DETECTORS, align_pair, detect_corners
+from .detect import DEFAULT_DETECTOR, DETECTORS, align_pair, bigger_board_present, board_present_lowres, detect_corners
 from .report import PairRecord, RunInfo, calibration_dict, imported_dict, write_json, write_report_png
 from .solve import DEFAULT_LENSMODEL, SolveOptions, calibrate_stereo
 
@@ -71,7 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b = parser.add_argument_group("board and solve")
     b.add_argument("--board", type=_wxh, metavar="COLSxROWS", help="inner corners of the chessboard, e.g. 9x6")
     b.add_argument("--square-mm", type=_positive, help="side of one square, mm (lengths in the rig come out in this unit)")
-    b.add_argument("--out", required=True, metavar="RIGDIR", help="output directory (replaced only on success)")
+    b.add_argument("--out", required=True, metavar="RIGDIR", help="output directory: new, empty or a rig directory; only the rig's files (left/right.cameramodel, calibration.json, report.png, corners.vnl) are written, on success only")
+    b.add_argument("--force", action="store_true", help="write the rig's files into a non-empty directory that is not a rig (its other files are never touched)")
     b.add_argument("--lensmodel", default=DEFAULT_LENSMODEL, help="mrcal lens model, or auto (default): LENSMODEL_OPENCV5, upgraded to LENSMODEL_OPENCV8 when its rational terms lower the fit significantly (see docs/calibration.md)")
     b.add_argument("--focal-estimate-px", type=_positive, help="rough focal length for the seed, px (default 0.7 x image width, a ~70 deg field of view)")
     b.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help="corner detector (default %(default)s: measured better on the real samples)")
@@ -103,41 +104,85 @@ def _with_weights(c):
     return np.dstack([c, np.ones(c.shape[:2])])
 
 
-def _check_not_a_sub_board(image, board: tuple[int, int], name: str) -> None:
-    """OpenCV happily finds a 8x6 sub-board in a 9x6 board: refuse a --board smaller than the board seen."""
-    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
-    for bigger in ((board[0] + 1, board[1]), (board[0], board[1] + 1)):
-        # FAST_CHECK: the usual answer (no bigger board) comes in milliseconds instead of seconds
-        if cv2.findChessboardCorners(gray, bigger, flags=flags)[0]:
+def _board_hint(images: list[tuple[str, np.ndarray]], board: tuple[int, int]) -> str:
+    """A hint for a board found nowhere: the largest chessboard grid in the first images, whatever its size."""
+    best = None
+    for name, im in images[:3]:
+        flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
+        found, _, meta = cv2.findChessboardCornersSBWithMeta(im, (3, 3), flags)
+        if found and meta is not None and meta.ndim == 2 and (best is None or meta.size > best[0].size):
+            best = (meta, name)
+    if best is None:
+        return "no chessboard at all was found in the first images"
+    a, b = sorted(best[0].shape)
+    a, b = (b, a) if board[0] >= board[1] else (a, b)
+    return (f"the largest chessboard grid found in the first images has {a}x{b} inner corners ({best[1]!r}; "
+            "a grid cut by the image border or by glare shows fewer)")
+
+
+def _detect_pairs(pairs, board: tuple[int, int], detector: str, *, read) -> list:
+    """Detect the board in every pair; ``read(path)`` gives a grey image. Returns ``(da, db)`` per pair.
+
+    Fast on a wrong ``--board``: the sector-based search for the exact size fails in 0.2-0.6 s per view; the
+    slow classic search (7-20 s per failed 1280x1024 view) is tried only once some view confirmed the size, or
+    when the size is found in the first image shrunk to 800 px.
+    """
+    dets, fb = [], []
+    confirmed = False
+    first_ok = None
+    for a, b in pairs:
+        ia, ib = read(a), read(b)
+        da = detect_corners(ia, board, detector=detector, fallback=confirmed)
+        db = detect_corners(ib, board, detector=detector, fallback=confirmed)
+        dets.append([da, db])
+        fb.append(confirmed)
+        if not confirmed and (da.ok or db.ok):
+            confirmed = True
+            first_ok = (a, ia) if da.ok else (b, ib)
+    if first_ok is not None:
+        bigger = bigger_board_present(first_ok[1], board)
+        if bigger is not None:
             raise InputError(
-                f"board size mismatch: --board {board[0]}x{board[1]} but {name!r} shows a board with at least "
+                f"board size mismatch: --board {board[0]}x{board[1]} but {first_ok[0]!r} shows a board with at least "
                 f"{bigger[0]}x{bigger[1]} inner corners (--board counts INNER corners)"
             )
+    if not confirmed and detector == "classic" and pairs and board_present_lowres(read(pairs[0][0]), board):
+        confirmed = True
+    if not confirmed:
+        raise InputError(
+            f"board size mismatch? --board {board[0]}x{board[1]} was found in none of the {len(pairs)} pairs "
+            f"(--board counts INNER corners); {_board_hint([(a, read(a)) for a, _ in pairs[:3]], board)}"
+        )
+    for k, (a, b) in enumerate(pairs):
+        if not fb[k] and detector == "classic" and not (dets[k][0].ok and dets[k][1].ok):
+            for v, path in ((0, a), (1, b)):
+                if not dets[k][v].ok:
+                    dets[k][v] = detect_corners(read(path), board, detector=detector, fallback=True)
+    return [tuple(d) for d in dets]
 
 
 def _from_images(args) -> tuple[list, list, list, list, tuple[int, int], str]:
     lf, rf = _glob(args.left, "--left"), _glob(args.right, "--right")
     if len(lf) != len(rf):
         raise InputError(f"--left matches {len(lf)} files but --right matches {len(rf)}: they must pair up one to one")
-    used, rejected, cl, cr = [], [], [], []
     size = None
-    for i, (a, b) in enumerate(zip(lf, rf)):
-        ia, ib = _read_gray(a), _read_gray(b)
-        for path, im in ((a, ia), (b, ib)):
-            s = (im.shape[1], im.shape[0])
-            if size is None:
-                size = s
-            elif s != size:
-                raise InputError(f"image sizes differ: {path!r} is {s[0]}x{s[1]}, earlier images are {size[0]}x{size[1]}")
-        da = detect_corners(ia, args.board, detector=args.detector)
-        db = detect_corners(ib, args.board, detector=args.detector)
+
+    def read(path: str):
+        nonlocal size
+        im = _read_gray(path)
+        s = (im.shape[1], im.shape[0])
+        if size is None:
+            size = s
+        elif s != size:
+            raise InputError(f"image sizes differ: {path!r} is {s[0]}x{s[1]}, earlier images are {size[0]}x{size[1]}")
+        return im
+
+    used, rejected, cl, cr = [], [], [], []
+    for i, ((a, b), (da, db)) in enumerate(zip(zip(lf, rf), _detect_pairs(list(zip(lf, rf)), args.board, args.detector, read=read))):
         if not (da.ok and db.ok):
             why = "; ".join(x for x in ((("left: " + da.reason) if not da.ok else ""), (("right: " + db.reason) if not db.ok else "")) if x)
             rejected.append(PairRecord(i, a, b, why))
             continue
-        if not used:
-            _check_not_a_sub_board(ia, args.board, a)
         crr, flipped = align_pair(da.corners_px, db.corners_px)
         if flipped:
             logger.info("pair %d: right corners reversed to match the left order", i)
@@ -220,7 +265,7 @@ def _run_import(args) -> int:
         right.write(str(tmp / "right.cameramodel"), note=note)
         write_json(tmp / "calibration.json", d)
 
-    cio.write_rig_atomically(args.out, writer)
+    cio.write_rig_atomically(args.out, writer, force=args.force)
     logger.info("imported %s -> %s (baseline %.3f mm, rotation %.3f deg)", args.import_opencv, args.out, d["baseline_mm"], d["rotation_deg"])
     return 0
 
@@ -265,6 +310,11 @@ def _run_calibrate(args) -> int:
             f"RMS reprojection error {d['rms_per_point_px']:.3f} px per point (OpenCV convention) exceeds "
             f"--max-rms-px {args.max_rms_px}: check the board size, focus and the rejected pairs"
         )
+    if d["baseline_mm"] < cio.MIN_BASELINE_MM:
+        raise InputError(
+            f"baseline {d['baseline_mm']:.4g} mm: lengths come out in the unit of --square-mm, which must be "
+            f"millimetres (--square-mm {args.square_mm:g}: in metres? a 3 mm square is --square-mm 3)"
+        )
     d["run_time_s"] = time.perf_counter() - t0
 
     def writer(tmp: Path) -> None:
@@ -279,7 +329,7 @@ def _run_calibrate(args) -> int:
             dets.append((rec.right.replace(" ", "_"), b))
         cio.write_corners_cache(tmp / "corners.vnl", dets)
 
-    cio.write_rig_atomically(args.out, writer)
+    cio.write_rig_atomically(args.out, writer, force=args.force)
     logger.info(
         "calibrated %d pairs (%d rejected): RMS %.3f px/point (%.3f px/coord), baseline %.3f mm, rotation %.3f deg -> %s",
         len(used), len(rejected), d["rms_per_point_px"], d["rms_per_coord_px"], d["baseline_mm"], d["rotation_deg"], args.out,
@@ -290,6 +340,7 @@ def _run_calibrate(args) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run ``calibrate`` with parsed ``args``; returns the exit code (messages go to the log)."""
     try:
+        cio.check_rig_out(args.out, force=args.force)  # before any work: a refused --out costs nothing
         if args.import_opencv:
             return _run_import(args)
         return _run_calibrate(args)

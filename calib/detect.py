@@ -2,7 +2,8 @@
 
 Two detectors are offered, both from OpenCV:
 
-- ``"classic"``: ``cv2.findChessboardCorners`` followed by ``cv2.cornerSubPix`` with a search window
+- ``"classic"``: the board found by ``cv2.findChessboardCornersSB`` for its exact size (fast, whether found or
+  not), else by ``cv2.findChessboardCorners``, then refined by ``cv2.cornerSubPix`` with a search window
   sized to the squares seen in the image (a window much larger than a square pulls the corner
   towards neighbouring edges; OpenCV's own stereo sample with a fixed 11x11 half-window gets
   about 3x the reprojection error of a window sized to the squares on the real sample captures).
@@ -143,8 +144,15 @@ def detect_corners(
     *,
     detector: str = DEFAULT_DETECTOR,
     half_window_px: int | None = None,
+    fallback: bool = True,
 ) -> Detection:
     """Find the inner corners of a chessboard in one image.
+
+    ``"classic"``: the board is looked for with ``findChessboardCornersSB`` for exactly ``board`` (0.2-0.6 s
+    per view whether found or not, and never a sub-board), then with ``findChessboardCorners`` when that
+    fails and ``fallback`` (a failed search of a wrong size takes it 7-20 s on a 1280x1024 view); the corners
+    are refined with ``cornerSubPix`` in a window sized to the squares (identical to within 1e-4 px
+    whichever search found them, on the 26 real sample views).
 
     Parameters
     ----------
@@ -156,6 +164,8 @@ def detect_corners(
         Which OpenCV detector to use (see module docstring).
     half_window_px : int or None
         ``cornerSubPix`` half-window for ``"classic"``; None sizes it to the squares seen.
+    fallback : bool
+        ``"classic"``: also try ``findChessboardCorners`` when the sector-based search fails.
 
     Returns
     -------
@@ -181,16 +191,43 @@ def detect_corners(
         grid = corners.reshape(rows, cols, 2).astype(np.float64)
         return Detection(True, "", _consistent_orientation(grid), 0)
 
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=flags)
+    found, corners = cv2.findChessboardCornersSB(gray, (cols, rows), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    searched = "findChessboardCornersSB"
+    if (not found or corners is None) and fallback:
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=flags)
+        searched += ", findChessboardCorners"
     if not found or corners is None or len(corners) != cols * rows:
-        return Detection(False, f"board {cols}x{rows} not found (findChessboardCorners)", None)
+        return Detection(False, f"board {cols}x{rows} not found ({searched})", None)
     grid = corners.reshape(rows, cols, 2).astype(np.float64)
     w = subpix_half_window(grid) if half_window_px is None else int(half_window_px)
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     refined = cv2.cornerSubPix(gray, grid.reshape(-1, 1, 2).astype(np.float32), (w, w), (-1, -1), criteria)
     grid = refined.reshape(rows, cols, 2).astype(np.float64)
     return Detection(True, "", _consistent_orientation(grid), w)
+
+
+def board_present_lowres(image: NDArray, board: tuple[int, int], *, max_width_px: int = 800) -> bool:
+    """Whether ``findChessboardCorners`` finds ``board`` in ``image`` shrunk to at most ``max_width_px`` wide.
+
+    The last check before a set is declared board-less: at full resolution a failed search for a wrong
+    size takes 7-20 s per 1280x1024 view, on the shrunk image 0.1-2.5 s.
+    """
+    gray = to_gray(image)
+    scale = min(1.0, max_width_px / gray.shape[1])
+    small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    return bool(cv2.findChessboardCorners(small, (int(board[0]), int(board[1])), flags=flags)[0])
+
+
+def bigger_board_present(image: NDArray, board: tuple[int, int]) -> tuple[int, int] | None:
+    """A board one corner wider or taller than ``board`` found in ``image`` (``findChessboardCornersSB``, exact
+    sizes: 0.2-0.6 s each), or None. ``findChessboardCorners`` happily finds an 8x6 sub-board in a 9x6 board."""
+    gray = to_gray(image)
+    for bigger in ((board[0] + 1, board[1]), (board[0], board[1] + 1)):
+        if cv2.findChessboardCornersSB(gray, bigger, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)[0]:
+            return bigger
+    return None
 
 
 def sharpness(image: NDArray) -> float:

@@ -145,14 +145,44 @@ def select_names(names: Sequence[str], pattern: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------- OpenCV import
-def _read_mat(fs: cv2.FileStorage, names: Sequence[str]) -> NDArray[np.float64] | None:
+#: the smallest baseline accepted, mm: a T in metres (an endoscope's 4-6 mm -> 0.004-0.006) or in cm is refused
+MIN_BASELINE_MM = 0.1
+
+
+def _read_mat(fs: cv2.FileStorage, names: Sequence[str], path: Path) -> NDArray[np.float64] | None:
     for n in names:
         node = fs.getNode(n)
         if not node.empty():
-            m = node.mat()
+            try:
+                m = node.mat()
+            except (cv2.error, SystemError) as e:  # a malformed matrix node
+                raise InputError(f"--import-opencv: {str(path)!r}: field {n!r} is not a valid matrix "
+                                 f"({str(e).strip().splitlines()[-1]})") from e
             if m is not None:
-                return np.asarray(m, dtype=np.float64)
+                m = np.asarray(m, dtype=np.float64)
+                if not np.all(np.isfinite(m)):
+                    raise InputError(f"--import-opencv: {str(path)!r}: field {n!r} has non-finite values")
+                return m
     return None
+
+
+def check_baseline_units(baseline_mm: float, *, source: str) -> None:
+    """Refuse a zero baseline or one so small that the lengths cannot be millimetres.
+
+    Raises
+    ------
+    InputError
+        Naming ``source`` and the baseline, saying which unit is expected.
+    """
+    if not (np.isfinite(baseline_mm) and baseline_mm > 0):
+        raise InputError(f"{source}: zero baseline (T = 0: both cameras at one place); T must be the translation "
+                         "between the cameras in millimetres")
+    if baseline_mm < MIN_BASELINE_MM:
+        raise InputError(
+            f"{source}: baseline {baseline_mm:.4g} mm is below {MIN_BASELINE_MM} mm: lengths must be in "
+            f"millimetres (a T in metres gives 1000x too small a baseline: {1000 * baseline_mm:.4g} mm if so; "
+            "recalibrate with the square size in mm or scale T)"
+        )
 
 
 def read_opencv_stereo(
@@ -180,6 +210,7 @@ def read_opencv_stereo(
         A missing file or field, bad shapes, an unsupported distortion length.
     """
     found: dict[str, NDArray | None] = {}
+    origin: dict[str, str] = {}
     size = None
     for path in paths:
         p = Path(path)
@@ -187,24 +218,32 @@ def read_opencv_stereo(
             raise InputError(f"--import-opencv: no such file {str(p)!r}")
         try:
             fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-        except cv2.error as e:
-            raise InputError(f"--import-opencv: cannot parse {str(p)!r}: {e}") from e
+        except (cv2.error, SystemError) as e:  # OpenCV 5 raises SystemError on a parse error
+            cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
+            raise InputError(f"--import-opencv: cannot parse {str(p)!r} as OpenCV YAML/XML: "
+                             f"{str(cause).strip().splitlines()[-1] if str(cause).strip() else 'malformed'}") from e
         if not fs.isOpened():
             raise InputError(f"--import-opencv: cannot parse {str(p)!r} as OpenCV YAML/XML")
-        for key, names in (("K1", ("K1", "M1", "cameraMatrix1")), ("D1", ("D1", "distCoeffs1")),
-                           ("K2", ("K2", "M2", "cameraMatrix2")), ("D2", ("D2", "distCoeffs2")),
-                           ("R", ("R",)), ("T", ("T",))):
-            if found.get(key) is None:
-                found[key] = _read_mat(fs, names)
-        if size is None:
-            s = _read_mat(fs, ("imageSize", "image_size"))
-            if s is not None and s.size == 2:
-                size = (int(s.ravel()[0]), int(s.ravel()[1]))
-            else:
-                wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
-                if not wn.empty() and not hn.empty():
-                    size = (int(wn.real()), int(hn.real()))
-        fs.release()
+        try:
+            for key, names in (("K1", ("K1", "M1", "cameraMatrix1")), ("D1", ("D1", "distCoeffs1")),
+                               ("K2", ("K2", "M2", "cameraMatrix2")), ("D2", ("D2", "distCoeffs2")),
+                               ("R", ("R",)), ("T", ("T",))):
+                if found.get(key) is None:
+                    found[key] = _read_mat(fs, names, p)
+                    if found[key] is not None:
+                        origin[key] = str(p)
+            if size is None:
+                s = _read_mat(fs, ("imageSize", "image_size"), p)
+                if s is not None and s.size == 2:
+                    size = (int(s.ravel()[0]), int(s.ravel()[1]))
+                else:
+                    wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
+                    if not wn.empty() and not hn.empty():
+                        if not (wn.isReal() or wn.isInt()) or not (hn.isReal() or hn.isInt()):
+                            raise InputError(f"--import-opencv: {str(p)!r}: image_width/image_height are not numbers")
+                        size = (int(wn.real()), int(hn.real()))
+        finally:
+            fs.release()
     missing = [k for k in ("K1", "D1", "K2", "D2", "R", "T") if found.get(k) is None]
     if missing:
         raise InputError(f"--import-opencv: missing field(s) {missing} in {[str(p) for p in paths]}")
@@ -223,6 +262,9 @@ def read_opencv_stereo(
         raise InputError(f"--import-opencv: R must be 3x3 (or a Rodrigues 3-vector), T a 3-vector; got {R.shape}, {T.shape}")
     if abs(np.linalg.det(R) - 1.0) > 1e-3:
         raise InputError(f"--import-opencv: R is not a rotation (det = {np.linalg.det(R):.6f})")
+    check_baseline_units(float(np.linalg.norm(T)), source=f"--import-opencv {origin['T']!r} (T)")
+    if size[0] < 1 or size[1] < 1:
+        raise InputError(f"--import-opencv: image size {size[0]}x{size[1]} is not positive")
     D1, D2 = found["D1"].ravel(), found["D2"].ravel()
     return {"K1": K1, "D1": D1, "K2": K2, "D2": D2, "R": R, "T": T, "imagersize": size}
 
@@ -268,36 +310,88 @@ def write_opencv_stereo(path: str | os.PathLike, *, K1, D1, K2, D2, R, T, imager
     fs.release()
 
 
-# ------------------------------------------------------------------------------------------ atomic out
-def write_rig_atomically(out_dir: str | os.PathLike, writer: Callable[[Path], None]) -> Path:
-    """Run ``writer(tmpdir)`` in a temporary directory next to ``out_dir``, then move it into place.
+# ------------------------------------------------------------------------------------------ rig output
+#: every file a rig directory may hold that this project writes (nothing else there is ever touched)
+RIG_FILES = ("left.cameramodel", "right.cameramodel", "calibration.json", "report.png", "corners.vnl")
+#: a directory holding one of these is a rig directory
+_RIG_MARKERS = ("left.cameramodel", "right.cameramodel", "calibration.json")
+_TMP_PREFIX = ".suture-strain-rig.tmp-"
 
-    Nothing is left half-written: on any exception the temporary directory is removed and an
-    existing ``out_dir`` is untouched. An existing ``out_dir`` is replaced only after success.
+
+def check_rig_out(out_dir: str | os.PathLike, *, force: bool = False) -> Path:
+    """Check that ``out_dir`` may receive a rig, before any work is done.
+
+    ``out_dir`` may be missing (it is created on success), an empty directory, or a rig directory
+    (one holding ``left.cameramodel``, ``right.cameramodel`` or ``calibration.json``). A non-empty
+    directory that is not a rig is refused unless ``force``: then the rig's files are written beside the
+    others. Only the rig's own files (:data:`RIG_FILES`) are ever written or removed.
 
     Raises
     ------
     InputError
-        If ``out_dir`` exists and is not a directory, or its parent cannot be written.
+        ``out_dir`` is a file, or a non-empty directory that is not a rig (without ``force``); the message
+        names the files found there.
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {str(out)!r} exists and is not a directory")
-    parent = out.parent if str(out.parent) else Path(".")
+    if out.is_dir() and not force:
+        try:
+            names = sorted(p.name for p in out.iterdir() if not p.name.startswith(_TMP_PREFIX))
+        except OSError as e:
+            raise InputError(f"--out: cannot list {str(out)!r}: {e}") from e
+        if names and not any(n in names for n in _RIG_MARKERS):
+            shown = ", ".join(names[:8]) + (f", ... ({len(names)} entries)" if len(names) > 8 else "")
+            raise InputError(
+                f"--out: {str(out)!r} is not a rig directory and not empty ({shown}); give a new or empty "
+                f"directory, or --force to write the rig's files ({', '.join(RIG_FILES)}) beside these "
+                "(nothing else there is touched)"
+            )
+    return out
+
+
+def write_rig_atomically(out_dir: str | os.PathLike, writer: Callable[[Path], None], *, force: bool = False) -> Path:
+    """Run ``writer(tmpdir)`` in a temporary directory, then move the rig's files into ``out_dir``.
+
+    Nothing is left half-written: on any exception the temporary directory is removed and ``out_dir``
+    is untouched. A new ``out_dir`` is created by renaming the finished temporary directory; into an
+    existing one each file of :data:`RIG_FILES` the writer made is moved with an atomic rename, a rig file
+    it did not make this time (e.g. the report of an earlier calibration, before an OpenCV import) is
+    removed, and every other entry of ``out_dir`` is left alone. ``writer`` may write only
+    :data:`RIG_FILES`.
+
+    Raises
+    ------
+    InputError
+        See :func:`check_rig_out`; or ``out_dir`` (its parent) cannot be written.
+    """
+    out = check_rig_out(out_dir, force=force)
+    exists = out.is_dir()
+    where = out if exists else (out.parent if str(out.parent) else Path("."))
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
+        if not exists:
+            where.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=where))
     except OSError as e:
-        raise InputError(f"--out: cannot create {str(out)!r}: {e}") from e
+        raise InputError(f"--out: cannot write into {str(where)!r}: {e}") from e
     try:
         writer(tmp)
-        old = None
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
-            os.rename(out, old / "rig")
-        os.rename(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        made = sorted(p.name for p in tmp.iterdir())
+        unknown = [n for n in made if n not in RIG_FILES]
+        if unknown:
+            raise RuntimeError(f"rig writer made files outside RIG_FILES: {unknown}")
+        if not exists:
+            os.rename(tmp, out)
+            return out
+        for name in made:
+            os.replace(tmp / name, out / name)
+        for name in RIG_FILES:
+            if name not in made and (out / name).is_file():
+                (out / name).unlink()
+        tmp.rmdir()
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(f"--out: cannot write the rig into {str(out)!r}: {e}") from e
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

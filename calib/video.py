@@ -134,6 +134,7 @@ def select_pairs_from_video(
     seen: list[VideoPair] = []
     size = None
     n = 0
+    confirmed = False
     for i, a, b in _frames(left_src, right_src):
         n += 1
         if size is None:
@@ -143,11 +144,14 @@ def select_pairs_from_video(
         if i % stride:
             continue
         sh = min(sharpness(a), sharpness(b))
-        da = detect_corners(a, board, detector=detector)
+        # the slow classic search (7-20 s per failed 1280x1024 view: a wrong --board) only once a frame
+        # confirmed the board's size
+        da = detect_corners(a, board, detector=detector, fallback=confirmed)
         if not da.ok:
             seen.append(VideoPair(i, sh, "left: " + da.reason))
             continue
-        db = detect_corners(b, board, detector=detector)
+        confirmed = True
+        db = detect_corners(b, board, detector=detector, fallback=confirmed)
         if not db.ok:
             seen.append(VideoPair(i, sh, "right: " + db.reason))
             continue

@@ -60,3 +60,16 @@ def test_import_missing_field(tmp_path, caplog):
     assert rc == EXIT_INPUT
     assert "missing field" in caplog.text
     assert not (tmp_path / "rig").exists()
+
+
+@pytest.mark.parametrize("T, match", [([-0.0055, 0.0, 0.0], "baseline 0.0055 mm"), ([0.0, 0.0, 0.0], "zero")])
+def test_import_translation_in_metres_or_zero_is_refused(tmp_path, caplog, T, match):
+    """An OpenCV file whose T is in metres (baseline 0.0055 mm) or zero: refused with a message about units."""
+    cal = _cal(np.random.default_rng(0))
+    cal["T"] = np.array(T)
+    f = tmp_path / "stereo.yml"
+    write_opencv_stereo(f, **cal)
+    rc = main(["--import-opencv", str(f), "--out", str(tmp_path / "rig")])
+    assert rc == EXIT_INPUT
+    assert match in caplog.text and "millimetres" in caplog.text and "stereo.yml" in caplog.text
+    assert not (tmp_path / "rig").exists()

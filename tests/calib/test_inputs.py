@@ -56,6 +56,7 @@ def test_board_not_found(tmp_path, caplog):
     msg = _run(tmp_path, caplog, "--left", str(DATA / "left0[1-3].jpg"), "--right", str(DATA / "right0[1-3].jpg"),
                "--board", "10x6", "--square-mm", "1", expect=EXIT_INPUT)
     assert "none of the 3 pairs" in msg and "--board" in msg
+    assert "9x6 inner corners ('" in msg and "left01.jpg" in msg  # what the images show
 
 
 def test_image_sizes_differ(tmp_path, caplog, synthetic_captures):
@@ -150,3 +151,29 @@ def test_cache_round_trip_calibrates_like_images(tmp_path):
     assert j["pairs"]["rejected"][0]["reason"] == "left: no detection in the cache; right: no detection in the cache"
     assert j["rms_per_point_px"] <= 0.22
     assert j["cameras"]["left"]["fx_px"] == pytest.approx(532.8, rel=0.005)
+
+
+def test_wrong_board_fails_fast_naming_the_board_seen(tmp_path, caplog):
+    """A wrong --board on 1280x1024 renders took 7-20 s per view to fail (124 s for 8 pairs): now the first image
+    tells the board's size (findChessboardCornersSB, any larger board) and the run stops at once."""
+    import time
+
+    import cv2
+
+    from service.synthetic import SyntheticRig, chessboard_poses, render_chessboard_pair
+
+    rig = SyntheticRig.endoscope(width_px=1280, height_px=1024, f_px=1100.0, baseline_mm=5.5, toe_in_deg=2.0)
+    rng = np.random.default_rng(5)
+    d = tmp_path / "caps"
+    d.mkdir()
+    for i, T in enumerate(chessboard_poses(rig, 2, board=(9, 6), square_mm=2.0, distance_mm=40.0, rng=rng)):
+        a, b, _, _ = render_chessboard_pair(rig, T, board=(9, 6), square_mm=2.0, noise_grey=2.0, rng=rng)
+        cv2.imwrite(str(d / f"left{i}.png"), a)
+        cv2.imwrite(str(d / f"right{i}.png"), b)
+    t0 = time.perf_counter()
+    msg = _run(tmp_path, caplog, "--left", str(d / "left*.png"), "--right", str(d / "right*.png"),
+               "--board", "10x7", "--square-mm", "2", expect=EXIT_INPUT)
+    elapsed_s = time.perf_counter() - t0
+    assert "board size mismatch" in msg and "none of the 2 pairs" in msg and "9x6 inner corners" in msg
+    assert "left0.png" in msg
+    assert elapsed_s < 10.0, elapsed_s  # was > 30 s for these 2 pairs
