@@ -1,13 +1,14 @@
-"""``suture-strain calibrate``: checkerboard captures -> RIGDIR with two mrcal models + a report.
+"""``suture-strain calibrate``: board captures -> RIGDIR with two mrcal models + a report.
 
-Thin over :mod:`calib.detect`, :mod:`calib.solve`, :mod:`calib.io`, :mod:`calib.report`,
-:mod:`calib.video`. ``service.cli`` wires it in with :func:`add_arguments` and :func:`run`;
-:func:`main` runs it stand-alone.
+Thin over :mod:`calib.boards`, :mod:`calib.detect`, :mod:`calib.solve`, :mod:`calib.quality`,
+:mod:`calib.crossval`, :mod:`calib.io`, :mod:`calib.report`, :mod:`calib.video`. ``service.cli`` wires it in
+with :func:`add_arguments` and :func:`run`; :func:`main` runs it stand-alone.
 
-Exit codes: 0 success; 2 bad input (``InputError``: empty glob, unreadable image, board size
-mismatch, counts differ, corrupt cache, differing image sizes); 3 the calibration failed its gate
-(``CalibrationError``: too few valid pairs, RMS above ``--max-rms-px``, solver failure). On any
-failure nothing is written to ``--out``.
+Exit codes: 0 success; 2 bad input (``InputError``: empty glob, unreadable image, board size mismatch or a
+board found nowhere, a ChArUco board of another dictionary, counts differ, corrupt cache, differing image
+sizes, a non-empty ``--out`` that is not a rig); 3 the calibration failed its gate (``CalibrationError``: too
+few valid pairs, RMS above ``--max-rms-px``, every board at one depth, a predicted rigid-motion false strain
+above ``--max-false-strain``, solver failure). On any failure nothing is written to ``--out``.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import logging
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -26,14 +28,20 @@ import numpy as np
 from mono_core.errors import CalibrationError, InputError
 
 from . import io as cio
-from .detect import DEFAULT_DETECTOR, DETECTORS, align_pair, bigger_board_present, board_present_lowres, detect_corners
+from .boards import (BoardSpec, ViewDetection, empty_grid, make_detector, markers_of_other_dictionaries,
+                     parse_board)
+from .detect import (DEFAULT_DETECTOR, DETECTORS, OrientationError, align_pair, bigger_board_present,
+                     board_present_lowres)
 from .report import PairRecord, RunInfo, calibration_dict, imported_dict, write_json, write_report_png
-from .solve import DEFAULT_LENSMODEL, SolveOptions, calibrate_stereo
+from .solve import DEFAULT_LENSMODEL, SolveOptions, calibrate_stereo, view_present
 
 logger = logging.getLogger(__name__)
 
 EXIT_INPUT = 2
 EXIT_GATE = 3
+PROG = "suture-strain calibrate"
+#: the corners of all boards must span at least this fraction of their median depth (left camera)
+MIN_DEPTH_RANGE = 0.15
 
 
 def _wxh(text: str) -> tuple[int, int]:
@@ -69,18 +77,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--imagersize", type=_wxh, metavar="WxH", help="image size in px when the images are absent (--corners-cache, --import-opencv)")
     src.add_argument("--import-opencv", nargs="+", metavar="FILE", help="convert an OpenCV stereo calibration (.yml/.xml with K1 D1 K2 D2 R T; R, T map left-camera points into the right camera: p_right = R p_left + T)")
     b = parser.add_argument_group("board and solve")
-    b.add_argument("--board", type=_wxh, metavar="COLSxROWS", help="inner corners of the chessboard, e.g. 9x6")
+    b.add_argument("--board", metavar="COLSxROWS", help="a chessboard's INNER corners, e.g. 9x6; or charuco:COLSxROWS, a ChArUco board's SQUARES (OpenCV's CharucoBoard size), e.g. charuco:10x7, with --marker-mm")
     b.add_argument("--square-mm", type=_positive, help="side of one square, mm (lengths in the rig come out in this unit)")
+    b.add_argument("--marker-mm", type=_positive, help="ChArUco: side of one ArUco marker, mm")
+    b.add_argument("--dictionary", metavar="DICT", help="ChArUco: OpenCV's predefined ArUco dictionary (default DICT_4X4_50; e.g. DICT_5X5_100, DICT_6X6_250)")
+    b.add_argument("--charuco-legacy", action="store_true", help="ChArUco: the layout of boards made by OpenCV < 4.6 or calib.io with an even number of rows")
     b.add_argument("--out", required=True, metavar="RIGDIR", help="output directory: new, empty or a rig directory; only the rig's files (left/right.cameramodel, calibration.json, report.png, corners.vnl) are written, on success only")
     b.add_argument("--force", action="store_true", help="write the rig's files into a non-empty directory that is not a rig (its other files are never touched)")
     b.add_argument("--lensmodel", default=DEFAULT_LENSMODEL, help="mrcal lens model, or auto (default): LENSMODEL_OPENCV5, upgraded to LENSMODEL_OPENCV8 when its rational terms lower the fit significantly (see docs/calibration.md)")
     b.add_argument("--focal-estimate-px", type=_positive, help="rough focal length for the seed, px (default 0.7 x image width, a ~70 deg field of view)")
-    b.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help="corner detector (default %(default)s: measured better on the real samples)")
+    b.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help="chessboard corner detector (default %(default)s: measured better on the real samples)")
     b.add_argument("--no-outlier-rejection", action="store_true", help="keep every corner")
     b.add_argument("--no-board-warp", action="store_true", help="assume a perfectly flat board")
-    b.add_argument("--working-distance-mm", type=_positive, default=60.0, help="distance for the uncertainty figures (default %(default)s mm)")
+    q = parser.add_argument_group("quality in strain units")
+    q.add_argument("--working-distance-mm", type=_positive, default=60.0, help="distance of the suture from the cameras for the quality figures (default %(default)s mm)")
+    q.add_argument("--span-mm", type=_positive, default=40.0, help="length of the suture span of the quality figures (default %(default)s mm)")
+    q.add_argument("--max-false-strain", type=_positive, default=0.002, help="fail (exit 3) when the predicted rigid-motion false strain (1-sigma, a fraction; span moved +-5 mm, +-15 deg after a tare) exceeds this (default %(default)s)")
+    q.add_argument("--cross-validate", type=int, default=0, metavar="K", help="K folds: each held-out capture triangulated through the rig solved without it; measured scale error and pose-to-pose spread beside the predicted ones (default off)")
     g = parser.add_argument_group("gate and video")
-    g.add_argument("--min-pairs", type=int, default=6, help="fail with fewer valid pairs (default %(default)s)")
+    g.add_argument("--min-pairs", type=int, default=6, help="fail with fewer valid pairs (the board in both views) (default %(default)s)")
     g.add_argument("--max-rms-px", type=_positive, default=1.0, help="fail when the per-point RMS reprojection error (OpenCV convention) exceeds this, px (default %(default)s)")
     g.add_argument("--max-pairs", type=int, default=30, help="video: keep at most this many frames (default %(default)s)")
     g.add_argument("--stride", type=int, default=1, help="video: look at every N-th frame (default %(default)s)")
@@ -100,8 +115,40 @@ def _glob(pattern: str, opt: str) -> list[str]:
     return files
 
 
-def _with_weights(c):
-    return np.dstack([c, np.ones(c.shape[:2])])
+@dataclass
+class Captures:
+    """What the captures gave: records of the used and the rejected ones, the corner grids of the used ones
+    (a view not seen: every weight -1), the image size, where they came from."""
+
+    used: list
+    rejected: list
+    cl: list
+    cr: list
+    size: tuple[int, int]
+    source: str
+
+
+def _assemble(spec: BoardSpec, index: int, left: str, right: str, dl: ViewDetection, dr: ViewDetection,
+              out: Captures, *, gray_left=None, gray_right=None) -> None:
+    """Add one capture to ``out``: both views (consistent corner order), one view (that camera only) or none."""
+    if not dl.ok and not dr.ok:
+        why = "; ".join(f"{side}: {d.reason}" for side, d in (("left", dl), ("right", dr)))
+        out.rejected.append(PairRecord(index, left, right, why))
+        return
+    gl, gr = (dl.grid if dl.ok else empty_grid(spec)), (dr.grid if dr.ok else empty_grid(spec))
+    if dl.ok and dr.ok and spec.kind == "chessboard":
+        try:
+            gr, flipped = align_pair(gl, gr, gray_left=gray_left, gray_right=gray_right)
+        except OrientationError as e:
+            out.rejected.append(PairRecord(index, left, right, f"corner order of the views cannot be matched: {e}"))
+            return
+        if flipped:
+            logger.info("pair %d: right corners re-labelled to match the left order", index)
+    views = "both" if dl.ok and dr.ok else ("left" if dl.ok else "right")
+    why = "" if views == "both" else f"{'right' if views == 'left' else 'left'}: {(dr if views == 'left' else dl).reason}"
+    out.used.append(PairRecord(index, left, right, views=views, note=why))
+    out.cl.append(gl)
+    out.cr.append(gr)
 
 
 def _board_hint(images: list[tuple[str, np.ndarray]], board: tuple[int, int]) -> str:
@@ -120,25 +167,49 @@ def _board_hint(images: list[tuple[str, np.ndarray]], board: tuple[int, int]) ->
             "a grid cut by the image border or by glare shows fewer)")
 
 
-def _detect_pairs(pairs, board: tuple[int, int], detector: str, *, read) -> list:
-    """Detect the board in every pair; ``read(path)`` gives a grey image. Returns ``(da, db)`` per pair.
+def _charuco_none_found(spec: BoardSpec, dets: list, pairs: list, read) -> InputError:
+    """The error for a ChArUco board found in no view: the wrong dictionary, layout or board size."""
+    n_markers = sum(d.n_markers for pair in dets for d in pair)
+    first = pairs[0][0]
+    if n_markers == 0:
+        other = markers_of_other_dictionaries(read(first), spec)
+        hint = (f"; {first!r} shows markers of {', '.join(f'{n} ({k})' for n, k in other[:3])}: --dictionary?"
+                if other else "; no ArUco marker of any predefined dictionary either: is it a ChArUco board?")
+        return InputError(f"ChArUco board: no marker of --dictionary {spec.dictionary} in any of the {len(pairs)} "
+                          f"pairs{hint}")
+    reasons = sorted({d.reason for pair in dets for d in pair if d.reason})
+    return InputError(f"ChArUco board {spec.describe()}: {n_markers} markers found but no usable view in any of the "
+                      f"{len(pairs)} pairs ({'; '.join(reasons[:3])}); check --board (squares, not inner corners), "
+                      "--dictionary and --charuco-legacy")
 
-    Fast on a wrong ``--board``: the sector-based search for the exact size fails in 0.2-0.6 s per view; the
-    slow classic search (7-20 s per failed 1280x1024 view) is tried only once some view confirmed the size, or
-    when the size is found in the first image shrunk to 800 px.
+
+def _detect_pairs(pairs: list[tuple[str, str]], spec: BoardSpec, detector: str, *, read) -> list:
+    """Detect the board in every pair; ``read(path)`` gives a grey image. Returns per pair
+    ``(detection_left, detection_right, gray_left, gray_right)`` (the images only where both views were found,
+    for the corner-order check; else None).
+
+    Chessboards, fast on a wrong ``--board``: the sector-based search for the exact size fails in 0.2-0.6 s per
+    view; the slow classic search (7-20 s per failed 1280x1024 view) is tried only once some view confirmed
+    the size, or when the size is found in the first image shrunk to 800 px.
     """
-    dets, fb = [], []
-    confirmed = False
+    det = make_detector(spec, detector=detector)
+    out, fb = [], []
+    confirmed = spec.kind == "charuco"
     first_ok = None
     for a, b in pairs:
         ia, ib = read(a), read(b)
-        da = detect_corners(ia, board, detector=detector, fallback=confirmed)
-        db = detect_corners(ib, board, detector=detector, fallback=confirmed)
-        dets.append([da, db])
+        da, db = det(ia, fallback=confirmed), det(ib, fallback=confirmed)
+        keep = da.ok and db.ok
+        out.append([da, db, ia if keep else None, ib if keep else None])
         fb.append(confirmed)
         if not confirmed and (da.ok or db.ok):
             confirmed = True
             first_ok = (a, ia) if da.ok else (b, ib)
+    if spec.kind == "charuco":
+        if not any(d.ok for pair in out for d in pair[:2]):
+            raise _charuco_none_found(spec, [p[:2] for p in out], pairs, read)
+        return [tuple(p) for p in out]
+    board = (spec.cols, spec.rows)
     if first_ok is not None:
         bigger = bigger_board_present(first_ok[1], board)
         if bigger is not None:
@@ -154,14 +225,17 @@ def _detect_pairs(pairs, board: tuple[int, int], detector: str, *, read) -> list
             f"(--board counts INNER corners); {_board_hint([(a, read(a)) for a, _ in pairs[:3]], board)}"
         )
     for k, (a, b) in enumerate(pairs):
-        if not fb[k] and detector == "classic" and not (dets[k][0].ok and dets[k][1].ok):
-            for v, path in ((0, a), (1, b)):
-                if not dets[k][v].ok:
-                    dets[k][v] = detect_corners(read(path), board, detector=detector, fallback=True)
-    return [tuple(d) for d in dets]
+        if not fb[k] and detector == "classic" and not (out[k][0].ok and out[k][1].ok):
+            ia, ib = read(a), read(b)
+            for v, im in ((0, ia), (1, ib)):
+                if not out[k][v].ok:
+                    out[k][v] = det(im, fallback=True)
+            if out[k][0].ok and out[k][1].ok:
+                out[k][2], out[k][3] = ia, ib
+    return [tuple(p) for p in out]
 
 
-def _from_images(args) -> tuple[list, list, list, list, tuple[int, int], str]:
+def _from_images(args, spec: BoardSpec) -> Captures:
     lf, rf = _glob(args.left, "--left"), _glob(args.right, "--right")
     if len(lf) != len(rf):
         raise InputError(f"--left matches {len(lf)} files but --right matches {len(rf)}: they must pair up one to one")
@@ -177,24 +251,19 @@ def _from_images(args) -> tuple[list, list, list, list, tuple[int, int], str]:
             raise InputError(f"image sizes differ: {path!r} is {s[0]}x{s[1]}, earlier images are {size[0]}x{size[1]}")
         return im
 
-    used, rejected, cl, cr = [], [], [], []
-    for i, ((a, b), (da, db)) in enumerate(zip(zip(lf, rf), _detect_pairs(list(zip(lf, rf)), args.board, args.detector, read=read))):
-        if not (da.ok and db.ok):
-            why = "; ".join(x for x in ((("left: " + da.reason) if not da.ok else ""), (("right: " + db.reason) if not db.ok else "")) if x)
-            rejected.append(PairRecord(i, a, b, why))
-            continue
-        crr, flipped = align_pair(da.corners_px, db.corners_px)
-        if flipped:
-            logger.info("pair %d: right corners reversed to match the left order", i)
-        used.append(PairRecord(i, a, b))
-        cl.append(_with_weights(da.corners_px))
-        cr.append(_with_weights(crr))
-    logger.info("detected the board in both views of %d of %d pairs", len(used), len(lf))
-    return used, rejected, cl, cr, size, "images"
+    dets = _detect_pairs(list(zip(lf, rf)), spec, args.detector, read=read)
+    out = Captures([], [], [], [], (0, 0), "images")
+    for i, ((a, b), (da, db, ga, gb)) in enumerate(zip(zip(lf, rf), dets)):
+        _assemble(spec, i, a, b, da, db, out, gray_left=ga, gray_right=gb)
+    out.size = size
+    n_both = sum(r.views == "both" for r in out.used)
+    logger.info("detected the board in both views of %d of %d pairs (%d more in one view)", n_both, len(lf),
+                len(out.used) - n_both)
+    return out
 
 
-def _from_cache(args) -> tuple[list, list, list, list, tuple[int, int], str]:
-    cache = cio.read_corners_cache(args.corners_cache, board=args.board)
+def _from_cache(args, spec: BoardSpec) -> Captures:
+    cache = cio.read_corners_cache(args.corners_cache, board=(spec.cols, spec.rows))
     if not args.left or not args.right:
         raise InputError("--corners-cache needs --left and --right globs selecting each camera's file names")
     ln, rn = cio.select_names(list(cache), args.left), cio.select_names(list(cache), args.right)
@@ -215,43 +284,43 @@ def _from_cache(args) -> tuple[list, list, list, list, tuple[int, int], str]:
         if len(sizes) != 1:
             raise InputError(f"image sizes differ: {sorted(sizes)}")
         size = sizes.pop()
-    used, rejected, cl, cr = [], [], [], []
+    out = Captures([], [], [], [], tuple(size), "corners-cache")
+
+    def view(c) -> ViewDetection:
+        if c is None:
+            return ViewDetection(False, "no detection in the cache", None)
+        if spec.kind == "chessboard" and not np.all(c[..., 2] > 0):
+            return ViewDetection(False, "a chessboard view in the cache with corners missing", None)
+        if not view_present(c[None])[0]:
+            return ViewDetection(False, "too few corners in the cache", None)
+        return ViewDetection(True, "", np.asarray(c, dtype=np.float64))
+
     for i, (a, b) in enumerate(zip(ln, rn)):
-        ca, cb = cache[a], cache[b]
-        if ca is None or cb is None:
-            why = "; ".join(x for x in (("left: no detection in the cache" if ca is None else ""), ("right: no detection in the cache" if cb is None else "")) if x)
-            rejected.append(PairRecord(i, a, b, why))
-            continue
-        crr, _ = align_pair(ca[..., :2], cb[..., :2])
-        flipped = not np.array_equal(crr, cb[..., :2])
-        wb = cb[::-1, ::-1, 2:] if flipped else cb[..., 2:]
-        used.append(PairRecord(i, a, b))
-        cl.append(ca)
-        cr.append(np.dstack([crr, wb]))
-    return used, rejected, cl, cr, tuple(size), "corners-cache"
+        _assemble(spec, i, a, b, view(cache[a]), view(cache[b]), out)
+    return out
 
 
-def _from_video(args) -> tuple[list, list, list, list, tuple[int, int], str]:
+def _from_video(args, spec: BoardSpec) -> Captures:
     from .video import select_pairs_from_video
 
     if args.sbs:
-        pairs, size = select_pairs_from_video(args.sbs, None, board=args.board, detector=args.detector, stride=args.stride, max_pairs=args.max_pairs)
+        pairs, size = select_pairs_from_video(args.sbs, None, spec=spec, detector=args.detector, stride=args.stride, max_pairs=args.max_pairs)
         name_l = name_r = args.sbs
     else:
         if not (args.left_video and args.right_video):
             raise InputError("--left-video and --right-video go together")
-        pairs, size = select_pairs_from_video(args.left_video, args.right_video, board=args.board, detector=args.detector, stride=args.stride, max_pairs=args.max_pairs)
+        pairs, size = select_pairs_from_video(args.left_video, args.right_video, spec=spec, detector=args.detector, stride=args.stride, max_pairs=args.max_pairs)
         name_l, name_r = args.left_video, args.right_video
-    used, rejected, cl, cr = [], [], [], []
+    out = Captures([], [], [], [], size, "video")
     for p in pairs:
         rec = PairRecord(p.frame, f"{name_l}#{p.frame}", f"{name_r}#{p.frame}", p.reason)
         if p.reason:
-            rejected.append(rec)
+            out.rejected.append(rec)
         else:
-            used.append(rec)
-            cl.append(_with_weights(p.corners_left_px))
-            cr.append(_with_weights(p.corners_right_px))
-    return used, rejected, cl, cr, size, "video"
+            out.used.append(rec)
+            out.cl.append(p.corners_left_px)
+            out.cr.append(p.corners_right_px)
+    return out
 
 
 def _run_import(args) -> int:
@@ -267,43 +336,104 @@ def _run_import(args) -> int:
 
     cio.write_rig_atomically(args.out, writer, force=args.force)
     logger.info("imported %s -> %s (baseline %.3f mm, rotation %.3f deg)", args.import_opencv, args.out, d["baseline_mm"], d["rotation_deg"])
+    print(f"{PROG}: imported {args.import_opencv[0]}: baseline {d['baseline_mm']:.3f} mm; strain quality unknown (an "
+          f"imported calibration carries no uncertainty)", file=sys.stderr)
     return 0
+
+
+def _board_depths_mm(sol, spec: BoardSpec) -> np.ndarray:
+    """(Ncaptures, rows*cols) depth of every board corner in the left camera frame, mm (solved board poses)."""
+    import mrcal
+
+    obj = spec.object_points_mm().reshape(-1, 3)
+    return np.array([mrcal.transform_point_rt(rt, obj)[:, 2] for rt in sol.optimization_inputs["rt_ref_frame"]])
+
+
+def _check_depths(sol, spec: BoardSpec, caps: Captures, args) -> None:
+    """Refuse a capture set whose boards are all at one depth (the focal length and the distance are then
+    confounded: every length's scale is unknown)."""
+    z = _board_depths_mm(sol, spec)
+    med = float(np.median(z))
+    lo, hi = float(np.percentile(z, 2)), float(np.percentile(z, 98))
+    if (hi - lo) < MIN_DEPTH_RANGE * med:
+        per = ", ".join(f"#{r.index} {np.mean(zz):.0f} mm" for r, zz in zip(caps.used, z))
+        src = args.left or args.sbs or args.left_video or args.corners_cache
+        raise CalibrationError(
+            f"every board of the capture set {src!r} is at one depth: their corners span {lo:.1f}-{hi:.1f} mm from "
+            f"the left camera ({100 * (hi - lo) / med:.0f} % of {med:.0f} mm, need >= {100 * MIN_DEPTH_RANGE:.0f} %; "
+            f"boards: {per}): capture boards nearer and farther than the working distance and tilted 30-45 deg"
+        )
+
+
+def _guidance(args) -> str:
+    return (f"capture more boards at the working distance (~{args.working_distance_mm:g} mm), tilted 30-45 deg "
+            "towards and away from the cameras, filling the corners of both views (a ChArUco board survives "
+            "partial views), and some nearer and farther")
+
+
+def _summary_lines(d: dict, out: str) -> list[str]:
+    n_both = sum(1 for p in d["pairs"]["used"] if p.get("views", "both") == "both")
+    n_one = d["pairs"]["n_used"] - n_both
+    lines = [f"{PROG}: {n_both} pairs{f' + {n_one} one-view captures' if n_one else ''} ({d['pairs']['n_rejected']} "
+             f"rejected), {d['lensmodel'][10:]}{' + board warp' if d['board_warp_mm'] else ''}: RMS "
+             f"{d['rms_per_point_px']:.3f} px/point, baseline {d['baseline_mm']:.3f} mm, rotation {d['rotation_deg']:.3f} deg"]
+    q = d.get("strain_quality")
+    if q:
+        lines.append(f"{PROG}: strain precision of this rig ({q['span_mm']:g} mm span at {q['working_distance_mm']:g} mm, "
+                     f"1-sigma): absolute length error {100 * q['abs_length_error_1sigma']:.3f} %, rigid-motion false "
+                     f"strain {100 * q['rigid_false_strain_1sigma']:.3f} % (gate {100 * d['gate']['max_false_strain']:.2f} %)")
+    cv = d.get("cross_validation")
+    if cv:
+        m, p = cv["measured"], cv["predicted"]
+        lines.append(f"{PROG}: cross-validation ({cv['k']} folds, {len(cv['held_out'])} held-out boards): scale error "
+                     f"{100 * m['scale_error_rms']:.2f} % RMS (predicted {100 * p['scale_error_rms']:.2f} %), pose-to-pose "
+                     f"spread {100 * m['pose_to_pose_spread']:.2f} % (predicted {100 * p['pose_to_pose_spread']:.2f} %)")
+    lines.append(f"{PROG}: wrote {out}")
+    return lines
 
 
 def _run_calibrate(args) -> int:
     if args.board is None or args.square_mm is None:
         raise InputError("--board COLSxROWS and --square-mm are required to calibrate")
+    spec = parse_board(args.board, square_mm=args.square_mm, marker_mm=args.marker_mm, dictionary=args.dictionary,
+                       legacy=args.charuco_legacy)
     if args.min_pairs < 1:
         raise InputError(f"--min-pairs must be >= 1, got {args.min_pairs}")
+    if args.cross_validate < 0 or args.cross_validate == 1:
+        raise InputError(f"--cross-validate: K must be 0 (off) or >= 2, got {args.cross_validate}")
     n_src = sum(x is not None for x in (args.corners_cache, args.sbs, args.left_video or args.right_video))
     if n_src > 1:
         raise InputError("give only one of --corners-cache, --sbs, --left-video/--right-video")
     t0 = time.perf_counter()
     if args.corners_cache:
-        used, rejected, cl, cr, size, source = _from_cache(args)
+        caps = _from_cache(args, spec)
     elif args.sbs or args.left_video or args.right_video:
-        used, rejected, cl, cr, size, source = _from_video(args)
+        caps = _from_video(args, spec)
     else:
         if not args.left or not args.right:
             raise InputError("give --left and --right globs (or --sbs, --left-video/--right-video, --corners-cache, --import-opencv)")
-        used, rejected, cl, cr, size, source = _from_images(args)
-    if not used:
-        reasons = sorted({r.reason for r in rejected})
+        caps = _from_images(args, spec)
+    if not caps.used:
+        reasons = sorted({r.reason for r in caps.rejected})
         raise InputError(
-            f"the board {args.board[0]}x{args.board[1]} was found in both views of none of the "
-            f"{len(rejected)} pairs (is --board right? it counts INNER corners); reasons: {reasons}"
+            f"the board ({spec.describe()}) was found in none of the {len(caps.rejected)} pairs (is --board right? "
+            f"a chessboard counts INNER corners); reasons: {reasons}"
         )
-    if len(used) < args.min_pairs:
+    n_both = sum(r.views == "both" for r in caps.used)
+    if n_both < args.min_pairs:
         raise CalibrationError(
-            f"too few valid pairs: {len(used)} < --min-pairs {args.min_pairs}; rejected: "
-            + "; ".join(f"#{r.index} {r.reason}" for r in rejected)
+            f"too few valid pairs: {n_both} < --min-pairs {args.min_pairs}; rejected: "
+            + "; ".join(f"#{r.index} {r.reason}" for r in caps.rejected)
         )
+    size = caps.size
     focal = args.focal_estimate_px or 0.7 * size[0]
     opts = SolveOptions(lensmodel=args.lensmodel, focal_estimate_px=focal, outlier_rejection=not args.no_outlier_rejection, board_warp=not args.no_board_warp)
-    sol = calibrate_stereo(np.array(cl), np.array(cr), imagersize=size, square_mm=args.square_mm, options=opts)
-    info = RunInfo(source=source, board=tuple(args.board), square_mm=args.square_mm, detector=args.detector,
-                   used=tuple(used), rejected=tuple(rejected), min_pairs=args.min_pairs,
-                   max_rms_per_point_px=args.max_rms_px, working_distance_mm=args.working_distance_mm)
+    cl, cr = np.array(caps.cl), np.array(caps.cr)
+    sol = calibrate_stereo(cl, cr, imagersize=size, square_mm=spec.square_mm, options=opts)
+    info = RunInfo(source=caps.source, board=(spec.cols, spec.rows), square_mm=spec.square_mm, detector=args.detector,
+                   used=tuple(caps.used), rejected=tuple(caps.rejected), min_pairs=args.min_pairs,
+                   max_rms_per_point_px=args.max_rms_px, working_distance_mm=args.working_distance_mm,
+                   span_mm=args.span_mm, max_false_strain=args.max_false_strain, board_spec=spec.to_dict())
     d = calibration_dict(sol, info)
     if d["rms_per_point_px"] > args.max_rms_px:
         raise CalibrationError(
@@ -315,25 +445,39 @@ def _run_calibrate(args) -> int:
             f"baseline {d['baseline_mm']:.4g} mm: lengths come out in the unit of --square-mm, which must be "
             f"millimetres (--square-mm {args.square_mm:g}: in metres? a 3 mm square is --square-mm 3)"
         )
+    _check_depths(sol, spec, caps, args)
+    q = d["strain_quality"]
+    if q is None:
+        raise CalibrationError("the strain quality of the rig could not be computed (see the warning above)")
+    if q["rigid_false_strain_1sigma"] > args.max_false_strain:
+        raise CalibrationError(
+            f"predicted rigid-motion false strain {100 * q['rigid_false_strain_1sigma']:.3f} % (1-sigma, a "
+            f"{args.span_mm:g} mm span at {args.working_distance_mm:g} mm moved by +-5 mm, +-15 deg after a tare) "
+            f"exceeds --max-false-strain {args.max_false_strain:g} ({100 * args.max_false_strain:.2f} %); absolute "
+            f"length error {100 * q['abs_length_error_1sigma']:.3f} %: {_guidance(args)}"
+        )
+    if args.cross_validate:
+        from .crossval import cross_validate
+
+        d["cross_validation"] = cross_validate(cl, cr, k=args.cross_validate, imagersize=size, square_mm=spec.square_mm,
+                                               obj_mm=spec.object_points_mm(), options=opts)
     d["run_time_s"] = time.perf_counter() - t0
 
     def writer(tmp: Path) -> None:
-        note = f"suture-strain calibrate: {len(used)} pairs, RMS {d['rms_per_point_px']:.3f} px/point"
+        note = f"suture-strain calibrate: {n_both} pairs, RMS {d['rms_per_point_px']:.3f} px/point"
         sol.left.write(str(tmp / "left.cameramodel"), note=note)
         sol.right.write(str(tmp / "right.cameramodel"), note=note)
         write_json(tmp / "calibration.json", d)
-        write_report_png(tmp / "report.png", sol)
+        write_report_png(tmp / "report.png", sol, calibration=d)
         dets = []
-        for rec, a, b in zip(used, cl, cr):
-            dets.append((rec.left.replace(" ", "_"), a))
-            dets.append((rec.right.replace(" ", "_"), b))
+        for rec, a, b in zip(caps.used, cl, cr):
+            dets.append((rec.left.replace(" ", "_"), a if rec.views != "right" else None))
+            dets.append((rec.right.replace(" ", "_"), b if rec.views != "left" else None))
         cio.write_corners_cache(tmp / "corners.vnl", dets)
 
     cio.write_rig_atomically(args.out, writer, force=args.force)
-    logger.info(
-        "calibrated %d pairs (%d rejected): RMS %.3f px/point (%.3f px/coord), baseline %.3f mm, rotation %.3f deg -> %s",
-        len(used), len(rejected), d["rms_per_point_px"], d["rms_per_coord_px"], d["baseline_mm"], d["rotation_deg"], args.out,
-    )
+    for line in _summary_lines(d, args.out):
+        print(line, file=sys.stderr)
     return 0
 
 
@@ -354,7 +498,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point: ``python -m calib.cli ...``."""
-    parser = argparse.ArgumentParser(prog="suture-strain calibrate", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_arguments(parser)
     args = parser.parse_args(argv)
     if not logging.getLogger().handlers:

@@ -76,6 +76,16 @@ def to_gray(image: NDArray) -> NDArray[np.uint8]:
     raise InputError(f"image: expected shape (H, W) or (H, W, 3), got {image.shape}")
 
 
+def min_square_px(corners_px: NDArray) -> float:
+    """The smallest distance between neighbouring corners of a ``(rows, cols, 2)`` grid, px (NaN corners
+    skipped; inf when there is no pair)."""
+    c = np.asarray(corners_px, dtype=np.float64)
+    d = np.concatenate([np.linalg.norm(np.diff(c, axis=1), axis=-1).ravel(),
+                        np.linalg.norm(np.diff(c, axis=0), axis=-1).ravel()])
+    d = d[np.isfinite(d)]
+    return float(np.min(d)) if d.size else float("inf")
+
+
 def subpix_half_window(corners_px: NDArray, *, fraction: float = 0.3, lo: int = 2, hi: int = 11) -> int:
     """Choose a ``cornerSubPix`` half-window from the smallest square side seen in the image.
 
@@ -93,49 +103,219 @@ def subpix_half_window(corners_px: NDArray, *, fraction: float = 0.3, lo: int = 
     int
         Half-window in pixels (the window side is ``2 * w + 1``).
     """
-    c = np.asarray(corners_px, dtype=np.float64)
-    d_row = np.linalg.norm(np.diff(c, axis=1), axis=-1).ravel()
-    d_col = np.linalg.norm(np.diff(c, axis=0), axis=-1).ravel()
-    dists = np.concatenate([d_row, d_col])
-    side = float(np.min(dists)) if dists.size else 2.0 * hi
+    side = min_square_px(corners_px)
+    side = side if np.isfinite(side) else 2.0 * hi
     return int(np.clip(np.floor(fraction * side), lo, hi))
 
 
-def _consistent_orientation(corners_px: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Order a detected grid so its first corner is left of its last one (a deterministic rule)."""
-    first = corners_px[0, 0]
-    last = corners_px[-1, -1]
-    if first[0] > last[0]:
-        return corners_px[::-1, ::-1].copy()
-    return corners_px
+#: a view's grid axes may differ from the other view's by at most this in-plane angle after alignment (a stereo
+#: rig's views differ by a few degrees; a square board turned by 45 degrees between the views is ambiguous)
+MAX_PAIR_ROTATION_DEG = 30.0
+#: the colour cue (first inner square dark or light) is read only when the two squares differ by this fraction
+#: of the board's local contrast
+_MIN_CUE_CONTRAST = 0.25
 
 
-def align_pair(corners_left_px: NDArray, corners_right_px: NDArray) -> tuple[NDArray[np.float64], bool]:
-    """Make corner (i, j) of the right view the same physical corner as in the left view.
+def _grid_symmetries(rows: int, cols: int) -> list[tuple[str, object]]:
+    """Re-labellings of a ``(rows, cols)`` grid that keep its shape and handedness (rotations of the labels)."""
+    ops = [("0", lambda g: g), ("180", lambda g: g[::-1, ::-1])]
+    if rows == cols:
+        ops += [("90", lambda g: np.rot90(g, 1, axes=(0, 1))), ("270", lambda g: np.rot90(g, -1, axes=(0, 1)))]
+    return ops
 
-    OpenCV may return the grid starting from either end (a 180 degree ambiguity of the pattern).
-    For a stereo pair with roughly parallel cameras the board's diagonal (first -> last corner)
-    points the same way in both views; if it does not, the right grid is reversed.
+
+def _handedness(g: NDArray[np.float64]) -> float:
+    """Sign of (row direction) x (column direction) in the image (x right, y down): > 0 like the board frame
+    seen from its printed side (x along a row, y down the columns)."""
+    a = g[0, -1] - g[0, 0]
+    b = g[-1, 0] - g[0, 0]
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _square_level(gray: NDArray[np.uint8], g: NDArray[np.float64], i: int, j: int) -> float:
+    """Mean grey level around the centre of the square between corners (i, j) and (i+1, j+1)."""
+    quad = np.array([g[i, j], g[i, j + 1], g[i + 1, j + 1], g[i + 1, j]])
+    c = quad.mean(axis=0)
+    h, w = gray.shape
+    vals = []
+    for f in (0.0, 0.15, -0.15):
+        for k in range(4):
+            q = c + f * (quad[k] - c)
+            x, y = int(round(q[0])), int(round(q[1]))
+            if 0 <= x < w and 0 <= y < h:
+                vals.append(float(gray[y, x]))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def first_square_cue(gray: NDArray[np.uint8] | None, g: NDArray[np.float64]) -> float:
+    """The colour cue of a labelled grid, in about [-1, 1]: > 0 when its first inner square is light.
+
+    ``(s00 + s11 - s01 - s10) / 2`` of the four first inner squares' grey levels, over the board's contrast (the
+    spread between its light and dark squares, 90th - 10th percentile over every inner square): about +-1 when
+    readable, near 0 when glare or blur washes the squares out. NaN without an image.
+    """
+    rows, cols = g.shape[:2]
+    if gray is None or rows < 3 or cols < 3:
+        return float("nan")
+    levels = np.array([[_square_level(gray, g, i, j) for j in range(cols - 1)] for i in range(rows - 1)])
+    if not np.all(np.isfinite(levels[:2, :2])):
+        return float("nan")
+    fin = levels[np.isfinite(levels)]
+    contrast = float(np.percentile(fin, 90) - np.percentile(fin, 10))
+    cue = (levels[0, 0] + levels[1, 1] - levels[0, 1] - levels[1, 0]) / 2.0
+    return float(cue / max(contrast, 1.0))
+
+
+def canonical_orientation(corners_px: NDArray, gray: NDArray[np.uint8] | None = None) -> tuple[NDArray[np.float64], str]:
+    """Label a detected chessboard grid the same way in every view and capture, as far as the pattern allows.
+
+    1. Handedness: the labels run like the board frame seen from its printed side (reversed rows otherwise:
+       OpenCV may return either).
+    2. Colour: where the pattern tells the labellings apart (a board whose inner squares at opposite corners,
+       or, for a square board, at adjacent corners, differ in colour), the first inner square is light (as in the
+       synthetic renderer's board frame, :mod:`service.synthetic.chessboard`).
+    3. Geometry, for what the pattern cannot tell (a square board with an even number of inner corners per side
+       is the same turned by 90 degrees; a board with an even number of rows + columns, turned by 180): the
+       first row runs closest to the image's +x direction.
+
+    For a flat board every labelling left is physically equivalent (each capture has its own pose); what must
+    agree are the two views of a capture: :func:`align_pair`.
 
     Parameters
     ----------
-    corners_left_px, corners_right_px : (rows, cols, 2) float
-        Corners of the same board in the two views, px.
+    corners_px : (rows, cols, 2) float
+        A detected grid, px.
+    gray : (H, W) uint8 or None
+        The image (for the colour cue; None: geometry only).
 
     Returns
     -------
-    corners_right_px : (rows, cols, 2) float64
-        The right corners in the left view's order.
-    flipped : bool
-        Whether they were reversed.
+    corners_px : (rows, cols, 2) float64
+        Re-labelled.
+    how : str
+        ``"colour"`` when the colour decided, ``"geometry"`` otherwise.
     """
-    cl = np.asarray(corners_left_px, dtype=np.float64)
-    cr = np.asarray(corners_right_px, dtype=np.float64)
-    dl = cl[-1, -1] - cl[0, 0]
-    dr = cr[-1, -1] - cr[0, 0]
-    if float(np.dot(dl, dr)) < 0.0:
-        return cr[::-1, ::-1].copy(), True
-    return cr, False
+    g = np.asarray(corners_px, dtype=np.float64)
+    if _handedness(g) < 0:
+        g = g[::-1].copy()
+    cands = [op(g) for _, op in _grid_symmetries(*g.shape[:2])]
+    how = "geometry"
+    cues = [first_square_cue(gray, c) for c in cands]
+    if all(np.isfinite(cues)):
+        dark = [c for c, q in zip(cands, cues) if q < -_MIN_CUE_CONTRAST]
+        light = [c for c, q in zip(cands, cues) if q > _MIN_CUE_CONTRAST]
+        if dark and light and len(dark) + len(light) == len(cands):
+            cands, how = light, "colour"
+
+    def angle(c):
+        d = c[0, -1] - c[0, 0]
+        return abs(np.degrees(np.arctan2(d[1], d[0])))
+
+    best = min(cands, key=angle)
+    return np.ascontiguousarray(best), how
+
+
+def _consistent_orientation(corners_px: NDArray[np.float64], gray: NDArray[np.uint8] | None = None) -> NDArray[np.float64]:
+    return canonical_orientation(corners_px, gray)[0]
+
+
+class OrientationError(ValueError):
+    """The two views of a capture cannot be labelled consistently (the message says why)."""
+
+
+def _axis_angle_deg(a: NDArray, b: NDArray) -> float:
+    """Angle between the grid axes (row and column directions) of two labelled grids, deg (the larger one)."""
+    out = []
+    for da, db in ((a[0, -1] - a[0, 0], b[0, -1] - b[0, 0]), (a[-1, 0] - a[0, 0], b[-1, 0] - b[0, 0])):
+        c = float(np.dot(da, db) / (np.linalg.norm(da) * np.linalg.norm(db) + 1e-12))
+        out.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return float(max(out))
+
+
+def align_pair(corners_left_px: NDArray, corners_right_px: NDArray, *, gray_left: NDArray | None = None,
+               gray_right: NDArray | None = None) -> tuple[NDArray[np.float64], bool]:
+    """Make corner (i, j) of the right view the same physical corner as in the left view.
+
+    The right grid is re-labelled (handedness, then the rotation of the labels: 180 degrees, and 90 / 270 for a
+    square board) so that its grid axes run closest to the left grid's: the views of a stereo rig differ by a
+    few degrees in the image. With both images given, the colour cue (:func:`first_square_cue`) must agree.
+
+    Parameters
+    ----------
+    corners_left_px, corners_right_px : (rows, cols, 2) float, or (rows, cols, 3) with weights
+        Corners of the same board in the two views, px (only x, y are looked at).
+    gray_left, gray_right : (H, W) uint8 or None
+        The views (for the colour check).
+
+    Returns
+    -------
+    corners_right_px : (rows, cols, 2 or 3) float64
+        The right corners (and weights) in the left view's order.
+    flipped : bool
+        Whether they were re-labelled.
+
+    Raises
+    ------
+    OrientationError
+        When the best labelling leaves the axes more than :data:`MAX_PAIR_ROTATION_DEG` apart (a square board
+        turned by ~45 degrees between the views: ambiguous), or the colour cues of the views disagree.
+    """
+    cl = np.asarray(corners_left_px, dtype=np.float64)[..., :2]
+    cr0 = np.asarray(corners_right_px, dtype=np.float64)
+    cr = cr0[::-1].copy() if _handedness(cr0[..., :2]) * _handedness(cl) < 0 else cr0
+    cands = [(_axis_angle_deg(cl, op(cr)[..., :2]), name, op(cr)) for name, op in _grid_symmetries(*cr.shape[:2])]
+    cands.sort(key=lambda t: t[0])
+    ang, _, best = cands[0]
+    if ang > MAX_PAIR_ROTATION_DEG:
+        raise OrientationError(
+            f"the board's grid axes differ by {ang:.0f} degrees between the views in the best labelling (at most "
+            f"{MAX_PAIR_ROTATION_DEG:.0f}): its corner order cannot be matched between the views"
+            + (" (a square board turned by ~45 degrees is the same in every labelling)" if cr.shape[0] == cr.shape[1] else "")
+        )
+    ql, qr = first_square_cue(gray_left, cl), first_square_cue(gray_right, best[..., :2])
+    if abs(ql) > _MIN_CUE_CONTRAST and abs(qr) > _MIN_CUE_CONTRAST and (ql > 0) != (qr > 0):  # NaN: no check
+        raise OrientationError(
+            "the views disagree on the board's orientation: the first square is dark in one matched view and "
+            "light in the other (a view detected on another board, or glare?)"
+        )
+    flipped = not np.array_equal(best, cr0)
+    return np.ascontiguousarray(best), flipped
+
+
+#: Gaussian sigma of the image cornerSubPix refines on, px (at most 0.1 x the smallest square, px). Chosen on the
+#: real laparoscope pairs (3-fold pose-to-pose spread 0.92 % -> 0.65 % at 1.5 px), checked on the others: the
+#: renders' corner error vs the truth 0.0229 -> 0.0151 px/coord, the 13 real sample pairs' fit 0.190 -> 0.182 px
+DEFAULT_PRESMOOTH_PX = 1.5
+
+
+def refine_corners(gray: NDArray[np.uint8], q_px: NDArray, *, half_window_px: int,
+                   presmooth_px: float | None = None, square_px: float | None = None) -> NDArray[np.float64]:
+    """``cornerSubPix`` of ``(N, 2)`` coarse corners on the image smoothed by a Gaussian (noise suppression before
+    the gradient-based saddle fit: a symmetric blur keeps a corner where it is).
+
+    Parameters
+    ----------
+    gray : (H, W) uint8
+    q_px : (N, 2) float
+        Coarse corners, px.
+    half_window_px : int
+        ``cornerSubPix`` half-window.
+    presmooth_px : float or None
+        Gaussian sigma, px (None: :data:`DEFAULT_PRESMOOTH_PX`); at most 0.1 x ``square_px``.
+    square_px : float or None
+        The smallest square side seen, px (caps the smoothing); None: no cap.
+
+    Returns
+    -------
+    (N, 2) float64
+    """
+    sigma = DEFAULT_PRESMOOTH_PX if presmooth_px is None else float(presmooth_px)
+    if square_px is not None:
+        sigma = min(sigma, 0.1 * float(square_px))
+    img = cv2.GaussianBlur(gray, (0, 0), sigma) if sigma > 0.2 else gray
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+    q = np.ascontiguousarray(np.asarray(q_px, dtype=np.float32).reshape(-1, 1, 2))
+    return cv2.cornerSubPix(img, q, (int(half_window_px),) * 2, (-1, -1), criteria).reshape(-1, 2).astype(np.float64)
 
 
 def detect_corners(
@@ -145,6 +325,7 @@ def detect_corners(
     detector: str = DEFAULT_DETECTOR,
     half_window_px: int | None = None,
     fallback: bool = True,
+    presmooth_px: float | None = None,
 ) -> Detection:
     """Find the inner corners of a chessboard in one image.
 
@@ -166,6 +347,8 @@ def detect_corners(
         ``cornerSubPix`` half-window for ``"classic"``; None sizes it to the squares seen.
     fallback : bool
         ``"classic"``: also try ``findChessboardCorners`` when the sector-based search fails.
+    presmooth_px : float or None
+        Gaussian sigma of the image the corners are refined on (:func:`refine_corners`); None: the default.
 
     Returns
     -------
@@ -189,7 +372,7 @@ def detect_corners(
         if not found or corners is None or len(corners) != cols * rows:
             return Detection(False, f"board {cols}x{rows} not found (findChessboardCornersSB)", None)
         grid = corners.reshape(rows, cols, 2).astype(np.float64)
-        return Detection(True, "", _consistent_orientation(grid), 0)
+        return Detection(True, "", _consistent_orientation(grid, gray), 0)
 
     found, corners = cv2.findChessboardCornersSB(gray, (cols, rows), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
     searched = "findChessboardCornersSB"
@@ -201,10 +384,9 @@ def detect_corners(
         return Detection(False, f"board {cols}x{rows} not found ({searched})", None)
     grid = corners.reshape(rows, cols, 2).astype(np.float64)
     w = subpix_half_window(grid) if half_window_px is None else int(half_window_px)
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-    refined = cv2.cornerSubPix(gray, grid.reshape(-1, 1, 2).astype(np.float32), (w, w), (-1, -1), criteria)
-    grid = refined.reshape(rows, cols, 2).astype(np.float64)
-    return Detection(True, "", _consistent_orientation(grid), w)
+    grid = refine_corners(gray, grid.reshape(-1, 2), half_window_px=w, presmooth_px=presmooth_px,
+                          square_px=min_square_px(grid)).reshape(rows, cols, 2)
+    return Detection(True, "", _consistent_orientation(grid, gray), w)
 
 
 def board_present_lowres(image: NDArray, board: tuple[int, int], *, max_width_px: int = 800) -> bool:

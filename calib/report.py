@@ -25,17 +25,24 @@ SCHEMA = "suture_strain/calibration/v1"
 
 @dataclass(frozen=True)
 class PairRecord:
-    """One capture pair and what happened to it (``reason`` empty when used)."""
+    """One capture pair and what happened to it (``reason`` empty when used; ``views``: which views the used
+    capture contributes, ``both``, ``left`` or ``right``, with ``note`` saying why the other one is left out)."""
 
     index: int
     left: str
     right: str
     reason: str = ""
+    views: str = "both"
+    note: str = ""
 
     def to_dict(self) -> dict:
         d = {"index": self.index, "left": self.left, "right": self.right}
         if self.reason:
             d["reason"] = self.reason
+        else:
+            d["views"] = self.views
+            if self.note:
+                d["note"] = self.note
         return d
 
 
@@ -53,6 +60,9 @@ class RunInfo:
     max_rms_per_point_px: float
     working_distance_mm: float = 60.0
     disparity_sigma_px: float = 0.1
+    span_mm: float = 40.0
+    max_false_strain: float | None = None
+    board_spec: dict | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -83,6 +93,14 @@ def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
         except Exception as e:  # an uncertainty that cannot be computed is reported, not invented
             logger.warning("projection uncertainty of %s not computed: %s", name, e)
             unc[name] = None
+    try:
+        from .quality import rig_uncertainty, strain_quality
+
+        quality = strain_quality(rig_uncertainty(sol.optimization_inputs), distance_mm=info.working_distance_mm,
+                                 span_mm=info.span_mm)
+    except Exception as e:  # reported, not invented; the CLI refuses such a rig
+        logger.warning("strain quality not computed: %s", e)
+        quality = None
     fx = float(sol.left.intrinsics()[1][0])
     n_pts = sol.stats[0].n_points + sol.stats[1].n_points
     r2 = sum(float(np.sum(s.residuals_px**2)) for s in sol.stats)
@@ -91,7 +109,8 @@ def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "source": info.source,
         "imagersize": [int(v) for v in sol.left.imagersize()],
-        "board": {"cols": info.board[0], "rows": info.board[1], "square_mm": info.square_mm},
+        "board": info.board_spec or {"kind": "chessboard", "cols": info.board[0], "rows": info.board[1],
+                                     "square_mm": info.square_mm},
         "detector": info.detector,
         "lensmodel": sol.left.intrinsics()[0],
         "files": {"left": "left.cameramodel", "right": "right.cameramodel"},
@@ -129,7 +148,9 @@ def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
         ),
         "depth_sigma_meaning": "Z^2 / (fx_left * baseline) * disparity_sigma_px at Z = working_distance_mm",
         "disparity_sigma_px": info.disparity_sigma_px,
-        "gate": {"min_pairs": info.min_pairs, "max_rms_per_point_px": info.max_rms_per_point_px, "passed": True},
+        "strain_quality": quality,
+        "gate": {"min_pairs": info.min_pairs, "max_rms_per_point_px": info.max_rms_per_point_px,
+                 "max_false_strain": info.max_false_strain, "passed": True},
         **info.extra,
     }
 
@@ -167,6 +188,7 @@ def imported_dict(left, right, *, source_files: list[str], working_distance_mm: 
             float(working_distance_mm**2 / (fx * baseline) * 0.1) if baseline > 0 else None
         ),
         "disparity_sigma_px": 0.1,
+        "strain_quality": None,
         "gate": None,
     }
 
@@ -179,11 +201,16 @@ def write_json(path: Path, d: dict) -> None:
         raise InputError(f"calibration.json: non-finite value ({e})") from e
 
 
-def write_report_png(path: Path, sol: StereoSolution, *, grid: tuple[int, int] = (8, 6)) -> None:
-    """Residuals per camera and coverage of each image by the observed corners.
+def write_report_png(path: Path, sol: StereoSolution, *, grid: tuple[int, int] = (8, 6),
+                     calibration: dict | None = None) -> None:
+    """The calibration report: coverage, residuals, and the quality in strain units.
 
-    Top: per camera, the count of observed corners per image cell (empty cells = where to add
-    captures) with the corners on top. Bottom: per camera, the residual vectors (dx, dy) px.
+    Rows: (1) per camera, the count of observed corners per image cell (empty cells = where to add captures)
+    with the corners on top; (2) per camera, the residual vectors (dx, dy) px; (3) the predicted absolute
+    length error and rigid-motion false strain of the span over the field of view (span centres at the
+    working distance; blank where the moved span leaves a view); (4) both figures over depth, with the
+    cross-validation's held-out boards (measured |scale - 1| and predicted 1-sigma) when run, and the
+    ``--max-false-strain`` gate.
     """
     import matplotlib
 
@@ -191,7 +218,9 @@ def write_report_png(path: Path, sol: StereoSolution, *, grid: tuple[int, int] =
     import matplotlib.pyplot as plt
 
     w, h = sol.left.imagersize()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8.5))
+    q = (calibration or {}).get("strain_quality")
+    rows = 4 if q else 2
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 4.25 * rows))
     for k, name in enumerate(("left", "right")):
         st = sol.stats[k]
         ax = axes[0, k]
@@ -219,11 +248,13 @@ def write_report_png(path: Path, sol: StereoSolution, *, grid: tuple[int, int] =
         ax.axhline(0, color="k", lw=0.5)
         ax.axvline(0, color="k", lw=0.5)
         ax.set_title(
-            f"{name}: residuals, RMS {st.rms_per_point_px:.3f} px/point "
-            f"({st.rms_per_coord_px:.3f} px/coord), {st.n_outliers} outliers"
+            f"{name}: residuals, RMS {st.rms_per_point_px:.3f} px/point\n"
+            f"({st.rms_per_coord_px:.3f} px/coord), {st.n_outliers} outliers", fontsize=10
         )
         ax.set_xlabel("dx [px]")
         ax.set_ylabel("dy [px]")
+    if q:
+        _quality_panels(fig, axes[2:], sol, calibration)
     fig.suptitle(
         f"stereo calibration: baseline {sol.baseline_mm:.3f} mm, rotation {sol.rotation_deg:.3f} deg, "
         f"{sol.left.intrinsics()[0]}"
@@ -231,3 +262,81 @@ def write_report_png(path: Path, sol: StereoSolution, *, grid: tuple[int, int] =
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def _quality_panels(fig, axes, sol: StereoSolution, d: dict) -> None:
+    """Rows 3-4 of the report (see :func:`write_report_png`)."""
+    from .quality import quality_maps, rig_uncertainty
+
+    q = d["strain_quality"]
+    wd, span = q["working_distance_mm"], q["span_mm"]
+    cv = d.get("cross_validation")
+    depths = np.linspace(0.5, 2.0, 10) * wd
+    if cv:
+        zs = [x["depth_mm"] for x in cv["held_out"]]
+        depths = np.linspace(min(0.5 * wd, 0.9 * min(zs)), max(2.0 * wd, 1.1 * max(zs)), 12)
+    maps = quality_maps(rig_uncertainty(sol.optimization_inputs), distance_mm=wd, span_mm=span, depths_mm=depths)
+    w, h = sol.left.imagersize()
+    xs, ys = maps["fov_x_px"], maps["fov_y_px"]
+    dx, dy = (xs[1] - xs[0]) / 2, (ys[1] - ys[0]) / 2
+    for k, (key, title) in enumerate((("abs_length_error_1sigma", "absolute length error"),
+                                      ("rigid_false_strain_1sigma", "rigid-motion false strain"))):
+        ax = axes[0, k]
+        v = np.where(maps["fov"]["in_view"], 100 * maps["fov"][key], np.nan)
+        im = ax.imshow(v, extent=(xs[0] - dx, xs[-1] + dx, ys[-1] + dy, ys[0] - dy), cmap="magma_r",
+                       aspect="equal", vmin=0)
+        vmax = float(np.nanmax(v)) if np.any(np.isfinite(v)) else 1.0
+        for (j, i), val in np.ndenumerate(v):
+            if np.isfinite(val):
+                ax.text(xs[i], ys[j], f"{val:.3f}", ha="center", va="center", fontsize=6,
+                        color="w" if val > 0.6 * vmax else "k")
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
+        fig.colorbar(im, ax=ax, fraction=0.035, label="% (1-sigma)")
+        ax.set_title(f"{title}, {maps['fov_span_mm']:.3g} mm span (along x, y) at {wd:g} mm\n"
+                     "centred at each cell of the left image; blank: it leaves a view", fontsize=8)
+        ax.set_xlabel("span centre x [px]")
+        ax.set_ylabel("span centre y [px]")
+    ax = axes[1, 0]
+    z = maps["depths_mm"]
+    inv = maps["depth"]["in_view"]
+    for key, mk, label in (("abs_length_error_1sigma", "o", "absolute length error (predicted)"),
+                           ("rigid_false_strain_1sigma", "s", "rigid-motion false strain (predicted)")):
+        v = 100 * maps["depth"][key]
+        line, = ax.plot(z[inv], v[inv], mk + "-", label=label)
+        if np.any(~inv):
+            ax.plot(z[~inv], v[~inv], mk, mfc="none", color=line.get_color())
+    if np.any(~inv):
+        ax.plot([], [], "o", mfc="none", color="grey", label="hollow: the moved span leaves a view")
+    gate = (d.get("gate") or {}).get("max_false_strain")
+    if gate:
+        ax.axhline(100 * gate, color="r", ls="--", lw=1, label=f"--max-false-strain {100 * gate:g} %")
+    ax.axvline(wd, color="k", lw=0.5)
+    if cv:
+        hz = np.array([x["depth_mm"] for x in cv["held_out"]])
+        ax.plot(hz, [100 * abs(x["scale_error"]) for x in cv["held_out"]], "kx", ms=8,
+                label="held-out boards: measured |scale - 1|")
+        ax.plot(hz, [100 * x["predicted_scale_error_1sigma"] for x in cv["held_out"]], "k_", ms=12,
+                label="held-out boards: predicted 1-sigma")
+    ax.set_xlabel("depth [mm]")
+    ax.set_ylabel("% (1-sigma)")
+    ax.set_yscale("log")
+    ax.set_title(f"over depth ({span:g} mm span between the cameras' axes)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax = axes[1, 1]
+    ax.axis("off")
+    lines = [f"strain quality ({span:g} mm span at {wd:g} mm, 1-sigma, predicted from the calibration's",
+             "own uncertainty):",
+             f"  absolute length error      {100 * q['abs_length_error_1sigma']:.4f} %",
+             f"  rigid-motion false strain  {100 * q['rigid_false_strain_1sigma']:.4f} %",
+             "  (tare, then +-5 mm along x, y, z and +-15 deg about x, y, z)"]
+    if cv:
+        m, p = cv["measured"], cv["predicted"]
+        lines += ["", f"cross-validation, {cv['k']} folds, {len(cv['held_out'])} held-out boards (board scale):",
+                  f"  scale error RMS        measured {100 * m['scale_error_rms']:.3f} %   predicted "
+                  f"{100 * p['scale_error_rms']:.3f} %",
+                  f"  pose-to-pose spread    measured {100 * m['pose_to_pose_spread']:.3f} %   predicted "
+                  f"{100 * p['pose_to_pose_spread']:.3f} %"]
+        if m.get("rows_cols_error_rms") is not None:
+            lines.append(f"  rows/columns length error RMS {100 * m['rows_cols_error_rms']:.3f} %")
+    ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=8, transform=ax.transAxes)

@@ -65,6 +65,7 @@ class SolveOptions:
     outlier_rejection: bool = True
     board_warp: bool = True
     model_test_alpha: float = 1e-3
+    view_weights: bool = False
 
 
 @dataclass(frozen=True)
@@ -124,6 +125,10 @@ class StereoSolution:
     model_tests: dict = field(default_factory=dict)
 
 
+#: fewest corners for a view to be an observation of the solve (a pose needs a plane; mrcal's seed solvePnP)
+MIN_VIEW_CORNERS = 6
+
+
 def _check_corners(corners_left: NDArray, corners_right: NDArray) -> tuple[NDArray, NDArray]:
     cl = np.asarray(corners_left, dtype=np.float64)
     cr = np.asarray(corners_right, dtype=np.float64)
@@ -135,6 +140,11 @@ def _check_corners(corners_left: NDArray, corners_right: NDArray) -> tuple[NDArr
     if cl.shape[0] < 1:
         raise InputError("corners: no pairs")
     return cl, cr
+
+
+def view_present(corners: NDArray) -> NDArray[np.bool_]:
+    """``(N,)`` whether each ``(N, rows, cols, 3)`` view has at least :data:`MIN_VIEW_CORNERS` corners seen."""
+    return np.sum(np.asarray(corners)[..., 2] > 0, axis=(-2, -1)) >= MIN_VIEW_CORNERS
 
 
 def _extend_intrinsics(intrinsics: NDArray, lensmodel: str, rng: np.random.Generator) -> NDArray[np.float64]:
@@ -153,6 +163,26 @@ def _extend_intrinsics(intrinsics: NDArray, lensmodel: str, rng: np.random.Gener
         d = n_have - 4 + np.arange(n_new)  # index into the distortion vector
         new[:, (d >= 5) & (d < 8)] *= 1e-3
     return np.ascontiguousarray(np.concatenate([intrinsics, new], axis=-1))
+
+
+def _reweight_views(oi: dict) -> NDArray[np.float64]:
+    """Weight each view's corners by 1 / its own noise (RMS residual over the median view's), in place.
+
+    The maximum-likelihood weighting when the corner noise differs from view to view (a far board's small,
+    blurred squares against a near board's). Clipped to 0.25..4. Returns the weights (per observation).
+    """
+    obs = oi["observations_board"]
+    w_now = obs[..., 2]
+    x = mrcal.optimizer_callback(**oi)[1]
+    n_obs = obs.shape[0]
+    r = np.asarray(x[: obs[..., :2].size]).reshape(obs.shape[:-1] + (2,))
+    seen = w_now > 0
+    rms = np.array([np.sqrt(np.mean((r[v][seen[v]] / w_now[v][seen[v]][:, None]) ** 2)) if seen[v].any() else np.nan
+                    for v in range(n_obs)])
+    med = float(np.nanmedian(rms))
+    wv = np.clip(med / rms, 0.25, 4.0)
+    obs[..., 2] = np.where(seen, wv[:, None, None], obs[..., 2])
+    return wv
 
 
 def _copy_problem(oi: dict) -> dict:
@@ -193,8 +223,11 @@ def calibrate_stereo(
     Parameters
     ----------
     corners_left, corners_right : (Npairs, rows, cols, 3) float
-        Per pair, the board corners ``(x, y, weight)`` in each view, px; weight 1 normally,
-        negative for a known outlier. Corner ``(i, j)`` is object point ``(j, i, 0) * square_mm``.
+        Per capture, the board corners ``(x, y, weight)`` in each view, px; weight 1 normally,
+        negative for a corner not seen (partial views) or a known outlier. Corner ``(i, j)`` is object point
+        ``(j, i, 0) * square_mm``. A view with fewer than :data:`MIN_VIEW_CORNERS` corners is left out (the
+        capture is then seen by one camera only: it informs that camera's lens); at least one capture must show
+        the board in both views.
     imagersize : (W, H)
         Image size of both cameras, px.
     square_mm : float
@@ -233,8 +266,18 @@ def calibrate_stereo(
         raise InputError(f"imagersize: must be positive, got {imagersize!r}")
 
     n_pairs, rows, cols, _ = cl.shape
-    observations = np.ascontiguousarray(np.stack([cl, cr], axis=1).reshape(2 * n_pairs, rows, cols, 3))
-    indices_frame_camera = np.array([[i, c] for i in range(n_pairs) for c in (0, 1)], dtype=np.int32)
+    present = np.stack([view_present(cl), view_present(cr)], axis=1)
+    if not np.all(present.any(axis=1)):
+        raise InputError(f"corners: capture(s) {np.flatnonzero(~present.any(axis=1)).tolist()} have fewer than "
+                         f"{MIN_VIEW_CORNERS} corners in both views")
+    if not np.any(present.all(axis=1)):
+        raise CalibrationError("no capture shows the board in both views: the cameras' relative pose is unknown")
+    # a view below MIN_VIEW_CORNERS is no observation; the rest of the weights < 0 are corners not seen
+    observations = np.ascontiguousarray(
+        np.stack([cl, cr], axis=1)[present].reshape(-1, rows, cols, 3))
+    observations[observations[..., 2] <= 0] = -1.0
+    indices_frame_camera = np.array([[i, c] for i in range(n_pairs) for c in (0, 1) if present[i, c]], dtype=np.int32)
+    weights_in = observations[..., 2].copy()
     indices_fcice = np.column_stack([indices_frame_camera, indices_frame_camera[:, 1] - 1]).astype(np.int32)
     imagersizes = np.array([[w, h], [w, h]], dtype=np.int32)
 
@@ -338,6 +381,10 @@ def calibrate_stereo(
             oi["do_apply_regularization"] = False
             oi["do_apply_outlier_rejection"] = False
             s = mrcal.optimize(**oi)
+        if options.view_weights:
+            for _ in range(2):
+                view_weights = _reweight_views(oi)
+                s = mrcal.optimize(**oi)
         stage_rms["final"] = float(s["rms_reproj_error__pixels"])
     except InputError:
         raise
@@ -352,9 +399,10 @@ def calibrate_stereo(
     stats = []
     for icam in (0, 1):
         res = np.asarray(mrcal.measurements_board(oi, icam_intrinsics=icam, x=x)).reshape(-1, 2)
-        obs_cam = observations[indices_frame_camera[:, 1] == icam]
+        sel = indices_frame_camera[:, 1] == icam
+        obs_cam = observations[sel]
         inlier = obs_cam[..., 2].ravel() > 0
-        n_out = int(np.sum(~inlier & (np.asarray(cl if icam == 0 else cr)[..., 2].ravel() > 0)))
+        n_out = int(np.sum(~inlier & (weights_in[sel].ravel() > 0)))
         q = obs_cam[..., :2].reshape(-1, 2)[inlier]
         r2 = np.sum(res**2, axis=-1)
         stats.append(

@@ -18,7 +18,8 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 
-from .detect import align_pair, detect_corners, sharpness
+from .boards import BoardSpec, make_detector
+from .detect import OrientationError, align_pair, sharpness, to_gray
 
 logger = logging.getLogger(__name__)
 
@@ -34,20 +35,21 @@ class VideoPair:
     corners_right_px: NDArray[np.float64] | None = None
 
 
-def _descriptor(c: NDArray, w: int, h: int) -> NDArray[np.float64]:
-    """(centre x / W, centre y / H, sqrt(area) / W, tilt x, tilt y): a pose / coverage descriptor."""
-    pts = c.reshape(-1, 2)
+def _descriptor(g: NDArray, w: int, h: int, obj_xy: NDArray) -> NDArray[np.float64]:
+    """(centre x / W, centre y / H, sqrt(area) / W, tilt x, tilt y) of a view's corners ``g`` ((rows, cols, 3),
+    weight <= 0 = not seen): a pose / coverage descriptor. The tilt is the projective part of the board ->
+    image homography (0 for a board facing the camera), scaled by the board's size."""
+    seen = g[..., 2] > 0
+    pts = g[..., :2][seen]
     cen = pts.mean(axis=0)
     hull = cv2.convexHull(pts.astype(np.float32))
     area = float(cv2.contourArea(hull))
-    # apparent tilt: ratio of opposite edge lengths of the board quad
-    top = np.linalg.norm(c[0, -1] - c[0, 0])
-    bottom = np.linalg.norm(c[-1, -1] - c[-1, 0])
-    left = np.linalg.norm(c[-1, 0] - c[0, 0])
-    right = np.linalg.norm(c[-1, -1] - c[0, -1])
-    tx = np.log((top + 1e-9) / (bottom + 1e-9))
-    ty = np.log((left + 1e-9) / (right + 1e-9))
-    return np.array([cen[0] / w, cen[1] / h, np.sqrt(area) / w, 2.0 * tx, 2.0 * ty])
+    Hm, _ = cv2.findHomography(obj_xy[seen].astype(np.float64), pts.astype(np.float64))
+    if Hm is None:
+        return np.array([cen[0] / w, cen[1] / h, np.sqrt(area) / w, 0.0, 0.0])
+    size = float(np.max(np.ptp(obj_xy[seen], axis=0)))
+    tilt = Hm[2, :2] / Hm[2, 2] * size
+    return np.array([cen[0] / w, cen[1] / h, np.sqrt(area) / w, 2.0 * tilt[0], 2.0 * tilt[1]])
 
 
 def _frames(left_src: str, right_src: str | None):
@@ -92,14 +94,14 @@ def select_pairs_from_video(
     left_src: str,
     right_src: str | None = None,
     *,
-    board: tuple[int, int],
+    spec: BoardSpec,
     detector: str = "classic",
     stride: int = 1,
     max_pairs: int = 30,
     blur_fraction: float = 0.5,
     min_distance: float = 0.05,
 ) -> tuple[list[VideoPair], tuple[int, int]]:
-    """Pick sharp, diverse frames where both views see the whole board.
+    """Pick sharp, diverse frames where both views see the board (a chessboard whole; a ChArUco board enough).
 
     Parameters
     ----------
@@ -108,10 +110,10 @@ def select_pairs_from_video(
         left-camera video.
     right_src : str or None
         The right-camera video.
-    board : (cols, rows)
-        Inner corners.
+    spec : BoardSpec
+        The board.
     detector : str
-        See :func:`calib.detect.detect_corners`.
+        Chessboards: see :func:`calib.detect.detect_corners`.
     stride : int
         Look at every ``stride``-th frame.
     max_pairs : int
@@ -125,16 +127,19 @@ def select_pairs_from_video(
     Returns
     -------
     pairs : list of VideoPair
-        Every looked-at frame, in frame order; kept ones have ``reason == ""``.
+        Every looked-at frame, in frame order; kept ones have ``reason == ""`` and their corners
+        ``(rows, cols, 3)`` (x, y, weight; the right view in the left view's corner order).
     imagersize : (W, H)
         Of one view.
     """
     if stride < 1 or max_pairs < 1:
         raise InputError(f"video selection: stride and max_pairs must be >= 1, got {stride}, {max_pairs}")
+    det = make_detector(spec, detector=detector)
+    obj_xy = spec.object_points_mm()[..., :2]
     seen: list[VideoPair] = []
     size = None
     n = 0
-    confirmed = False
+    confirmed = spec.kind == "charuco"
     for i, a, b in _frames(left_src, right_src):
         n += 1
         if size is None:
@@ -146,17 +151,23 @@ def select_pairs_from_video(
         sh = min(sharpness(a), sharpness(b))
         # the slow classic search (7-20 s per failed 1280x1024 view: a wrong --board) only once a frame
         # confirmed the board's size
-        da = detect_corners(a, board, detector=detector, fallback=confirmed)
+        da = det(a, fallback=confirmed)
         if not da.ok:
             seen.append(VideoPair(i, sh, "left: " + da.reason))
             continue
         confirmed = True
-        db = detect_corners(b, board, detector=detector, fallback=confirmed)
+        db = det(b, fallback=confirmed)
         if not db.ok:
             seen.append(VideoPair(i, sh, "right: " + db.reason))
             continue
-        cr, _ = align_pair(da.corners_px, db.corners_px)
-        seen.append(VideoPair(i, sh, "", da.corners_px, cr))
+        gr = db.grid
+        if spec.kind == "chessboard":
+            try:
+                gr, _ = align_pair(da.grid, db.grid, gray_left=to_gray(a), gray_right=to_gray(b))
+            except OrientationError as e:
+                seen.append(VideoPair(i, sh, f"corner order of the views cannot be matched: {e}"))
+                continue
+        seen.append(VideoPair(i, sh, "", da.grid, gr))
     if n == 0:
         raise InputError(f"video: {left_src!r} has no readable frames")
     both = [p for p in seen if p.reason == ""]
@@ -171,7 +182,7 @@ def select_pairs_from_video(
         else:
             eligible.append(p)
     eligible.sort(key=lambda p: -p.sharpness)
-    desc = np.array([_descriptor(p.corners_left_px, *size) for p in eligible]) if eligible else np.zeros((0, 5))
+    desc = np.array([_descriptor(p.corners_left_px, *size, obj_xy) for p in eligible]) if eligible else np.zeros((0, 5))
     kept: list[int] = []
     if eligible:
         kept.append(0)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from calib.cli import main
+from calib.boards import BoardSpec
 from calib.video import select_pairs_from_video
 
 from .conftest import BOARD, SQUARE_MM
@@ -29,7 +30,7 @@ def sbs_video(synthetic_captures, tmp_path_factory):
 
 def test_select_pairs_from_sbs(sbs_video):
     p, n = sbs_video
-    pairs, size = select_pairs_from_video(str(p), None, board=BOARD)
+    pairs, size = select_pairs_from_video(str(p), None, spec=BoardSpec("chessboard", *BOARD, SQUARE_MM))
     assert size == (640, 480) and len(pairs) == n
     reasons = {q.frame: q.reason for q in pairs}
     assert reasons[6].startswith("left: board 9x6 not found")
