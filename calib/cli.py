@@ -414,11 +414,10 @@ def _run_calibrate(args) -> int:
             raise InputError("give --left and --right globs (or --sbs, --left-video/--right-video, --corners-cache, --import-opencv)")
         caps = _from_images(args, spec)
     if not caps.used:
-        reasons = sorted({r.reason for r in caps.rejected})
-        raise InputError(
-            f"the board ({spec.describe()}) was found in none of the {len(caps.rejected)} pairs (is --board right? "
-            f"a chessboard counts INNER corners); reasons: {reasons}"
-        )
+        listed = "; ".join(f"#{r.index} {r.left}: {r.reason}" for r in caps.rejected[:8])
+        more = f"; ... ({len(caps.rejected)} pairs)" if len(caps.rejected) > 8 else ""
+        raise InputError(f"no usable capture of the board ({spec.describe()}) in the {len(caps.rejected)} pairs: "
+                         f"{listed}{more}")
     n_both = sum(r.views == "both" for r in caps.used)
     if n_both < args.min_pairs:
         raise CalibrationError(

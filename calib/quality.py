@@ -13,7 +13,8 @@ Figures (fractions), for a straight span of ``span_mm`` (the suture) at ``distan
   30 deg out of it). What an absolute reference length (``--reference-length-mm``) would be off by.
 - ``rigid_false_strain_1sigma``: the span tared at one pose, then moved rigidly by +-5 mm along x, y, z and
   rotated by +-15 deg about x, y, z (through its centre): ``L_moved / L_tare - 1`` through the same drawn rig;
-  RMS over the 12 motions and the 8 orientations. The strain a tared measurement reads with no load.
+  RMS over the 12 motions (less a rotation about the span's own axis, which does not move it) and the 8
+  orientations. The strain a tared measurement reads with no load.
 
 Frames and units: ``docs/conventions.md`` (left camera = reference, mm).
 """
@@ -223,9 +224,11 @@ def strain_figures(ru: RigUncertainty, centres_mm: NDArray, *, span_mm: float,
     var_abs = np.einsum("moi,ij,moj->mo", g_rel[:, :, 0], ru.cov, g_rel[:, :, 0])
     gd = g_rel[:, :, 1:] - g_rel[:, :, :1]  # d(L_moved / L_tare - 1) = dL_m / L_m - dL_t / L_t (to 1st order)
     var_rigid = np.einsum("mokj,jl,mokl->mok", gd, ru.cov, gd)
+    # a rotation about the span's own axis leaves it where it was: no motion, left out of the RMS
+    moved = np.max(np.linalg.norm(P[:, :, 1:] - P[:, :, :1], axis=-1), axis=-1) > 0.5  # (M, O, 12), mm
     return {
         "abs_length_error_1sigma": np.sqrt(np.mean(var_abs, axis=1)),
-        "rigid_false_strain_1sigma": np.sqrt(np.mean(var_rigid, axis=(1, 2))),
+        "rigid_false_strain_1sigma": np.sqrt(np.sum(var_rigid * moved, axis=(1, 2)) / np.sum(moved, axis=(1, 2))),
         "in_view": in_view,
     }
 

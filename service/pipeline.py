@@ -313,6 +313,12 @@ class Pipeline:
             # precision (the demo's rig from 8 rendered boards: 78 % of frames within 2 sigma without it,
             # 93 % with it).
             cal_sigma = rig.projection_sigma_px()
+            sq = rig.strain_quality()
+            if sq is not None:  # what the rig supports, stated at start (calib.quality)
+                log.info("the rig's calibration supports (%g mm span at %g mm, 1-sigma): absolute length %.3f %%, "
+                         "false strain after a tare and a rigid motion %.3f %%", sq["span_mm"],
+                         sq["working_distance_mm"], 100 * sq["abs_length_error_1sigma"],
+                         100 * sq["rigid_false_strain_1sigma"])
             if cal_sigma is None:
                 log.warning("the rig has no calibration report (calibration.json with projection uncertainty): "
                             "strain_sigma leaves the calibration error out")

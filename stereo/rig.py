@@ -181,6 +181,19 @@ class Rig:
         vals = [v for v in vals if v == v and v >= 0]  # drop NaN
         return max(vals) if len(vals) == 2 else None
 
+    def strain_quality(self) -> dict | None:
+        """The strain precision the calibration supports (``calibration.json`` ``strain_quality``, written by
+        ``calib``): ``working_distance_mm``, ``span_mm``, ``abs_length_error_1sigma`` and
+        ``rigid_false_strain_1sigma`` (fractions, predicted from the calibration's uncertainty), or None when the
+        rig has no such report (an imported or synthetic rig)."""
+        try:
+            q = self.calibration["strain_quality"]
+            out = {k: float(q[k]) for k in ("working_distance_mm", "span_mm", "abs_length_error_1sigma",
+                                            "rigid_false_strain_1sigma")}
+        except (TypeError, KeyError, ValueError):
+            return None
+        return out if all(v == v and v >= 0 for v in out.values()) else None
+
     @property
     def has_optimization_inputs(self) -> bool:
         """True when both models carry mrcal optimisation inputs (projection uncertainty available)."""
