@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 
-from .detect import DEFAULT_DETECTOR, detect_corners, to_gray
+from .detect import DEFAULT_DETECTOR, detect_corners, detect_partial_chessboard, to_gray
 
 logger = logging.getLogger(__name__)
 
@@ -189,12 +189,16 @@ class ViewDetection:
         ``(x, y, weight)``: weight 1 seen, -1 not seen (x = y = -1).
     n_markers : int
         ChArUco markers found (0 for a chessboard).
+    identified : bool
+        False for a partial chessboard (the image border cuts it): which of the board's corners these are is
+        unknown, so the view is a board of its own, usable alone (:func:`calib.detect.detect_partial_chessboard`).
     """
 
     ok: bool
     reason: str
     grid: NDArray[np.float64] | None
     n_markers: int = 0
+    identified: bool = True
 
     @property
     def n_corners(self) -> int:
@@ -285,14 +289,26 @@ def markers_of_other_dictionaries(image: NDArray, spec: BoardSpec) -> list[tuple
     return sorted(out, key=lambda t: -t[1])
 
 
-def make_detector(spec: BoardSpec, *, detector: str = DEFAULT_DETECTOR):
-    """A callable ``(image, fallback=True) -> ViewDetection`` for ``spec``."""
+def make_detector(spec: BoardSpec, *, detector: str = DEFAULT_DETECTOR, partial: bool = True):
+    """A callable ``(image, fallback=True) -> ViewDetection`` for ``spec``; chessboards: a view the image border
+    cuts gives its part (``identified=False``) when ``partial``."""
     if spec.kind == "charuco":
         cd = CharucoDetector(spec)
         return lambda image, fallback=True: cd.detect(image)
 
     def chess(image, fallback: bool = True) -> ViewDetection:
         d = detect_corners(image, (spec.cols, spec.rows), detector=detector, fallback=fallback)
-        return ViewDetection(d.ok, d.reason, with_weights(d.corners_px) if d.ok else None)
+        if d.ok:
+            return ViewDetection(True, "", with_weights(d.corners_px))
+        if not (partial and fallback):  # before the board's size is confirmed, no partial search either
+            return ViewDetection(False, d.reason, None)
+        g, why = detect_partial_chessboard(image, (spec.cols, spec.rows))
+        if g is None:
+            return ViewDetection(False, f"{d.reason}; {why}", None)
+        seen = np.isfinite(g[..., 0])
+        grid = empty_grid(spec)
+        grid[seen, :2] = g[seen]
+        grid[seen, 2] = 1.0
+        return ViewDetection(True, "", grid, identified=False)
 
     return chess

@@ -135,6 +135,16 @@ def _assemble(spec: BoardSpec, index: int, left: str, right: str, dl: ViewDetect
         why = "; ".join(f"{side}: {d.reason}" for side, d in (("left", dl), ("right", dr)))
         out.rejected.append(PairRecord(index, left, right, why))
         return
+    if (dl.ok and not dl.identified) or (dr.ok and not dr.identified):
+        # a partial chessboard: its corners' identities are unknown, so each usable view is a capture alone
+        for side, d in (("left", dl), ("right", dr)):
+            if d.ok:
+                note = ("partial chessboard (cut by the image border; its corners' identities unknown): this view "
+                        "alone" if not d.identified else "the other view shows a partial chessboard: this view alone")
+                out.used.append(PairRecord(index, left, right, views=side, note=note))
+                out.cl.append(d.grid if side == "left" else empty_grid(spec))
+                out.cr.append(d.grid if side == "right" else empty_grid(spec))
+        return
     gl, gr = (dl.grid if dl.ok else empty_grid(spec)), (dr.grid if dr.ok else empty_grid(spec))
     if dl.ok and dr.ok and spec.kind == "chessboard":
         try:
@@ -468,11 +478,13 @@ def _run_calibrate(args) -> int:
         sol.right.write(str(tmp / "right.cameramodel"), note=note)
         write_json(tmp / "calibration.json", d)
         write_report_png(tmp / "report.png", sol, calibration=d)
-        dets = []
+        dets: dict[str, np.ndarray | None] = {}
         for rec, a, b in zip(caps.used, cl, cr):
-            dets.append((rec.left.replace(" ", "_"), a if rec.views != "right" else None))
-            dets.append((rec.right.replace(" ", "_"), b if rec.views != "left" else None))
-        cio.write_corners_cache(tmp / "corners.vnl", dets)
+            for name, g, seen in ((rec.left, a, rec.views != "right"), (rec.right, b, rec.views != "left")):
+                name = name.replace(" ", "_")
+                if seen or name not in dets:
+                    dets[name] = g if seen else None
+        cio.write_corners_cache(tmp / "corners.vnl", list(dets.items()))
 
     cio.write_rig_atomically(args.out, writer, force=args.force)
     for line in _summary_lines(d, args.out):

@@ -389,6 +389,79 @@ def detect_corners(
     return Detection(True, "", _consistent_orientation(grid, gray), w)
 
 
+#: a partial chessboard is used from this many corners along each direction on
+MIN_PARTIAL_SIDE = 3
+MIN_PARTIAL_CORNERS = 12
+
+
+def detect_partial_chessboard(image: NDArray, board: tuple[int, int], *,
+                              presmooth_px: float | None = None) -> tuple[NDArray[np.float64] | None, str]:
+    """The part of a chessboard that a view shows when the image border cuts it.
+
+    ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` grows the largest grid it can from a 3x3 seed. The
+    grid is accepted only when it is smaller than ``board``, has at least :data:`MIN_PARTIAL_SIDE` corners
+    along each direction and :data:`MIN_PARTIAL_CORNERS` in all, and the image border is what cuts it (one more
+    row or column on some side would leave the image): a grid that stops inside the image is a detector
+    failure or the board's outer edge, not a partial view. Which corners of the board these are is unknown
+    (a chessboard has no markers), so the grid is a board of its own: usable in this one view only.
+
+    Returns
+    -------
+    grid : (rows, cols, 2) float64 or None
+        The corners in the board's layout (the grid placed at corner (0, 0), oriented to fit ``board``'s shape,
+        positive handedness); NaN where the board has corners the grid does not.
+    reason : str
+        Why not, when None.
+    """
+    cols, rows = int(board[0]), int(board[1])
+    gray = to_gray(image)
+    flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
+    try:
+        found, corners, meta = cv2.findChessboardCornersSBWithMeta(gray, (3, 3), flags)
+    except cv2.error:
+        found = False
+    if not found or corners is None or meta is None or meta.ndim != 2:
+        return None, "no part of a chessboard found either"
+    r, c = meta.shape
+    g = np.asarray(corners, dtype=np.float64).reshape(r, c, 2)
+    if not ((r <= rows and c <= cols) or (c <= rows and r <= cols)):
+        return None, f"a grid of {c}x{r} corners, larger than the board"
+    if (r, c) in ((rows, cols), (cols, rows)):
+        return None, "the whole board's grid found only by the partial search (a detector failure)"
+    if min(r, c) < MIN_PARTIAL_SIDE or r * c < MIN_PARTIAL_CORNERS:
+        return None, f"a part of {c}x{r} corners only (need {MIN_PARTIAL_SIDE} per side, {MIN_PARTIAL_CORNERS} in all)"
+    h, w = gray.shape
+    out = []
+    for edge, step in ((g[0], g[0] - g[1]), (g[-1], g[-1] - g[-2]), (g[:, 0], g[:, 0] - g[:, 1]),
+                       (g[:, -1], g[:, -1] - g[:, -2])):
+        nxt = edge + step  # one more row / column
+        out.append(np.any((nxt[:, 0] < 0) | (nxt[:, 0] > w - 1) | (nxt[:, 1] < 0) | (nxt[:, 1] > h - 1)))
+    if not any(out):
+        return None, f"a part of {c}x{r} corners that the image border does not cut"
+    w_sub = subpix_half_window(g)
+    g = refine_corners(gray, g.reshape(-1, 2), half_window_px=w_sub, presmooth_px=presmooth_px,
+                       square_px=min_square_px(g)).reshape(r, c, 2)
+    # the partial grid must be a lattice seen in perspective: a homography from (j, i) fits it up to the lens's
+    # bending (a few px over a partial grid); a wrong corner (the board's outer edge, a neighbour's) is off by more
+    jj, ii = np.meshgrid(np.arange(c, dtype=np.float64), np.arange(r, dtype=np.float64))
+    lattice = np.stack([jj.ravel(), ii.ravel()], axis=1)
+    Hm, _ = cv2.findHomography(lattice, g.reshape(-1, 2), 0)
+    spacing = min_square_px(g)
+    if Hm is None:
+        return None, f"a part of {c}x{r} corners that is not a lattice"
+    pred = cv2.perspectiveTransform(lattice.reshape(-1, 1, 2), Hm).reshape(-1, 2)
+    off = float(np.max(np.linalg.norm(pred - g.reshape(-1, 2), axis=1)))
+    if off > max(3.0, 0.2 * spacing):
+        return None, f"a part of {c}x{r} corners that is not a regular lattice (a corner {off:.1f} px off it)"
+    if _handedness(g) < 0:
+        g = g[::-1].copy()
+    if not (r <= rows and c <= cols):
+        g = np.rot90(g, 1, axes=(0, 1))  # a rotation of the labels keeps the handedness
+    full = np.full((rows, cols, 2), np.nan)
+    full[: g.shape[0], : g.shape[1]] = g
+    return full, ""
+
+
 def board_present_lowres(image: NDArray, board: tuple[int, int], *, max_width_px: int = 800) -> bool:
     """Whether ``findChessboardCorners`` finds ``board`` in ``image`` shrunk to at most ``max_width_px`` wide.
 

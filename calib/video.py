@@ -134,7 +134,7 @@ def select_pairs_from_video(
     """
     if stride < 1 or max_pairs < 1:
         raise InputError(f"video selection: stride and max_pairs must be >= 1, got {stride}, {max_pairs}")
-    det = make_detector(spec, detector=detector)
+    det = make_detector(spec, detector=detector, partial=False)
     obj_xy = spec.object_points_mm()[..., :2]
     seen: list[VideoPair] = []
     size = None

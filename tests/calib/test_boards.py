@@ -197,3 +197,32 @@ def test_charuco_wrong_dictionary_is_named(charuco_captures, tmp_path, caplog):
     assert rc == EXIT_INPUT
     assert "no marker of --dictionary DICT_6X6_250" in caplog.text and "DICT_4X4" in caplog.text
     assert "left0.png" in caplog.text
+
+
+def test_partial_chessboards_are_one_view_captures(tmp_path):
+    """Boards cut by the image border: their corners cannot be identified (no markers), so each such view is a
+    capture of its camera alone; a part that is not a clean lattice (the detector's grid grown wrongly, or
+    stopped inside the image) is refused with the reason. With 5 whole pairs and 4 partial ones (some views
+    still whole) the rig is recovered."""
+    from service.synthetic import render_chessboard_pair
+
+    rig = _rig()
+    rng = np.random.default_rng(31)
+    whole = chessboard_poses(rig, 5, board=(9, 6), square_mm=3.0, distance_mm=60.0, rng=rng)
+    part = chessboard_poses(rig, 4, board=(9, 6), square_mm=3.0, distance_mm=60.0, rng=rng, min_visible_fraction=0.5)
+    d = tmp_path / "caps"
+    d.mkdir()
+    for i, T in enumerate(whole + part):
+        a, b, _, _ = render_chessboard_pair(rig, T, board=(9, 6), square_mm=3.0, noise_grey=2.0, rng=rng)
+        cv2.imwrite(str(d / f"left{i:02d}.png"), a)
+        cv2.imwrite(str(d / f"right{i:02d}.png"), b)
+    out = tmp_path / "rig"
+    assert main(["--left", str(d / "left*.png"), "--right", str(d / "right*.png"), "--board", "9x6",
+                 "--square-mm", "3", "--out", str(out), "--focal-estimate-px", "450", "--min-pairs", "4"]) == 0
+    j = json.loads((out / "calibration.json").read_text())
+    used = j["pairs"]["used"]
+    assert sum(u["views"] == "both" for u in used) >= 5
+    partial = [u for u in used if "partial chessboard" in u.get("note", "")]
+    assert len(partial) >= 2 and all(u["index"] >= 5 for u in partial)
+    assert j["rms_per_point_px"] < 0.1  # a wrongly ordered part would show as px-sized residuals
+    assert j["baseline_mm"] == pytest.approx(5.5, abs=0.02)
