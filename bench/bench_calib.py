@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from calib.detect import align_pair, detect_corners  # noqa: E402
 from calib.solve import SolveOptions, calibrate_stereo, corner_noise_px, parameter_sigmas  # noqa: E402
 from service.synthetic import SyntheticRig, chessboard_poses, render_chessboard_pair  # noqa: E402
+from service.synthetic.camera import transform  # noqa: E402
 
 BOARD = (9, 6)
 W, H = 640, 480
@@ -182,6 +183,9 @@ def summary(name, eo, ec, so, time_o=None, time_c=None, label_c="OpenCV"):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sections", default="laparoscope,real,boards,synthetic",
+                    help="comma-separated: laparoscope, real, boards, synthetic (default all)")
+    ap.add_argument("--board-seeds", type=int, default=4, help="capture sets per board type in 'boards'")
     ap.add_argument("--seeds", type=int, default=12, help="number of independent capture sets")
     ap.add_argument("--first-seed", type=int, default=20240611)
     ap.add_argument("--pairs", type=int, default=14)
@@ -194,6 +198,24 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep/reuse the renders")
     a = ap.parse_args(argv)
     t_start = time.perf_counter()
+    sections = [x.strip() for x in a.sections.split(",") if x.strip()]
+    unknown = set(sections) - {"laparoscope", "real", "boards", "synthetic"}
+    if unknown:
+        ap.error(f"unknown section(s) {sorted(unknown)}")
+    if "laparoscope" in sections:
+        laparoscope_section()
+    if "real" in sections:
+        real_samples_section()
+    if "boards" in sections:
+        boards_section(a.board_seeds, a.noise)
+    if "synthetic" in sections:
+        synthetic_section(a)
+    print(f"bench run time {time.perf_counter() - t_start:.0f} s")
+    return 0
+
+
+def synthetic_section(a) -> None:
+    """The 12-seed comparison (a)-(c) of the module docstring (9x6 board, whole views)."""
     rig = make_rig(a.toe_in_deg)
     print(f"{a.seeds} capture sets x {a.pairs} pairs, {W}x{H}, board {BOARD[0]}x{BOARD[1]} x {a.square_mm} mm at ~60 mm, "
           f"noise {a.noise} grey; truth: f 550 px, baseline {rig.baseline_mm:.2f} mm, toe-in {a.toe_in_deg} deg, "
@@ -272,8 +294,277 @@ def main(argv=None) -> int:
               f"within 2 sigma {np.mean(er <= 2 * sg):.0%} (sigma = sqrt(trace cov))")
     print(f"\ngoal every error <= OpenCV's (RMS over seeds): same corners {'met' if ok_a else 'NOT met'}, "
           f"workflows {'met' if ok_b else 'NOT met'}, exact corners {'met' if ok_c else 'NOT met'}")
-    print(f"bench run time {time.perf_counter() - t_start:.0f} s")
-    return 0
+
+
+
+# ------------------------------------------------------------------------------------------- laparoscope
+REPO = Path(__file__).resolve().parents[1]
+LAP_CORNERS = REPO / "tests" / "data" / "laparoscope-corners" / "corners.vnl"
+LAP_BOARD, LAP_SQUARE, LAP_SIZE = (14, 10), 3.0, (1920, 1080)
+
+
+def _lap_images() -> Path | None:
+    for d in REPO.parents:
+        if (d / "shared" / "data" / "laparoscope-chessboard").is_dir():
+            return d / "shared" / "data" / "laparoscope-chessboard"
+    return None
+
+
+def _opencv_folds(CL, CR, obj, k: int, size):
+    """OpenCV's pipeline (calibrateCamera per camera, stereoCalibrate with CALIB_USE_INTRINSIC_GUESS,
+    undistortPoints + triangulatePoints) on the same interleaved folds; the same board-scale figures."""
+    from calib.crossval import _pooled_spread, _rows_cols_errors, similarity_scale
+
+    objs = obj.reshape(-1, 3).astype(np.float32)
+    n = len(CL)
+    folds = np.arange(n) % k
+    s, fo, rc = [], [], []
+    for f in range(k):
+        idx = np.flatnonzero(folds != f)
+        il = [CL[i].reshape(-1, 1, 2).astype(np.float32) for i in idx]
+        ir = [CR[i].reshape(-1, 1, 2).astype(np.float32) for i in idx]
+        o = [objs] * len(idx)
+        _, K1, D1, _, _ = cv2.calibrateCamera(o, il, size, None, None)
+        _, K2, D2, _, _ = cv2.calibrateCamera(o, ir, size, None, None)
+        crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-6)
+        _, K1, D1, K2, D2, R, T, _, _ = cv2.stereoCalibrate(o, il, ir, K1, D1, K2, D2, size,
+                                                            flags=cv2.CALIB_USE_INTRINSIC_GUESS, criteria=crit)
+        P1, P2 = np.hstack([np.eye(3), np.zeros((3, 1))]), np.hstack([R, T.reshape(3, 1)])
+        for i in np.flatnonzero(folds == f):
+            ul = cv2.undistortPoints(CL[i].reshape(-1, 1, 2), K1, D1).reshape(-1, 2)
+            ur = cv2.undistortPoints(CR[i].reshape(-1, 1, 2), K2, D2).reshape(-1, 2)
+            X = cv2.triangulatePoints(P1, P2, ul.T, ur.T)
+            pts = (X[:3] / X[3]).T
+            s.append(similarity_scale(pts, obj.reshape(-1, 3))[0])
+            fo.append(f)
+            rc.append(_rows_cols_errors(pts.reshape(obj.shape), np.ones(obj.shape[:2], bool), obj))
+    s, fo = np.array(s), np.array(fo)
+    rcc = np.concatenate(rc)
+    return {"scale_error_rms": float(np.sqrt(np.mean((s - 1) ** 2))), "pose_to_pose_spread": _pooled_spread(s, fo),
+            "rows_cols_error_rms": float(np.sqrt(np.mean(rcc ** 2))), "scales": s - 1}
+
+
+def laparoscope_section(k: int = 3) -> None:
+    """The 9 real stereo laparoscope pairs, K-fold: ours (calib detection + staged mrcal solve) and OpenCV's
+    pipeline (its stereo_calib sample's detection, cornerSubPix winSize 11), same interleaved folds."""
+    from calib.boards import BoardSpec, make_detector
+    from calib.crossval import cross_validate
+    from calib.detect import align_pair
+    from calib.io import read_corners_cache
+
+    print(f"\n== real stereo laparoscope, 9 pairs 1920x1080, 14x10 x 3 mm board at 90-300 mm, {k}-fold "
+          "(interleaved) cross-validation, board-scale method")
+    spec = BoardSpec("chessboard", *LAP_BOARD, LAP_SQUARE)
+    obj = spec.object_points_mm()
+    images = _lap_images()
+    t0 = time.perf_counter()
+    cl, cr, cvl, cvr = [], [], [], []
+    if images is not None:
+        det = make_detector(spec)
+        for a in sorted(images.glob("left-*.png")):
+            ia = cv2.imread(str(a), cv2.IMREAD_GRAYSCALE)
+            ib = cv2.imread(str(a).replace("left-", "right-"), cv2.IMREAD_GRAYSCALE)
+            da, db = det(ia), det(ib)
+            gr, _ = align_pair(da.grid, db.grid, gray_left=ia, gray_right=ib)
+            cl.append(da.grid)
+            cr.append(gr)
+            found = [cv2.findChessboardCorners(im, LAP_BOARD, flags=cv2.CALIB_CB_ADAPTIVE_THRESH
+                                               | cv2.CALIB_CB_NORMALIZE_IMAGE) for im in (ia, ib)]
+            sub = [cv2.cornerSubPix(im, f[1], (11, 11), (-1, -1),
+                                    (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 0.01))
+                   .reshape(LAP_BOARD[1], LAP_BOARD[0], 2).astype(np.float64) for im, f in zip((ia, ib), found)]
+            cvl.append(sub[0])
+            cvr.append(align_pair(sub[0], sub[1])[0])
+        print(f"images: {images} (detection {time.perf_counter() - t0:.1f} s)")
+    else:
+        cache = read_corners_cache(LAP_CORNERS, board=LAP_BOARD)
+        for n in sorted(x for x in cache if x.startswith("left")):
+            cl.append(cache[n])
+            cr.append(cache[n.replace("left", "right")])
+        print(f"images not found (../shared/data): our corners from {LAP_CORNERS}; OpenCV's pipeline skipped")
+    cl, cr = np.array(cl), np.array(cr)
+    opts = SolveOptions(focal_estimate_px=0.7 * LAP_SIZE[0])
+    t1 = time.perf_counter()
+    cv_ours = cross_validate(cl, cr, k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, obj_mm=obj, options=opts)
+    t_ours = time.perf_counter() - t1
+    m, pr = cv_ours["measured"], cv_ours["predicted"]
+    rows = [("ours", m["scale_error_rms"], m["pose_to_pose_spread"], m["rows_cols_error_rms"], t_ours)]
+    if cvl:
+        t1 = time.perf_counter()
+        o = _opencv_folds(np.array(cvl), np.array(cvr), obj, k, LAP_SIZE)
+        rows.append(("OpenCV pipeline (its corners)", o["scale_error_rms"], o["pose_to_pose_spread"],
+                     o["rows_cols_error_rms"], time.perf_counter() - t1))
+        o2 = _opencv_folds(cl[..., :2], cr[..., :2], obj, k, LAP_SIZE)
+        rows.append(("OpenCV solver on our corners", o2["scale_error_rms"], o2["pose_to_pose_spread"],
+                     o2["rows_cols_error_rms"], float("nan")))
+        cv_nopre = cross_validate(*_lap_corners_without_presmoothing(images, spec), k=k, imagersize=LAP_SIZE,
+                                  square_mm=LAP_SQUARE, obj_mm=obj, options=opts)["measured"]
+        rows.append(("ours, corners without presmoothing", cv_nopre["scale_error_rms"],
+                     cv_nopre["pose_to_pose_spread"], cv_nopre["rows_cols_error_rms"], float("nan")))
+    print(f"{'pipeline':38s}{'scale err RMS':>14s}{'spread':>9s}{'rows/cols':>11s}{'time s':>8s}")
+    for name, a_, b_, c_, t_ in rows:
+        print(f"{name:38s}{100 * a_:13.2f}%{100 * b_:8.2f}%{100 * c_:10.2f}%{t_:8.1f}")
+    print(f"{'ours, predicted':38s}{100 * pr['scale_error_rms']:13.2f}%{100 * pr['pose_to_pose_spread']:8.2f}%")
+    print("ours per held-out board (index, depth mm, scale error %, predicted 1-sigma %): "
+          + ", ".join(f"({h['index']}, {h['depth_mm']:.0f}, {100 * h['scale_error']:+.2f}, "
+                      f"{100 * h['predicted_scale_error_1sigma']:.2f})" for h in cv_ours["held_out"]))
+    r1 = m["scale_error_rms"] / pr["scale_error_rms"]
+    r2 = m["pose_to_pose_spread"] / pr["pose_to_pose_spread"]
+    print(f"measured / predicted: scale error {r1:.2f}, spread {r2:.2f} (goal within 0.5..2: "
+          f"{'met' if 0.5 <= r1 <= 2 and 0.5 <= r2 <= 2 else 'NOT met'})")
+    if cvl:
+        ratio = m["pose_to_pose_spread"] / rows[1][2]
+        print(f"spread ours / OpenCV pipeline: {ratio:.2f} (goal <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'}); "
+              f"scale error ours / OpenCV: {m['scale_error_rms'] / rows[1][1]:.2f}")
+    ru_sq = _lap_strain_quality(cl, cr, opts)
+    print(f"strain quality of the 9-pair rig (40 mm span, 1-sigma): " + ", ".join(
+        f"at {z:g} mm abs {100 * q['abs_length_error_1sigma']:.3f} % / "
+        f"rigid {100 * q['rigid_false_strain_1sigma']:.3f} %"
+        f"{'' if q['in_view'] else ' (leaves the view)'}" for z, q in ru_sq))
+
+
+def _lap_corners_without_presmoothing(images: Path, spec):
+    from calib.detect import align_pair, detect_corners
+
+    cl, cr = [], []
+    for a in sorted(images.glob("left-*.png")):
+        ia = cv2.imread(str(a), cv2.IMREAD_GRAYSCALE)
+        ib = cv2.imread(str(a).replace("left-", "right-"), cv2.IMREAD_GRAYSCALE)
+        da = detect_corners(ia, (spec.cols, spec.rows), presmooth_px=0.0)
+        db = detect_corners(ib, (spec.cols, spec.rows), presmooth_px=0.0)
+        gr, _ = align_pair(da.corners_px, db.corners_px, gray_left=ia, gray_right=ib)
+        cl.append(np.dstack([da.corners_px, np.ones(gr.shape[:2])]))
+        cr.append(np.dstack([gr, np.ones(gr.shape[:2])]))
+    return np.array(cl), np.array(cr)
+
+
+def _lap_strain_quality(cl, cr, opts):
+    from calib.quality import rig_uncertainty, strain_quality
+
+    sol = calibrate_stereo(cl, cr, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, options=opts)
+    ru = rig_uncertainty(sol.optimization_inputs)
+    return [(z, strain_quality(ru, distance_mm=z, span_mm=40.0)) for z in (60.0, 100.0, 150.0)]
+
+
+# ------------------------------------------------------------------------------------------- real samples
+def real_samples_section() -> None:
+    """OpenCV's 13 real sample pairs: our fit RMS and left focal length (published 532.8 px) vs OpenCV's."""
+    from calib.boards import BoardSpec, make_detector
+    from calib.detect import align_pair
+
+    data = REPO / "tests" / "data" / "opencv-stereo-samples"
+    det = make_detector(BoardSpec("chessboard", 9, 6, 1.0))
+    cl, cr = [], []
+    for f in sorted(data.glob("left*.jpg")):
+        ia = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        ib = cv2.imread(str(f).replace("left", "right"), cv2.IMREAD_GRAYSCALE)
+        da, db = det(ia), det(ib)
+        cl.append(da.grid)
+        cr.append(align_pair(da.grid, db.grid, gray_left=ia, gray_right=ib)[0])
+    sol = calibrate_stereo(np.array(cl), np.array(cr), imagersize=(640, 480), square_mm=1.0,
+                           options=SolveOptions(focal_estimate_px=450.0))
+    print(f"\n== OpenCV's 13 real sample pairs: RMS/point left {sol.stats[0].rms_per_point_px:.3f}, right "
+          f"{sol.stats[1].rms_per_point_px:.3f} px (before this work 0.190 / 0.192; OpenCV's best 0.216); left f "
+          f"{sol.left.intrinsics()[1][0]:.2f} px (published 532.8); baseline {sol.baseline_mm:.3f} squares")
+
+
+# ------------------------------------------------------------------------------------------- board types
+def _true_errors(sol, rig, distance_mm: float = 60.0, span_mm: float = 40.0) -> tuple[float, float]:
+    """The actual errors behind ``strain_quality``'s two figures: the spans of its definition (8 orientations at
+    ``distance_mm`` between the axes, 12 rigid motions each; ``calib.quality``) projected through the TRUE rig and
+    triangulated through the solved one. Returns (RMS relative length error, RMS false strain)."""
+    from calib.quality import (IN_PLANE_DEG, TILT_DEG, rig_centre_ray, rig_uncertainty, rigid_motions,
+                               span_endpoints, triangulate)
+
+    ru = rig_uncertainty(sol.optimization_inputs)
+    c = rig_centre_ray(ru, distance_mm)
+    e_abs, e_rig = [], []
+    for tilt in (0.0, TILT_DEG):
+        for a in IN_PLANE_DEG:
+            e = span_endpoints(c, span_mm, a, tilt)
+            L = []
+            for pose in [e] + [(R @ (e - c).T).T + c + t for R, t in rigid_motions()]:
+                ql, qr = rig.project(pose)
+                L.append(np.linalg.norm(np.diff(triangulate(ru, ql, qr), axis=0)))
+            e_abs.append(L[0] / span_mm - 1.0)
+            e_rig += [x / L[0] - 1.0 for x in L[1:]]
+    return float(np.sqrt(np.mean(np.square(e_abs)))), float(np.sqrt(np.mean(np.square(e_rig))))
+
+
+def boards_section(n_seeds: int, noise: float, n_pairs: int = 12) -> None:
+    """Rendered captures of each board type through one known rig (640x480, f 550 px, 5.5 mm, 2 deg toe-in):
+    errors of the calibrated rig against the truth, per board type, over ``n_seeds`` capture sets. The square
+    boards are also run through the former corner-order rule (a 180-degree check only) with the right views
+    labelled from another corner, as OpenCV's detector may."""
+    from calib.boards import make_detector, parse_board
+    from calib.cli import Captures, _assemble
+    from calib.quality import rig_uncertainty, strain_quality
+    from service.synthetic.charuco import render_charuco_pair
+
+    rig = make_rig(2.0)
+    kinds = [("rectangular 9x6, whole views", "9x6", None), ("square 7x7, whole views", "7x7", None),
+             ("square 8x8, whole views", "8x8", None), ("rectangular 9x6, partial views", "9x6", 0.5),
+             ("ChArUco 10x7 (9x6 inner), partial views", "charuco:10x7", 0.35)]
+    print(f"\n== board types: {n_seeds} rendered capture sets x {n_pairs} pairs each, noise {noise} grey, blur 0.7 px "
+          "(errors against the true rig; RMS over the sets)")
+    print("abs / rigid: the length error of a 40 mm span at 60 mm and the false strain after a rigid motion "
+          "(calib.quality's definition), actual (true pixels through the solved rig) and predicted (1-sigma); "
+          "RMS over the sets")
+    print(f"{'board':42s}{'pairs':>6s}{'1-view':>7s}{'RMS px':>8s}{'fx err':>7s}{'base mm':>8s}{'rot deg':>8s}"
+          f"{'abs':>8s}{'pred':>8s}{'rigid':>8s}{'pred':>8s}")
+    for name, text, partial in kinds:
+        spec = parse_board(text, square_mm=3.0, marker_mm=2.2 if text.startswith("charuco") else None)
+        det = make_detector(spec)
+        res = []
+        for seed in range(n_seeds):
+            rng = np.random.default_rng(5000 + seed)
+            board = (spec.cols, spec.rows)
+            if partial is None:
+                poses = chessboard_poses(rig, n_pairs, board=board, square_mm=3.0, distance_mm=60.0, rng=rng)
+            else:  # half whole, half partial
+                poses = (chessboard_poses(rig, n_pairs // 2, board=board, square_mm=3.0, distance_mm=60.0, rng=rng)
+                         + chessboard_poses(rig, n_pairs - n_pairs // 2, board=board, square_mm=3.0,
+                                            distance_mm=60.0, rng=rng, min_visible_fraction=partial))
+            caps = Captures([], [], [], [], (W, H), "bench")
+            for i, T in enumerate(poses):
+                if spec.kind == "charuco":
+                    a, b, _, _ = render_charuco_pair(rig, T, squares=spec.squares, square_mm=3.0, marker_mm=2.2,
+                                                     noise_grey=noise, rng=rng)
+                else:
+                    a, b, _, _ = render_chessboard_pair(rig, T, board=board, square_mm=3.0, noise_grey=noise, rng=rng)
+                _assemble(spec, i, f"l{i}", f"r{i}", det(a), det(b), caps, gray_left=a, gray_right=b)
+            sol = calibrate_stereo(np.array(caps.cl), np.array(caps.cr), imagersize=(W, H), square_mm=3.0,
+                                   options=SolveOptions(focal_estimate_px=450.0))
+            q = strain_quality(rig_uncertainty(sol.optimization_inputs), distance_mm=60.0, span_mm=40.0)
+            e = errors(dict(i=[sol.left.intrinsics()[1][:4], sol.right.intrinsics()[1][:4]],
+                            R=sol.T_right_left[:3, :3], t=sol.T_right_left[:3, 3]), rig)
+            t_abs, t_rig = _true_errors(sol, rig)
+            res.append((sum(r.views == "both" for r in caps.used), sum(r.views != "both" for r in caps.used),
+                        sol.stats[0].rms_per_point_px, e[0], e[8], e[9], t_abs, q["abs_length_error_1sigma"],
+                        t_rig, q["rigid_false_strain_1sigma"]))
+        r = np.array(res)
+        rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
+        print(f"{name:42s}{r[:, 0].mean():6.1f}{r[:, 1].mean():7.1f}{r[:, 2].mean():8.3f}{rms(r[:, 3]):7.3f}"
+              f"{rms(r[:, 4]):8.4f}{rms(r[:, 5]):8.4f}" + "".join(f"{100 * rms(r[:, k]):7.4f}%" for k in (6, 7, 8, 9)))
+    # the former rule on square boards: right views labelled from another corner -> 18-20 px RMS before
+    q_l, q_r = [], []
+    rng = np.random.default_rng(77)
+    obj = mrcal.ref_calibration_object(7, 7, 3.0).reshape(-1, 3)
+    for k, T in enumerate(chessboard_poses(rig, 10, board=(7, 7), square_mm=3.0, distance_mm=60.0, rng=rng)):
+        ql, qr = (q.reshape(7, 7, 2) + 0.025 * rng.standard_normal((7, 7, 2)) for q in rig.project(transform(T, obj)))
+        q_l.append(ql)
+        q_r.append(np.rot90(qr, 1 + k % 3, axes=(0, 1)))
+    w1 = lambda c: np.dstack([c, np.ones(c.shape[:2])])  # noqa: E731
+    old = [w1(r if np.dot(l[-1, -1] - l[0, 0], r[-1, -1] - r[0, 0]) >= 0 else r[::-1, ::-1]) for l, r in zip(q_l, q_r)]
+    new = [w1(align_pair(l, r)[0]) for l, r in zip(q_l, q_r)]
+    for label, right in (("former 180-degree rule", old), ("now (the board's symmetries)", new)):
+        try:
+            sol = calibrate_stereo(np.array([w1(x) for x in q_l]), np.array(right), imagersize=(W, H), square_mm=3.0,
+                                   options=SolveOptions(focal_estimate_px=450.0))
+            print(f"square 7x7, right views labelled from another corner, {label}: RMS/point "
+                  f"{sol.stats[1].rms_per_point_px:.3f} px, baseline {sol.baseline_mm:.3f} mm")
+        except Exception as e:  # the former rule may not even converge
+            print(f"square 7x7, right views labelled from another corner, {label}: solve failed ({e})")
 
 
 if __name__ == "__main__":

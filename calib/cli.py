@@ -77,25 +77,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--imagersize", type=_wxh, metavar="WxH", help="image size in px when the images are absent (--corners-cache, --import-opencv)")
     src.add_argument("--import-opencv", nargs="+", metavar="FILE", help="convert an OpenCV stereo calibration (.yml/.xml with K1 D1 K2 D2 R T; R, T map left-camera points into the right camera: p_right = R p_left + T)")
     b = parser.add_argument_group("board and solve")
-    b.add_argument("--board", metavar="COLSxROWS", help="a chessboard's INNER corners, e.g. 9x6; or charuco:COLSxROWS, a ChArUco board's SQUARES (OpenCV's CharucoBoard size), e.g. charuco:10x7, with --marker-mm")
+    b.add_argument("--board", metavar="COLSxROWS",
+                   help="a chessboard's INNER corners, e.g. 9x6; or charuco:COLSxROWS, a ChArUco board's SQUARES "
+                        "(OpenCV's CharucoBoard size), e.g. charuco:10x7, with --marker-mm")
     b.add_argument("--square-mm", type=_positive, help="side of one square, mm (lengths in the rig come out in this unit)")
     b.add_argument("--marker-mm", type=_positive, help="ChArUco: side of one ArUco marker, mm")
-    b.add_argument("--dictionary", metavar="DICT", help="ChArUco: OpenCV's predefined ArUco dictionary (default DICT_4X4_50; e.g. DICT_5X5_100, DICT_6X6_250)")
-    b.add_argument("--charuco-legacy", action="store_true", help="ChArUco: the layout of boards made by OpenCV < 4.6 or calib.io with an even number of rows")
-    b.add_argument("--out", required=True, metavar="RIGDIR", help="output directory: new, empty or a rig directory; only the rig's files (left/right.cameramodel, calibration.json, report.png, corners.vnl) are written, on success only")
-    b.add_argument("--force", action="store_true", help="write the rig's files into a non-empty directory that is not a rig (its other files are never touched)")
+    b.add_argument("--dictionary", metavar="DICT", help="ChArUco: OpenCV's predefined ArUco dictionary "
+                                                        "(default DICT_4X4_50; e.g. DICT_5X5_100, DICT_6X6_250)")
+    b.add_argument("--charuco-legacy", action="store_true",
+                   help="ChArUco: the layout of boards made by OpenCV < 4.6 or calib.io with an even number of rows")
+    b.add_argument("--out", required=True, metavar="RIGDIR",
+                   help="output directory: new, empty or a rig directory; only the rig's files (left/right.cameramodel, "
+                        "calibration.json, report.png, corners.vnl) are written, on success only")
+    b.add_argument("--force", action="store_true", help="write the rig's files into a non-empty directory that is "
+                                                         "not a rig (its other files are never touched)")
     b.add_argument("--lensmodel", default=DEFAULT_LENSMODEL, help="mrcal lens model, or auto (default): LENSMODEL_OPENCV5, upgraded to LENSMODEL_OPENCV8 when its rational terms lower the fit significantly (see docs/calibration.md)")
     b.add_argument("--focal-estimate-px", type=_positive, help="rough focal length for the seed, px (default 0.7 x image width, a ~70 deg field of view)")
-    b.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help="chessboard corner detector (default %(default)s: measured better on the real samples)")
+    b.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR,
+                   help="chessboard corner detector (default %(default)s: measured better on the real samples)")
     b.add_argument("--no-outlier-rejection", action="store_true", help="keep every corner")
     b.add_argument("--no-board-warp", action="store_true", help="assume a perfectly flat board")
     q = parser.add_argument_group("quality in strain units")
-    q.add_argument("--working-distance-mm", type=_positive, default=60.0, help="distance of the suture from the cameras for the quality figures (default %(default)s mm)")
-    q.add_argument("--span-mm", type=_positive, default=40.0, help="length of the suture span of the quality figures (default %(default)s mm)")
-    q.add_argument("--max-false-strain", type=_positive, default=0.002, help="fail (exit 3) when the predicted rigid-motion false strain (1-sigma, a fraction; span moved +-5 mm, +-15 deg after a tare) exceeds this (default %(default)s)")
-    q.add_argument("--cross-validate", type=int, default=0, metavar="K", help="K folds: each held-out capture triangulated through the rig solved without it; measured scale error and pose-to-pose spread beside the predicted ones (default off)")
+    q.add_argument("--working-distance-mm", type=_positive, default=60.0,
+                   help="distance of the suture from the cameras for the quality figures (default %(default)s mm)")
+    q.add_argument("--span-mm", type=_positive, default=40.0,
+                   help="length of the suture span of the quality figures (default %(default)s mm)")
+    q.add_argument("--max-false-strain", type=_positive, default=0.002,
+                   help="fail (exit 3) when the predicted rigid-motion false strain (1-sigma, a fraction; span moved "
+                        "+-5 mm, +-15 deg after a tare) exceeds this (default %(default)s)")
+    q.add_argument("--cross-validate", type=int, default=0, metavar="K",
+                   help="K folds: each held-out capture triangulated through the rig solved without it; measured "
+                        "scale error and pose-to-pose spread beside the predicted ones (default off)")
     g = parser.add_argument_group("gate and video")
-    g.add_argument("--min-pairs", type=int, default=6, help="fail with fewer valid pairs (the board in both views) (default %(default)s)")
+    g.add_argument("--min-pairs", type=int, default=6,
+                   help="fail with fewer valid pairs (the board in both views) (default %(default)s)")
     g.add_argument("--max-rms-px", type=_positive, default=1.0, help="fail when the per-point RMS reprojection error (OpenCV convention) exceeds this, px (default %(default)s)")
     g.add_argument("--max-pairs", type=int, default=30, help="video: keep at most this many frames (default %(default)s)")
     g.add_argument("--stride", type=int, default=1, help="video: look at every N-th frame (default %(default)s)")
@@ -155,7 +170,8 @@ def _assemble(spec: BoardSpec, index: int, left: str, right: str, dl: ViewDetect
         if flipped:
             logger.info("pair %d: right corners re-labelled to match the left order", index)
     views = "both" if dl.ok and dr.ok else ("left" if dl.ok else "right")
-    why = "" if views == "both" else f"{'right' if views == 'left' else 'left'}: {(dr if views == 'left' else dl).reason}"
+    other, d_other = ("right", dr) if views == "left" else ("left", dl)
+    why = "" if views == "both" else f"{other}: {d_other.reason}"
     out.used.append(PairRecord(index, left, right, views=views, note=why))
     out.cl.append(gl)
     out.cr.append(gr)
@@ -314,12 +330,14 @@ def _from_video(args, spec: BoardSpec) -> Captures:
     from .video import select_pairs_from_video
 
     if args.sbs:
-        pairs, size = select_pairs_from_video(args.sbs, None, spec=spec, detector=args.detector, stride=args.stride, max_pairs=args.max_pairs)
+        pairs, size = select_pairs_from_video(args.sbs, None, spec=spec, detector=args.detector, stride=args.stride,
+                                              max_pairs=args.max_pairs)
         name_l = name_r = args.sbs
     else:
         if not (args.left_video and args.right_video):
             raise InputError("--left-video and --right-video go together")
-        pairs, size = select_pairs_from_video(args.left_video, args.right_video, spec=spec, detector=args.detector, stride=args.stride, max_pairs=args.max_pairs)
+        pairs, size = select_pairs_from_video(args.left_video, args.right_video, spec=spec, detector=args.detector,
+                                              stride=args.stride, max_pairs=args.max_pairs)
         name_l, name_r = args.left_video, args.right_video
     out = Captures([], [], [], [], size, "video")
     for p in pairs:
@@ -386,18 +404,21 @@ def _summary_lines(d: dict, out: str) -> list[str]:
     n_one = d["pairs"]["n_used"] - n_both
     lines = [f"{PROG}: {n_both} pairs{f' + {n_one} one-view captures' if n_one else ''} ({d['pairs']['n_rejected']} "
              f"rejected), {d['lensmodel'][10:]}{' + board warp' if d['board_warp_mm'] else ''}: RMS "
-             f"{d['rms_per_point_px']:.3f} px/point, baseline {d['baseline_mm']:.3f} mm, rotation {d['rotation_deg']:.3f} deg"]
+             f"{d['rms_per_point_px']:.3f} px/point, baseline {d['baseline_mm']:.3f} mm, "
+             f"rotation {d['rotation_deg']:.3f} deg"]
     q = d.get("strain_quality")
     if q:
-        lines.append(f"{PROG}: strain precision of this rig ({q['span_mm']:g} mm span at {q['working_distance_mm']:g} mm, "
-                     f"1-sigma): absolute length error {100 * q['abs_length_error_1sigma']:.3f} %, rigid-motion false "
-                     f"strain {100 * q['rigid_false_strain_1sigma']:.3f} % (gate {100 * d['gate']['max_false_strain']:.2f} %)")
+        lines.append(f"{PROG}: strain precision of this rig ({q['span_mm']:g} mm span at "
+                     f"{q['working_distance_mm']:g} mm, 1-sigma): absolute length error "
+                     f"{100 * q['abs_length_error_1sigma']:.3f} %, rigid-motion false strain "
+                     f"{100 * q['rigid_false_strain_1sigma']:.3f} % (gate {100 * d['gate']['max_false_strain']:.2f} %)")
     cv = d.get("cross_validation")
     if cv:
         m, p = cv["measured"], cv["predicted"]
-        lines.append(f"{PROG}: cross-validation ({cv['k']} folds, {len(cv['held_out'])} held-out boards): scale error "
-                     f"{100 * m['scale_error_rms']:.2f} % RMS (predicted {100 * p['scale_error_rms']:.2f} %), pose-to-pose "
-                     f"spread {100 * m['pose_to_pose_spread']:.2f} % (predicted {100 * p['pose_to_pose_spread']:.2f} %)")
+        lines.append(f"{PROG}: cross-validation ({cv['k']} folds, {len(cv['held_out'])} held-out boards): scale "
+                     f"error {100 * m['scale_error_rms']:.2f} % RMS (predicted {100 * p['scale_error_rms']:.2f} %), "
+                     f"pose-to-pose spread {100 * m['pose_to_pose_spread']:.2f} % "
+                     f"(predicted {100 * p['pose_to_pose_spread']:.2f} %)")
     lines.append(f"{PROG}: wrote {out}")
     return lines
 

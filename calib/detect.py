@@ -166,7 +166,8 @@ def first_square_cue(gray: NDArray[np.uint8] | None, g: NDArray[np.float64]) -> 
     return float(cue / max(contrast, 1.0))
 
 
-def canonical_orientation(corners_px: NDArray, gray: NDArray[np.uint8] | None = None) -> tuple[NDArray[np.float64], str]:
+def canonical_orientation(corners_px: NDArray,
+                          gray: NDArray[np.uint8] | None = None) -> tuple[NDArray[np.float64], str]:
     """Label a detected chessboard grid the same way in every view and capture, as far as the pattern allows.
 
     1. Handedness: the labels run like the board frame seen from its printed side (reversed rows otherwise:
@@ -215,7 +216,8 @@ def canonical_orientation(corners_px: NDArray, gray: NDArray[np.uint8] | None = 
     return np.ascontiguousarray(best), how
 
 
-def _consistent_orientation(corners_px: NDArray[np.float64], gray: NDArray[np.uint8] | None = None) -> NDArray[np.float64]:
+def _consistent_orientation(corners_px: NDArray[np.float64],
+                            gray: NDArray[np.uint8] | None = None) -> NDArray[np.float64]:
     return canonical_orientation(corners_px, gray)[0]
 
 
@@ -270,7 +272,8 @@ def align_pair(corners_left_px: NDArray, corners_right_px: NDArray, *, gray_left
         raise OrientationError(
             f"the board's grid axes differ by {ang:.0f} degrees between the views in the best labelling (at most "
             f"{MAX_PAIR_ROTATION_DEG:.0f}): its corner order cannot be matched between the views"
-            + (" (a square board turned by ~45 degrees is the same in every labelling)" if cr.shape[0] == cr.shape[1] else "")
+            + (" (a square board turned by ~45 degrees is the same in every labelling)"
+               if cr.shape[0] == cr.shape[1] else "")
         )
     ql, qr = first_square_cue(gray_left, cl), first_square_cue(gray_right, best[..., :2])
     if abs(ql) > _MIN_CUE_CONTRAST and abs(qr) > _MIN_CUE_CONTRAST and (ql > 0) != (qr > 0):  # NaN: no check

@@ -42,3 +42,27 @@ def synthetic_captures(tmp_path_factory) -> Captures:
         left.append(a)
         right.append(b)
     return Captures(rig=rig, left=left, right=right, dir=d, poses=poses)
+
+
+def exact_corners(rig, seed: int, *, n: int, sigma_px: float, board=BOARD, square_mm: float = SQUARE_MM,
+                  warp_mm=None, **pose_kw):
+    """Exact projections of a board's corners through ``rig`` (optionally a warped board, mrcal's warp model)
+    plus Gaussian noise of ``sigma_px`` per coordinate, for ``n`` poses of ``chessboard_poses`` (``pose_kw``).
+
+    Returns (n, rows, cols, 3) ``(x, y, weight 1)`` per view (left, right), in the board frame's order.
+    """
+    import mrcal
+
+    from service.synthetic import chessboard_poses
+    from service.synthetic.camera import transform
+
+    rng = np.random.default_rng(seed)
+    poses = chessboard_poses(rig, n, board=board, square_mm=square_mm, distance_mm=60.0, rng=rng, **pose_kw)
+    obj = mrcal.ref_calibration_object(board[0], board[1], square_mm, calobject_warp=warp_mm).reshape(-1, 3)
+    cl, cr = [], []
+    for T in poses:
+        ql, qr = rig.project(transform(T, obj))
+        for q, out in ((ql, cl), (qr, cr)):
+            q = q.reshape(board[1], board[0], 2) + sigma_px * rng.standard_normal((board[1], board[0], 2))
+            out.append(np.dstack([q, np.ones(q.shape[:2])]))
+    return np.array(cl), np.array(cr)

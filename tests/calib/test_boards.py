@@ -18,9 +18,10 @@ from calib.detect import OrientationError, align_pair, canonical_orientation
 from calib.io import write_corners_cache
 from mono_core.errors import InputError
 from service.synthetic import SyntheticRig, chessboard_poses
-from service.synthetic.camera import transform
 from service.synthetic.charuco import render_charuco_pair
 from service.synthetic.chessboard import Glare
+
+from .conftest import exact_corners
 
 W, H = 640, 480
 SIGMA_PX = 0.03
@@ -38,16 +39,9 @@ def _rig(roll_deg: float = 0.0):
 
 
 def _exact(rig, board, n, seed, **kw):
-    """(n, rows, cols, 2) exact projections + noise per view, in the board frame's order, and the poses."""
-    rng = np.random.default_rng(seed)
-    poses = chessboard_poses(rig, n, board=board, square_mm=3.0, distance_mm=60.0, rng=rng, **kw)
-    obj = mrcal.ref_calibration_object(board[0], board[1], 3.0).reshape(-1, 3)
-    out = []
-    for T in poses:
-        ql, qr = rig.project(transform(T, obj))
-        out.append([q.reshape(board[1], board[0], 2) + SIGMA_PX * rng.standard_normal((board[1], board[0], 2))
-                    for q in (ql, qr)])
-    return np.array(out), poses
+    """(n, 2, rows, cols, 2): exact projections + noise per capture and view, in the board frame's order."""
+    cl, cr = exact_corners(rig, seed, n=n, sigma_px=SIGMA_PX, board=board, square_mm=3.0, **kw)
+    return np.stack([cl[..., :2], cr[..., :2]], axis=1), None
 
 
 def test_parse_board():
@@ -106,7 +100,8 @@ def test_square_board_with_rotated_right_views_calibrates(tmp_path):
     write_corners_cache(cache, dets)
     out = tmp_path / "rig"
     assert main(["--corners-cache", str(cache), "--left", "cam/left*", "--right", "cam/right*", "--imagersize",
-                 f"{W}x{H}", "--board", "7x7", "--square-mm", "3", "--out", str(out), "--focal-estimate-px", "450"]) == 0
+                 f"{W}x{H}", "--board", "7x7", "--square-mm", "3", "--out", str(out),
+                 "--focal-estimate-px", "450"]) == 0
     j = json.loads((out / "calibration.json").read_text())
     assert j["rms_per_point_px"] < 3 * SIGMA_PX * np.sqrt(2)
     assert j["baseline_mm"] == pytest.approx(5.5, abs=0.02)  # 1-sigma ~0.002 mm here

@@ -17,8 +17,9 @@ from calib.io import write_corners_cache
 from calib.quality import (TILT_DEG, IN_PLANE_DEG, gradient, rig_centre_ray, rig_uncertainty, rigid_motions,
                            span_endpoints, strain_figures, strain_quality, triangulate)
 from calib.solve import SolveOptions, calibrate_stereo
-from service.synthetic import SyntheticRig, chessboard_poses
-from service.synthetic.camera import transform
+from service.synthetic import SyntheticRig
+
+from .conftest import exact_corners
 
 BOARD = (9, 6)
 SQ = 3.0
@@ -31,16 +32,7 @@ def _rig():
 
 
 def _corners(rig, seed, n=10, **kw):
-    rng = np.random.default_rng(seed)
-    poses = chessboard_poses(rig, n, board=BOARD, square_mm=SQ, distance_mm=60.0, rng=rng, **kw)
-    obj = mrcal.ref_calibration_object(BOARD[0], BOARD[1], SQ).reshape(-1, 3)
-    cl, cr = [], []
-    for T in poses:
-        ql, qr = rig.project(transform(T, obj))
-        for q, out in ((ql, cl), (qr, cr)):
-            q = q.reshape(BOARD[1], BOARD[0], 2) + SIGMA_PX * rng.standard_normal((BOARD[1], BOARD[0], 2))
-            out.append(np.dstack([q, np.ones(q.shape[:2])]))
-    return np.array(cl), np.array(cr)
+    return exact_corners(rig, seed, n=n, sigma_px=SIGMA_PX, board=BOARD, square_mm=SQ, **kw)
 
 
 def _solve(cl, cr):

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from calib.solve import SolveOptions, calibrate_stereo, corner_noise_px, parameter_sigmas
-from service.synthetic import SyntheticRig, chessboard_poses
-from service.synthetic.camera import transform
+from service.synthetic import SyntheticRig
+
+from .conftest import exact_corners
 
 BOARD = (9, 6)
 SQUARE_MM = 3.0
@@ -28,16 +29,7 @@ def _rig():
 
 def _corners(rig, seed, *, n=14, warp_mm=None, sigma=SIGMA_PX):
     """Exact projections of the board corners (optionally a warped board, mrcal's warp model) + noise."""
-    rng = np.random.default_rng(seed)
-    poses = chessboard_poses(rig, n, board=BOARD, square_mm=SQUARE_MM, distance_mm=60.0, rng=rng)
-    obj = mrcal.ref_calibration_object(BOARD[0], BOARD[1], SQUARE_MM, calobject_warp=warp_mm).reshape(-1, 3)
-    cl, cr = [], []
-    for T in poses:
-        ql, qr = rig.project(transform(T, obj))
-        for q, out in ((ql, cl), (qr, cr)):
-            q = q.reshape(BOARD[1], BOARD[0], 2) + sigma * rng.standard_normal((BOARD[1], BOARD[0], 2))
-            out.append(np.dstack([q, np.ones(q.shape[:2])]))
-    return np.array(cl), np.array(cr)
+    return exact_corners(rig, seed, n=n, sigma_px=sigma, board=BOARD, square_mm=SQUARE_MM, warp_mm=warp_mm)
 
 
 def _errors(sol, rig):
