@@ -5,9 +5,11 @@ A thin layer over the library. Units and frames (``docs/conventions.md``): lengt
 human displays (progress, summary, plot, overlay); marker pixels are (x, y) in each view's own
 coordinates with (0, 0) the centre of the top-left pixel; 3D points in the left camera frame.
 
-Exit codes: 0 success, 2 bad input (argparse errors and every ``SutureStrainError``, reported as one line
-on stderr naming the problem), 1 an operating-system failure (disk full, ...), 130 interrupted (Ctrl-C or
-SIGTERM; everything measured so far is in the output files).
+Exit codes (README "Exit codes"): 0 success; 1 an output could not be written (disk full, device error: the
+message names the file; every complete record before it is kept; ``service.outputs.OutputError`` and any other
+``OSError``); 2 bad input (argparse errors and every other ``SutureStrainError``, reported as one line on stderr
+naming the problem; nothing is written or truncated); 3 a calibration that failed its quality gate
+(``calibrate``); 130 interrupted (Ctrl-C or SIGTERM; everything measured so far is in the output files).
 Only this module configures logging (``-v`` / ``-q``).
 """
 
@@ -70,8 +72,21 @@ def _subpixel_methods() -> tuple[str, ...]:
     return tuple(SUBPIXEL_METHODS)
 
 
-def _suffix(*suffixes: str):
+def _is_device_or_pipe(path: str) -> bool:
+    import os
+    import stat
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)
+
+
+def _suffix(*suffixes: str, streams: bool = False):
+    """An argparse type: a file name ending in ``suffixes`` (``streams``: or a device or pipe, /dev/stdout)."""
     def check(text: str) -> str:
+        if streams and _is_device_or_pipe(text):
+            return text
         if not text.lower().endswith(suffixes):
             raise argparse.ArgumentTypeError(f"expected a file name ending in {' or '.join(suffixes)}, got {text!r}")
         return text
@@ -99,8 +114,10 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                         "strain: the strain is computed from undistorted positions (an ideal pinhole with the "
                         "model's principal point and focal (fx + fy) / 2), markers_px in the records stay as "
                         "measured in the source (distorted). Without it, mono strain includes the distortion")
-    p.add_argument("--out", required=True, metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson"),
-                   help="per-frame records, schema suture_strain/v1, one JSON object per line, flushed per frame")
+    p.add_argument("--out", required=True, metavar="FILE.jsonl",
+                   type=_suffix(".jsonl", ".json", ".ndjson", streams=True),
+                   help="per-frame records, schema suture_strain/v1, one JSON object per line, flushed per frame "
+                        "(or a device/pipe such as /dev/stdout); opened only once every output path is checked")
     ref = p.add_argument_group("reference (zero strain)")
     ref.add_argument("--tare-frames", type=_positive_int, default=10, metavar="N",
                      help="take the reference length from the first N frames with status ok (default 10)")
@@ -130,11 +147,14 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                      help="sub-pixel marker estimator: " + ", ".join(_subpixel_methods())
                           + " (quadratic5 = the paper's eq. 3; default: the tracker's)")
     out = p.add_argument_group("more outputs")
-    out.add_argument("--csv", metavar="FILE.csv", type=_suffix(".csv"), help="scalar fields, one row per frame")
+    out.add_argument("--csv", metavar="FILE.csv", type=_suffix(".csv", streams=True),
+                     help="scalar fields, one row per frame")
     out.add_argument("--plot", metavar="FILE.png", type=_suffix(".png"),
-                     help="strain (%%) vs time (s) with the +-1 sigma band")
+                     help="strain (%%) vs time (s) with the +-1 sigma band (drawn at the end; replaces an existing "
+                          "file only once complete)")
     out.add_argument("--overlay", metavar="FILE.avi", type=_suffix(".avi"),
-                     help="MJPG video with the line, numbered markers and the live strain (%%)")
+                     help="MJPG video with the line, numbered markers and the live strain (%%) (replaces an "
+                          "existing file only once complete)")
 
 
 def _add_render_arguments(p: argparse.ArgumentParser) -> None:
@@ -222,13 +242,16 @@ class _Progress:
         print(f"{PROG}: {done}{of} frames, {rate:.1f} frames/s ({counts})", file=sys.stderr, flush=True)
 
 
-def _check_outputs_are_not_inputs(args: argparse.Namespace) -> None:
-    import os
-    inputs = {os.path.realpath(p): p for p in (args.left, args.right, args.sbs) if p and os.path.exists(p)}
-    for opt in ("out", "csv", "plot", "overlay"):
-        path = getattr(args, opt)
-        if path and os.path.realpath(path) in inputs:
-            raise InputError(f"--{opt} {path!r} is also an input source: refusing to overwrite it")
+_MEASURE_OUTPUTS = (("out", "--out", "jsonl"), ("csv", "--csv", "csv"), ("plot", "--plot", "plot"),
+                    ("overlay", "--overlay", "overlay"))
+
+
+def _check_measure_outputs(args: argparse.Namespace) -> None:
+    """Every output path of ``measure`` checked before anything is opened (``service.outputs``)."""
+    from service.outputs import check_output_paths
+
+    check_output_paths([(option, kind, getattr(args, attr)) for attr, option, kind in _MEASURE_OUTPUTS],
+                       inputs=(args.left, args.right, args.sbs))
 
 
 @contextlib.contextmanager
@@ -250,7 +273,7 @@ def _sigterm_as_interrupt():
 
 def run_measure(args: argparse.Namespace) -> int:
     """The ``measure`` subcommand (see ``suture-strain measure --help``)."""
-    from service.outputs import Outputs
+    from service.outputs import OutputError, Outputs
     from service.pipeline import check_pipeline_options, pipeline_from_args
     from service.sources import open_source
     from service.warmup import warm_up
@@ -265,35 +288,49 @@ def run_measure(args: argparse.Namespace) -> int:
                            reference_length_mm=args.reference_length_mm,
                            reference_length_px=args.reference_length_px,
                            working_distance_mm=args.working_distance_mm, one_point=args.one_point)
-    _check_outputs_are_not_inputs(args)
+    _check_measure_outputs(args)  # before the source is opened: a bad --csv fails fast and destroys nothing
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
         warm_up(stereo=src.stereo)  # the compiled kernels before the first frame (compiled on a first run)
-        with Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
-                     title=f"suture strain: {name}") as outs:
-            total = src.frame_count
-            if args.max_frames is not None:
-                total = args.max_frames if total is None else min(total, args.max_frames)
-            progress = _Progress(total, enabled=not args.quiet)
-            interrupted = False
+        outs = Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
+                       title=f"suture strain: {name}", inputs=(args.left, args.right, args.sbs),
+                       options={"out": "--out", "csv_path": "--csv", "plot": "--plot", "overlay": "--overlay"})
+        total = src.frame_count
+        if args.max_frames is not None:
+            total = args.max_frames if total is None else min(total, args.max_frames)
+        progress = _Progress(total, enabled=not args.quiet)
+        interrupted = False
+        failed: list[str] = []
+        try:
+            with _sigterm_as_interrupt():
+                for frame in src:
+                    outs.write(frame, pipe.process(frame))
+                    done = frame.index + 1
+                    progress.update(done, pipe.summary())
+                    if args.max_frames is not None and done >= args.max_frames:
+                        break
+        except KeyboardInterrupt:
+            interrupted = True
+        except OutputError as exc:  # a full disk: stop, keep what is written, say which file
+            failed.append(str(exc))
+        finally:
             try:
-                with _sigterm_as_interrupt():
-                    for frame in src:
-                        outs.write(frame, pipe.process(frame))
-                        done = frame.index + 1
-                        progress.update(done, pipe.summary())
-                        if args.max_frames is not None and done >= args.max_frames:
-                            break
-            except KeyboardInterrupt:
-                interrupted = True
+                outs.close()
+            except OutputError as exc:
+                failed.append(str(exc))
         summary = pipe.summary()
         ended = src.end_reason
     if not args.quiet:
         print(f"{PROG}: {summary.describe()}", file=sys.stderr)
-        print(f"{PROG}: wrote {args.out}", file=sys.stderr)
+        if not failed:
+            print(f"{PROG}: wrote {args.out}", file=sys.stderr)
     if ended:
         print(f"{PROG}: warning: {ended}; every frame before it was measured and written", file=sys.stderr)
+    if failed:
+        for why in dict.fromkeys(failed):  # the same failure may come from the write and from the close
+            print(f"{PROG} measure: error: {why}", file=sys.stderr)
+        return OutputError.exit_code
     if interrupted:
         print(f"{PROG}: interrupted; {summary.frames} frames written to {args.out}", file=sys.stderr)
         return 130
@@ -361,7 +398,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except SutureStrainError as exc:
         print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return int(getattr(exc, "exit_code", 2))  # 2 bad input; service.outputs.OutputError 1
     except KeyboardInterrupt:
         print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -1,14 +1,17 @@
 """JSONL/CSV/plot/overlay writers."""
 
 import csv
+import errno
 import json
+import os
+import re
 
 import cv2
 import numpy as np
 import pytest
 
 from mono_core.errors import InputError
-from service.outputs import CSV_COLUMNS, Outputs
+from service.outputs import CSV_COLUMNS, JsonlWriter, OutputError, Outputs, check_output_paths
 from service.schema import StrainRecord
 from service.sources import Frame
 
@@ -99,3 +102,97 @@ def test_overlay_stereo_is_side_by_side_and_survives_error_frames(tmp_path):
         shapes.append(f.shape)
     cap.release()
     assert shapes == [(240, 640, 3)] * 2
+
+
+# ------------------------------------------------------------------ issue 13: never destroy, never half a line
+def _old(path, text="old line 1\nold line 2\n"):
+    path.write_text(text)
+    return text
+
+
+@pytest.mark.parametrize(("option", "path"), [
+    ("csv_path", "/proc/x.csv"), ("plot", "/proc/x.png"), ("overlay", "/proc/x.avi"),
+    ("plot", "{tmp}/missing/x.png"),            # no such directory
+    ("csv_path", "{tmp}/o.jsonl/x.csv"),        # the "directory" is a file
+    ("overlay", "{tmp}/o.txt"),                 # wrong extension
+])
+def test_a_failed_start_leaves_existing_outputs_intact(tmp_path, option, path):
+    out, cs = tmp_path / "o.jsonl", tmp_path / "o.csv"
+    old, old_csv = _old(out), _old(cs, "a,b\n")
+    path = path.format(tmp=tmp_path)
+    kwargs = {"out": str(out), "csv_path": str(cs), option: path}
+    with pytest.raises(InputError, match=re.escape(path)):
+        Outputs(**kwargs)
+    assert out.read_text() == old
+    assert cs.read_text() == old_csv
+
+
+def test_the_same_file_twice_is_refused(tmp_path):
+    out = tmp_path / "o.jsonl"
+    old = _old(out)
+    (tmp_path / "o.csv").symlink_to(out)
+    with pytest.raises(InputError, match="same file"):
+        Outputs(out=str(out), csv_path=str(tmp_path / "o.csv"))
+    assert out.read_text() == old
+
+
+def test_check_output_paths_names_the_option(tmp_path):
+    with pytest.raises(InputError, match=r"--record .*x\.txt.*\.jsonl"):
+        check_output_paths([("--record", "jsonl", str(tmp_path / "x.txt"))])
+    with pytest.raises(InputError, match="--record.*is a directory"):
+        check_output_paths([("--record", "jsonl", str(tmp_path))])
+    src = tmp_path / "in.jsonl"
+    src.write_text("{}\n")
+    with pytest.raises(InputError, match="--record.*refusing to overwrite"):
+        check_output_paths([("--record", "jsonl", str(src))], inputs=[str(src)])
+    check_output_paths([("--record", "jsonl", str(tmp_path / "new" / "r.jsonl")), ("--csv", "csv", None)])
+    assert not (tmp_path / "new").exists()  # a check creates nothing
+
+
+def test_disk_full_names_the_file_and_keeps_complete_lines(tmp_path, monkeypatch):
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    w = JsonlWriter("/dev/full")
+    with pytest.raises(OutputError, match="/dev/full.*No space left"):
+        w.write(next(_records(1)))
+    w.close()
+    # a regular file whose disk fills in the middle of a line: cut back to the last complete line
+    out = tmp_path / "o.jsonl"
+    w = JsonlWriter(str(out))
+    recs = list(_records(4))
+    for r in recs[:3]:
+        w.write(r)
+    real_write = os.write
+
+    def half_then_full(fd, data):
+        if fd == w.fileno():
+            real_write(fd, bytes(data)[: len(data) // 2])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", half_then_full)
+    with pytest.raises(OutputError, match=r"o\.jsonl.*No space left.*3 complete lines kept"):
+        w.write(recs[3])
+    monkeypatch.setattr(os, "write", real_write)
+    w.close()
+    lines = out.read_text().splitlines(keepends=True)
+    assert len(lines) == 3 and all(ln.endswith("\n") for ln in lines)
+    assert [StrainRecord.from_json(ln) for ln in lines] == recs[:3]
+
+
+def test_plot_is_replaced_atomically(tmp_path, monkeypatch):
+    plot = tmp_path / "p.png"
+    plot.write_bytes(b"old plot")
+    outs = Outputs(plot=str(plot))
+    for r in _records(5):
+        outs.write(None, r)
+    from matplotlib.figure import Figure
+
+    def full(self, *a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Figure, "savefig", full)
+    with pytest.raises(OutputError, match=r"p\.png.*No space left"):
+        outs.close()
+    assert plot.read_bytes() == b"old plot"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png"]  # no temporary file left behind
