@@ -67,6 +67,16 @@ def _marker_pair(text: str) -> tuple[int, int]:
     return (min(i, j), max(i, j))
 
 
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not -1.0 < v < 100.0:
+        raise argparse.ArgumentTypeError(f"expected a strain as a fraction (e.g. -0.05 or 0.30), got {text!r}")
+    return v
+
+
 def _subpixel_methods() -> tuple[str, ...]:
     from mono_core.markers import SUBPIXEL_METHODS
     return tuple(SUBPIXEL_METHODS)
@@ -134,12 +144,20 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                      help="when the tracker re-assigns marker identities after a loss, take a new tare reference "
                           "automatically (default: frames are 'lost' until a new tare: the suture may be loaded "
                           "then, and a strain relative to that state would read as the strain)")
+    ref.add_argument("--plausible-strain", type=_fraction, nargs=2, metavar=("LO", "HI"),
+                     help="physically possible strain window, fractions (default -0.05 0.30 = -5 %% .. +30 %%): a "
+                          "frame whose strain is outside it is 'lost' with the reason, never 'ok'; a given "
+                          "--reference-length-mm/-px that disagrees with the measured length by more is refused "
+                          "at the first frames (stereo always; mono with a given reference)")
     ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
                      help="mono only: reference visible length between the tracked markers (px); with --rig, px of "
                           "the undistorted image")
     trk = p.add_argument_group("tracking")
     trk.add_argument("--markers", type=_marker_pair, metavar="I,J",
-                     help="track between markers I and J (0-based along the suture; default: the outermost)")
+                     help="measure between markers I and J (0-based along the suture, in the left view's order; "
+                          "default: the outermost). --reference-length-mm is then the I..J length. Stereo: strain, "
+                          "length, segment strains and the markers of the records are those of the I..J span (the "
+                          "3D line is fitted to every marker)")
     trk.add_argument("--one-point", action="store_true",
                      help="mono: one end of the suture is fixed; the first chosen marker is taken as fixed at its "
                           "tare position (Martell et al. one-point tracking) instead of tracking both markers")
@@ -278,6 +296,13 @@ def run_measure(args: argparse.Namespace) -> int:
     from service.sources import open_source
     from service.warmup import warm_up
 
+    if args.plausible_strain is not None:
+        from mono_core.strain import check_strain_window
+
+        try:
+            args.plausible_strain = check_strain_window(args.plausible_strain)
+        except InputError as exc:
+            raise InputError(f"--plausible-strain: {exc}") from None
     if args.sbs is not None and (args.left is not None or args.right is not None):
         raise InputError("--sbs excludes --left/--right")
     if args.right is not None and args.left is None:

@@ -82,7 +82,9 @@ class PipelineSummary:
         rng = ("no strain measured" if self.strain_min is None else
                f"strain {100 * self.strain_min:+.3f} % .. {100 * self.strain_max:+.3f} %")
         unit = self.reference_unit or ("mm" if self.mode == "stereo" else "px")
-        ref = f", reference {self.reference:.4f} {unit}" if self.reference is not None else ""
+        ref = ""
+        if self.reference is not None:  # 4 decimals; an absurd given reference (1e308 mm) in exponent form
+            ref = f", reference {self.reference:{'.4f' if abs(self.reference) < 1e6 else '.6g'}} {unit}"
         return (f"{self.mode}: {self.frames} frames: ok {ok}" + (f", {others}" if others else "")
                 + f"; {rng}{ref}; processing {self.processing_fps:.1f} frames/s")
 
@@ -233,6 +235,10 @@ class Pipeline:
         Marker indices I, J (0-based along the suture) to track between; default: automatic.
     fps : float, optional
         Nominal frame rate (frames/s), only for the summary of a file source.
+    plausible_strain : (float, float), optional
+        Physically possible strain window (fractions; default :data:`mono_core.strain.PLAUSIBLE_STRAIN`,
+        -5 % .. +30 %): outside it a frame is ``lost`` with a reason naming the reference and the measured length
+        (stereo: always; mono: with a given reference, see :class:`mono_core.strain.VisibleStrainMeter`).
 
     Raises
     ------
@@ -244,7 +250,10 @@ class Pipeline:
                  tare_frames: int = 10, reference_length_mm: float | None = None,
                  reference_length_px: float | None = None, working_distance_mm: float | None = None,
                  one_point: bool = False, markers: tuple[int, int] | None = None, fps: float | None = None,
-                 auto_retare: bool = False) -> None:
+                 auto_retare: bool = False, plausible_strain: tuple[float, float] | None = None) -> None:
+        from mono_core.strain import PLAUSIBLE_STRAIN, check_strain_window
+
+        plausible_strain = check_strain_window(PLAUSIBLE_STRAIN if plausible_strain is None else plausible_strain)
         if isinstance(tare_frames, bool) or not isinstance(tare_frames, (int, np.integer)) or tare_frames < 1:
             raise InputError(f"tare_frames must be an integer >= 1, got {tare_frames!r}")
         for name, v in (("reference_length_mm", reference_length_mm), ("reference_length_px", reference_length_px),
@@ -300,6 +309,7 @@ class Pipeline:
         self.reference_length_px = reference_length_px
         self.one_point = bool(one_point)
         self.markers = markers
+        self.plausible_strain = plausible_strain
         self.fps = fps
         self._left = SutureTracker(tracker_config)
         self._right = None
@@ -318,10 +328,16 @@ class Pipeline:
                             "strain_sigma leaves the calibration error out")
             self._estimator = StereoStrainEstimator(rig, tare_frames=self.tare_frames,
                                                     reference_length_mm=reference_length_mm,
-                                                    calibration_sigma_px=cal_sigma or 0.0, auto_retare=auto_retare)
+                                                    calibration_sigma_px=cal_sigma or 0.0, auto_retare=auto_retare,
+                                                    markers=markers, plausible_strain=plausible_strain)
         else:
+            source = ""
+            if reference_length_mm is not None:
+                source = (f"from the reference length {reference_length_mm:.6g} mm at the working distance "
+                          f"{working_distance_mm:.6g} mm, fronto-parallel")
             self._mono_strain = _MonoStrain(tare_frames=self.tare_frames, reference_length_px=reference_length_px,
-                                            one_point=self.one_point, markers=markers, auto_retare=auto_retare)
+                                            one_point=self.one_point, markers=markers, auto_retare=auto_retare,
+                                            plausible_strain=plausible_strain, reference_source=source)
         self._counts: Counter[str] = Counter()
         self._strain_min: float | None = None
         self._strain_max: float | None = None
@@ -439,11 +455,13 @@ class _MonoStrain:
     """Visible strain of a mono observation: :class:`mono_core.strain.VisibleStrainMeter` (two- or one-point)."""
 
     def __init__(self, *, tare_frames: int, reference_length_px: float | None, one_point: bool,
-                 markers: tuple[int, int] | None, auto_retare: bool = False) -> None:
+                 markers: tuple[int, int] | None, auto_retare: bool = False,
+                 plausible_strain: tuple[float, float] | None = None, reference_source: str = "") -> None:
         from mono_core.strain import VisibleStrainMeter
 
         self._meter = VisibleStrainMeter(marker_ids=markers, one_point=one_point, tare_frames=tare_frames,
-                                         reference_length_px=reference_length_px, auto_retare=auto_retare)
+                                         reference_length_px=reference_length_px, auto_retare=auto_retare,
+                                         plausible_strain=plausible_strain, reference_source=reference_source)
         self.reference_px: float | None = reference_length_px
 
     def tare(self) -> None:
@@ -490,7 +508,8 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
                           reference_length_mm: float | None = None, reference_length_px: float | None = None,
                           working_distance_mm: float | None = None, one_point: bool = False,
                           markers: tuple[int, int] | None = None, subpixel: str | None = None,
-                          fps: float | None = None, rig: Any = None, auto_retare: bool = False) -> Pipeline:
+                          fps: float | None = None, rig: Any = None, auto_retare: bool = False,
+                          plausible_strain: tuple[float, float] | None = None) -> Pipeline:
     """The :class:`Pipeline` of the command-line options shared by ``measure`` and ``serve``.
 
     Loads the rig directory and checks its image size against the source: stereo,
@@ -509,6 +528,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     rig_dir : str or Path, optional
         ``--rig DIR``: required in stereo; in mono the left camera's model (undistortion).
     tare_frames, reference_length_mm, reference_length_px, working_distance_mm, one_point, markers, fps
+    plausible_strain
         As :class:`Pipeline` (``None``: its default).
     subpixel : str, optional
         ``TrackerConfig.subpixel`` (``None``: the tracker's default).
@@ -544,14 +564,16 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     kwargs: dict[str, Any] = {} if tare_frames is None else {"tare_frames": tare_frames}
     return Pipeline(rig=rig, camera=camera, tracker_config=config, reference_length_mm=reference_length_mm,
                     reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
-                    one_point=one_point, markers=markers, fps=fps, auto_retare=auto_retare, **kwargs)
+                    one_point=one_point, markers=markers, fps=fps, auto_retare=auto_retare,
+                    plausible_strain=plausible_strain, **kwargs)
 
 
 def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
     """:func:`pipeline_from_options` from parsed arguments (missing attributes: defaults) and an open source.
 
     Reads ``args.rig``, ``tare_frames``, ``reference_length_mm``, ``reference_length_px``,
-    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``, ``auto_retare``; and ``source.stereo``,
+    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``, ``auto_retare``, ``plausible_strain``;
+    and ``source.stereo``,
     ``source.frame_size``, ``source.describe()``, ``source.fps``. ``rig``: an already loaded stereo rig
     of ``args.rig`` (see :func:`pipeline_from_options`).
     """
@@ -563,4 +585,5 @@ def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
         rig_dir=opt("rig"), tare_frames=opt("tare_frames"), reference_length_mm=opt("reference_length_mm"),
         reference_length_px=opt("reference_length_px"), working_distance_mm=opt("working_distance_mm"),
         one_point=bool(opt("one_point", False)), markers=opt("markers"), subpixel=opt("subpixel"),
-        fps=source.fps, rig=rig, auto_retare=bool(opt("auto_retare", False)))
+        fps=source.fps, rig=rig, auto_retare=bool(opt("auto_retare", False)),
+        plausible_strain=opt("plausible_strain"))

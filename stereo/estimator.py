@@ -35,9 +35,18 @@ With ``strain_estimator="fit"`` (default) the strain is the generalised least-sq
 positions against their reference positions, ``s_k ~ a + (1 + strain) r_k`` over ALL matched markers, weighted
 by the full covariance of the abscissae (the joint adjustment's, strongly correlated through the line's own
 uncertainty): exact for a uniformly stretched thread (the same tension all along, which the gate below
-checks); on the rendered presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With ``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost
-pair only). ``length_mm`` is always the 3D chord between the two outermost matched markers and
-``reference_length_mm`` its reference; ``segment_strains`` are per consecutive pair.
+checks); on the rendered presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With
+``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost pair only). ``length_mm`` is always the
+3D chord between the two outermost matched markers and ``reference_length_mm`` its reference; ``segment_strains``
+are per consecutive pair. With ``markers=(I, J)`` all of this is of the span I..J (left tracker ids) only; the
+3D line is still fitted to every matched marker.
+
+Trust. A strain outside ``plausible_strain`` (-5 % .. +30 %) is not a suture's: the frame is ``lost`` with a
+reason naming the reference and the measured length (a given reference length that disagrees with the suture,
+misidentified markers). The tare reference is taken only from steady frames (:func:`mono_core.strain.check_tare`
+on each frame's outermost chord and its propagated sigma: one outlier dropped, a drift cut off, otherwise
+collection goes on). A correspondence failure whose markers fit the rig with the views exchanged says the views
+look swapped.
 
 Uniformity gate. The residuals of that fit must be consistent with their propagated covariance (chi-square,
 ``M - 2`` dof, at the two-sided ``segment_gate_n_sigma`` level), else the frame is a ``mismatch``: a marker
@@ -60,6 +69,7 @@ Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -68,9 +78,8 @@ from typing import Any
 import mrcal
 import numpy as np
 from numpy.typing import NDArray
-from scipy import special  # not scipy.stats: importing it costs ~2.7 s at every start
-
 from mono_core.errors import InputError
+from mono_core.strain import PLAUSIBLE_STRAIN, check_strain_window, check_tare, chi2_limit, plausibility_reason
 
 from stereo import _kernels as _k
 from stereo import adjust as adj
@@ -126,16 +135,6 @@ class StereoMeasurement:
 
 _BEHIND = "markers do not triangulate in front of both cameras"
 
-_CHI2_CACHE: dict[tuple[int, float], float] = {}
-
-
-def _chi2_limit(dof: int, n_sigma: float) -> float:
-    """Chi-square quantile with the two-sided tail probability of ``n_sigma`` for a normal variable."""
-    key = (dof, n_sigma)
-    if key not in _CHI2_CACHE:
-        _CHI2_CACHE[key] = float(special.chdtri(dof, 2.0 * special.ndtr(-n_sigma)))
-    return _CHI2_CACHE[key]
-
 
 def _direction(obs: Any, q: NDArray[np.float64]) -> NDArray[np.float64]:
     d = np.asarray(getattr(obs, "direction_px", np.full(2, np.nan)), dtype=np.float64)
@@ -160,6 +159,18 @@ class _Solution:
     P0: NDArray[np.float64] | None = None  # line method: the line's point nearest the left camera centre
     gain: Any = None                # points: (M, 3, 4) dX/dobs; line: the adjust.LineSolution
     cov_X: NDArray[np.float64] | None = None  # points: (M, 3, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class _TareFrame:
+    """One frame collected for the tare reference (the span's markers)."""
+
+    ids: NDArray[np.int64]
+    X: NDArray[np.float64]          # (M, 3) mm
+    ql: NDArray[np.float64]         # (M, 2) px
+    qr: NDArray[np.float64]
+    length_mm: float                # outermost chord, and its 1-sigma: the steadiness test
+    length_sigma_mm: float
 
 
 class StereoStrainEstimator:
@@ -205,6 +216,21 @@ class StereoStrainEstimator:
     n_iter : int
         Most steps of the line solver (one Gauss-Newton step from the Lindstrom seed, then chord steps with
         the same gain; it stops when a step is below 1e-5 mm / rad; two are typical).
+    markers : (int, int), optional
+        Measure between the left tracker's markers I..J only (``--markers I,J``): the strain, ``length_mm``,
+        ``reference_length_mm`` (a given ``reference_length_mm`` is then the I..J length), ``segment_strains``,
+        the markers and the visible strains of the record are those of the span; the 3D line is still fitted
+        to every matched marker (it fixes the span's abscissae better). Frames without both I and J matched
+        are ``lost``. None: between the outermost matched markers.
+    plausible_strain : (float, float)
+        A strain outside this window (fractions; default :data:`mono_core.strain.PLAUSIBLE_STRAIN`, -5 % ..
+        +30 %) is not physically possible: the frame is ``lost`` with a reason naming the reference and the
+        measured length (a given reference that disagrees with the suture, or misidentified markers), never
+        ``ok``. Checked on the chord first, so an absurd reference (1e308 mm) never reaches the fit.
+    tare_n_sigma : float
+        Level of the tare's steadiness tests (:func:`mono_core.strain.check_tare`: chi-square, trend, one
+        outlier, on each tare frame's outermost chord and its propagated sigma). An unsteady tare is not
+        taken: collection goes on (status ``tare``, the reason says why).
     """
 
     def __init__(self, rig: Rig, *, tare_frames: int = 10, reference_length_mm: float | None = None,
@@ -213,7 +239,8 @@ class StereoStrainEstimator:
                  strain_estimator: str = "fit", band_correction: bool = True,
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
-                 n_iter: int = 3, auto_retare: bool = False) -> None:
+                 n_iter: int = 3, auto_retare: bool = False, markers: tuple[int, int] | None = None,
+                 plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = 3.5) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
@@ -257,6 +284,17 @@ class StereoStrainEstimator:
         self.n_iter = int(n_iter)
         self.segment_gate_n_sigma = None if segment_gate_n_sigma is None else float(segment_gate_n_sigma)
         self.auto_retare = bool(auto_retare)
+        if markers is not None:
+            if (len(markers) != 2 or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0
+                                         for v in markers) or markers[0] == markers[1]):
+                raise InputError(f"markers must be two different marker indices >= 0, got {markers!r}")
+            markers = (int(min(markers)), int(max(markers)))
+        self.markers = markers
+        self.plausible_strain = check_strain_window(plausible_strain)
+        if not tare_n_sigma > 0:
+            raise InputError(f"tare_n_sigma must be > 0, got {tare_n_sigma!r}")
+        self.tare_n_sigma = float(tare_n_sigma)
+        self._implausible_logged = False
         self._retare_needed: str | None = None
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
@@ -274,27 +312,56 @@ class StereoStrainEstimator:
         self._clear_reference()
 
     def _clear_reference(self) -> None:
-        self._n_ref = 0
+        self._tare_buf: list[_TareFrame] = []
+        self._tare_done = False
+        self._tare_note = ""     # what the last steadiness check said
+        self._n_ref = 0          # frames behind the tare reference
         self._ref3d: dict[tuple[int, int], float] = {}
         self._ref_l: dict[tuple[int, int], float] = {}
         self._ref_r: dict[tuple[int, int], float] = {}
         self._ref_count: dict[tuple[int, int], int] = {}
         self._given_span: tuple[int, int] | None = None
 
-    def _accumulate(self, ids: NDArray[np.int64], X: NDArray[np.float64], ql: NDArray[np.float64],
-                    qr: NDArray[np.float64]) -> None:
-        m = len(ids)
-        d3 = np.linalg.norm(X[:, None] - X[None], axis=-1)
-        dl = np.linalg.norm(ql[:, None] - ql[None], axis=-1)
-        dr = np.linalg.norm(qr[:, None] - qr[None], axis=-1)
-        for i in range(m):
-            for j in range(i + 1, m):
-                key = (int(ids[i]), int(ids[j]))
-                self._ref3d[key] = self._ref3d.get(key, 0.0) + float(d3[i, j])
-                self._ref_l[key] = self._ref_l.get(key, 0.0) + float(dl[i, j])
-                self._ref_r[key] = self._ref_r.get(key, 0.0) + float(dr[i, j])
-                self._ref_count[key] = self._ref_count.get(key, 0) + 1
-        self._n_ref += 1
+    def _collect_tare(self, frame: _TareFrame) -> None:
+        """Add a tare frame; once ``tare_frames`` are in, take the reference if they are steady
+        (:func:`mono_core.strain.check_tare`), else drop the oldest and collect on."""
+        buf = self._tare_buf
+        buf.append(frame)
+        if len(buf) < self.tare_frames:
+            return
+        keys = [(int(f.ids[0]), int(f.ids[-1])) for f in buf]
+        modal = max(set(keys), key=keys.count)  # frames spanning other markers are not comparable: not tested
+        tested = [k == modal for k in keys]
+        sub = [f for f, t in zip(buf, tested) if t]
+        chk = check_tare(np.array([f.length_mm for f in sub]), np.array([f.length_sigma_mm for f in sub]),
+                         n_sigma=self.tare_n_sigma, unit="mm")
+        was_unsteady = self._tare_note.startswith("tare not steady")
+        self._tare_note = chk.reason
+        if not chk.steady:
+            if not was_unsteady:
+                log.warning("%s; collecting again", chk.reason)
+            buf.pop(0)
+            return
+        it = iter(chk.keep.tolist())
+        kept = [f for f, t in zip(buf, tested) if not t or next(it)]
+        if chk.reason or was_unsteady:
+            log.warning("tare taken from %d frames%s", len(kept), f": {chk.reason}" if chk.reason else
+                        " after an unsteady start: strains are relative to the suture's state then")
+        for f in kept:
+            m = len(f.ids)
+            d3 = np.linalg.norm(f.X[:, None] - f.X[None], axis=-1)
+            dl = np.linalg.norm(f.ql[:, None] - f.ql[None], axis=-1)
+            dr = np.linalg.norm(f.qr[:, None] - f.qr[None], axis=-1)
+            for i in range(m):
+                for j in range(i + 1, m):
+                    key = (int(f.ids[i]), int(f.ids[j]))
+                    self._ref3d[key] = self._ref3d.get(key, 0.0) + float(d3[i, j])
+                    self._ref_l[key] = self._ref_l.get(key, 0.0) + float(dl[i, j])
+                    self._ref_r[key] = self._ref_r.get(key, 0.0) + float(dr[i, j])
+                    self._ref_count[key] = self._ref_count.get(key, 0) + 1
+        self._n_ref = len(kept)
+        self._tare_buf = []
+        self._tare_done = True
 
     def _ref(self, table: dict, key: tuple[int, int]) -> float | None:
         c = self._ref_count.get(key, 0)
@@ -304,7 +371,7 @@ class StereoStrainEstimator:
         """Reference 3D length of a marker pair (mm) and the number of frames behind it (0 = exact)."""
         if self._use_given:
             a0, b0 = self._given_span
-            return self.reference_length_mm * (key[1] - key[0]) / (b0 - a0), 0
+            return self.reference_length_mm * ((key[1] - key[0]) / (b0 - a0)), 0  # no overflow at 1e308 mm
         return self._ref(self._ref3d, key), self._ref_count.get(key, 0)
 
     # ------------------------------------------------------------------ solvers
@@ -386,7 +453,7 @@ class StereoStrainEstimator:
         m = len(e)
         inflate = 1.0 + (1.0 / n0 if n0 else 0.0)  # C = cov_s * inflate: same fit and residuals, chi2 / inflate
         chi2 = chi2_s / inflate
-        lim = _chi2_limit(m - 2, self.segment_gate_n_sigma)
+        lim = chi2_limit(m - 2, self.segment_gate_n_sigma)
         if chi2 <= lim:
             return None
         k = int(np.argmax(np.abs(e) / np.sqrt(np.maximum(np.diag(sol.cov_s) * inflate, 1e-30))))
@@ -435,6 +502,41 @@ class StereoStrainEstimator:
         var *= 1.0 + (1.0 / n0 if n0 else 0.0)  # the tare reference is a mean of n0 such measurements
         return float(strain), math.sqrt(var)
 
+    def _implausible(self, strain: float, length_mm: float, reference_mm: float) -> str | None:
+        """The reason when ``strain`` is outside :attr:`plausible_strain` (logged once per reference), else None."""
+        bad = plausibility_reason(strain, length=length_mm, reference=reference_mm, unit="mm", given=self._use_given,
+                                  window=self.plausible_strain)
+        if bad is not None and not self._implausible_logged:
+            log.warning("%s", bad)
+            self._implausible_logged = True
+        return bad
+
+    @staticmethod
+    def _span(sol: _Solution, i0: int, i1: int) -> _Solution:
+        """The solution of markers ``i0 .. i1 - 1`` only (their abscissae, covariance, chord and segments)."""
+        cov = sol.cov_s[i0:i1, i0:i1]
+        X = sol.X[i0:i1]
+        length = float(abs(sol.s[i1 - 1] - sol.s[i0])) if sol.method == "line" else float(np.linalg.norm(X[-1] - X[0]))
+        var = float(cov[0, 0] + cov[-1, -1] - 2.0 * cov[0, -1])
+        return dataclasses.replace(sol, X=X, s=sol.s[i0:i1], cov_s=cov, length_mm=length,
+                                   length_sigma_mm=math.sqrt(max(var, 0.0)), seg_var=sol.seg_var[i0:i1 - 1],
+                                   cov_X=None if sol.cov_X is None else sol.cov_X[i0:i1])
+
+    def _swap_hint(self, ql, qr, sig_l, sig_r) -> str:
+        """A hint when the markers fit the rig with the two views exchanged (left and right swapped in the
+        source or the rig), else ``""``. Only computed on a mismatch."""
+        xl, _ = self._lens_l.undistort(qr)  # the right view's markers as the left camera's
+        xr, _ = self._lens_r.undistort(ql)
+        if not (np.isfinite(xl).all() and np.isfinite(xr).all()):
+            return ""
+        c = match_markers(self.rig, xl, xr, sig_r, sig_l, n_sigma=self.epipolar_n_sigma,
+                          floor_px=self.epipolar_floor_px)
+        if c.status != "ok":
+            return ""
+        return (f"; the views look swapped: with left and right exchanged, {len(c.idx_left)} marker pairs fit the "
+                f"rig (median epipolar distance {float(np.median(c.epipolar_px)):.2f} px): check which view is the "
+                "left camera (the halves of a side-by-side source, --left/--right, or the rig's cameras)")
+
     # ------------------------------------------------------------------ main entry
     def update(self, obs_left: Any, obs_right: Any, t_s: float) -> StereoMeasurement:
         """Process one stereo pair of mono observations.
@@ -456,7 +558,8 @@ class StereoStrainEstimator:
         note = ""
         if self._epochs is not None and epochs != self._epochs:
             self._prior_pairs = None  # identities were reassigned
-            if epochs[0] != self._epochs[0] and (self._n_ref or self._given_span is not None):
+            had_reference = self._n_ref or self._tare_buf or self._given_span is not None
+            if epochs[0] != self._epochs[0] and had_reference:
                 # the reference is keyed by left identities: it no longer applies. A given length is re-derived;
                 # a tare reference is NOT silently re-taken (the suture may be loaded now, and a strain relative
                 # to that state would be shown as the strain) unless auto_retare: the caller must tare again.
@@ -509,7 +612,7 @@ class StereoStrainEstimator:
                              floor_px=self.epipolar_floor_px, prior_pairs=self._prior_pairs,
                              ids_left=ids_l, ids_right=ids_r)
         if corr.status != "ok":
-            return StereoMeasurement("mismatch", corr.reason, t_s)
+            return StereoMeasurement("mismatch", corr.reason + self._swap_hint(ql_all, qr_all, sig_l, sig_r), t_s)
         il, ir = corr.idx_left, corr.idx_right
         ql, qr = ql_all[il], qr_all[ir]
         xyl, xyr = xyl_all[il], xyr_all[ir]
@@ -558,20 +661,30 @@ class StereoStrainEstimator:
                 if sol is None:
                     return StereoMeasurement("mismatch", _BEHIND, t_s)
         self._prior_pairs = np.stack([ids, ids_r[ir]], axis=1)
+        residual = self._residual_px(sol.X, xyl, xyr, Jql, Jqr)  # of every matched marker (the solution's fit)
+        if self.markers is not None:
+            a, b = self.markers
+            i0, i1 = int(np.searchsorted(ids, a)), int(np.searchsorted(ids, b, side="right"))
+            if not (i0 < len(ids) and ids[i0] == a and i1 > 0 and ids[i1 - 1] == b):
+                return StereoMeasurement("lost", f"markers {a} and {b} (the chosen span) are not both matched in "
+                                         f"the two views (matched left marker ids {ids.tolist()})", t_s)
+            if i1 - i0 < len(ids):
+                sol = self._span(sol, i0, i1)
+                ql, qr, ids = ql[i0:i1], qr[i0:i1], ids[i0:i1]
 
         X = sol.X
         seg, poly = _k.segment_lengths(X)
         angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
         common = dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=ql,
-                      markers_px_right=qr, residual_px=self._residual_px(X, xyl, xyr, Jql, Jqr), method=sol.method,
+                      markers_px_right=qr, residual_px=residual, method=sol.method,
                       marker_ids=ids, polyline_length_mm=poly, segment_lengths_mm=seg,
                       line_sin_angle=sol.sin_angle, length_sigma_mm=sol.length_sigma_mm, band_length_mm=band_mm)
         reason = "; ".join(r for r in (note, corr.reason) if r)
 
         # reference collection (tare frames; also the visible-strain references)
-        collecting = self._n_ref < self.tare_frames
+        collecting = not self._tare_done
         if collecting:
-            self._accumulate(ids, X, ql, qr)
+            self._collect_tare(_TareFrame(ids, X, ql, qr, sol.length_mm, sol.length_sigma_mm))
         if self._use_given and self._given_span is None:
             span = (int(ids[0]), int(ids[-1]))
             if self._given_intervals is not None and span[1] - span[0] != self._given_intervals:
@@ -588,19 +701,27 @@ class StereoStrainEstimator:
             vis_r = math.hypot(xr1 - xr0, yr1 - yr0) / self._ref(self._ref_r, key) - 1.0
         common.update(visible_strain_left=vis_l, visible_strain_right=vis_r)
         if collecting and not self._use_given:
-            return StereoMeasurement("tare", "; ".join(r for r in (f"collecting reference {self._n_ref}/"
-                                                                   f"{self.tare_frames}", note) if r), **common)
+            n = self._n_ref if self._tare_done else len(self._tare_buf)
+            tare_note = self._tare_note + ("; collecting again" if not self._tare_done and self._tare_note else "")
+            return StereoMeasurement("tare", "; ".join(r for r in (f"collecting reference {n}/{self.tare_frames}",
+                                                                   tare_note, note) if r), **common)
 
         L0, n0 = self._ref_length(key)
         if L0 is None:
             return StereoMeasurement("lost", f"outermost markers (ids {key[0]}, {key[1]}) are not in the tare "
                                      "reference; re-tare", **common)
         common["reference_length_mm"] = L0
+        bad = self._implausible(sol.length_mm / L0 - 1.0, sol.length_mm, L0)  # the chord first: no fit on 1e308
+        if bad is not None:
+            return StereoMeasurement("lost", bad, **common)
         got = self._strain_of(sol, ids, L0, n0)
         if got is None:
             return StereoMeasurement("lost", f"markers {ids.tolist()} are not all in the tare reference; re-tare",
                                      **common)
         strain, sigma = got
+        bad = self._implausible(strain, sol.length_mm, L0)
+        if bad is not None:
+            return StereoMeasurement("lost", bad, **common)
         if not sigma <= self.max_sigma_strain:
             return StereoMeasurement("lost", f"strain too uncertain (sigma {sigma:.4g} > {self.max_sigma_strain:.4g})",
                                      **common)
