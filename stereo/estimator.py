@@ -294,7 +294,6 @@ class StereoStrainEstimator:
         if not tare_n_sigma > 0:
             raise InputError(f"tare_n_sigma must be > 0, got {tare_n_sigma!r}")
         self.tare_n_sigma = float(tare_n_sigma)
-        self._implausible_logged = False
         self._retare_needed: str | None = None
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
@@ -316,6 +315,7 @@ class StereoStrainEstimator:
         self._tare_done = False
         self._tare_note = ""     # what the last steadiness check said
         self._n_ref = 0          # frames behind the tare reference
+        self._implausible_logged = False
         self._ref3d: dict[tuple[int, int], float] = {}
         self._ref_l: dict[tuple[int, int], float] = {}
         self._ref_r: dict[tuple[int, int], float] = {}
@@ -337,16 +337,18 @@ class StereoStrainEstimator:
                          n_sigma=self.tare_n_sigma, unit="mm")
         was_unsteady = self._tare_note.startswith("tare not steady")
         self._tare_note = chk.reason
+        # with a given reference length the tare frames only serve the visible strains: no warning
+        level = logging.DEBUG if self._use_given else logging.WARNING
         if not chk.steady:
             if not was_unsteady:
-                log.warning("%s; collecting again", chk.reason)
+                log.log(level, "%s; collecting again", chk.reason)
             buf.pop(0)
             return
         it = iter(chk.keep.tolist())
         kept = [f for f, t in zip(buf, tested) if not t or next(it)]
         if chk.reason or was_unsteady:
-            log.warning("tare taken from %d frames%s", len(kept), f": {chk.reason}" if chk.reason else
-                        " after an unsteady start: strains are relative to the suture's state then")
+            log.log(level, "tare taken from %d frames%s", len(kept), f": {chk.reason}" if chk.reason else
+                    " after an unsteady start: strains are relative to the suture's state then")
         for f in kept:
             m = len(f.ids)
             d3 = np.linalg.norm(f.X[:, None] - f.X[None], axis=-1)
