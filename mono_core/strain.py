@@ -101,6 +101,15 @@ def check_strain_window(window: tuple[float, float]) -> tuple[float, float]:
     return lo, hi
 
 
+def check_marker_pair(markers, *, name: str = "markers") -> tuple[int, int]:
+    """Two different marker indices ``>= 0`` as ``(min, max)``, or InputError naming ``name``."""
+    if (isinstance(markers, (str, bytes)) or not hasattr(markers, "__len__") or len(markers) != 2
+            or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0 for m in markers)
+            or markers[0] == markers[1]):
+        raise InputError(f"{name} must be two different marker indices >= 0, got {markers!r}")
+    return int(min(markers)), int(max(markers))
+
+
 @dataclass(frozen=True)
 class TareCheck:
     """The verdict of :func:`check_tare`.

@@ -35,3 +35,14 @@ def positive_float(text: str) -> float:
 def non_negative_float(text: str) -> float:
     """A finite number >= 0."""
     return _finite_float(text, allow_zero=True, what="a number >= 0", what_finite="a finite number >= 0")
+
+
+def strain_fraction(text: str) -> float:
+    """A strain as a fraction, finite and > -1 (0.002 = 0.2 %), e.g. a bound of ``--plausible-strain``."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > -1.0):
+        raise argparse.ArgumentTypeError(f"expected a strain as a fraction > -1 (e.g. -0.05 or 0.30), got {text!r}")
+    return value

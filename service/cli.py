@@ -29,6 +29,7 @@ from mono_core.errors import InputError, SutureStrainError
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
+from service.argtypes import strain_fraction as _strain_fraction
 
 __all__ = ["build_parser", "main"]
 
@@ -65,16 +66,6 @@ def _marker_pair(text: str) -> tuple[int, int]:
     if i < 0 or j < 0 or i == j:
         raise argparse.ArgumentTypeError(f"expected two different marker indices >= 0, got {text!r}")
     return (min(i, j), max(i, j))
-
-
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not -1.0 < v < 100.0:
-        raise argparse.ArgumentTypeError(f"expected a strain as a fraction (e.g. -0.05 or 0.30), got {text!r}")
-    return v
 
 
 def _subpixel_methods() -> tuple[str, ...]:
@@ -144,7 +135,7 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                      help="when the tracker re-assigns marker identities after a loss, take a new tare reference "
                           "automatically (default: frames are 'lost' until a new tare: the suture may be loaded "
                           "then, and a strain relative to that state would read as the strain)")
-    ref.add_argument("--plausible-strain", type=_fraction, nargs=2, metavar=("LO", "HI"),
+    ref.add_argument("--plausible-strain", type=_strain_fraction, nargs=2, metavar=("LO", "HI"),
                      help="physically possible strain window, fractions (default -0.05 0.30 = -5 %% .. +30 %%): a "
                           "frame whose strain is outside it is 'lost' with the reason, never 'ok'; a given "
                           "--reference-length-mm/-px that disagrees with the measured length by more is refused "

@@ -251,7 +251,7 @@ class Pipeline:
                  reference_length_px: float | None = None, working_distance_mm: float | None = None,
                  one_point: bool = False, markers: tuple[int, int] | None = None, fps: float | None = None,
                  auto_retare: bool = False, plausible_strain: tuple[float, float] | None = None) -> None:
-        from mono_core.strain import PLAUSIBLE_STRAIN, check_strain_window
+        from mono_core.strain import PLAUSIBLE_STRAIN, check_marker_pair, check_strain_window
 
         plausible_strain = check_strain_window(PLAUSIBLE_STRAIN if plausible_strain is None else plausible_strain)
         if isinstance(tare_frames, bool) or not isinstance(tare_frames, (int, np.integer)) or tare_frames < 1:
@@ -261,10 +261,7 @@ class Pipeline:
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"{name} must be a positive length, got {v!r}")
         if markers is not None:
-            if (len(markers) != 2 or any(isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0
-                                         for m in markers) or markers[0] == markers[1]):
-                raise InputError(f"markers must be two different indices >= 0, got {markers!r}")
-            markers = (int(markers[0]), int(markers[1]))
+            markers = check_marker_pair(markers)
         self.mode = "mono" if rig is None else "stereo"
         if camera is not None and not isinstance(camera, MonoCamera):
             raise InputError(f"camera must be a MonoCamera, got {type(camera).__name__}")

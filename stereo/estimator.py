@@ -79,7 +79,8 @@ import mrcal
 import numpy as np
 from numpy.typing import NDArray
 from mono_core.errors import InputError
-from mono_core.strain import PLAUSIBLE_STRAIN, check_strain_window, check_tare, chi2_limit, plausibility_reason
+from mono_core.strain import (PLAUSIBLE_STRAIN, check_marker_pair, check_strain_window, check_tare, chi2_limit,
+                              plausibility_reason)
 
 from stereo import _kernels as _k
 from stereo import adjust as adj
@@ -284,12 +285,7 @@ class StereoStrainEstimator:
         self.n_iter = int(n_iter)
         self.segment_gate_n_sigma = None if segment_gate_n_sigma is None else float(segment_gate_n_sigma)
         self.auto_retare = bool(auto_retare)
-        if markers is not None:
-            if (len(markers) != 2 or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0
-                                         for v in markers) or markers[0] == markers[1]):
-                raise InputError(f"markers must be two different marker indices >= 0, got {markers!r}")
-            markers = (int(min(markers)), int(max(markers)))
-        self.markers = markers
+        self.markers = None if markers is None else check_marker_pair(markers)
         self.plausible_strain = check_strain_window(plausible_strain)
         if not tare_n_sigma > 0:
             raise InputError(f"tare_n_sigma must be > 0, got {tare_n_sigma!r}")
