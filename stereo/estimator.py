@@ -79,7 +79,7 @@ import mrcal
 import numpy as np
 from numpy.typing import NDArray
 from mono_core.errors import InputError
-from mono_core.strain import (PLAUSIBLE_STRAIN, check_marker_pair, check_strain_window, check_tare, chi2_limit,
+from mono_core.strain import (PLAUSIBLE_STRAIN, TARE_N_SIGMA, check_marker_pair, check_strain_window, check_tare, chi2_limit,
                               plausibility_reason)
 
 from stereo import _kernels as _k
@@ -241,7 +241,7 @@ class StereoStrainEstimator:
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
                  n_iter: int = 3, auto_retare: bool = False, markers: tuple[int, int] | None = None,
-                 plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = 3.5) -> None:
+                 plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = TARE_N_SIGMA) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
