@@ -79,8 +79,8 @@ import mrcal
 import numpy as np
 from numpy.typing import NDArray
 from mono_core.errors import InputError
-from mono_core.strain import (PLAUSIBLE_STRAIN, TARE_N_SIGMA, check_marker_pair, check_strain_window, check_tare, chi2_limit,
-                              plausibility_reason)
+from mono_core.strain import (PLAUSIBLE_STRAIN, TARE_N_SIGMA, check_marker_pair, check_strain_window, check_tare,
+                              chi2_limit, plausibility_reason)
 
 from stereo import _kernels as _k
 from stereo import adjust as adj
