@@ -45,6 +45,8 @@ _DELEGATED = {
               "measure a live or recorded source and publish suture_strain/v1 over Zenoh"),
     "listen": ("service.listen", "add_listen_arguments", "run_listen",
                "subscribe to strain samples over Zenoh and print them"),
+    "view": ("service.view", "add_view_arguments", "run_view",
+             "a live web page of the strain of one rig or all, fed by Zenoh (http://127.0.0.1:8080/)"),
     "demo": ("service.demo", "add_demo_arguments", "run_demo",
              "offline end-to-end demo on synthetic data (render, calibrate, serve, listen, summary)"),
 }
@@ -135,6 +137,9 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                      help="strain (%%) vs time (s) with the +-1 sigma band")
     out.add_argument("--overlay", metavar="FILE.avi", type=_suffix(".avi"),
                      help="MJPG video with the line, numbered markers and the live strain (%%)")
+    out.add_argument("--mcap", metavar="FILE.mcap", type=_suffix(".mcap"),
+                     help="every record and its status events in an MCAP file (Foxglove, PlotJuggler; "
+                          "see service.mcap_out)")
 
 
 def _add_render_arguments(p: argparse.ArgumentParser) -> None:
@@ -225,8 +230,8 @@ class _Progress:
 def _check_outputs_are_not_inputs(args: argparse.Namespace) -> None:
     import os
     inputs = {os.path.realpath(p): p for p in (args.left, args.right, args.sbs) if p and os.path.exists(p)}
-    for opt in ("out", "csv", "plot", "overlay"):
-        path = getattr(args, opt)
+    for opt in ("out", "csv", "plot", "overlay", "mcap"):
+        path = getattr(args, opt, None)
         if path and os.path.realpath(path) in inputs:
             raise InputError(f"--{opt} {path!r} is also an input source: refusing to overwrite it")
 
@@ -270,8 +275,11 @@ def run_measure(args: argparse.Namespace) -> int:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
         warm_up(stereo=src.stereo)  # the compiled kernels before the first frame (compiled on a first run)
+        from service.mcap_out import McapMeasureOutput
+
+        mcap = McapMeasureOutput(args.mcap, source=name) if args.mcap else None
         with Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
-                     title=f"suture strain: {name}") as outs:
+                     title=f"suture strain: {name}") as outs, (mcap or contextlib.nullcontext()):
             total = src.frame_count
             if args.max_frames is not None:
                 total = args.max_frames if total is None else min(total, args.max_frames)
@@ -280,7 +288,10 @@ def run_measure(args: argparse.Namespace) -> int:
             try:
                 with _sigterm_as_interrupt():
                     for frame in src:
-                        outs.write(frame, pipe.process(frame))
+                        record = pipe.process(frame)
+                        outs.write(frame, record)
+                        if mcap is not None:
+                            mcap.write(record)
                         done = frame.index + 1
                         progress.update(done, pipe.summary())
                         if args.max_frames is not None and done >= args.max_frames:

@@ -39,6 +39,7 @@ import zenoh
 from mono_core.errors import InputError, SutureStrainError
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
+from service.live_outputs import ServeExtras, add_live_output_arguments
 from service.publisher import StrainPublisher, key_prefix_for
 from service.sources import put_until_stopped
 from service.warmup import warm_up
@@ -102,6 +103,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --wait-subscriber: start anyway after this many seconds (default %(default)s s)")
     p.add_argument("--queue-size", type=_positive_int, default=256,
                    help="bound of the publishing hand-off queue (samples); the oldest is dropped when full")
+    add_live_output_arguments(p)
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -221,6 +223,7 @@ def serve_frames(
     source_end_reason: Callable[[], str | None] | None = None,
     started_info: Mapping[str, Any] | None = None,
     wait_subscriber_s: float | None = None,
+    on_record: Callable[[Any, dict[str, Any], int], None] | None = None,
 ) -> ServeSummary:
     """Process frames, record and publish each record, publish status events.
 
@@ -249,6 +252,9 @@ def serve_frames(
     wait_subscriber_s : float, optional
         Before the first frame, wait up to this long (s) for a subscriber of ``<prefix>/strain``
         (:meth:`StrainPublisher.wait_for_subscriber`); on timeout publish ``no_subscriber`` and go on.
+    on_record : callable, optional
+        ``on_record(frame, record_dict, seq)`` after each sample is handed to the publisher (previews,
+        MCAP: :meth:`service.live_outputs.ServeExtras.on_record`); must return at once and never raise.
 
     Returns
     -------
@@ -340,6 +346,8 @@ def serve_frames(
                 publisher.status("tare_done", frame=int(frame.index), reference_length_mm=ref)
             ref_seen = ref if ref is not None else ref_seen
             seq = publisher.publish(data, t_capture_ns=int(frame.t_capture_ns))
+            if on_record is not None:
+                on_record(frame, data, seq)
             if recorder is not None:
                 recorder.write({**data, "seq": seq, "t_capture_ns": int(frame.t_capture_ns)})
             now = time.monotonic()
@@ -400,12 +408,14 @@ def run_service(
     record_path: str | Path | None = None,
     stop: threading.Event | None = None,
     queue_size: int = 256,
+    extras_options: Mapping[str, Any] | None = None,
     **loop_options: Any,
 ) -> ServeSummary:
     """Open the session, publish, run :func:`serve_frames`, then shut everything down cleanly.
 
     Status ``stopped`` is always published last (with the summary), the record file is closed and
-    the session is closed, also when the loop raises.
+    the session is closed, also when the loop raises. ``extras_options`` are the keyword arguments of
+    :class:`service.live_outputs.ServeExtras` (previews, MCAP, Foxglove).
 
     Raises
     ------
@@ -418,13 +428,17 @@ def run_service(
         if session is None:  # stopped while waiting for a router
             return ServeSummary(0, 0, 0, 0, 0, 0, "stopped", "stopped before the Zenoh session was open")
         try:
+            # first (it may refuse: a taken port, an unwritable file); its status events go to the publisher below
+            extras = ServeExtras(session, key_prefix, rig_id=rig_id,
+                                 status=lambda event, **f: publisher.status(event, **f), **(extras_options or {}))
             publisher = StrainPublisher(session, key_prefix, rig_id=rig_id, calibration=calibration,
                                         queue_size=queue_size)
             # the kernels before the first frame (with the session already open: peers can connect meanwhile)
             warm_up(stereo=bool(getattr(frames, "stereo", True)))
             summary = None
             try:
-                summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop, **loop_options)
+                summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop,
+                                       on_record=extras.on_record if extras.active else None, **loop_options)
             finally:
                 fields = {} if summary is None else {
                     "frames": summary.frames, "frames_ok": summary.frames_ok, "frames_error": summary.frames_error,
@@ -432,6 +446,7 @@ def run_service(
                 publisher.flush(timeout_s=2.0)  # 'stopped' follows the last sample and counts it
                 publisher.status("stopped", **fields)
                 publisher.close(timeout_s=2.0)
+                extras.close()  # after 'stopped': the recording ends with it
         finally:
             session.close()
     finally:
@@ -521,6 +536,8 @@ def run_serve(args: argparse.Namespace) -> int:
             summary = run_service(
                 source, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id,
                 calibration=calibration, record_path=args.record, stop=stop, queue_size=args.queue_size,
+                extras_options={"preview_hz": args.preview_hz, "mcap_path": args.mcap,
+                                "foxglove_port": args.foxglove_port, "foxglove_host": args.foxglove_host},
                 stall_timeout_s=args.stall_timeout_s, live=source.live,
                 wait_subscriber_s=args.wait_timeout_s if args.wait_subscriber else None,
                 source_end_reason=lambda: source.end_reason,
