@@ -85,7 +85,8 @@ def _rig_state(page, rig: str) -> dict:
         const el = document.querySelector(`section.rig[data-rig="${rig}"]`);
         if (!el) return null;
         const v = el.querySelector('.strain-value');
-        return {status: el.dataset.status, stale: el.dataset.stale, live: el.dataset.live,
+        const r = window.sutureView.rigs.get(rig);
+        return {last_seq: r && r.last ? r.last.seq : null, status: el.dataset.status, stale: el.dataset.stale, live: el.dataset.live,
                 seq: v.dataset.seq === '' ? null : Number(v.dataset.seq), text: v.textContent,
                 colour: getComputedStyle(v).color, banner: el.querySelector('.stale-banner').textContent,
                 reply: el.querySelector('.tare-reply').textContent,
@@ -116,6 +117,8 @@ def test_the_view_in_a_browser_against_two_running_services(scene, kit, tmp_path
             page = browser.new_page(viewport={"width": 1480, "height": 1040})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
+            console: list[str] = []
+            page.on("console", lambda m: console.append(m.text))
             assert kit.wait_until(lambda: "open http" in (tmp_path / "view.out").read_text(), 30), view.log()
             page.goto(url)
             assert page.title() == "suture-strain view"
@@ -144,7 +147,9 @@ def test_the_view_in_a_browser_against_two_running_services(scene, kit, tmp_path
                 if s["status"] == "ok" and s["seq"] in sub.samples:
                     sample = sub.samples[s["seq"]]
                     assert abs(float(s["text"]) - 100 * sample["strain"]) <= 0.0005 + 1e-9, (s, sample["strain"])
-                    assert s["seq"] >= max(sub.samples) - 2  # it is the latest (allowing for the samples in flight)
+                    # it is the latest the page received, and no older than 0.5 s (6 frames) of the service's latest
+                    assert s["seq"] == s["last_seq"]
+                    assert s["seq"] >= max(sub.samples) - 6, (s["seq"], max(sub.samples))
                     assert s["colour"] == OK_RGB
                     checked += 1
                 time.sleep(0.1)
@@ -152,8 +157,10 @@ def test_the_view_in_a_browser_against_two_running_services(scene, kit, tmp_path
 
             # 4. a screenshot of the page in use (calibration, preview with markers, history, the tare mark)
             assert kit.wait_until(lambda: max(sub.samples, default=0) >= 132, 30)
+            assert kit.wait_until(lambda: _rig_state(page, "or1")["preview_w"] == 640, 10), (_rig_state(page, "or1"),
+                                                                                             console, a.log())
             s = _rig_state(page, "or1")
-            assert s["preview_w"] == 640 and "markers" in s["caption"] and "5.500 mm" in s["cal"]
+            assert "markers" in s["caption"] and "5.500 mm" in s["cal"], s
             shot = tmp_path / "view.png"
             page.screenshot(path=str(shot))
             if os.environ.get("SUTURE_VIEW_SCREENSHOT"):  # docs/view.png: the header and the first rig, 256 colours
