@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Sequence
@@ -93,13 +94,14 @@ class ZenohFeed:
     def _run(self) -> None:
         where = ", ".join(self.connect)
         warned = False
+        self.hub.on_feed("connecting", f"connecting to Zenoh at {where}")
         while not self._stop.is_set():
-            self.hub.on_feed("connecting", f"connecting to Zenoh at {where}")
             try:
                 self._session = zenoh.open(build_config(**self._conf_args))
                 break
             except zenoh.ZError as exc:
-                msg = (f"cannot reach the Zenoh endpoint {where} ({exc}); is 'suture-strain serve' running there? "
+                why = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()  # Zenoh's own source location
+                msg = (f"cannot reach the Zenoh endpoint {where} ({why}); is 'suture-strain serve' running there? "
                        f"retrying every {RETRY_S:g} s")
                 self.hub.on_feed("error", msg)
                 if not warned:

@@ -127,7 +127,7 @@ class RigView {
 
   status(ev, tare, serviceDropped) {
     this.events.unshift(ev);
-    this.events.length = Math.min(this.events.length, 12);
+    this.events.length = Math.min(this.events.length, 8);
     if (tare) { this.tares.push(tare); this.dirty = true; }
     if (Number.isInteger(serviceDropped)) this.serviceDropped = serviceDropped;
     if (ev.event === "started") $(this.el, ".source").textContent = ev.source || "";
@@ -152,7 +152,7 @@ class RigView {
 
   calibration(cal, error) {
     const dl = $(this.el, ".cal");
-    if (!cal) { dl.innerHTML = `<dd class="note">${esc(error || "no calibration summary")}</dd>`; return; }
+    if (!cal) { dl.innerHTML = `<dd class="note">${esc(error || "no calibration summary yet")}</dd>`; return; }
     const rows = [];
     const add = (k, v) => { if (v !== undefined && v !== null && v !== "") rows.push([k, v]); };
     add("baseline", cal.baseline_mm !== undefined ? `${num(cal.baseline_mm, 3)} mm` : null);
@@ -187,6 +187,7 @@ class RigView {
 
   previewLoaded(ok) {
     this.previewBusy = false;
+    $(this.el, ".preview").classList.toggle("has-image", ok);
     if (ok) { this.previewMeta = this.previewLoading; this.previewDecodeError = null; }
     else this.previewDecodeError = "the preview image could not be decoded by the browser";
     this.renderPreviewCaption();
@@ -219,13 +220,16 @@ class RigView {
         (age !== null ? `; last sample ${(age / 1000).toFixed(1)} s ago` : "");
     } else if (age === null) {
       stale = true; state = "waiting";
-      text = this.alive ? `rig ${this.id} is up but has sent no sample yet` : `waiting for rig ${this.id}: no sample yet`;
+      text = this.alive ? `rig ${this.id} is up but has sent no sample yet`
+        : `waiting for rig ${this.id}: no liveliness token and no sample yet` +
+          (view.feed && view.feed.state !== "connected" ? " (not connected to Zenoh: see above)" : "");
     } else if (age > STALE_MS) {
       stale = true; state = "stale";
       text = `STALE — no sample for ${(age / 1000).toFixed(1)} s`;
     }
     if (!view.connected) { stale = true; state = "stale"; text = "STALE — the connection to the view server is lost; reconnecting"; }
     el.dataset.stale = String(stale);
+    $(el, ".zero").disabled = this.tareBusy || (this.alive !== true && state !== "live");
     el.dataset.live = state;
     $(el, ".live-state").textContent = state;
     const b = $(el, ".stale-banner");
@@ -402,8 +406,7 @@ document.getElementById("confirm").addEventListener("close", async (e) => {
   const d = e.target;
   if (d.returnValue !== "ok" || !tareTarget) return;
   const rig = tareTarget; tareTarget = null;
-  const btn = $(rig.el, ".zero");
-  btn.disabled = true;
+  rig.tareBusy = true;
   rig.showTare("Zeroing…", "pending");
   try {
     const resp = await fetch(`/api/tare/${encodeURIComponent(rig.id)}`, {method: "POST", headers: {"X-Suture-Strain": "tare"}});
@@ -419,7 +422,7 @@ document.getElementById("confirm").addEventListener("close", async (e) => {
   } catch (err) {
     rig.showTare(`Zero failed: the view server did not answer (${err})`, "error");
   } finally {
-    btn.disabled = false;
+    rig.tareBusy = false;
   }
 });
 
@@ -434,7 +437,8 @@ function setFeed(feed) {
   view.feed = feed;
   const el = document.getElementById("feed");
   el.dataset.state = feed.state;
-  document.getElementById("feed-text").textContent = `Zenoh: ${feed.message}`;
+  document.getElementById("feed-text").textContent = feed.state === "error" ? "Zenoh: not connected (see below)"
+    : `Zenoh: ${feed.message}`;
   const banner = document.getElementById("banner");
   banner.hidden = feed.state !== "error";
   if (feed.state === "error") banner.textContent = feed.message;
@@ -452,7 +456,7 @@ function hello(snap) {
     r.missing = st.missing; r.serviceDropped = st.service_dropped;
     r.tares = st.tares.slice();
     r.alive = st.alive;
-    r.events = st.events.slice().reverse().slice(0, 12);
+    r.events = st.events.slice().reverse().slice(0, 8);
     r.renderEvents();
     if (st.last) {
       const ageMs = Math.max(0, (snap.t_ns - st.last.t_receive_ns) / 1e6);

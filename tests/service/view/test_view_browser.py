@@ -203,3 +203,34 @@ def test_the_view_in_a_browser_against_two_running_services(scene, kit, tmp_path
         finally:
             browser.close()
             sub.close()
+
+
+def test_the_page_says_when_zenoh_cannot_be_reached_and_the_rig_has_not_appeared(kit, tmp_path):
+    _browser_or_skip()
+    from playwright.sync_api import sync_playwright
+
+    ep, http_port = kit.loopback(), kit.free_port()  # nothing listens at ep
+    with kit.cli(tmp_path, "view", "view", "--rig-id", "ghost", "--connect", ep, "--http", f"127.0.0.1:{http_port}"), \
+            sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        try:
+            page = browser.new_page()
+            assert kit.wait_until(lambda: _try_goto(page, f"http://127.0.0.1:{http_port}/"), 30)
+
+            def shown():
+                banner = page.text_content("#banner") if page.is_visible("#banner") else ""
+                return f"cannot reach the Zenoh endpoint {ep}" in banner
+            assert kit.wait_until(shown, 20), page.content()[:2000]
+            s = _rig_state(page, "ghost")
+            assert s["live"] == "waiting" and "waiting for rig ghost: no liveliness token and no sample" in s["banner"]
+            assert page.is_disabled('section.rig[data-rig="ghost"] button.zero')
+        finally:
+            browser.close()
+
+
+def _try_goto(page, url: str) -> bool:
+    try:
+        page.goto(url)
+        return True
+    except Exception:  # noqa: BLE001 - the view is still starting
+        return False
