@@ -48,6 +48,8 @@ _DELEGATED = {
               "measure a live or recorded source and publish suture_strain/v1 over Zenoh"),
     "listen": ("service.listen", "add_listen_arguments", "run_listen",
                "subscribe to strain samples over Zenoh and print them"),
+    "view": ("service.view", "add_view_arguments", "run_view",
+             "a live web page of the strain of one rig or all, fed by Zenoh (http://127.0.0.1:8080/)"),
     "demo": ("service.demo", "add_demo_arguments", "run_demo",
              "offline end-to-end demo on synthetic data (render, calibrate, serve, listen, summary)"),
 }
@@ -164,6 +166,9 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--overlay", metavar="FILE.avi", type=_suffix(".avi"),
                      help="MJPG video with the line, numbered markers and the live strain (%%) (replaces an "
                           "existing file only once complete)")
+    out.add_argument("--mcap", metavar="FILE.mcap", type=_suffix(".mcap"),
+                     help="every record and its status events in an MCAP file (Foxglove, PlotJuggler; "
+                          "see service.mcap_out)")
 
 
 def _add_render_arguments(p: argparse.ArgumentParser) -> None:
@@ -252,14 +257,14 @@ class _Progress:
 
 
 _MEASURE_OUTPUTS = (("out", "--out", "jsonl"), ("csv", "--csv", "csv"), ("plot", "--plot", "plot"),
-                    ("overlay", "--overlay", "overlay"))
+                    ("overlay", "--overlay", "overlay"), ("mcap", "--mcap", "mcap"))
 
 
 def _check_measure_outputs(args: argparse.Namespace) -> None:
     """Every output path of ``measure`` checked before anything is opened (``service.outputs``)."""
     from service.outputs import check_output_paths
 
-    check_output_paths([(option, kind, getattr(args, attr)) for attr, option, kind in _MEASURE_OUTPUTS],
+    check_output_paths([(option, kind, getattr(args, attr, None)) for attr, option, kind in _MEASURE_OUTPUTS],
                        inputs=(args.left, args.right, args.sbs))
 
 
@@ -312,6 +317,15 @@ def run_measure(args: argparse.Namespace) -> int:
         outs = Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                        title=f"suture strain: {name}", inputs=(args.left, args.right, args.sbs),
                        options={"out": "--out", "csv_path": "--csv", "plot": "--plot", "overlay": "--overlay"})
+        mcap = None
+        if args.mcap:
+            from service.mcap_out import McapMeasureOutput
+
+            try:
+                mcap = McapMeasureOutput(args.mcap, source=name)
+            except BaseException:
+                outs.close()
+                raise
         total = src.frame_count
         if args.max_frames is not None:
             total = args.max_frames if total is None else min(total, args.max_frames)
@@ -321,7 +335,10 @@ def run_measure(args: argparse.Namespace) -> int:
         try:
             with _sigterm_as_interrupt():
                 for frame in src:
-                    outs.write(frame, pipe.process(frame))
+                    record = pipe.process(frame)
+                    outs.write(frame, record)
+                    if mcap is not None:
+                        mcap.write(record)
                     done = frame.index + 1
                     progress.update(done, pipe.summary())
                     if args.max_frames is not None and done >= args.max_frames:
@@ -335,6 +352,14 @@ def run_measure(args: argparse.Namespace) -> int:
                 outs.close()
             except OutputError as exc:
                 failed.append(str(exc))
+            if mcap is not None:
+                try:
+                    if interrupted or failed:
+                        mcap.close(end="stopped", reason="interrupted" if interrupted else failed[0])
+                    else:
+                        mcap.close()
+                except SutureStrainError as exc:  # the MCAP file could not be written
+                    failed.append(str(exc))
         summary = pipe.summary()
         ended = src.end_reason
     if not args.quiet:

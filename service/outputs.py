@@ -57,6 +57,7 @@ OUTPUT_KINDS: dict[str, tuple[str, tuple[str, ...], bool]] = {
     "csv": ("CSV file", (".csv",), True),
     "plot": ("plot file", (".png",), False),
     "overlay": ("overlay file", (".avi",), False),
+    "mcap": ("MCAP file", (".mcap",), True),       # written by service.mcap_out (streamed, in place)
 }
 
 

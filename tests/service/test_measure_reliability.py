@@ -34,11 +34,11 @@ def _lines(path):
     return [json.loads(ln) for ln in text.splitlines()]
 
 
-@pytest.mark.parametrize("option", ["--csv", "--plot", "--overlay"])
+@pytest.mark.parametrize("option", ["--csv", "--plot", "--overlay", "--mcap"])
 def test_failed_start_keeps_the_existing_jsonl(capsys, tmp_path, pngs, option):
     out = tmp_path / "existing.jsonl"
     out.write_text(OLD)
-    bad = "/proc/x" + {"--csv": ".csv", "--plot": ".png", "--overlay": ".avi"}[option]
+    bad = "/proc/x" + {"--csv": ".csv", "--plot": ".png", "--overlay": ".avi", "--mcap": ".mcap"}[option]
     code, err = _run(capsys, "--left", pngs, "--out", str(out), option, bad)
     assert code == 2, err
     assert f"{option} '{bad}'" in err and "Traceback" not in err
