@@ -89,7 +89,9 @@ def test_serve_mcap_holds_every_sample_the_published_status_and_decodable_previe
     notes = msgs["/suture_strain/or1/preview/annotations"]
     assert schemas["/suture_strain/or1/preview"].name == "foxglove.CompressedImage"
     assert schemas["/suture_strain/or1/preview/annotations"].name == "foxglove.ImageAnnotations"
-    assert 20 <= len(images) == len(notes) <= 50, len(images)
+    # at most one preview per 0.1 s of the run's wall-clock span (a loaded machine stretches a realtime run)
+    span_s = (records[-1]["t_capture_ns"] - records[0]["t_capture_ns"]) / 1e9
+    assert 20 <= len(images) == len(notes) <= 10.0 * span_s + 2, (len(images), span_s)
     by_capture = {r["t_capture_ns"]: r for r in records}
     n_markers = 0
     for (t_img, _, img), (t_note, _, note) in zip(images, notes, strict=True):
