@@ -322,7 +322,7 @@ def _quality_panels(fig, axes, sol: StereoSolution, d: dict) -> None:
     ax.set_ylabel("% (1-sigma)")
     ax.set_yscale("log")
     ax.set_title(f"over depth ({span:g} mm span between the cameras' axes)", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
     ax = axes[1, 1]
     ax.axis("off")
     lines = [f"strain quality ({span:g} mm span at {wd:g} mm, 1-sigma, predicted from the calibration's",
