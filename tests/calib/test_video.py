@@ -47,3 +47,26 @@ def test_cli_sbs(sbs_video, tmp_path):
     j = json.loads((out / "calibration.json").read_text())
     assert j["source"] == "video"
     assert j["baseline_mm"] == pytest.approx(5.5, abs=0.02)  # MJPG compression adds corner noise
+
+
+def test_cli_sbs_charuco_partial_views(tmp_path):
+    """A side-by-side video of a ChArUco board, partly out of view in most frames: every frame is usable."""
+    from service.synthetic import SyntheticRig, chessboard_poses
+    from service.synthetic.charuco import render_charuco_pair
+
+    rig = SyntheticRig.endoscope(width_px=640, height_px=480, f_px=550.0, baseline_mm=5.5, toe_in_deg=2.0)
+    rng = np.random.default_rng(4)
+    poses = chessboard_poses(rig, 7, board=(9, 6), square_mm=3.0, distance_mm=60.0, rng=rng, min_visible_fraction=0.5)
+    p = tmp_path / "charuco_sbs.avi"
+    vw = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (1280, 480))
+    for T in poses:
+        a, b, _, _ = render_charuco_pair(rig, T, squares=(10, 7), noise_grey=2.0, rng=rng)
+        vw.write(cv2.cvtColor(np.hstack([a, b]), cv2.COLOR_GRAY2BGR))
+    vw.release()
+    out = tmp_path / "rig"
+    rc = main(["--sbs", str(p), "--board", "charuco:10x7", "--square-mm", "3", "--marker-mm", "2.2", "--out", str(out),
+               "--focal-estimate-px", "450", "--min-pairs", "4"])
+    assert rc == 0
+    j = json.loads((out / "calibration.json").read_text())
+    assert j["source"] == "video" and j["board"]["kind"] == "charuco" and j["pairs"]["n_used"] >= 6
+    assert j["baseline_mm"] == pytest.approx(5.5, abs=0.03)
