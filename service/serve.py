@@ -50,6 +50,8 @@ from mono_core.errors import InputError, SutureStrainError
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
+from service.live_outputs import ServeExtras, add_live_output_arguments
+from service.outputs import JsonlWriter, check_output_paths
 from service.publisher import DEFAULT_HISTORY_SAMPLES, StrainPublisher, key_prefix_for
 from service.sources import put_until_stopped
 from service.warmup import warm_up
@@ -113,7 +115,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame rate of image globs / videos without one (frames/s)")
     from service.cli import _suffix  # the same rule as measure --out
 
-    p.add_argument("--record", metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson"),
+    p.add_argument("--record", metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson", streams=True),
                    help="also write every record here (flushed per frame; opened, and an existing file replaced, "
                         "only once the Zenoh session is up)")
     p.add_argument("--tare-frames", type=_positive_int, default=None,
@@ -129,6 +131,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="hold the first frame until a subscriber matches <prefix>/strain (so that it gets every sample)")
     p.add_argument("--wait-timeout-s", type=_positive_float, default=DEFAULT_WAIT_TIMEOUT_S,
                    help="with --wait-subscriber: start anyway after this many seconds (default %(default)s s)")
+    add_live_output_arguments(p)
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -141,70 +144,6 @@ def _error_record(frame: Any, reason: str) -> Any:
     from service.schema import StrainRecord
 
     return StrainRecord(frame=int(frame.index), t_s=float(frame.t_s), status="error", reason=reason)
-
-
-def check_record_path(path: str | Path, inputs: Iterable[str | None] = ()) -> None:
-    """Refuse a ``--record`` path that cannot be written, without creating or truncating anything.
-
-    Parameters
-    ----------
-    path : str or Path
-        The record file.
-    inputs : iterable of str or None
-        The source paths (a record must not overwrite its own input).
-
-    Raises
-    ------
-    InputError
-        Naming the path and the problem (a directory, an input source, not writable).
-    """
-    # a minimal check of serve's own (a shared check/replace helper for output files is to replace it)
-    text = str(path)
-    target = Path(text)
-    if target.is_dir():
-        raise InputError(f"--record {text!r} is a directory")
-    real = os.path.realpath(text)
-    for src in inputs:
-        if src and os.path.exists(src) and os.path.realpath(src) == real:
-            raise InputError(f"--record {text!r} is also an input source: refusing to overwrite it")
-    if target.exists():
-        if not os.access(text, os.W_OK):
-            raise InputError(f"--record {text!r}: cannot be written (permission denied)")
-        return
-    parent = Path(os.path.abspath(text)).parent
-    while not parent.exists():  # the directories are created when the record is opened
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"--record {text!r}: cannot be created ({str(parent)!r} is not a writable directory)")
-
-
-class _JsonlRecorder:
-    """One JSON object per line, flushed per record (accepts records, dicts or encoded lines)."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = str(path)
-        try:
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise InputError(f"--record {self.path!r}: cannot be written ({exc.strerror})") from None
-        self.count = 0
-
-    def write(self, data: Mapping[str, Any]) -> None:
-        from service.publisher import encode_json
-
-        self.write_line(encode_json(data))
-
-    def write_line(self, line: bytes) -> None:
-        """Write one encoded JSON object (no newline) and flush."""
-        self._f.write(line + b"\n")
-        self._f.flush()
-        self.count += 1
-
-    def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._f.close()
 
 
 class _TareBridge:
@@ -321,13 +260,14 @@ def serve_frames(
     pipeline: Any,
     publisher: StrainPublisher,
     *,
-    recorder: _JsonlRecorder | None = None,
+    recorder: JsonlWriter | None = None,
     stop: threading.Event | None = None,
     stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S,
     live: bool = False,
     source_end_reason: Callable[[], str | None] | None = None,
     started_info: Mapping[str, Any] | None = None,
     wait_subscriber_s: float | None = None,
+    on_record: Callable[[Any, dict[str, Any], int], None] | None = None,
 ) -> ServeSummary:
     """Process frames, record and publish each record, publish status events.
 
@@ -356,6 +296,9 @@ def serve_frames(
     wait_subscriber_s : float, optional
         Before the first frame, wait up to this long (s) for a subscriber of ``<prefix>/strain``
         (:meth:`StrainPublisher.wait_for_subscriber`); on timeout publish ``no_subscriber`` and go on.
+    on_record : callable, optional
+        ``on_record(frame, record_dict, seq)`` after each sample is handed to the publisher (previews,
+        MCAP: :meth:`service.live_outputs.ServeExtras.on_record`); must return at once and never raise.
 
     Returns
     -------
@@ -450,10 +393,12 @@ def serve_frames(
             if ref is not None and ref != ref_seen:
                 publisher.status("tare_done", frame=int(frame.index), reference_length_mm=ref)
             ref_seen = ref if ref is not None else ref_seen
-            _seq, line = publisher.publish_line(data, t_capture_ns=int(frame.t_capture_ns))
+            seq, line = publisher.publish_line(data, t_capture_ns=int(frame.t_capture_ns))
             gate.set()  # published: the reader may decode the next frame now
+            if on_record is not None:
+                on_record(frame, data, seq)
             if recorder is not None:
-                recorder.write_line(line)  # the sample as published, without t_publish_ns
+                recorder.write(line.decode("utf-8"))  # the sample as published, without t_publish_ns
             now = time.monotonic()
             if now - last_drop_report[0] > _DROPPED_REPORT_PERIOD_S:
                 dropped = publisher.stats.dropped
@@ -513,13 +458,14 @@ def run_service(
     stop: threading.Event | None = None,
     history_samples: int = DEFAULT_HISTORY_SAMPLES,
     connect_timeout_s: float | None = None,
+    extras_options: Mapping[str, Any] | None = None,
     **loop_options: Any,
 ) -> ServeSummary:
     """Open the session, publish, run :func:`serve_frames`, then shut everything down cleanly.
 
     Status ``stopped`` is always published last (with the summary), the record file is closed and
     the session is closed, also when the loop raises. The record file is opened (an existing one
-    replaced) only once the session is open: a failed start leaves it as it was.
+    replaced) only once the session is open and the extras started: a failed start leaves it as it was.
 
     Parameters
     ----------
@@ -527,6 +473,8 @@ def run_service(
         Strain samples kept by the advanced publisher's cache (:class:`StrainPublisher`).
     connect_timeout_s : float, optional
         The connect timeout ``conf`` was built with (only used in the error message).
+    extras_options : mapping, optional
+        The keyword arguments of :class:`service.live_outputs.ServeExtras` (previews, MCAP, Foxglove).
     **loop_options
         Passed to :func:`serve_frames`.
 
@@ -541,14 +489,18 @@ def run_service(
         if session is None:  # stopped while waiting for a router
             return ServeSummary(0, 0, 0, 0, 0, 0, "stopped", "stopped before the Zenoh session was open")
         try:
-            recorder = _JsonlRecorder(record_path) if record_path else None
+            # first (it may refuse: a taken port, an unwritable file); its status events go to the publisher below
+            extras = ServeExtras(session, key_prefix, rig_id=rig_id,
+                                 status=lambda event, **f: publisher.status(event, **f), **(extras_options or {}))
+            recorder = JsonlWriter(str(record_path), option="--record") if record_path else None
             publisher = StrainPublisher(session, key_prefix, rig_id=rig_id, calibration=calibration,
                                         history_samples=history_samples)
             # the kernels before the first frame (with the session already open: peers can connect meanwhile)
             warm_up(stereo=bool(getattr(frames, "stereo", True)))
             summary = None
             try:
-                summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop, **loop_options)
+                summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop,
+                                       on_record=extras.on_record if extras.active else None, **loop_options)
             finally:
                 fields = {} if summary is None else {
                     "frames": summary.frames, "frames_ok": summary.frames_ok, "frames_error": summary.frames_error,
@@ -556,6 +508,7 @@ def run_service(
                 publisher.flush(timeout_s=2.0)  # 'stopped' follows the last sample and counts it
                 publisher.status("stopped", **fields)
                 publisher.close(timeout_s=2.0)
+                extras.close()  # after 'stopped': the recording ends with it
         finally:
             session.close()
     finally:
@@ -639,8 +592,9 @@ def run_serve(args: argparse.Namespace) -> int:
     conf = config_from_args(args, default_listen=DEFAULT_LISTEN, connect_timeout_s=args.connect_timeout_s)
     if (args.right is not None) != (args.left is not None):
         raise InputError("--left and --right go together")
-    if args.record:
-        check_record_path(args.record, (args.left, args.right, args.sbs))
+    # nothing is opened (or truncated) before the session is up; a bad path is refused before anything starts
+    check_output_paths([("--record", "jsonl", args.record), ("--mcap", "mcap", getattr(args, "mcap", None))],
+                       inputs=(args.left, args.right, args.sbs))
     rig = Rig.load(args.rig)
     calibration = load_calibration_summary(args.rig) or {}
     calibration.setdefault("rig_id", args.rig_id)
@@ -663,7 +617,10 @@ def run_serve(args: argparse.Namespace) -> int:
             summary = run_service(
                 source, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id,
                 calibration=calibration, record_path=args.record, stop=stop, history_samples=history_samples,
-                connect_timeout_s=args.connect_timeout_s, stall_timeout_s=args.stall_timeout_s, live=source.live,
+                connect_timeout_s=args.connect_timeout_s,
+                extras_options={"preview_hz": args.preview_hz, "mcap_path": args.mcap,
+                                "foxglove_port": args.foxglove_port, "foxglove_host": args.foxglove_host},
+                stall_timeout_s=args.stall_timeout_s, live=source.live,
                 wait_subscriber_s=args.wait_timeout_s if args.wait_subscriber else None,
                 source_end_reason=lambda: source.end_reason,
                 started_info={"source": source.describe(), "key_prefix": key_prefix})
