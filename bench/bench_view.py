@@ -51,7 +51,7 @@ def main() -> None:
         port = s.getsockname()[1]
     session = zenoh.open(build_config(listen=[f"tcp/127.0.0.1:{port}"]))
     with tempfile.TemporaryDirectory() as tmp:
-        pub = StrainPublisher(session, "bench/v1", rig_id="bench", queue_size=N + 10)
+        pub = StrainPublisher(session, "bench/v1", rig_id="bench")
         extras = ServeExtras(session, "bench/v1", rig_id="bench", status=pub.status, preview_hz=5.0,
                              mcap_path=str(Path(tmp) / "b.mcap"))
         t_pub, t_extra = [], []

@@ -81,6 +81,9 @@ STRAIN_JSON_SCHEMA: dict[str, Any] = {
         "seq": {"type": "integer", "minimum": 0},
         "t_capture_ns": {"type": "integer"},
         "t_publish_ns": {"type": "integer"},
+        "received": {"type": ["object", "null"], "description": "added by a subscriber: where and when received",
+                     "properties": {"key": {"type": "string"}, "rig_id": {"type": ["string", "null"]},
+                                    "t_receive_ns": {"type": "integer", "minimum": 0}}},
     },
     "required": ["schema", "frame", "t_s", "status", "reason"],
 }

@@ -187,7 +187,7 @@ def test_the_view_in_a_browser_against_two_running_services(scene, kit, tmp_path
 
             # 7. serve stops: the stale state (liveliness token gone) within a second or so; or2 stays live
             t_stop = time.monotonic()
-            assert a.stop() == 0
+            assert a.stop() == 130  # SIGTERM: interrupted (README exit codes)
             assert kit.wait_until(lambda: _rig_state(page, "or1")["stale"] == "true", 5), _rig_state(page, "or1")
             stale_after_s = time.monotonic() - t_stop
             s = _rig_state(page, "or1")
