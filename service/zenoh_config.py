@@ -36,6 +36,12 @@ DEFAULT_CONNECT: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
 MODES: tuple[str, ...] = ("peer", "client", "router")
 _PROTOCOLS: tuple[str, ...] = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
 
+#: Batches of the data priority's transmission queue (Zenoh's default 2, its maximum 16). An express sample
+#: takes a batch of its own; with congestion control DROP, a sample that finds no free batch within
+#: ``wait_before_drop`` (1 ms) is dropped: 16 let Zenoh's I/O thread fall 16 samples behind (a CPU held by
+#: other processes) before that; batches are allocated lazily (memory only when used).
+TX_QUEUE_DATA_BATCHES = 16
+
 #: How often a lost connection is retried (ms): a restarted router is found again within ~2 s.
 RETRY_PERIOD_INIT_MS = 200
 RETRY_PERIOD_MAX_MS = 2000
@@ -180,6 +186,9 @@ def build_config(
         _insert(conf, "connect/exit_on_failure", False)
     if chosen_mode == "client" and connect_timeout_s is not None:
         _insert(conf, "connect/timeout_ms", -1 if connect_timeout_s < 0 else int(round(1000 * connect_timeout_s)))
+    queue_key = "transport/link/tx/queue/size/data"
+    if _get(conf, queue_key) == _get(zenoh.Config(), queue_key):
+        _insert(conf, queue_key, TX_QUEUE_DATA_BATCHES)
     retry = _get(conf, "connect/retry")
     if not retry or all(v is None for v in retry.values()):
         _insert(

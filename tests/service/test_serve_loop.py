@@ -157,7 +157,7 @@ def test_signal_stops_serve_subprocess_cleanly(tmp_path, sig):
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 60  # start-up (imports, kernels) takes long on a loaded machine
         while not (rec.exists() and len(rec.read_text().splitlines()) >= 20) and time.monotonic() < deadline:
             time.sleep(0.05)
         with StrainClient("rig1", [ep]) as c:
@@ -165,7 +165,7 @@ def test_signal_stops_serve_subprocess_cleanly(tmp_path, sig):
             while c.alive_rigs() != ["rig1"] and time.monotonic() < deadline:
                 time.sleep(0.05)
             proc.send_signal(sig)
-            out, err = proc.communicate(timeout=10)
+            out, err = proc.communicate(timeout=30)
             while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
                 time.sleep(0.05)
     finally:

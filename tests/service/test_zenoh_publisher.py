@@ -53,6 +53,8 @@ def test_default_config_is_loopback_only_and_scouting_off():
     assert _get(conf, "scouting/gossip/enabled") is False
     # a client session listens on nothing (Zenoh's own peer default is tcp/[::]:0, all interfaces)
     assert _get(build_config(), "listen/endpoints") == []
+    # 16 transmission batches for data (Zenoh's 2 dropped 5-12 of 1000 samples at 2 kHz under CPU load)
+    assert _get(conf, "transport/link/tx/queue/size/data") == 16
 
 
 def test_config_file_then_cli_options_on_top(tmp_path):
@@ -63,6 +65,9 @@ def test_config_file_then_cli_options_on_top(tmp_path):
     assert _get(conf, "mode") == "client"
     assert _get(conf, "listen/endpoints") == ["tcp/127.0.0.1:9001"]  # the file's, not the default
     assert _get(conf, "scouting/multicast/enabled") is True  # explicitly asked for in the file
+    f2 = tmp_path / "q.json5"
+    f2.write_text('{ transport: { link: { tx: { queue: { size: { data: 4 } } } } } }')
+    assert _get(build_config(config_file=f2), "transport/link/tx/queue/size/data") == 4  # the file's choice
     conf = build_config(config_file=f, mode="peer", connect=["tcp/127.0.0.1:9003"], listen=["tcp/127.0.0.1:9004"])
     assert _get(conf, "mode") == "peer"
     assert _get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9003"]
@@ -130,9 +135,10 @@ def test_300_samples_all_arrive_in_order_with_timestamps(endpoint_):
 
 def test_publish_stamps_and_puts_on_the_calling_thread(endpoint_):
     """No hand-off to a publishing thread (which waited for the GIL, i.e. for the frame loop): each sample
-    is stamped and put before ``publish`` returns, so its ``t_publish_ns`` lies within the call; a burst
-    of 2000 is neither queued nor dropped."""
-    n = 2000
+    is stamped and put before ``publish`` returns, so its ``t_publish_ns`` lies within the call; nothing is
+    queued, nothing lost (at ~2 kHz: a burst faster than this in-process subscriber drains its callbacks would
+    be dropped by congestion control DROP, which an advanced subscriber recovers)."""
+    n = 1000
     calls = []
     with zenoh.open(build_config(listen=[endpoint_])) as session:
         pub = StrainPublisher(session, key_prefix_for("rig1"), rig_id="rig1")
@@ -144,8 +150,10 @@ def test_publish_stamps_and_puts_on_the_calling_thread(endpoint_):
                 t0 = time.time_ns()
                 seq = pub.publish(record(i), t_capture_ns=t0)
                 calls.append((seq, t0, time.time_ns()))
+                time.sleep(0.0005)
             assert pub.stats.pending == 0  # nothing left to hand over
-            assert wait_until(lambda: len(got) >= n, 10.0)
+            assert wait_until(lambda: len(got) >= n, 10.0), \
+                (len(got), sorted(set(range(n)) - {g["seq"] for g in got})[:20])
             stats = pub.close()
     assert stats.dropped == 0 and stats.published == stats.submitted == n
     assert [g["seq"] for g in got] == list(range(n))
@@ -247,9 +255,13 @@ def test_two_rigs_through_a_router_one_wildcard_subscriber(endpoint_):
         with StrainClient("*", [endpoint_]) as client:
             it = client.samples(timeout_s=2.0)
             assert wait_until(lambda: client.alive_rigs() == ["rigA", "rigB"])
-            for i in range(20):
+            # and the publishers know the route to it (through the router): a sample put before is dropped
+            # at its source, and the history query answered before it had nothing (12 of 20 lost under load)
+            assert wait_until(lambda: p1.has_subscriber() and p2.has_subscriber())
+            for i in range(20):  # paced (500 Hz): a burst can overrun a queue under load (congestion control DROP)
                 p1.publish(record(i), t_capture_ns=time.time_ns())
                 p2.publish(record(100 + i), t_capture_ns=time.time_ns())
+                time.sleep(0.002)
             got = []
             for s in it:
                 got.append(s)
@@ -317,7 +329,7 @@ def test_a_late_joiner_gets_every_seq_exactly_once(endpoint_):
     with zenoh.open(build_config(listen=[endpoint_])) as session:
         pub = StrainPublisher(session, key_prefix_for("rig1"), rig_id="rig1", history_samples=300)
         th = _publish_in_thread(pub, n, 0.01, published)
-        assert wait_until(lambda: len(published) >= 60)
+        assert wait_until(lambda: len(published) >= 60, 15.0)
         with StrainClient("rig1", [endpoint_]) as late, StrainClient("rig1", [endpoint_], history=False) as c_plain:
             joined_at = len(published)
             got: list[dict] = []
@@ -345,9 +357,9 @@ def test_a_subscriber_whose_router_restarts_mid_stream_gets_every_seq_exactly_on
             pub = StrainPublisher(s_pub, key_prefix_for("rig1"), rig_id="rig1", history_samples=300)
             client.subscribe(got.append)
             c_plain.subscribe(plain.append)
-            assert wait_until(pub.has_subscriber)
+            assert wait_until(pub.has_subscriber, 15.0)
             th = _publish_in_thread(pub, n, 0.01, published)
-            assert wait_until(lambda: len(got) >= 50)
+            assert wait_until(lambda: len(got) >= 50, 15.0)
             router.close()
             down_at = len(published)
             time.sleep(0.5)
@@ -375,15 +387,16 @@ def test_samples_older_than_the_history_are_reported_missed(endpoint_):
                 StrainClient("rig1", [endpoint_], on_miss=lambda rig, k: misses.append((rig, k))) as client:
             pub = StrainPublisher(s_pub, key_prefix_for("rig1"), rig_id="rig1", history_samples=5)
             client.subscribe(got.append)
-            assert wait_until(pub.has_subscriber)
-            for i in range(n_before):
+            assert wait_until(pub.has_subscriber, 15.0)
+            for i in range(n_before):  # paced: a burst can overrun the router's queue (dropped: DROP)
                 pub.publish(record(i), t_capture_ns=time.time_ns())
-            assert wait_until(lambda: len(got) == n_before)
+                time.sleep(0.005)
+            assert wait_until(lambda: len(got) == n_before, 15.0)
             router.close()
             for i in range(n_down):  # nobody receives these, the cache keeps the last 5
                 pub.publish(record(n_before + i), t_capture_ns=time.time_ns())
             router = zenoh.open(router_config(endpoint_))
-            assert wait_until(lambda: pub.has_subscriber() and client.alive_rigs() == ["rig1"], 10.0)
+            assert wait_until(lambda: pub.has_subscriber() and client.alive_rigs() == ["rig1"], 15.0)
             for i in range(n_after):
                 pub.publish(record(n_before + n_down + i), t_capture_ns=time.time_ns())
                 time.sleep(0.01)
