@@ -349,6 +349,31 @@ def test_source_ended_comes_after_the_last_sample_of_the_source():
     assert ended["frames"] == ended["published_samples"] == n
 
 
+# ------------------------------------------------------------------------------------------ late joiners
+def test_a_listener_started_late_gets_every_sample_from_the_history(clip300, tmp_path):
+    """The issue's case: a subscriber started seconds after ``serve`` got 294 of 400 frames. ``listen`` (history,
+    the default) started after 90 samples were measured gets all 300, each once, in order; ``listen --no-history``
+    started at the same time gets the live ones only, without a gap."""
+    ep, rec = loopback(), tmp_path / "rec.jsonl"
+    with cli(tmp_path, "serve", "serve", "--rig", str(clip300["rig"]), "--sbs", str(clip300["video"]),
+             "--rig-id", RIG_ID, "--listen", ep, "--record", str(rec), "--realtime") as server:
+        assert wait_until(lambda: n_lines(rec) >= 90, 90), log_of(tmp_path, "serve")
+        joined_at = n_lines(rec)
+        with cli(tmp_path, "late", "listen", "--rig-id", RIG_ID, "--format", "json", "--connect", ep,
+                 "--count", "300", "--timeout-s", "30") as late, \
+                cli(tmp_path, "plain", "listen", "--rig-id", RIG_ID, "--format", "json", "--connect", ep,
+                    "--no-history", "--timeout-s", "5") as plain:
+            assert finished(server, 60, tmp_path, "serve") == 0, log_of(tmp_path, "serve")
+            assert finished(late, 30, tmp_path, "late") == 0, log_of(tmp_path, "late")
+            assert finished(plain, 30, tmp_path, "plain") == 0, log_of(tmp_path, "plain")
+    records = read_jsonl(rec)
+    late_seqs = [s["seq"] for s in read_jsonl(tmp_path / "late.out")]
+    plain_seqs = [s["seq"] for s in read_jsonl(tmp_path / "plain.out")]
+    assert late_seqs == list(range(300)) and [r["seq"] for r in records] == list(range(300))
+    assert all(same_as_record(s, records[s["seq"]]) for s in read_jsonl(tmp_path / "late.out"))
+    assert plain_seqs == list(range(plain_seqs[0], 300)) and plain_seqs[0] >= joined_at
+
+
 # ------------------------------------------------------------------------------------------ failed starts
 EXISTING = '{"schema": "suture_strain/v1", "frame": 0, "t_s": 0.0, "status": "lost", "reason": "earlier run"}\n'
 
