@@ -409,7 +409,7 @@ def _command_of(argv: Sequence[str]) -> str | None:
     return None
 
 
-def _configure_logging(verbose: int, quiet: bool) -> None:
+def _configure_logging(verbose: int, quiet: bool) -> logging.Handler:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
     root = logging.getLogger()
     for h in list(root.handlers):
@@ -422,6 +422,7 @@ def _configure_logging(verbose: int, quiet: bool) -> None:
     root.setLevel(level)
     for noisy in ("matplotlib", "PIL"):
         logging.getLogger(noisy).setLevel(max(level, logging.WARNING))
+    return handler
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -434,7 +435,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.parse_args(argv)  # reports the unknown arguments (exit 2)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
-    _configure_logging(args.verbose, args.quiet)
+    handler = _configure_logging(args.verbose, args.quiet)
     try:
         return int(args.func(args) or 0)
     except SutureStrainError as exc:
@@ -446,6 +447,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # the environment failed (disk full, device gone): one line, not a traceback
         print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    finally:  # called in-process (tests, embedding): no handler left on a stream the caller may close
+        logging.getLogger().removeHandler(handler)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -103,10 +103,10 @@ class ZenohFeed:
                 why = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()  # Zenoh's own source location
                 msg = (f"cannot reach the Zenoh endpoint {where} ({why}); is 'suture-strain serve' running there? "
                        f"retrying every {RETRY_S:g} s")
-                self.hub.on_feed("error", msg)
-                if not warned:
+                if not warned:  # logged before it is shown: whoever sees the state finds the log line
                     log.warning("%s", msg)
                     warned = True
+                self.hub.on_feed("error", msg)
                 self._stop.wait(RETRY_S)
         if self._session is None:
             return
