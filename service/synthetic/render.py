@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from mono_core.errors import InputError
 
 from .camera import Camera, transform
+from .look import REFERENCE_FOCAL_PX, Look, render_tissue
 from .scene import Scenario
 
 log = logging.getLogger(__name__)
@@ -58,6 +59,15 @@ class FrameTruth:
     markers_px_right: NDArray[np.float64]
     angle_deg: float
     length_mm: float
+    visible_left: NDArray[np.bool_] | None = None
+    visible_right: NDArray[np.bool_] | None = None
+
+    @property
+    def n_visible_both(self) -> int:
+        """Markers whose whole band is in the image and unoccluded in BOTH views."""
+        if self.visible_left is None or self.visible_right is None:
+            return len(self.markers_mm)
+        return int(np.count_nonzero(self.visible_left & self.visible_right))
 
     def to_dict(self) -> dict:
         """A JSON-ready dict (schema ``suture_strain/truth/v1``)."""
@@ -73,6 +83,9 @@ class FrameTruth:
             "markers_px_right": rows(self.markers_px_right),
             "angle_deg": float(self.angle_deg),
             "length_mm": float(self.length_mm),
+            "visible_left": None if self.visible_left is None else [bool(v) for v in self.visible_left],
+            "visible_right": None if self.visible_right is None else [bool(v) for v in self.visible_right],
+            "n_visible_both": self.n_visible_both,
         }
 
 
@@ -85,12 +98,42 @@ class RenderedFrame:
     truth: FrameTruth
 
 
+#: a marker counts as visible when every point of its band is this far (px at the reference focal length)
+#: inside the image and outside every occluder
+VISIBILITY_MARGIN_PX = 3.0
+
+
+def marker_visibility(sc: Scenario, frame: int, view: str) -> NDArray[np.bool_]:
+    """(n_markers,) bool: the whole band of each marker (9 points along it) projects inside ``view`` at least
+    :data:`VISIBILITY_MARGIN_PX` from the border and from every occluder (discs, a condition's instrument)."""
+    cam = getattr(sc.rig, view)
+    T = np.eye(4) if view == "left" else sc.rig.T_right_left
+    spec = sc.spec
+    off = np.linspace(-0.5, 0.5, 9) * spec.marker_length_mm
+    u = (spec.u_markers_mm[:, None] + off[None, :]).ravel()
+    p = transform(T, sc.material_points_mm(frame, u))
+    q = cam.project(p)
+    margin = VISIBILITY_MARGIN_PX * _px_scale(cam)
+    W, H = cam.width_px, cam.height_px
+    inside = (np.isfinite(q).all(axis=1) & (q[:, 0] >= margin) & (q[:, 0] <= W - 1 - margin)
+              & (q[:, 1] >= margin) & (q[:, 1] <= H - 1 - margin))
+    for oc in sc.occluders:
+        if oc.first_frame <= frame <= oc.last_frame and view in oc.views:
+            with np.errstate(invalid="ignore"):
+                inside &= ~(np.hypot(q[:, 0] - oc.center_px[0], q[:, 1] - oc.center_px[1]) < oc.radius_px + margin)
+    cond = getattr(sc, "condition", None)
+    if cond is not None:
+        inside &= ~cond.hides(sc, frame, view, q, margin)
+    return inside.reshape(spec.n_markers, len(off)).all(axis=1)
+
+
 def frame_truth(sc: Scenario, frame: int) -> FrameTruth:
     """The ground truth of ``frame`` without rendering any image."""
     m = sc.markers_mm(frame)
     ql, qr = sc.rig.project(m)
     return FrameTruth(frame, sc.t_s(frame), float(sc.strain[frame]), m, ql, qr, sc.angle_deg(frame),
-                      float(np.linalg.norm(m[-1] - m[0])))
+                      float(np.linalg.norm(m[-1] - m[0])), marker_visibility(sc, frame, "left"),
+                      marker_visibility(sc, frame, "right"))
 
 
 # ------------------------------------------------------------------------------------------------ background
@@ -137,18 +180,41 @@ def _texture(sc: Scenario, height: int, width: int) -> NDArray[np.float32]:
     return img
 
 
+def _look(sc: Scenario) -> Look | None:
+    """The scenario's look, or None for the default look (the original code path)."""
+    look = getattr(sc, "look", None)
+    return None if look is None or look.is_default else look
+
+
+def _px_scale(cam: Camera) -> float:
+    return cam.fx_px / REFERENCE_FOCAL_PX
+
+
+def _blur_px(sc: Scenario, cam: Camera) -> float:
+    """The optics blur of a view, px (a look's is given at the reference focal length)."""
+    look = _look(sc)
+    if look is None or look.blur_sigma_px is None:
+        return sc.blur_sigma_px
+    return look.blur_sigma_px * _px_scale(cam)
+
+
 def _background(sc: Scenario, view: str) -> NDArray[np.float32]:
     key = (id(sc), view)
     if key not in _bg_cache:
         cam = sc.rig.left
         disparity = int(round(cam.fx_px * sc.rig.baseline_mm / sc.background_depth_mm))
-        tex = _texture(sc, cam.height_px, cam.width_px + disparity)
+        look = _look(sc)
+        if look is None:
+            tex = _texture(sc, cam.height_px, cam.width_px + disparity)
+        else:
+            tex = render_tissue(look, seed=sc.seed, height=cam.height_px, width=cam.width_px + disparity,
+                                px_scale=_px_scale(cam), vessels=sc.vessels, spots=sc.highlights)
         for v, off in (("left", 0), ("right", disparity)):
             c = getattr(sc.rig, v)
             crop = np.ascontiguousarray(tex[: c.height_px, off: off + c.width_px])
             if crop.shape[:2] != (c.height_px, c.width_px):
                 crop = cv2.resize(crop, (c.width_px, c.height_px))
-            _bg_cache[(id(sc), v)] = cv2.GaussianBlur(crop, (0, 0), sc.blur_sigma_px)
+            _bg_cache[(id(sc), v)] = cv2.GaussianBlur(crop, (0, 0), _blur_px(sc, cam))
         weakref.finalize(sc, _forget, id(sc))
     return _bg_cache[key]
 
@@ -157,8 +223,8 @@ def _background(sc: Scenario, view: str) -> NDArray[np.float32]:
 
 
 def _render_suture(img: NDArray[np.float32], cam: Camera, T_cam_left: NDArray[np.float64], sc: Scenario,
-                   frame: int) -> None:
-    """Composite the suture into ``img`` (H, W, 3) float32 in place."""
+                   frame: int, look: Look | None = None) -> None:
+    """Composite the suture into ``img`` (H, W, 3) float32 in place (``look``: a non-default look)."""
     spec = sc.spec
     u0, u1 = spec.u_range_mm
     du = 0.02
@@ -175,7 +241,7 @@ def _render_suture(img: NDArray[np.float32], cam: Camera, T_cam_left: NDArray[np
     seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     r_px = 0.5 * spec.diameter_mm * cam.fx_px / z
-    sigma = math.sqrt(sc.blur_sigma_px ** 2 + 1.0 / 12.0)
+    sigma = math.sqrt(_blur_px(sc, cam) ** 2 + 1.0 / 12.0)
     reach = float(r_px.max()) + 5.0 * sigma + 1.5
 
     mask = np.zeros((H, W), np.uint8)
@@ -190,6 +256,7 @@ def _render_suture(img: NDArray[np.float32], cam: Camera, T_cam_left: NDArray[np
     best_d = np.full(len(pix), np.inf)
     best_a = np.zeros(len(pix))
     best_r = np.zeros(len(pix))
+    best_side = np.ones(len(pix))
     for j0 in (np.maximum(j - 1, 0), np.minimum(j, len(q) - 2)):
         a, b = q[j0], q[j0 + 1]
         ab = b - a
@@ -201,8 +268,14 @@ def _render_suture(img: NDArray[np.float32], cam: Camera, T_cam_left: NDArray[np
         best_d = np.where(better, d, best_d)
         best_a = np.where(better, arc[j0] + t * np.sqrt(L2), best_a)
         best_r = np.where(better, r_px[j0] + t * (r_px[j0 + 1] - r_px[j0]), best_r)
+        if look is not None:  # which side of the centre line (for an off-centre stripe)
+            side = np.where(ab[:, 0] * (pix[:, 1] - foot[:, 1]) - ab[:, 1] * (pix[:, 0] - foot[:, 0]) >= 0, 1.0, -1.0)
+            best_side = np.where(better, side, best_side)
     near = best_d < reach
     xs, ys, d, a, r = xs[near], ys[near], best_d[near], best_a[near], best_r[near]
+    if look is not None:
+        _composite_look(img, xs, ys, d * best_side[near], a, r, u, arc, sc, look, sigma)
+        return
 
     def box(x: NDArray[np.float64], lo: float | NDArray[np.float64], hi: float | NDArray[np.float64]):
         return ndtr((x - lo) / sigma) - ndtr((x - hi) / sigma)
@@ -222,6 +295,66 @@ def _render_suture(img: NDArray[np.float32], cam: Camera, T_cam_left: NDArray[np
            + np.asarray(spec.marker_bgr, np.float32)[None, :] * m[:, None])
     c = cover[:, None].astype(np.float32)
     img[ys, xs] = img[ys, xs] * (1 - c) + c * col
+
+
+def _composite_look(img: NDArray[np.float32], xs: NDArray[np.intp], ys: NDArray[np.intp], d: NDArray[np.float64],
+                    a: NDArray[np.float64], r: NDArray[np.float64], u: NDArray[np.float64],
+                    arc: NDArray[np.float64], sc: Scenario, look: Look, sigma: float) -> None:
+    """The suture of a non-default look: pixels ``(xs, ys)`` at signed distance ``d`` across and arc ``a`` along
+    (px) of a thread of local radius ``r`` px; ``u``/``arc`` map material coordinates to arc length."""
+    spec = sc.spec
+    u0, u1 = spec.u_range_mm
+
+    def box(x, lo, hi, s_lo=sigma, s_hi=sigma):
+        return ndtr((x - lo) / s_lo) - ndtr((x - hi) / s_hi)
+
+    cross = box(d, -r, r)
+    a_end0 = np.interp(u0, u, arc, left=-1e9)
+    a_end1 = np.interp(u1, u, arc, right=1e9)
+    cover = cross * box(a, a_end0, a_end1)
+    dn = np.clip(d / np.maximum(r, 1e-6), -1.0, 1.0)  # -1..1 across the thread
+    rng = np.random.default_rng([int(look.seed), int(sc.seed), 4049])
+    half = spec.marker_length_mm / 2.0
+    dadu = np.gradient(arc) / np.gradient(u)  # px per mm along the thread
+    m = np.zeros_like(a)
+    for uk in spec.u_markers_mm:
+        hk = half + 0.5 * look.length_jitter_mm * float(np.clip(rng.standard_normal(), -2.5, 2.5))
+        ends = []
+        for sgn in (-1.0, 1.0):
+            ph = rng.uniform(0, 2 * math.pi, 2)
+            rag = look.ragged_mm * (0.6 * np.sin(math.pi * 1.5 * dn + ph[0]) + 0.4 * np.sin(math.pi * 3.5 * dn + ph[1])
+                                    - 0.6 * math.sin(ph[0]) * _sinc(1.5) - 0.4 * math.sin(ph[1]) * _sinc(3.5))
+            ue = uk + sgn * hk + rag
+            ppm = float(np.interp(uk + sgn * hk, u, dadu))
+            ends.append((np.interp(ue, u, arc, left=-1e9, right=1e9),
+                         math.sqrt(sigma ** 2 + (look.edge_mm * ppm) ** 2)))
+        if uk + hk < u[0] or uk - hk > u[-1]:
+            continue
+        m += box(a, ends[0][0], ends[1][0], ends[0][1], ends[1][1])
+    m = np.clip(m, 0.0, 1.0) * look.ink
+    thread = np.asarray(look.thread_bgr or spec.thread_bgr, np.float32)
+    marker = np.asarray(look.marker_bgr or spec.marker_bgr, np.float32)
+    shade = 1.0 - look.shading * (1.0 - np.sqrt(np.maximum(1.0 - dn * dn, 0.0)))
+    if look.braid:
+        pitch_px = look.braid_pitch_mm * dadu.mean()
+        k = 2 * math.pi / max(pitch_px, 1.5)
+        w = 2 * math.pi * 0.5 * dn * spec.diameter_mm / look.braid_pitch_mm
+        shade = shade * (1.0 - look.braid * 0.5 * (1.0 + np.cos(k * a + w) * np.cos(k * a - w)))
+    col = thread[None, :] * shade[:, None]
+    col = col * (1 - m)[:, None] + marker[None, :] * (m * shade)[:, None]
+    if look.stripe:
+        g = np.exp(-0.5 * ((dn - look.stripe_offset) / look.stripe_width) ** 2)
+        if look.stripe_mottle:
+            g = g * (1.0 - look.stripe_mottle * 0.5 * (1.0 + np.sin(2 * math.pi * a / (3.0 * dadu.mean())
+                                                                     + 1.3 * np.sin(a / (7.0 * dadu.mean())))))
+        col = col + (look.stripe * g * (1.0 - 0.5 * m))[:, None]
+    c = cover[:, None].astype(np.float32)
+    img[ys, xs] = img[ys, xs] * (1 - c) + c * col.astype(np.float32)
+
+
+def _sinc(k: float) -> float:
+    """Mean of cos(pi k x) over x in -1..1 (to make a ragged edge zero-mean across the thread)."""
+    return math.sin(math.pi * k) / (math.pi * k)
 
 
 def _render_occluders(img: NDArray[np.float32], sc: Scenario, frame: int, view: str) -> None:
@@ -249,13 +382,23 @@ def render_view(sc: Scenario, frame: int, view: str, *, quantize: bool = True) -
     cam = getattr(sc.rig, view)
     T_cam_left = np.eye(4) if view == "left" else sc.rig.T_right_left
     img = _background(sc, view).copy()
-    _render_suture(img, cam, T_cam_left, sc, frame)
+    look = _look(sc)
+    _render_suture(img, cam, T_cam_left, sc, frame, look)
     _render_occluders(img, sc, frame, view)
+    cond = getattr(sc, "condition", None)
+    if cond is not None:  # in-scene objects (an instrument, glare), then the optics (blur, haze, exposure)
+        cond.draw_scene(img, sc, frame, view)
+        cond.optics(img, sc, frame, view)
+    if look is not None:
+        look.photometric(img, _px_scale(cam))
     rng = np.random.default_rng([sc.seed, frame, VIEWS.index(view)])
     if sc.flicker:
         img *= np.float32(1.0 + sc.flicker * rng.standard_normal())
-    if sc.noise_grey:
-        img += np.float32(sc.noise_grey) * rng.standard_normal(img.shape, dtype=np.float32)
+    noise = sc.noise_grey if look is None or look.noise_grey is None else look.noise_grey
+    if noise:
+        img += np.float32(noise) * rng.standard_normal(img.shape, dtype=np.float32)
+    if look is not None:
+        look.response(img)
     np.clip(img, 0, 255, out=img)
     return np.rint(img).astype(np.uint8) if quantize else img
 

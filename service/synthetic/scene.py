@@ -101,6 +101,8 @@ class Scenario:
     background_depth_mm: float = 75.0
     occluders: tuple[Occluder, ...] = ()
     seed: int = 0
+    look: Any = None  # a service.synthetic.look.Look (None: the default look)
+    condition: Any = None  # a service.synthetic.conditions.Condition (instrument, blur, haze, ...), or None
 
     def __post_init__(self) -> None:
         n = len(self.strain)
