@@ -466,7 +466,8 @@ class Smoke(Condition):
     def __init__(self, sc: Scenario, *, max_alpha: float = 0.7, seed: int = 0) -> None:
         rng = np.random.default_rng([seed, 4441])
         self.field = rng.random((24, 30)).astype(np.float32)
-        self.field = cv2.GaussianBlur(self.field, (0, 0), 1.2, borderType=cv2.BORDER_WRAP)
+        h, w = self.field.shape  # a periodic blur (the field wraps around as it drifts)
+        self.field = cv2.GaussianBlur(np.tile(self.field, (3, 3)), (0, 0), 1.2)[h:2 * h, w:2 * w].copy()
         self.field = (self.field - self.field.min()) / (self.field.max() - self.field.min())
         n = sc.n_frames
         t = np.arange(n) / sc.fps

@@ -250,18 +250,32 @@ def run_condition(name: str, *, seed: int = 0, n_frames: int | None = None, scal
 def _score(name: str, seed: int, scale: float, sc: Scenario, records: list, truths: list,
            processing_fps: float, render_s: float) -> ConditionResult:
     n = len(records)
-    status = [r.status for r in records]
-    reason = [r.reason or "" for r in records]
-    strain = np.array([np.nan if r.strain is None else r.strain for r in records], dtype=np.float64)
-    sigma = np.array([np.nan if r.strain_sigma is None else r.strain_sigma for r in records], dtype=np.float64)
-    truth = np.array([t.strain for t in truths], dtype=np.float64)
-    nvis = np.array([t.n_visible_both for t in truths], dtype=np.int64)
     tared = [i for i, r in enumerate(records) if r.reference_length_mm is not None]
     tare_end = tared[0] if tared else None
     after = np.zeros(n, dtype=bool)
     if tare_end is not None:
         after[tare_end:] = True
-    ok = np.array([s == "ok" for s in status]) & after & np.isfinite(strain)
+    status = [r.status for r in records]
+    return _score_arrays(
+        name, seed=seed, scale=scale, look=(sc.look.describe() if sc.look is not None else "default look"),
+        condition=(sc.condition.describe() if sc.condition is not None else "none"),
+        status=status, reason=[r.reason or "" for r in records],
+        strain=np.array([np.nan if r.strain is None else r.strain for r in records], dtype=np.float64),
+        sigma=np.array([np.nan if r.strain_sigma is None else r.strain_sigma for r in records], dtype=np.float64),
+        truth=np.array([t.strain for t in truths], dtype=np.float64),
+        n_visible_both=np.array([t.n_visible_both for t in truths], dtype=np.int64), after=after,
+        run_id=np.zeros(n, dtype=np.int64), processing_fps=processing_fps, render_s=render_s, tare_end=tare_end,
+        counts=dict(Counter(status)))
+
+
+def _score_arrays(name: str, *, seed: int, scale: float, look: str, condition: str, status: list[str],
+                  reason: list[str], strain: NDArray[np.float64], sigma: NDArray[np.float64],
+                  truth: NDArray[np.float64], n_visible_both: NDArray[np.int64], after: NDArray[np.bool_],
+                  run_id: NDArray[np.int64], processing_fps: float, render_s: float, tare_end: int | None,
+                  counts: dict[str, int]) -> ConditionResult:
+    """The figures of per-frame arrays (one run, or several concatenated: ``run_id`` keeps holds apart)."""
+    n = len(status)
+    ok = np.array([s == "ok" for s in status], dtype=bool) & after & np.isfinite(strain)
     err = strain[ok] - truth[ok]
     sig = sigma[ok]
     nan = float("nan")
@@ -273,23 +287,23 @@ def _score(name: str, seed: int, scale: float, sc: Scenario, records: list, trut
         rmse = mx = within = beyond = nan
     meas = np.where(ok, strain, np.nan)
     var, dof = 0.0, 0
-    for h in _holds(truth):
-        v = meas[h][np.isfinite(meas[h])]
-        if v.size >= 5:
-            var += float(np.sum((v - v.mean()) ** 2))
-            dof += v.size - 1
+    for rid in np.unique(run_id):
+        idx = np.flatnonzero(run_id == rid)
+        for h in _holds(truth[idx]):
+            v = meas[idx[h]]
+            v = v[np.isfinite(v)]
+            if v.size >= 5:
+                var += float(np.sum((v - v.mean()) ** 2))
+                dof += v.size - 1
     mds = 3.0 * math.sqrt(var / dof) if dof else nan
-    v3 = after & (nvis >= 3)
+    v3 = after & (n_visible_both >= 3)
     return ConditionResult(
-        name=name, seed=seed, scale=scale,
-        look=(sc.look.describe() if sc.look is not None else "default look"),
-        condition=(sc.condition.describe() if sc.condition is not None else "none"),
-        frames=n, tare_end=tare_end, coverage=float(ok.sum() / after.sum()) if after.any() else 0.0,
-        rmse=rmse, max_error=mx, wrong_ok=int(np.count_nonzero(np.abs(err) > WRONG_STRAIN)),
-        within_2sigma=within, beyond_4sigma=beyond, mds=mds, visible3_frames=int(v3.sum()),
-        visible3_ok=float(ok[v3].mean()) if v3.any() else nan, counts=dict(Counter(status)),
-        processing_fps=processing_fps, render_s=render_s, status=status, reason=reason, strain=strain,
-        truth=truth, sigma=sigma, n_visible_both=nvis)
+        name=name, seed=seed, scale=scale, look=look, condition=condition, frames=n, tare_end=tare_end,
+        coverage=float(ok.sum() / after.sum()) if after.any() else 0.0, rmse=rmse, max_error=mx,
+        wrong_ok=int(np.count_nonzero(np.abs(err) > WRONG_STRAIN)), within_2sigma=within, beyond_4sigma=beyond,
+        mds=mds, visible3_frames=int(v3.sum()), visible3_ok=float(ok[v3].mean()) if v3.any() else nan,
+        counts=counts, processing_fps=processing_fps, render_s=render_s, status=list(status), reason=list(reason),
+        strain=strain, truth=truth, sigma=sigma, n_visible_both=n_visible_both)
 
 
 def check_goals(result: ConditionResult) -> list[str]:

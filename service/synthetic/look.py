@@ -214,7 +214,7 @@ class Look:
                 (f"soft {self.edge_mm:.2f} mm" if self.edge_mm else f"ragged {self.ragged_mm:.2f} mm") +
                 f", vessels {self.vessels}+{self.crossing_vessels} crossing, blood {self.blood}, spots {self.spots}, "
                 f"vignetting {self.vignetting:.2f}, exposure {self.exposure:.2f}, gamma {self.gamma:.2f}, "
-                f"noise {self.noise_grey if self.noise_grey is not None else 'scene'}")
+                f"noise {'scene' if self.noise_grey is None else format(self.noise_grey, '.1f')}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready parameters."""
