@@ -172,13 +172,23 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _add_render_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", required=True, metavar="NAME",
-                   help="scenario: paper, oblique, rigid or still (see service.synthetic)")
+    p.add_argument("--preset", metavar="NAME",
+                   help="scenario: paper, oblique, rigid or still (see service.synthetic); required unless "
+                        "--condition")
+    p.add_argument("--condition", metavar="NAME",
+                   help="an adverse condition on the oblique motion, with ground truth (truth.jsonl also lists "
+                        "the markers visible in each view): occlusion, leave_view, glare, motion_blur, defocus, "
+                        "smoke, exposure, compress (MJPG at JPEG quality 20); see service.synthetic.conditions")
+    p.add_argument("--randomize", type=int, metavar="SEED",
+                   help="a randomised look drawn from SEED (thread material and colour, specular stripe, marker "
+                        "ink and edges, tissue, vessels, blood, specular spots, vignetting, exposure, gamma; "
+                        "see service.synthetic.look); the geometry and the truth are unchanged")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--frames", type=_positive_int, metavar="N", help="number of frames (default: the preset's)")
     p.add_argument("--layout", choices=("sbs", "pair", "png"), default="sbs",
                    help="sbs: one side-by-side video; pair: left and right videos; png: PNG sequences")
-    p.add_argument("--codec", choices=("FFV1", "MJPG"), default="FFV1", help="video codec (FFV1 is lossless)")
+    p.add_argument("--codec", choices=("FFV1", "MJPG"),
+                   help="video codec (default FFV1, lossless; --condition compress: MJPG)")
     p.add_argument("--mono", action="store_true", help="left view only (with --layout pair or png)")
     p.add_argument("--fps", type=_positive_float, default=30.0, metavar="F", help="frames/s (default 30)")
     p.add_argument("--noise-grey", type=_non_negative_float, metavar="G",
@@ -380,23 +390,40 @@ def run_measure(args: argparse.Namespace) -> int:
 
 def run_render(args: argparse.Namespace) -> int:
     """The ``render`` subcommand: ``service.synthetic.write_scenario``."""
-    from service.synthetic import preset, write_scenario
+    from service.synthetic import Look, condition_scenario, preset, write_scenario
 
     overrides = {}
     if args.noise_grey is not None:
         overrides["noise_grey"] = args.noise_grey
     if args.seed is not None:
         overrides["seed"] = args.seed
-    sc = preset(args.preset, fps=args.fps, n_frames=args.frames, **overrides)
+    if args.randomize is not None:
+        overrides["look"] = Look.random(args.randomize)
+    if args.condition is not None:
+        if args.preset not in (None, "oblique"):
+            raise InputError(f"--condition is on the oblique motion; it does not go with --preset {args.preset}")
+        sc = condition_scenario(args.condition, fps=args.fps, n_frames=args.frames, **overrides)
+    elif args.preset is None:
+        raise InputError("render needs --preset NAME or --condition NAME")
+    else:
+        sc = preset(args.preset, fps=args.fps, n_frames=args.frames, **overrides)
     if args.mono and args.layout == "sbs":
         raise InputError("--mono needs --layout pair or png (a side-by-side video has two views)")
+    quality = getattr(sc.condition, "jpeg_quality", None)
+    if quality is not None and (args.codec == "FFV1" or args.layout == "png"):
+        raise InputError(f"--condition {args.condition} is an MJPG video: it needs --codec MJPG (the default) "
+                         "and --layout sbs or pair")
+    codec = args.codec or ("MJPG" if quality is not None else "FFV1")
     t0 = time.monotonic()
-    paths = write_scenario(sc, args.out, layout=args.layout, codec=args.codec,
-                           views=("left",) if args.mono else ("left", "right"))
+    paths = write_scenario(sc, args.out, layout=args.layout, codec=codec,
+                           views=("left",) if args.mono else ("left", "right"), jpeg_quality=quality)
     if not args.quiet:
         for key, path in sorted(paths.items()):
             print(f"{PROG}: {key}: {path}", file=sys.stderr)
-        print(f"{PROG}: rendered {sc.n_frames} frames of preset {args.preset!r} in "
+        what = f"condition {args.condition!r}" if args.condition else f"preset {args.preset!r}"
+        if sc.look is not None:
+            print(f"{PROG}: {sc.look.describe()}", file=sys.stderr)
+        print(f"{PROG}: rendered {sc.n_frames} frames of {what} in "
               f"{time.monotonic() - t0:.1f} s", file=sys.stderr)
     return 0
 

@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -173,14 +172,12 @@ def _frames(sc: Scenario, render_time: list[float]):
 def encode_mjpg(sc: Scenario, path: str | Path, quality: int) -> Path:
     """Write ``sc`` as a side-by-side MJPG AVI of JPEG ``quality`` (OpenCV's own MJPEG writer, which honours
     the quality; the FFmpeg backend ignores it). Returns the path."""
+    from .writer import _writer
+
     W, H = sc.rig.left.width_px, sc.rig.left.height_px
     path = Path(path)
-    vw = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), sc.fps, (2 * W, H))
-    if not vw.isOpened():
-        raise InputError(f"cannot open an MJPG writer for {path}")
+    vw = _writer(path, "MJPG", sc.fps, (2 * W, H), quality)
     try:
-        if not vw.set(cv2.VIDEOWRITER_PROP_QUALITY, float(quality)):
-            raise InputError("the MJPG writer does not accept a quality setting")
         for i in range(sc.n_frames):
             vw.write(np.hstack([render_view(sc, i, "left"), render_view(sc, i, "right")]))
     finally:

@@ -6,8 +6,11 @@ are pixel-identical to those rendered before looks existed. ``Look.random(seed)`
 colours and materials (white braided, blue/violet monofilament, green; matte or with an off-centre specular
 stripe), marker bands of varying ink density, soft or ragged ends and length, tissue backgrounds of several
 texture scales with branching vessels crossing under the thread, blood and specular spots of varying size, and
-vignetting, exposure and gamma. Nothing in a look moves a marker's centre: the ground truth stays exact (length
-jitter is symmetric about the centre; ragged ends are zero-mean across the thread).
+vignetting, exposure and gamma. A look does not move a marker's centre (the ground truth): length jitter is
+symmetric about the centre and ragged ends are odd across the thread (and integrated over each pixel's width),
+so the centroid of a band's image stays on the projection of its centre (to ~0.015 px, at half size too). A braid
+or a broken specular stripe do move the apparent centre: that is their point. The braid and the stripe's wet
+patches are attached to the material (they move and stretch with the thread).
 
 Lengths given in px are at the reference rig's focal length (1100 px) and scale with the rig's focal length, so a
 reduced-size rig (``evaluate.run_condition(scale=0.5)``) renders the same scene smaller.

@@ -317,44 +317,46 @@ def _composite_look(img: NDArray[np.float32], xs: NDArray[np.intp], ys: NDArray[
     half = spec.marker_length_mm / 2.0
     dadu = np.gradient(arc) / np.gradient(u)  # px per mm along the thread
     m = np.zeros_like(a)
+    # a ragged end varies across the thread: average it over the pixel's width across (4 sub-samples), as the
+    # sensor integrates over its pixel; point-sampled, a few pixels across would alias it into marker jitter
+    subs = (-0.375, -0.125, 0.125, 0.375) if look.ragged_mm else (0.0,)
+    rmax = np.maximum(r, 1e-6)
     for uk in spec.u_markers_mm:
         hk = half + 0.5 * look.length_jitter_mm * float(np.clip(rng.standard_normal(), -2.5, 2.5))
-        ends = []
-        for sgn in (-1.0, 1.0):
-            ph = rng.uniform(0, 2 * math.pi, 2)
-            rag = look.ragged_mm * (0.6 * np.sin(math.pi * 1.5 * dn + ph[0]) + 0.4 * np.sin(math.pi * 3.5 * dn + ph[1])
-                                    - 0.6 * math.sin(ph[0]) * _sinc(1.5) - 0.4 * math.sin(ph[1]) * _sinc(3.5))
-            ue = uk + sgn * hk + rag
-            ppm = float(np.interp(uk + sgn * hk, u, dadu))
-            ends.append((np.interp(ue, u, arc, left=-1e9, right=1e9),
-                         math.sqrt(sigma ** 2 + (look.edge_mm * ppm) ** 2)))
+        w = rng.uniform(-1.0, 1.0, (2, 2))
         if uk + hk < u[0] or uk - hk > u[-1]:
             continue
-        m += box(a, ends[0][0], ends[1][0], ends[0][1], ends[1][1])
+        for sub in subs:
+            dns = np.clip((d + sub) / rmax, -1.0, 1.0)
+            ends = []
+            for k, sgn in enumerate((-1.0, 1.0)):
+                # odd in dn: zero-mean under the (symmetric) cross profile, so the band's centre does not move
+                rag = look.ragged_mm * (0.6 * w[k, 0] * np.sin(math.pi * 1.5 * dns)
+                                        + 0.4 * w[k, 1] * np.sin(math.pi * 3.5 * dns)) if look.ragged_mm else 0.0
+                ue = uk + sgn * hk + rag
+                ppm = float(np.interp(uk + sgn * hk, u, dadu))
+                ends.append((np.interp(ue, u, arc, left=-1e9, right=1e9),
+                             math.sqrt(sigma ** 2 + (look.edge_mm * ppm) ** 2)))
+            m += box(a, ends[0][0], ends[1][0], ends[0][1], ends[1][1]) / len(subs)
     m = np.clip(m, 0.0, 1.0) * look.ink
     thread = np.asarray(look.thread_bgr or spec.thread_bgr, np.float32)
     marker = np.asarray(look.marker_bgr or spec.marker_bgr, np.float32)
     shade = 1.0 - look.shading * (1.0 - np.sqrt(np.maximum(1.0 - dn * dn, 0.0)))
-    if look.braid:
-        pitch_px = look.braid_pitch_mm * dadu.mean()
-        k = 2 * math.pi / max(pitch_px, 1.5)
+    u_pix = np.interp(a, arc, u)  # material coordinate of each pixel: the braid and the stripe's patches
+    if look.braid:  # stay on the material as the thread moves and stretches
+        k = 2 * math.pi / look.braid_pitch_mm
         w = 2 * math.pi * 0.5 * dn * spec.diameter_mm / look.braid_pitch_mm
-        shade = shade * (1.0 - look.braid * 0.5 * (1.0 + np.cos(k * a + w) * np.cos(k * a - w)))
+        shade = shade * (1.0 - look.braid * 0.5 * (1.0 + np.cos(k * u_pix + w) * np.cos(k * u_pix - w)))
     col = thread[None, :] * shade[:, None]
     col = col * (1 - m)[:, None] + marker[None, :] * (m * shade)[:, None]
     if look.stripe:
         g = np.exp(-0.5 * ((dn - look.stripe_offset) / look.stripe_width) ** 2)
         if look.stripe_mottle:
-            g = g * (1.0 - look.stripe_mottle * 0.5 * (1.0 + np.sin(2 * math.pi * a / (3.0 * dadu.mean())
-                                                                     + 1.3 * np.sin(a / (7.0 * dadu.mean())))))
+            g = g * (1.0 - look.stripe_mottle * 0.5 * (1.0 + np.sin(2 * math.pi * u_pix / 3.0
+                                                                     + 1.3 * np.sin(u_pix / 7.0))))
         col = col + (look.stripe * g * (1.0 - 0.5 * m))[:, None]
     c = cover[:, None].astype(np.float32)
     img[ys, xs] = img[ys, xs] * (1 - c) + c * col.astype(np.float32)
-
-
-def _sinc(k: float) -> float:
-    """Mean of cos(pi k x) over x in -1..1 (to make a ragged edge zero-mean across the thread)."""
-    return math.sin(math.pi * k) / (math.pi * k)
 
 
 def _render_occluders(img: NDArray[np.float32], sc: Scenario, frame: int, view: str) -> None:

@@ -20,15 +20,25 @@ log = logging.getLogger(__name__)
 _CODECS = {"FFV1": ".avi", "MJPG": ".avi", "mp4v": ".mp4", "XVID": ".avi"}
 
 
-def _writer(path: Path, codec: str, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, size)
+def _writer(path: Path, codec: str, fps: float, size: tuple[int, int],
+            jpeg_quality: int | None = None) -> cv2.VideoWriter:
+    if jpeg_quality is not None:
+        if codec != "MJPG":
+            raise InputError(f"a JPEG quality needs the MJPG codec, not {codec}")
+        vw = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*codec), fps, size)
+        if vw.isOpened() and not vw.set(cv2.VIDEOWRITER_PROP_QUALITY, float(jpeg_quality)):
+            vw.release()
+            raise InputError(f"the MJPG writer for {path} does not accept a quality")
+    else:
+        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, size)
     if not vw.isOpened():
         raise InputError(f"cannot open a {codec} video writer for {path}")
     return vw
 
 
 def write_scenario(sc: Scenario, out_dir: str | Path, *, layout: str = "sbs", codec: str = "FFV1",
-                   frames: range | None = None, views: tuple[str, ...] = ("left", "right")) -> dict[str, Path]:
+                   frames: range | None = None, views: tuple[str, ...] = ("left", "right"),
+                   jpeg_quality: int | None = None) -> dict[str, Path]:
     """Render ``sc`` to ``out_dir``.
 
     Parameters
@@ -42,6 +52,9 @@ def write_scenario(sc: Scenario, out_dir: str | Path, *, layout: str = "sbs", co
         Which frames (default all).
     views : tuple of str
         ``("left",)`` for a mono recording (with layout ``pair`` or ``png``).
+    jpeg_quality : int, optional
+        MJPG only: the JPEG quality (1-100), written with OpenCV's own MJPEG writer (its FFmpeg backend
+        ignores the quality). Default: the backend's default.
 
     Returns
     -------
@@ -67,6 +80,9 @@ def write_scenario(sc: Scenario, out_dir: str | Path, *, layout: str = "sbs", co
         "diameter_mm": spec.diameter_mm, "noise_grey": sc.noise_grey, "blur_sigma_px": sc.blur_sigma_px,
         "flicker": sc.flicker, "seed": sc.seed, "baseline_mm": sc.rig.baseline_mm,
         "reference_length_mm": spec.spacing_mm * (spec.n_markers - 1),
+        "look": None if sc.look is None else sc.look.to_dict(),
+        "condition": None if sc.condition is None else sc.condition.describe(),
+        "jpeg_quality": jpeg_quality,
     }, indent=1))
     W, H = sc.rig.left.width_px, sc.rig.left.height_px
     ext = _CODECS[codec]
@@ -74,11 +90,11 @@ def write_scenario(sc: Scenario, out_dir: str | Path, *, layout: str = "sbs", co
     try:
         if layout == "sbs":
             paths["video"] = out / f"sbs{ext}"
-            writers["sbs"] = _writer(paths["video"], codec, sc.fps, (2 * W, H))
+            writers["sbs"] = _writer(paths["video"], codec, sc.fps, (2 * W, H), jpeg_quality)
         elif layout == "pair":
             for v in views:
                 paths[v] = out / f"{v}{ext}"
-                writers[v] = _writer(paths[v], codec, sc.fps, (W, H))
+                writers[v] = _writer(paths[v], codec, sc.fps, (W, H), jpeg_quality)
         else:
             for v in views:
                 paths[v] = out / v
