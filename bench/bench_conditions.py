@@ -61,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=5, help="randomised looks (seeds 0..K-1; default 5)")
     ap.add_argument("--only", help="comma-separated rows: condition names, oblique, rigid, random")
     ap.add_argument("--json", metavar="OUT", help="write every row's figures (and per-frame arrays) as JSON")
+    ap.add_argument("--reasons", type=int, default=2, metavar="K",
+                    help="print the K most frequent reasons of the frames that are not ok (default 2)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
     scale = args.scale if args.scale is not None else (0.5 if args.quick else 1.0)
@@ -84,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             print(_line(label, r) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
             if name == "random":
                 print(f"{'':<22} {r.look}", flush=True)
+            for reason, k in _top_reasons(r, args.reasons):
+                print(f"{'':<22} {k:>4} x {reason[:150]}", flush=True)
                 random_results.append(r)
             out.append(r)
     if random_results:
@@ -101,6 +105,16 @@ def main(argv: list[str] | None = None) -> int:
                         "sigma": [None if not math.isfinite(v) else v for v in r.sigma],
                         "n_visible_both": list(map(int, r.n_visible_both))} for r in out], fh)
     return 0
+
+
+def _top_reasons(r: ConditionResult, k: int) -> list[tuple[str, int]]:
+    """The ``k`` most frequent reasons of the frames after the tare that are not ok (numbers masked)."""
+    import re
+
+    start = r.tare_end or 0
+    c = Counter(re.sub(r"-?\d+(\.\d+)?", "#", reason) for s, reason in zip(r.status[start:], r.reason[start:])
+                if s != "ok")
+    return c.most_common(k)
 
 
 def _pool(results: list[ConditionResult]) -> ConditionResult:
