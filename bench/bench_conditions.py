@@ -1,11 +1,12 @@
 """Benchmark of issue 10: the production pipeline under adverse conditions and randomised looks.
 
 Run:  ./dev run python bench/bench_conditions.py [--quick] [--scale S] [--frames N] [--seeds K] [--only A,B]
-                                                 [--json OUT.json]
+                                                 [--rigid-seeds K] [--json OUT.json] [--reasons K]
 
 One row per condition of ``service.synthetic.conditions`` (on the ``oblique`` motion, default look), the
 ``oblique`` and ``rigid`` presets (default look: the README's figures), one row per randomised look
-(``Look.random(seed)`` on ``oblique``, seeds 0..K-1) and the randomised family pooled. Each row is
+(``Look.random(seed)`` on ``oblique``, seeds 0..K-1), the randomised family pooled, and randomised looks on the
+``rigid`` motion (``random_rigid``: zero strain, the README's false-strain figure on other looks). Each row is
 ``service.synthetic.evaluate.run_condition``: rendered frames -> the same ``service.pipeline.Pipeline`` as
 ``measure --rig`` (tare 10 frames) -> scored against the ground truth (definitions there). The last column lists
 the goals of issue 10 the row misses (``check_goals``); ``ok`` when it meets them all.
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", type=float, help="image size relative to 1280x1024 (default 1, --quick 0.5)")
     ap.add_argument("--frames", type=int, help="frames per row (default: the scenario's own; --quick 150)")
     ap.add_argument("--seeds", type=int, default=5, help="randomised looks (seeds 0..K-1; default 5)")
-    ap.add_argument("--only", help="comma-separated rows: condition names, oblique, rigid, random")
+    ap.add_argument("--rigid-seeds", type=int, default=2,
+                    help="randomised looks on the rigid motion (zero strain; seeds 0..K-1; default 2)")
+    ap.add_argument("--only", help="comma-separated rows: condition names, oblique, rigid, random, random_rigid")
     ap.add_argument("--json", metavar="OUT", help="write every row's figures (and per-frame arrays) as JSON")
     ap.add_argument("--reasons", type=int, default=2, metavar="K",
                     help="print the K most frequent reasons of the frames that are not ok (default 2)")
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     scale = args.scale if args.scale is not None else (0.5 if args.quick else 1.0)
     frames = args.frames if args.frames is not None else (150 if args.quick else None)
     only = set(args.only.split(",")) if args.only else None
-    rows = [n for n in (*CONDITION_NAMES, *ROWS_PRESETS, "random") if only is None or n in only]
+    rows = [n for n in (*CONDITION_NAMES, *ROWS_PRESETS, "random", "random_rigid") if only is None or n in only]
     print(f"bench_conditions: scale {scale:g} ({int(round(1280 * scale))}x{int(round(1024 * scale))} per eye), "
           f"frames {frames or 'full'}, {args.seeds} random seeds; strain in %")
     print("cover = ok / frames after the tare; vis3ok = ok among frames with >= 3 markers visible in both views; "
@@ -78,16 +81,18 @@ def main(argv: list[str] | None = None) -> int:
     out, t_all = [], time.perf_counter()
     random_results = []
     for name in rows:
-        seeds = range(args.seeds) if name == "random" else (0,)
+        seeds = (range(args.seeds) if name == "random" else range(args.rigid_seeds) if name == "random_rigid"
+                 else (0,))
         for seed in seeds:
             t0 = time.perf_counter()
             r = run_condition(name, seed=seed, n_frames=frames, scale=scale)
-            label = f"random {seed}" if name == "random" else name
+            label = f"{name} {seed}" if name.startswith("random") else name
             print(_line(label, r) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
-            if name == "random":
+            if name.startswith("random"):
                 print(f"{'':<22} {r.look}", flush=True)
             for reason, k in _top_reasons(r, args.reasons):
                 print(f"{'':<22} {k:>4} x {reason[:150]}", flush=True)
+            if name == "random":
                 random_results.append(r)
             out.append(r)
     if random_results:

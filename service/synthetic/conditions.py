@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from mono_core.errors import InputError
 
 from .camera import SyntheticRig, transform
-from .look import REFERENCE_FOCAL_PX, Look
+from .look import REFERENCE_FOCAL_PX, Look, apply_gamma
 from .scene import Scenario, preset
 
 __all__ = ["CONDITION_NAMES", "DEGRADED", "PARTIAL_VISIBILITY", "Condition", "condition_scenario"]
@@ -308,8 +308,9 @@ class Glare(Condition):
     name = "glare"
 
     def __init__(self, sc: Scenario, *, period_s: float = 4.0, length_mm: float = 2.5,
-                 view_shift_mm: float = 1.2, bloom_px: float = 9.0, seed: int = 0) -> None:
+                 view_shift_mm: float = 1.2, bloom_px: float = 9.0, glint: float = 0.8, seed: int = 0) -> None:
         self.period_s = period_s
+        self.glint = glint
         self.length_mm = length_mm
         self.view_shift_mm = view_shift_mm
         self.bloom_px = bloom_px
@@ -359,7 +360,7 @@ class Glare(Condition):
             s = max(0.55 * r[k], 0.6)
             m += np.float32(taper) * np.exp(-((xx - q[k, 0]) ** 2 + (yy - q[k, 1]) ** 2) / np.float32(2 * s * s))
         s_g = 6.0 * px
-        m += 0.8 * np.exp(-((xx - g_c[0]) ** 2 + (yy - g_c[1]) ** 2) / np.float32(2 * s_g * s_g))
+        m += self.glint * np.exp(-((xx - g_c[0]) ** 2 + (yy - g_c[1]) ** 2) / np.float32(2 * s_g * s_g))
         m = np.minimum(m, 1.5)
         bloom = cv2.GaussianBlur(m, (0, 0), self.bloom_px * px)
         add = 450.0 * m + 260.0 * bloom
@@ -536,9 +537,7 @@ class Exposure(Condition):
         gm = self.gamma[frame]
         if gm != 1.0:
             np.clip(img, 0, 255, out=img)
-            img /= 255.0
-            np.power(img, np.float32(1.0 / gm), out=img)
-            img *= 255.0
+            apply_gamma(img, gm)
 
 
 class Compress(Condition):

@@ -151,11 +151,12 @@ def make_scenario(name: str, *, seed: int = 0, n_frames: int | None = None, scal
     rig = scaled_rig(scale)
     if name in CONDITION_NAMES:
         return condition_scenario(name, seed=seed, n_frames=n_frames, rig=rig, look=look)
-    if name == "random":
-        return preset("oblique", rig=rig, n_frames=n_frames, seed=seed, look=look or Look.random(seed))
+    if name in ("random", "random_rigid"):
+        return preset("oblique" if name == "random" else "rigid", rig=rig, n_frames=n_frames, seed=seed,
+                      look=look or Look.random(seed))
     if name in PRESET_NAMES:
         return preset(name, rig=rig, n_frames=n_frames, seed=seed, look=look)
-    raise InputError(f"unknown condition {name!r}; choose one of {', '.join(CONDITION_NAMES)}, random, "
+    raise InputError(f"unknown condition {name!r}; choose one of {', '.join(CONDITION_NAMES)}, random, random_rigid, "
                      f"{', '.join(PRESET_NAMES)}")
 
 
@@ -203,7 +204,8 @@ def run_condition(name: str, *, seed: int = 0, n_frames: int | None = None, scal
     ----------
     name : str
         A condition (:data:`~service.synthetic.conditions.CONDITION_NAMES`), ``"random"`` (``Look.random(seed)``
-        on ``oblique``) or a preset (``oblique``, ``rigid``, ``paper``, ``still``; stereo).
+        on ``oblique``), ``"random_rigid"`` (on ``rigid``: zero strain under rigid motion) or a preset
+        (``oblique``, ``rigid``, ``paper``, ``still``; stereo).
     seed : int
         The scene's (and the condition's, and the random look's) seed.
     n_frames : int, optional

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
 from typing import Any
 
 import cv2
@@ -28,7 +29,7 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 
-__all__ = ["Look", "REFERENCE_FOCAL_PX", "render_tissue"]
+__all__ = ["Look", "REFERENCE_FOCAL_PX", "apply_gamma", "render_tissue"]
 
 #: focal length (px) at which a look's pixel sizes are given
 REFERENCE_FOCAL_PX = 1100.0
@@ -231,11 +232,7 @@ class Look:
     def photometric(self, img: NDArray[np.float32], px_scale: float) -> None:
         """Vignetting and exposure gain, in place (before the sensor noise)."""
         if self.vignetting:
-            H, W = img.shape[:2]
-            y = (np.arange(H, dtype=np.float32) - (H - 1) / 2) / ((H - 1) / 2)
-            x = (np.arange(W, dtype=np.float32) - (W - 1) / 2) / ((W - 1) / 2)
-            r2 = (y[:, None] ** 2 + x[None, :] ** 2) / 2.0
-            img *= (1.0 - np.float32(self.vignetting) * r2)[..., None]
+            img *= _vignette(img.shape[0], img.shape[1], float(self.vignetting))[..., None]
         if self.exposure != 1.0:
             img *= np.float32(self.exposure)
 
@@ -243,9 +240,25 @@ class Look:
         """The gamma response, in place (after the noise; clips to 0..255)."""
         np.clip(img, 0, 255, out=img)
         if self.gamma != 1.0:
-            img /= 255.0
-            np.power(img, np.float32(1.0 / self.gamma), out=img)
-            img *= 255.0
+            apply_gamma(img, self.gamma)
+
+
+def apply_gamma(img: NDArray[np.float32], gamma: float) -> None:
+    """``img = 255 (img / 255) ** (1 / gamma)`` in place, for ``img`` (H, W, 3) float32 within 0..255."""
+    img *= np.float32(1.0 / 255.0)
+    flat = img.reshape(img.shape[0], -1)  # cv2.pow is SIMD (np.power on float32 is ~10x slower)
+    cv2.pow(flat, 1.0 / gamma, dst=flat)
+    img *= np.float32(255.0)
+
+
+@lru_cache(maxsize=8)
+def _vignette(height: int, width: int, strength: float) -> NDArray[np.float32]:
+    y = (np.arange(height, dtype=np.float32) - (height - 1) / 2) / ((height - 1) / 2)
+    x = (np.arange(width, dtype=np.float32) - (width - 1) / 2) / ((width - 1) / 2)
+    r2 = (y[:, None] ** 2 + x[None, :] ** 2) / 2.0
+    out = (1.0 - np.float32(strength) * r2).astype(np.float32)
+    out.setflags(write=False)
+    return out
 
 
 def _curve(rng: np.random.Generator, p0: NDArray[np.float64], ang: float, length: float,
