@@ -18,10 +18,9 @@ from scipy.special import erf
 
 from . import _kernels
 from .errors import InputError
+from .types import SUBPIXEL_METHODS  # the names live in the light module the command line reads
 
 log = logging.getLogger(__name__)
-
-SUBPIXEL_METHODS = ("fit", "centroid", "quadratic5")
 
 
 def dip_template(length_px: float, *, blur_sigma_px: float = 1.0, margin_px: float | None = None,

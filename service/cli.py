@@ -11,6 +11,11 @@ message names the file; every complete record before it is kept; ``service.outpu
 naming the problem; nothing is written or truncated); 3 a calibration that failed its quality gate
 (``calibrate``); 130 interrupted (Ctrl-C or SIGTERM; everything measured so far is in the output files).
 Only this module configures logging (``-v`` / ``-q``).
+
+Start-up: this module and what it imports at load time are standard library and light project modules
+(``mono_core.errors``, ``mono_core.types``, ``service.argtypes``), so ``--help`` and a bad option answer at once;
+numpy, OpenCV, mrcal, numba and Zenoh are imported by the command that runs (``run_measure``, a delegated
+subcommand's module). ``bench/bench_startup.py`` measures it.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import time
 from collections.abc import Sequence
 
 from mono_core.errors import InputError, SutureStrainError
+from mono_core.types import SUBPIXEL_METHODS
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
@@ -40,7 +46,8 @@ EPILOG = ("Units: lengths in mm (or px where named), time in s; strain is a frac
           "(0.002 = 0.2 %) and percent on screen. Pixels are (x, y), (0, 0) = centre of the top-left pixel; "
           "3D points are in the left camera frame (x right, y down, z forward). See docs/conventions.md.")
 
-# name -> (module, add_arguments, run, one-line help) of the delegated subcommands
+# name -> (module, add_arguments, run, one-line help) of the delegated subcommands; a module is imported only
+# when its subcommand is the one on the command line (its arguments and its run function come from it)
 _DELEGATED = {
     "calibrate": ("calib.cli", "add_arguments", "run",
                   "calibrate a stereo rig from chessboard captures (writes left/right.cameramodel)"),
@@ -68,11 +75,6 @@ def _marker_pair(text: str) -> tuple[int, int]:
     if i < 0 or j < 0 or i == j:
         raise argparse.ArgumentTypeError(f"expected two different marker indices >= 0, got {text!r}")
     return (min(i, j), max(i, j))
-
-
-def _subpixel_methods() -> tuple[str, ...]:
-    from mono_core.markers import SUBPIXEL_METHODS
-    return tuple(SUBPIXEL_METHODS)
 
 
 def _is_device_or_pipe(path: str) -> bool:
@@ -154,8 +156,8 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     trk.add_argument("--one-point", action="store_true",
                      help="mono: one end of the suture is fixed; the first chosen marker is taken as fixed at its "
                           "tare position (Martell et al. one-point tracking) instead of tracking both markers")
-    trk.add_argument("--subpixel", choices=_subpixel_methods(), metavar="METHOD",
-                     help="sub-pixel marker estimator: " + ", ".join(_subpixel_methods())
+    trk.add_argument("--subpixel", choices=SUBPIXEL_METHODS, metavar="METHOD",
+                     help="sub-pixel marker estimator: " + ", ".join(SUBPIXEL_METHODS)
                           + " (quadratic5 = the paper's eq. 3; default: the tracker's)")
     out = p.add_argument_group("more outputs")
     out.add_argument("--csv", metavar="FILE.csv", type=_suffix(".csv", streams=True),
@@ -187,14 +189,11 @@ def _add_render_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _delegated(name: str):
-    """(add_arguments, run) of a delegated subcommand, or a str saying why it is not available."""
+    """(add_arguments, run) of a delegated subcommand; its module's import errors propagate (a broken install
+    is a traceback naming the missing module, never a usage error)."""
     module, add, run, _ = _DELEGATED[name]
-    try:
-        mod = importlib.import_module(module)
-        return getattr(mod, add), getattr(mod, run)
-    except (ImportError, AttributeError) as exc:
-        log.debug("subcommand %s unavailable: %r", name, exc)
-        return f"the '{name}' subcommand is not available yet ({module}: {exc})"
+    mod = importlib.import_module(module)
+    return getattr(mod, add), getattr(mod, run)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -215,12 +214,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     for name, (_, _, _, help_) in _DELEGATED.items():
         sp = sub.add_parser(name, help=help_, description=help_, epilog=EPILOG)
         if name == command:
-            got = _delegated(name)
-            if isinstance(got, str):
-                sp.set_defaults(func=_unavailable(got), _unavailable=True)
-            else:
-                got[0](sp)
-                sp.set_defaults(func=got[1])
+            add_arguments, run = _delegated(name)
+            add_arguments(sp)
+            sp.set_defaults(func=run)
     r = sub.add_parser("render", help="write a synthetic scenario (video + truth.jsonl + rig/) to disk",
                        description="Render a synthetic scenario of service.synthetic: video(s), ground truth "
                                    "JSONL (strain as a fraction, markers in mm and px) and the true rig.",
@@ -228,13 +224,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _add_render_arguments(r)
     r.set_defaults(func=run_render)
     return p
-
-
-def _unavailable(message: str):
-    def run(args: argparse.Namespace) -> int:
-        print(f"{PROG}: {message}", file=sys.stderr)
-        return 2
-    return run
 
 
 # ---------------------------------------------------------------------------------------- commands
@@ -313,7 +302,10 @@ def run_measure(args: argparse.Namespace) -> int:
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
-        warm_up(stereo=src.stereo)  # the compiled kernels before the first frame (compiled on a first run)
+        if src.live:  # frames arrive in real time: the compiled kernels ready before the first (a first run compiles)
+            warm_up(stereo=src.stereo)
+        # a file waits for its reader: its first frame loads the kernels it needs (fewer than a warm-up's three
+        # image layouts, and no synthetic scene to render: ~1 s less before the first record)
         outs = Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                        title=f"suture strain: {name}", inputs=(args.left, args.right, args.sbs),
                        options={"out": "--out", "csv_path": "--csv", "plot": "--plot", "overlay": "--overlay"})
@@ -430,9 +422,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
     try:
-        args, unknown = parser.parse_known_args(argv)
-        if unknown and not getattr(args, "_unavailable", False):
-            parser.parse_args(argv)  # reports the unknown arguments (exit 2)
+        args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
     handler = _configure_logging(args.verbose, args.quiet)

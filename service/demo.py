@@ -36,12 +36,13 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from mono_core.errors import InputError
 from service.argtypes import positive_int as _positive_int
+
+if TYPE_CHECKING:  # numpy is imported by the functions that run: `demo --help` stays light
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +127,7 @@ def _worker_init() -> None:
 def _render_frames(key: tuple, frames: list[int], frames_dir: str) -> list[dict[str, Any]]:
     """Render frames as side-by-side BMPs; returns their truth records (worker process)."""
     import cv2
+    import numpy as np
 
     from service.synthetic import render_frame
 
@@ -145,6 +147,7 @@ def _render_board_view(key: tuple, T_left_board: np.ndarray, i: int, view: str,
                        boards_dir: str) -> tuple[str, np.ndarray | None]:
     """Render one chessboard view, write it (PNG), detect its corners (worker process)."""
     import cv2
+    import numpy as np
 
     from calib.detect import detect_corners
     from service.synthetic import render_chessboard
@@ -200,6 +203,8 @@ def summarise(samples: list[dict[str, Any]], truth: dict[int, dict[str, Any]], *
     truth : dict
         Frame index -> truth record (``strain`` fraction).
     """
+    import numpy as np
+
     errs, sig = [], []
     n_ok = n_lost = 0
     by_status: dict[str, int] = {}
@@ -287,6 +292,8 @@ def _calibrate(boards_dir: Path, detections: list[tuple[str, np.ndarray | None]]
 
 def run_demo(args: argparse.Namespace) -> int:
     """Run the demo; returns 0 when the chain ran end to end and every published sample was received."""
+    import numpy as np
+
     from service.synthetic import chessboard_poses
 
     t0 = time.monotonic()

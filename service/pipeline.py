@@ -38,8 +38,8 @@ from mono_core.errors import InputError
 from service.schema import StrainRecord
 from service.sources import Frame
 
-__all__ = ["MonoCamera", "Pipeline", "PipelineSummary", "check_pipeline_options", "pipeline_from_args",
-           "pipeline_from_options"]
+__all__ = ["CLI_NAMES", "MonoCamera", "OptionNames", "Pipeline", "PipelineSummary", "check_option_combination",
+           "check_pipeline_options", "pipeline_from_args", "pipeline_from_options"]
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +59,8 @@ class PipelineSummary:
     strain_min, strain_max : float or None
         Range of the ``ok`` strains (fraction).
     processing_fps : float
-        Frames processed per second of processing time (excludes decoding).
+        Frames processed per second of processing time: excludes decoding, and the first frame (which also loads
+        the compiled kernels: ~0.5 s, a machine's first run compiles them) unless it is the only one.
     reference : float or None
         The current reference length (mm in stereo, px in mono), once known.
     reference_unit : str
@@ -102,7 +103,8 @@ class MonoCamera:
 
     The undistorted image is an ideal pinhole with the model's principal point ``(cx, cy)`` and square pixels
     of focal ``focal_px = (fx + fy) / 2``: a fronto-parallel segment of length ``L`` mm at distance ``Z`` mm
-    is ``L * focal_px / Z`` px long in it, whatever its direction.
+    is ``L * focal_px / Z`` px long in it, whatever its direction. The undistortion is the stereo stage's
+    :class:`stereo.lens.Lens` (compiled for mrcal's OpenCV-family models, mrcal's ``unproject`` otherwise).
 
     Attributes
     ----------
@@ -114,9 +116,12 @@ class MonoCamera:
 
     model: Any
     source: str = ""
+    lens: Any = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         import mrcal
+
+        from stereo.lens import Lens
 
         lensmodel, intr = self.model.intrinsics()
         if not mrcal.lensmodel_metadata_and_config(lensmodel).get("has_core", False):
@@ -126,6 +131,7 @@ class MonoCamera:
         if not (fx > 0 and fy > 0 and all(math.isfinite(v) for v in (cx, cy))):
             raise InputError(f"camera model {self.source or ''}: invalid pinhole core fx={fx}, fy={fy}, "
                              f"cx={cx}, cy={cy}")
+        object.__setattr__(self, "lens", Lens.of(self.model))
 
     @classmethod
     def load(cls, dirpath: str | Path) -> "MonoCamera":
@@ -171,23 +177,27 @@ class MonoCamera:
             raise InputError(f"{source}: view size {int(width_px)}x{int(height_px)} px does not match the camera "
                              f"model ({self.imagersize[0]}x{self.imagersize[1]} px, {self.source})")
 
+    def _undistort(self, q_px: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Undistorted pixels ``(..., 2)`` of ``q_px (..., 2)`` and their Jacobian ``du/dq (..., 2, 2)``."""
+        q = np.asarray(q_px, dtype=np.float64)
+        xy, dq_dxy = self.lens.undistort(q.reshape(-1, 2))
+        u = xy * self.focal_px + np.asarray(self.model.intrinsics()[1][2:4], dtype=np.float64)
+        bad = ~np.all(np.isfinite(u), axis=-1)
+        u[bad] = np.nan
+        with np.errstate(invalid="ignore", divide="ignore"):
+            du_dq = self.focal_px * np.linalg.inv(np.where(bad[:, None, None], np.eye(2), dq_dxy))
+        du_dq[bad] = np.nan
+        return u.reshape(q.shape), du_dq.reshape(q.shape + (2,))
+
     def undistort_px(self, q_px: NDArray[np.float64]) -> NDArray[np.float64]:
         """Pixels ``(..., 2)`` of the camera -> the same rays in the undistorted pinhole, px (NaN if no ray)."""
-        import mrcal
-
-        lensmodel, intr = self.model.intrinsics()
-        q = np.ascontiguousarray(q_px, dtype=np.float64)
-        v = mrcal.unproject(q, lensmodel, intr)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = v[..., :2] / v[..., 2:3]
-        xy[~(v[..., 2] > 0)] = np.nan
-        return xy * self.focal_px + np.asarray(intr[2:4], dtype=np.float64)
+        return self._undistort(q_px)[0]
 
     def undistort_observation(self, obs: Any) -> Any:
         """A :class:`~mono_core.tracker.MonoObservation` with undistorted ``markers_px`` and ``sigma_px``.
 
-        ``sigma_px`` is scaled by the local magnification of the undistortion along the suture
-        (``direction_px``; the first-to-last marker direction when there is no line).
+        ``sigma_px`` is scaled by the local magnification of the undistortion along the suture, ``|du/dq d|``
+        with ``d`` the unit ``direction_px`` (the first-to-last marker direction when there is no line).
         """
         m = np.asarray(obs.markers_px, dtype=np.float64)
         if m.ndim != 2 or m.shape[0] == 0:
@@ -196,13 +206,12 @@ class MonoCamera:
         if d.shape != (2,) or not np.all(np.isfinite(d)):
             d = m[-1] - m[0]
         d = d / max(float(np.linalg.norm(d)), 1e-12)
-        u = self.undistort_px(np.concatenate([m, m - 0.5 * d, m + 0.5 * d]))
-        n = m.shape[0]
-        scale = np.linalg.norm(u[2 * n:] - u[n:2 * n], axis=1)
+        u, du_dq = self._undistort(m)
+        scale = np.linalg.norm(du_dq @ d, axis=1)
         sigma = np.asarray(obs.sigma_px, dtype=np.float64)
         if sigma.shape == scale.shape:
             sigma = sigma * scale
-        return dataclasses.replace(obs, markers_px=u[:n], sigma_px=sigma)
+        return dataclasses.replace(obs, markers_px=u, sigma_px=sigma)
 
 
 class Pipeline:
@@ -233,8 +242,10 @@ class Pipeline:
         Mono: one-point tracking (first chosen marker fixed at its tare position, as in Martell et al.).
     markers : (int, int), optional
         Marker indices I, J (0-based along the suture) to track between; default: automatic.
-    fps : float, optional
-        Nominal frame rate (frames/s), only for the summary of a file source.
+    auto_retare : bool
+        When a tracker re-assigns marker identities after a loss (a new ``epoch``), take a new tare reference
+        automatically; default ``False``: frames are ``lost`` ("tare again") until :meth:`tare`, since the
+        suture may be loaded by then (``docs/conventions.md``). A given ``reference_length_mm``/``_px`` is kept.
     plausible_strain : (float, float), optional
         Physically possible strain window (fractions; default :data:`mono_core.strain.PLAUSIBLE_STRAIN`,
         -5 % .. +30 %): outside it a frame is ``lost`` with a reason naming the reference and the measured length
@@ -243,13 +254,14 @@ class Pipeline:
     Raises
     ------
     InputError
-        Inconsistent options (e.g. a mm reference length in mono mode).
+        Inconsistent options (e.g. a mm reference length in mono mode without the camera model): the rules of
+        :func:`check_option_combination`, named as these parameters.
     """
 
     def __init__(self, *, rig: Any = None, camera: MonoCamera | None = None, tracker_config: Any = None,
                  tare_frames: int = 10, reference_length_mm: float | None = None,
                  reference_length_px: float | None = None, working_distance_mm: float | None = None,
-                 one_point: bool = False, markers: tuple[int, int] | None = None, fps: float | None = None,
+                 one_point: bool = False, markers: tuple[int, int] | None = None,
                  auto_retare: bool = False, plausible_strain: tuple[float, float] | None = None) -> None:
         from mono_core.strain import PLAUSIBLE_STRAIN, check_marker_pair, check_strain_window
 
@@ -267,29 +279,16 @@ class Pipeline:
             raise InputError(f"camera must be a MonoCamera, got {type(camera).__name__}")
         if self.mode == "stereo" and camera is not None:
             raise InputError("camera is for mono mode; in stereo the rig carries both camera models")
-        if self.mode == "stereo" and working_distance_mm is not None:
-            raise InputError("working_distance_mm is for mono mode; stereo measures the depth")
-        if reference_length_mm is not None and reference_length_px is not None:
-            raise InputError("give reference_length_mm or reference_length_px, not both")
+        check_option_combination(stereo=self.mode == "stereo", camera=camera is not None,
+                                 reference_length_mm=reference_length_mm, reference_length_px=reference_length_px,
+                                 working_distance_mm=working_distance_mm, one_point=one_point, names=_API_NAMES)
         if self.mode == "mono" and reference_length_mm is not None:
-            missing = [n for n, v in (("camera (the camera model, --rig DIR)", camera),
-                                      ("working_distance_mm (--working-distance-mm)", working_distance_mm))
-                       if v is None]
-            if missing:
-                raise InputError("a mono reference length in mm needs the image scale: missing "
-                                 + " and ".join(missing))
             reference_length_px = reference_length_mm * camera.focal_px / working_distance_mm
             log.info("mono reference %.4g mm at %.4g mm (fronto-parallel), f %.2f px: %.3f px",
                      reference_length_mm, working_distance_mm, camera.focal_px, reference_length_px)
-        elif working_distance_mm is not None:
-            raise InputError("working_distance_mm only serves to convert a mono reference_length_mm to px")
-        if self.mode == "stereo" and reference_length_px is not None:
-            raise InputError("reference_length_px is for mono mode; in stereo give reference_length_mm")
         if self.mode == "mono" and camera is None:
             log.warning("mono without a camera model: lens distortion is not corrected and reads as strain "
                         "(give the calibrated rig, --rig DIR)")
-        if self.mode == "stereo" and one_point:
-            raise InputError("one_point is a mono tracking mode; stereo measures between tracked markers")
         from mono_core.tracker import SutureTracker, TrackerConfig
 
         if tracker_config is None:
@@ -307,7 +306,6 @@ class Pipeline:
         self.one_point = bool(one_point)
         self.markers = markers
         self.plausible_strain = plausible_strain
-        self.fps = fps
         self._left = SutureTracker(tracker_config)
         self._right = None
         if self.mode == "stereo":
@@ -344,7 +342,8 @@ class Pipeline:
         self._counts: Counter[str] = Counter()
         self._strain_min: float | None = None
         self._strain_max: float | None = None
-        self._busy_s = 0.0
+        self._busy_s = 0.0  # processing time of every frame after the first
+        self._first_s: float | None = None
         self._reference: float | None = reference_length_mm if self.mode == "stereo" else reference_length_px
         self._mono_reference_mm = reference_length_mm if self.mode == "mono" else None
 
@@ -377,7 +376,11 @@ class Pipeline:
         try:
             rec = self._process(frame)
         finally:
-            self._busy_s += time.perf_counter() - t0
+            dt = time.perf_counter() - t0
+            if self._first_s is None:
+                self._first_s = dt
+            else:
+                self._busy_s += dt
         self._counts[rec.status] += 1
         if rec.strain is not None:
             self._strain_min = rec.strain if self._strain_min is None else min(self._strain_min, rec.strain)
@@ -446,9 +449,10 @@ class Pipeline:
     def summary(self) -> PipelineSummary:
         """Counts per status, the strain range and the processing rate so far."""
         n = sum(self._counts.values())
+        timed, busy_s = (n - 1, self._busy_s) if n > 1 else (n, self._first_s or 0.0)
         return PipelineSummary(mode=self.mode, frames=n, counts=dict(self._counts), strain_min=self._strain_min,
                                strain_max=self._strain_max,
-                               processing_fps=n / self._busy_s if self._busy_s > 0 else 0.0,
+                               processing_fps=timed / busy_s if busy_s > 0 else 0.0,
                                reference=self._reference,
                                reference_unit=("mm" if self.mode == "stereo" else
                                                "px" if self.camera is None else "px (undistorted)"))
@@ -477,33 +481,68 @@ class _MonoStrain:
         return res.status, res.reason or "", _f(res.strain), _f(res.strain_sigma)
 
 
+@dataclass(frozen=True)
+class OptionNames:
+    """How the messages of :func:`check_option_combination` name each option (parameters or command line)."""
+
+    reference_length_mm: str
+    reference_length_px: str
+    working_distance_mm: str
+    one_point: str
+    camera: str
+
+
+_API_NAMES = OptionNames("reference_length_mm", "reference_length_px", "working_distance_mm", "one_point",
+                         "camera")
+#: The command line's names (``measure``, ``serve``).
+CLI_NAMES = OptionNames("--reference-length-mm", "--reference-length-px", "--working-distance-mm",
+                        "--one-point", "--rig DIR")
+
+
+def check_option_combination(*, stereo: bool, camera: bool, reference_length_mm: float | None,
+                             reference_length_px: float | None, working_distance_mm: float | None,
+                             one_point: bool, names: OptionNames = CLI_NAMES) -> None:
+    """The one home of the rules on which measurement options go together; ``InputError`` naming them by ``names``.
+
+    Mono (``stereo`` false) with a reference length in mm needs the image scale of a fronto-parallel suture:
+    the camera model (``camera``: given) and the working distance; a working distance serves nothing else;
+    ``reference_length_px`` and one-point tracking are mono only; both reference lengths together are refused.
+    Pure: no file is read.
+    """
+    if reference_length_mm is not None and reference_length_px is not None:
+        raise InputError(f"give {names.reference_length_mm} or {names.reference_length_px}, not both")
+    if stereo:
+        if reference_length_px is not None:
+            raise InputError(f"{names.reference_length_px} is for mono; in stereo give {names.reference_length_mm}")
+        if working_distance_mm is not None:
+            raise InputError(f"{names.working_distance_mm} is for mono; stereo measures the depth")
+        if one_point:
+            raise InputError(f"{names.one_point} is a mono tracking mode; stereo measures between tracked markers")
+    elif reference_length_mm is not None:
+        missing = [o for o, given in ((f"{names.camera} (the camera model: focal length, distortion)", camera),
+                                      (f"{names.working_distance_mm} Z (camera to suture)",
+                                       working_distance_mm is not None)) if not given]
+        if missing:
+            raise InputError(f"mono {names.reference_length_mm} needs the image scale of the suture, assumed "
+                             "fronto-parallel at a known distance: missing " + " and ".join(missing))
+    elif working_distance_mm is not None:
+        raise InputError(f"{names.working_distance_mm} is only used with {names.reference_length_mm} (mono)")
+
+
 def check_pipeline_options(*, stereo: bool, rig_dir: str | Path | None = None,
                            reference_length_mm: float | None = None, reference_length_px: float | None = None,
                            working_distance_mm: float | None = None, one_point: bool = False) -> None:
     """Raise ``InputError`` (naming the command-line options) when the options do not go together.
 
-    Pure: no file is read. :func:`pipeline_from_options` calls it; a command may call it before opening
-    its source.
+    Stereo needs ``--rig DIR``; the rest is :func:`check_option_combination` with :data:`CLI_NAMES` (in mono
+    ``--rig DIR`` gives the camera model). Pure: no file is read. :func:`pipeline_from_options` calls it; a
+    command may call it before opening its source.
     """
     if stereo and rig_dir is None:
         raise InputError("stereo measurement (--right or --sbs) needs a calibrated rig: --rig DIR")
-    if reference_length_mm is not None and reference_length_px is not None:
-        raise InputError("give --reference-length-mm or --reference-length-px, not both")
-    if stereo:
-        if reference_length_px is not None:
-            raise InputError("--reference-length-px is for mono; in stereo give --reference-length-mm")
-        if working_distance_mm is not None:
-            raise InputError("--working-distance-mm is for mono; stereo measures the depth")
-        if one_point:
-            raise InputError("--one-point is a mono tracking mode; stereo measures between tracked markers")
-    elif reference_length_mm is not None:
-        missing = [o for o, v in (("--rig DIR (the camera model: focal length, distortion)", rig_dir),
-                                  ("--working-distance-mm Z (camera to suture)", working_distance_mm)) if v is None]
-        if missing:
-            raise InputError("mono --reference-length-mm needs the image scale of the suture, assumed "
-                             "fronto-parallel at a known distance: missing " + " and ".join(missing))
-    elif working_distance_mm is not None:
-        raise InputError("--working-distance-mm is only used with --reference-length-mm (mono)")
+    check_option_combination(stereo=stereo, camera=rig_dir is not None, reference_length_mm=reference_length_mm,
+                             reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
+                             one_point=one_point, names=CLI_NAMES)
 
 
 def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_name: str,
@@ -511,7 +550,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
                           reference_length_mm: float | None = None, reference_length_px: float | None = None,
                           working_distance_mm: float | None = None, one_point: bool = False,
                           markers: tuple[int, int] | None = None, subpixel: str | None = None,
-                          fps: float | None = None, rig: Any = None, auto_retare: bool = False,
+                          rig: Any = None, auto_retare: bool = False,
                           plausible_strain: tuple[float, float] | None = None) -> Pipeline:
     """The :class:`Pipeline` of the command-line options shared by ``measure`` and ``serve``.
 
@@ -530,7 +569,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
         For messages (``Source.describe()``).
     rig_dir : str or Path, optional
         ``--rig DIR``: required in stereo; in mono the left camera's model (undistortion).
-    tare_frames, reference_length_mm, reference_length_px, working_distance_mm, one_point, markers, fps
+    tare_frames, reference_length_mm, reference_length_px, working_distance_mm, one_point, markers, auto_retare
     plausible_strain
         As :class:`Pipeline` (``None``: its default).
     subpixel : str, optional
@@ -567,7 +606,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     kwargs: dict[str, Any] = {} if tare_frames is None else {"tare_frames": tare_frames}
     return Pipeline(rig=rig, camera=camera, tracker_config=config, reference_length_mm=reference_length_mm,
                     reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
-                    one_point=one_point, markers=markers, fps=fps, auto_retare=auto_retare,
+                    one_point=one_point, markers=markers, auto_retare=auto_retare,
                     plausible_strain=plausible_strain, **kwargs)
 
 
@@ -576,8 +615,7 @@ def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
 
     Reads ``args.rig``, ``tare_frames``, ``reference_length_mm``, ``reference_length_px``,
     ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``, ``auto_retare``, ``plausible_strain``;
-    and ``source.stereo``,
-    ``source.frame_size``, ``source.describe()``, ``source.fps``. ``rig``: an already loaded stereo rig
+    and ``source.stereo``, ``source.frame_size``, ``source.describe()``. ``rig``: an already loaded stereo rig
     of ``args.rig`` (see :func:`pipeline_from_options`).
     """
     def opt(name: str, default: Any = None) -> Any:
@@ -588,5 +626,5 @@ def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
         rig_dir=opt("rig"), tare_frames=opt("tare_frames"), reference_length_mm=opt("reference_length_mm"),
         reference_length_px=opt("reference_length_px"), working_distance_mm=opt("working_distance_mm"),
         one_point=bool(opt("one_point", False)), markers=opt("markers"), subpixel=opt("subpixel"),
-        fps=source.fps, rig=rig, auto_retare=bool(opt("auto_retare", False)),
+        rig=rig, auto_retare=bool(opt("auto_retare", False)),
         plausible_strain=opt("plausible_strain"))

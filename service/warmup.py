@@ -5,8 +5,10 @@ argument type and cached in ``__pycache__``. Without a warm-up that first call h
 a service measures: 20-30 s on a fresh machine (the compilation), ~0.5 s with the cache (loading), during
 which frames queue up and their capture -> publish latency is that long. :func:`warm_up` runs the trackers
 and the stereo estimator on a few frames of a tiny rendered scene, in every image layout a source delivers
-(colour, grey, and the strided halves of a side-by-side frame), so that every signature the real frames
-need is ready; ``measure`` and ``serve`` call it before their first frame (``serve`` once its Zenoh session is open).
+(colour, grey, and the strided halves of a side-by-side frame), and the lens undistortion of a mono camera
+model, so that every signature the real frames need is ready. ``serve`` calls it before its first frame (once its
+Zenoh session is open), ``measure`` for a live source (a camera, or ``--realtime``); a file that ``measure`` reads
+at its own pace loads what its first frame needs on that frame (fewer signatures, no scene to render).
 """
 
 from __future__ import annotations
@@ -46,12 +48,19 @@ def warm_up(*, stereo: bool = True) -> float:
     w = frames[0].left.shape[1]
     layouts["side-by-side"] = [(img[:, :w], img[:, w:]) for img in sbs]
     est_rig = None
-    if stereo:
-        from stereo.rig import Rig
+    with tempfile.TemporaryDirectory(prefix="suture_strain_warmup_") as d:
+        sc.rig.write_cameramodels(d)
+        if stereo:
+            from stereo.rig import Rig
 
-        with tempfile.TemporaryDirectory(prefix="suture_strain_warmup_") as d:
-            sc.rig.write_cameramodels(d)
             est_rig = Rig.load(Path(d))
+        else:  # mono with a camera model undistorts the markers (service.pipeline.MonoCamera)
+            import mrcal
+
+            from service.pipeline import MonoCamera
+
+            MonoCamera(model=mrcal.cameramodel(str(Path(d) / "left.cameramodel"))).undistort_px(
+                np.array([[100.0, 100.0], [200.0, 150.0]]))
     for name, pairs in layouts.items():
         tl, tr = SutureTracker(), SutureTracker()
         est = None

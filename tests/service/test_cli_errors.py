@@ -93,7 +93,6 @@ def test_source_and_option_errors_exit_2_naming_the_problem(capsys, tmp_path):
 
 
 def test_unwritable_output_is_named(capsys, tmp_path):
-    pytest.importorskip("mono_core.tracker")
     code, _, err = _run(capsys, "measure", "--left", _pngs(tmp_path / "a", 2), "--out",
                         str(tmp_path / "no" / "such" / "dir" / "o.jsonl"), "--plot", str(tmp_path / "x" / "p.png"))
     assert code == 2 and "p.png" in err
@@ -106,12 +105,14 @@ def test_delegated_subcommands_have_their_own_help(capsys, cmd, option):
     assert code == 0 and option in out
 
 
-def test_delegated_subcommand_not_available(capsys, monkeypatch):
+def test_a_broken_subcommand_module_surfaces_its_import_error(capsys, monkeypatch):
+    """An import error is a bug or a broken install: it propagates (a traceback naming the module), it never
+    becomes a usage error (exit 2) that hides the cause."""
     from service import cli
     monkeypatch.setitem(cli._DELEGATED, "demo", ("service.no_such_module", "add", "run", "demo"))
-    code, _, err = _run(capsys, "demo", "--whatever")
-    assert code == 2 and "not available yet" in err and "service.no_such_module" in err
-    # measure does not depend on it
+    with pytest.raises(ModuleNotFoundError, match="service.no_such_module"):
+        main(["demo", "--whatever"])
+    # the other subcommands do not depend on it
     code, _, err = _run(capsys, "measure", "--left", "nope.avi", "--out", "o.jsonl")
     assert code == 2 and "nope.avi" in err
 

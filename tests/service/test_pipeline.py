@@ -79,7 +79,7 @@ def test_stereo_tare_reference_and_statuses(still_stereo):
     (dict(tare_frames=2.5), "tare_frames"),
     (dict(reference_length_mm=40.0), r"missing camera .* and working_distance_mm"),
     (dict(reference_length_mm=40.0, working_distance_mm=60.0), r"missing camera \(the camera model"),
-    (dict(working_distance_mm=60.0), "working_distance_mm only serves"),
+    (dict(working_distance_mm=60.0), "working_distance_mm is only used with reference_length_mm"),
     (dict(working_distance_mm=-1.0), "working_distance_mm must be a positive length"),
     (dict(reference_length_mm=40.0, reference_length_px=700.0), "not both"),
     (dict(camera="left.cameramodel"), "camera must be a MonoCamera"),

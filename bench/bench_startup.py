@@ -1,0 +1,138 @@
+"""Start-up of the ``suture-strain`` command: ``--help`` and ``measure`` up to its first record.
+
+Each command runs in a fresh process (``runs`` times, interleaved, so a change of the machine's load hits every
+line alike); the figures are the median and the minimum of the wall-clock time from the spawn. Baselines measured
+in the same run, on the same interpreter: ``python -c pass`` (the interpreter alone), ``import numpy`` and the
+heavy stack ``measure`` needs (``numpy, cv2, mrcal, numba, scipy.special``). The machine is shared: compare a
+command with the baselines of the same run, not with another run's figures.
+
+``measure``: the time from the spawn to the first JSONL record on ``--out /dev/stdout`` (a tare record of frame 0:
+imports, source and rig opened, the compiled kernels loaded from numba's cache, the first frame measured and
+written), for mono (``--left``) and stereo (``--sbs --rig``) on a 4-frame rendered ``paper`` scene (1280x1024 per
+view, FFV1). One untimed run of each first fills the kernel cache (a machine's first run compiles: 20-60 s).
+
+Goals (issue 15): ``--help`` <= 0.3 s; ``measure`` first record <= 1 s with the kernels cached.
+
+Usage: ``./dev run python bench/bench_startup.py [--runs N]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+GOAL_HELP_S = 0.3
+GOAL_MEASURE_S = 1.0
+
+
+def _exe() -> list[str]:
+    """The console script next to this interpreter (as a user runs it), else ``python -m service.cli``."""
+    script = Path(sys.executable).with_name("suture-strain")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "service.cli"]
+
+
+def time_to_exit(cmd: list[str]) -> float:
+    """Wall-clock seconds from the spawn to the exit of ``cmd`` (which must succeed)."""
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def time_to_first_line(cmd: list[str]) -> float:
+    """Wall-clock seconds from the spawn to the first line ``cmd`` writes on stdout (then it runs to its end)."""
+    t0 = time.perf_counter()
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL) as p:
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        dt = time.perf_counter() - t0
+        p.stdout.read()
+        rc = p.wait()
+    if not line or rc != 0:
+        raise RuntimeError(f"{' '.join(cmd)}: no record (exit {rc})")
+    return dt
+
+
+def _bytecode_state() -> str:
+    """Whether imports read compiled bytecode (``./dev`` compiles it when PYTHONDONTWRITEBYTECODE is set)."""
+    spec = importlib.util.find_spec("numpy")
+    cached = spec is not None and spec.origin is not None and Path(importlib.util.cache_from_source(spec.origin)).exists()
+    writes = "off" if sys.dont_write_bytecode else "on"
+    return f"bytecode: numpy's {'cached' if cached else 'NOT cached'}, writing {writes}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=7, help="runs of each command (default 7)")
+    ap.add_argument("--keep", metavar="DIR", help="render the scene into DIR (kept; reused when present)")
+    args = ap.parse_args()
+
+    exe = _exe()
+    py = sys.executable
+    tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_startup_"))
+    try:
+        if not (tmp / "sbs.avi").exists():
+            print(f"rendering 4 frames of 'paper' into {tmp} ...", file=sys.stderr, flush=True)
+            subprocess.run(exe + ["-q", "render", "--preset", "paper", "--frames", "4", "--out", str(tmp)],
+                           check=True)
+        left = tmp / "left.avi"
+        if not left.exists():  # the left view alone, for mono
+            subprocess.run(exe + ["-q", "render", "--preset", "paper", "--frames", "4", "--layout", "pair",
+                                  "--mono", "--out", str(tmp / "mono")], check=True)
+            shutil.move(tmp / "mono" / "left.avi", left)
+        out = ["--out", "/dev/stdout", "--max-frames", "2"]
+        measure_mono = exe + ["-q", "measure", "--left", str(left), "--rig", str(tmp / "rig")] + out
+        measure_stereo = exe + ["-q", "measure", "--sbs", str(tmp / "sbs.avi"), "--rig", str(tmp / "rig")] + out
+        cases: list[tuple[str, list[str], str, float | None]] = [
+            ("python -c pass", [py, "-c", "pass"], "exit", None),
+            ("python -c 'import numpy'", [py, "-c", "import numpy"], "exit", None),
+            ("python -c 'import numpy, cv2, mrcal, numba, scipy.special'",
+             [py, "-c", "import numpy, cv2, mrcal, numba, scipy.special"], "exit", None),
+            ("suture-strain --help", exe + ["--help"], "exit", GOAL_HELP_S),
+            ("suture-strain measure --help", exe + ["measure", "--help"], "exit", GOAL_HELP_S),
+            ("suture-strain render --help", exe + ["render", "--help"], "exit", GOAL_HELP_S),
+            ("suture-strain demo --help", exe + ["demo", "--help"], "exit", GOAL_HELP_S),
+            ("suture-strain calibrate --help", exe + ["calibrate", "--help"], "exit", None),
+            ("suture-strain serve --help", exe + ["serve", "--help"], "exit", None),
+            ("measure mono: first record", measure_mono, "line", GOAL_MEASURE_S),
+            ("measure stereo: first record", measure_stereo, "line", GOAL_MEASURE_S),
+        ]
+        print("filling the kernel cache (untimed runs) ...", file=sys.stderr, flush=True)
+        time_to_first_line(measure_mono)
+        time_to_first_line(measure_stereo)
+        times: dict[str, list[float]] = {name: [] for name, *_ in cases}
+        for _ in range(args.runs):
+            for name, cmd, kind, _goal in cases:
+                times[name].append(time_to_exit(cmd) if kind == "exit" else time_to_first_line(cmd))
+    finally:
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    load = os.getloadavg()
+    print(f"start-up, {args.runs} runs each, {os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} "
+          f"{load[2]:.1f}; {_bytecode_state()}")
+    base = statistics.median(times["python -c pass"])
+    print(f"{'command':<62} {'median s':>9} {'min s':>7} {'- pass s':>9} {'goal s':>7}")
+    failed = []
+    for name, _cmd, _kind, goal in cases:
+        med, lo = statistics.median(times[name]), min(times[name])
+        verdict = ""
+        if goal is not None:
+            verdict = f"{goal:>7.2f} " + ("ok" if med <= goal else "MISSED")
+            if med > goal:
+                failed.append(name)
+        print(f"{name:<62} {med:>9.3f} {lo:>7.3f} {med - base:>9.3f} {verdict}")
+    if failed:
+        print("goal missed (median) by: " + ", ".join(failed))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
