@@ -63,7 +63,8 @@ def time_to_first_line(cmd: list[str]) -> float:
 def _bytecode_state() -> str:
     """Whether imports read compiled bytecode (``./dev`` compiles it when PYTHONDONTWRITEBYTECODE is set)."""
     spec = importlib.util.find_spec("numpy")
-    cached = spec is not None and spec.origin is not None and Path(importlib.util.cache_from_source(spec.origin)).exists()
+    cached = spec is not None and spec.origin is not None \
+        and Path(importlib.util.cache_from_source(spec.origin)).exists()
     writes = "off" if sys.dont_write_bytecode else "on"
     return f"bytecode: numpy's {'cached' if cached else 'NOT cached'}, writing {writes}"
 

@@ -18,7 +18,7 @@ from scipy.special import erf
 
 from . import _kernels
 from .errors import InputError
-from .types import SUBPIXEL_METHODS  # the names live in the light module the command line reads
+from .types import SUBPIXEL_METHODS  # noqa: F401 - re-exported: the names live in the light mono_core.types
 
 log = logging.getLogger(__name__)
 

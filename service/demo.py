@@ -253,7 +253,8 @@ def format_summary(s: DemoSummary) -> str:
         f"(percent points of strain), {100 * s.within_2sigma:.0f} % of ok frames within 2 sigma",
         f"[demo] calibration: RMS {s.calibration_rms_px:.3f} px per point" if s.calibration_rms_px is not None
         else "[demo] calibration: RMS unknown",
-        f"[demo] latency: capture -> receive p50 {s.latency_capture_p50_ms:.1f} / p99 {s.latency_capture_p99_ms:.1f} ms "
+        f"[demo] latency: capture -> receive p50 {s.latency_capture_p50_ms:.1f} / p99 "
+        f"{s.latency_capture_p99_ms:.1f} ms "
         f"(includes processing); publish -> receive p50 {s.latency_publish_p50_ms:.2f} / "
         f"p99 {s.latency_publish_p99_ms:.2f} ms",
         f"[demo] time: {stages}; total {s.total_s:.1f} s; serve exit {s.serve_exit}",

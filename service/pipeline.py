@@ -134,7 +134,7 @@ class MonoCamera:
         object.__setattr__(self, "lens", Lens.of(self.model))
 
     @classmethod
-    def load(cls, dirpath: str | Path) -> "MonoCamera":
+    def load(cls, dirpath: str | Path) -> MonoCamera:
         """``DIR/left.cameramodel`` of a rig directory (``right.cameramodel``, if any, is not read).
 
         Raises

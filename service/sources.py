@@ -124,7 +124,10 @@ def put_until_stopped(q: queue.Queue, item, stop: threading.Event, *, timeout_s:
 
 # ---------------------------------------------------------------------------------------- streams
 class _Stream:
-    """One decoded stream; ``read()`` -> ("frame", img, t_capture_ns) | ("error", msg, ns) | ("end", reason|None, ns)."""
+    """One decoded stream.
+
+    ``read()`` -> ``("frame", img, t_capture_ns)`` | ``("error", msg, ns)`` | ``("end", reason or None, ns)``.
+    """
 
     kind = ""
     name = ""

@@ -8,7 +8,6 @@ import pytest
 from service.cli import main
 from service.schema import StrainRecord
 
-
 STEREO_FRAMES = 30
 TARE = 5
 

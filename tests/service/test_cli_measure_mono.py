@@ -13,7 +13,6 @@ import pytest
 from service.cli import main
 from service.schema import StrainRecord
 
-
 TARE = 5           # the preset holds zero strain for its first 1 s = 5 frames
 DEPTH_MM = 60.0    # the preset's working distance (default depth_mm)
 SPAN_MM = 40.0     # 4 intervals x 10 mm between the outermost markers

@@ -8,7 +8,6 @@ from service.pipeline import Pipeline
 from service.sources import Frame
 from service.synthetic import SyntheticRig, preset, render_frame
 
-
 SMALL = SyntheticRig.endoscope(width_px=640, height_px=512, f_px=550.0)
 
 
@@ -45,8 +44,9 @@ def test_mono_tare_and_retare():
 
 
 def test_stereo_tare_reference_and_statuses(still_stereo):
-    from stereo.rig import Rig
     import tempfile
+
+    from stereo.rig import Rig
     with tempfile.TemporaryDirectory() as d:
         SMALL.write_cameramodels(d)
         rig = Rig.load(d)
