@@ -51,7 +51,6 @@ def test_line_covariance_matches_monte_carlo(rig, h):
     P = h.suture_points(angle_deg=45.0, depth_mm=60.0, azimuth_deg=35.0)
     xyl0, xyr0 = [v[:, :2] / v[:, 2:] for v in (P, P @ R.T + t)]
     sa, sp = 0.02, 0.03  # px along / across
-    ql, qr = rig.left, rig.right
     f = 1100.0
     d_l = (xyl0[-1] - xyl0[0]) / np.linalg.norm(xyl0[-1] - xyl0[0])
     d_r = (xyr0[-1] - xyr0[0]) / np.linalg.norm(xyr0[-1] - xyr0[0])
@@ -76,7 +75,9 @@ def test_line_covariance_matches_monte_carlo(rig, h):
     # the variance of a 400-sample variance estimate: +-2 * sqrt(2/400) ~ +-14 %
     assert 0.8 < ratio < 1.25, ratio
     assert abs(np.mean(chord) - (s_true[-1] - s_true[0])) < 4 * math.sqrt(var_pred / 400)
-    assert ql is not None and qr is not None
+    # every marker's abscissa relative to the first, not only the chord: the same +-14 % band
+    var_rel = np.diag(pred)[1:] + pred[0, 0] - 2 * pred[0, 1:]
+    assert np.all(np.abs(np.var(est[:, 1:], axis=0) / var_rel - 1.0) < 0.2), np.var(est[:, 1:], axis=0) / var_rel
 
 
 def test_points_covariance_matches_monte_carlo(rig, h):
