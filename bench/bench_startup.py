@@ -13,7 +13,10 @@ view, FFV1). One untimed run of each first fills the kernel cache (a machine's f
 
 Goals (issue 15): ``--help`` <= 0.3 s; ``measure`` first record <= 1 s with the kernels cached.
 
-Usage: ``./dev run python bench/bench_startup.py [--runs N]``
+``--compare EXE``: the same commands of another installation (e.g. ``/tmp/old/.venv/bin/suture-strain`` of a
+clone at an older commit, set up with ``./dev setup``), timed in the same runs, interleaved: before / after.
+
+Usage: ``./dev run python bench/bench_startup.py [--runs N] [--compare EXE]``
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7, help="runs of each command (default 7)")
     ap.add_argument("--keep", metavar="DIR", help="render the scene into DIR (kept; reused when present)")
+    ap.add_argument("--compare", metavar="EXE", help="another installation's suture-strain, timed alongside")
     args = ap.parse_args()
 
     exe = _exe()
@@ -88,26 +92,30 @@ def main() -> int:
             subprocess.run(exe + ["-q", "render", "--preset", "paper", "--frames", "4", "--layout", "pair",
                                   "--mono", "--out", str(tmp / "mono")], check=True)
             shutil.move(tmp / "mono" / "left.avi", left)
-        out = ["--out", "/dev/stdout", "--max-frames", "2"]
-        measure_mono = exe + ["-q", "measure", "--left", str(left), "--rig", str(tmp / "rig")] + out
-        measure_stereo = exe + ["-q", "measure", "--sbs", str(tmp / "sbs.avi"), "--rig", str(tmp / "rig")] + out
         cases: list[tuple[str, list[str], str, float | None]] = [
             ("python -c pass", [py, "-c", "pass"], "exit", None),
             ("python -c 'import numpy'", [py, "-c", "import numpy"], "exit", None),
             ("python -c 'import numpy, cv2, mrcal, numba, scipy.special'",
              [py, "-c", "import numpy, cv2, mrcal, numba, scipy.special"], "exit", None),
-            ("suture-strain --help", exe + ["--help"], "exit", GOAL_HELP_S),
-            ("suture-strain measure --help", exe + ["measure", "--help"], "exit", GOAL_HELP_S),
-            ("suture-strain render --help", exe + ["render", "--help"], "exit", GOAL_HELP_S),
-            ("suture-strain demo --help", exe + ["demo", "--help"], "exit", GOAL_HELP_S),
-            ("suture-strain calibrate --help", exe + ["calibrate", "--help"], "exit", None),
-            ("suture-strain serve --help", exe + ["serve", "--help"], "exit", None),
-            ("measure mono: first record", measure_mono, "line", GOAL_MEASURE_S),
-            ("measure stereo: first record", measure_stereo, "line", GOAL_MEASURE_S),
         ]
-        print("filling the kernel cache (untimed runs) ...", file=sys.stderr, flush=True)
-        time_to_first_line(measure_mono)
-        time_to_first_line(measure_stereo)
+        installs = [("", exe)] + ([(" [compare]", [args.compare])] if args.compare else [])
+        out = ["--out", "/dev/stdout", "--max-frames", "2"]
+        for tag, x in installs:
+            measure_mono = x + ["-q", "measure", "--left", str(left), "--rig", str(tmp / "rig")] + out
+            measure_stereo = x + ["-q", "measure", "--sbs", str(tmp / "sbs.avi"), "--rig", str(tmp / "rig")] + out
+            cases += [
+                ("suture-strain --help" + tag, x + ["--help"], "exit", GOAL_HELP_S),
+                ("suture-strain measure --help" + tag, x + ["measure", "--help"], "exit", GOAL_HELP_S),
+                ("suture-strain render --help" + tag, x + ["render", "--help"], "exit", GOAL_HELP_S),
+                ("suture-strain demo --help" + tag, x + ["demo", "--help"], "exit", GOAL_HELP_S),
+                ("suture-strain calibrate --help" + tag, x + ["calibrate", "--help"], "exit", None),
+                ("suture-strain serve --help" + tag, x + ["serve", "--help"], "exit", None),
+                ("measure mono: first record" + tag, measure_mono, "line", GOAL_MEASURE_S),
+                ("measure stereo: first record" + tag, measure_stereo, "line", GOAL_MEASURE_S),
+            ]
+            print(f"filling the kernel cache of {x[0]} (untimed runs) ...", file=sys.stderr, flush=True)
+            time_to_first_line(measure_mono)
+            time_to_first_line(measure_stereo)
         times: dict[str, list[float]] = {name: [] for name, *_ in cases}
         for _ in range(args.runs):
             for name, cmd, kind, _goal in cases:

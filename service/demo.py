@@ -33,7 +33,6 @@ import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,7 +40,9 @@ from typing import TYPE_CHECKING, Any
 from mono_core.errors import InputError
 from service.argtypes import positive_int as _positive_int
 
-if TYPE_CHECKING:  # numpy is imported by the functions that run: `demo --help` stays light
+if TYPE_CHECKING:  # numpy and the process pool are imported by the functions that run: `demo --help` stays light
+    from concurrent.futures import Future
+
     import numpy as np
 
 log = logging.getLogger(__name__)
@@ -316,6 +317,7 @@ def run_demo(args: argparse.Namespace) -> int:
     poses = chessboard_poses(sc.rig, args.boards, board=BOARD, square_mm=SQUARE_MM, distance_mm=BOARD_DISTANCE_MM,
                              rng=np.random.default_rng(args.seed))
     import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
     try:
