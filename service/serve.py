@@ -350,7 +350,8 @@ def serve_frames(
                 continue
             if item is _END:
                 end = "source_ended"
-                end_reason = source_end_reason() if source_end_reason else None
+                if end_reason is None and source_end_reason is not None:  # a source failure's reason stays
+                    end_reason = source_end_reason()
                 break
             if isinstance(item, tuple) and item and item[0] == "__source_failed__":
                 end_reason = item[1]

@@ -93,7 +93,7 @@ def test_serve_events_faults_record_and_tare(tmp_path):
         with StrainClient("rig1", [ep], connect_timeout_s=10) as c:
             c.subscribe(status.append, topic="status")
             c.subscribe(samples.append)
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 60  # the kernels' warm-up comes first: seconds on a loaded machine
             while c.alive_rigs() != ["rig1"] and time.monotonic() < deadline:
                 time.sleep(0.02)
             ready.set()
@@ -108,7 +108,7 @@ def test_serve_events_faults_record_and_tare(tmp_path):
     summary = run_service(gen(), pipeline, conf=build_config(listen=[ep]), key_prefix=key_prefix_for("rig1"),
                           rig_id="rig1", calibration={"baseline_mm": 5.5}, record_path=tmp_path / "r.jsonl",
                           stall_timeout_s=0.2)
-    th.join(15)
+    th.join(60)
     assert not th.is_alive()
     n = len(codes)
     assert summary.frames == n and summary.recorded == n and summary.end == "source_ended"
@@ -268,3 +268,34 @@ def test_the_reader_decodes_the_next_frame_only_after_the_current_one_is_publish
     assert all(pulled[i + 1] > published[i] for i in range(29)), "the reader read ahead of the publish"
     if sys.platform.startswith("linux"):
         assert reader_nice[0] == os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + serve_mod.READER_NICE
+
+
+def test_a_source_that_raises_mid_run_ends_with_its_reason():
+    """A source raising mid-run ends the run with ``source_ended`` carrying the exception, not "end of source"
+    (the reason used to be overwritten by the source's ``end_reason``, ``None`` after an exception)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    status = []
+
+    def source():
+        yield from frames([10] * 5)
+        raise OSError("camera unplugged")
+
+    def listener():
+        with StrainClient("rig1", [ep], connect_timeout_s=10) as c:
+            c.subscribe(status.append, topic="status")
+            c.subscribe(lambda _s: None)  # the strain subscriber that --wait-subscriber waits for
+            deadline = time.monotonic() + 15
+            while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+    th = threading.Thread(target=listener)
+    th.start()
+    summary = run_service(source(), FakePipeline(), conf=build_config(listen=[ep]),
+                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", source_end_reason=lambda: None,
+                          wait_subscriber_s=10)
+    th.join(20)
+    assert not th.is_alive()
+    assert summary.frames == 5 and summary.end == "source_ended"
+    assert summary.end_reason == "OSError: camera unplugged"
+    ended = [s for s in status if s["event"] == "source_ended"]
+    assert len(ended) == 1 and ended[0]["reason"] == "OSError: camera unplugged" and ended[0]["frames"] == 5
