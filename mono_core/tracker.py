@@ -19,13 +19,28 @@ from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
 from .line import LineFit, hough_candidates, refine_line, image_extent
+from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
-from .profile import Centreline, kernel_line_args, line_profile
+from .noise import ExcessNoise
+from .profile import Centreline, kernel_line_args, line_profile, sample_bilinear
 
 log = logging.getLogger(__name__)
 
 _TRACK_MIN_INLIERS = 0.6  # fewest cross-sections (fraction) whose centre agrees with the tracking refit
+_SATURATED = 252  # grey level from which a pixel is taken as clipped (glare)
+
+
+def _uniform_frame(img: NDArray[np.uint8]) -> str:
+    """Why a frame cannot hold a suture (black, saturated, uniform), from a sparse grid of its pixels; "" when
+    it can."""
+    h, w = img.shape[:2]
+    sub = img[:: max(1, h // 48), :: max(1, w // 48)]
+    lo, hi = int(sub.min()), int(sub.max())
+    if hi - lo > 4:
+        return ""
+    what = "black" if hi <= 8 else "saturated" if lo >= 247 else f"uniform (grey {lo}..{hi})"
+    return f"frame is {what}: no suture can be seen"
 
 
 @dataclass(frozen=True)
@@ -53,7 +68,12 @@ class TrackerConfig:
     ncc_min : float
         Minimum correlation (eq. 2) for a marker.
     min_markers : int
-        Fewest markers an acquisition must find.
+        Fewest markers an acquisition must find (>= 3: then they must lie on the projective lattice of equally
+        spaced markers, :func:`mono_core.lattice.assign_lattice`, which keeps a false marker - a highlight, a
+        crossing vessel, a knot - from becoming an identity; 2 skips that check).
+    min_track_markers : int
+        Fewest markers a tracked frame must measure (the others are reported hidden, with their reason, and
+        keep their identities); below it the frame is ``lost``.
     acquire_downsample : int
         Reduction factor of the Sobel/Hough stage.
     search_px : float
@@ -66,9 +86,22 @@ class TrackerConfig:
         Lens distortion bends the image of a straight thread too (3.7 px over ~1000 px at k1 = -0.12 in the
         ``rigid`` preset), hence the default of 6 px; a slack suture sags by millimetres.
     reassign_after : int
-        After a loss, re-acquisitions that find a different number of markers than the track had are
-        ``lost`` (a marker hidden, the suture partly out of view) - until this many consecutive ones agree
-        on the new count; then identities are re-assigned from scratch (``epoch`` + 1: consumers re-tare).
+        After a loss, a re-acquisition whose markers cannot be matched to the track's identities (a different
+        count, and no match of their positions to where the markers were) is ``lost`` - until this many
+        consecutive ones agree on the new count; then identities are re-assigned from scratch (``epoch`` + 1,
+        with the reason: consumers re-tare).
+    reidentify_frames : int
+        After a loss of at most this many frames, re-acquired markers take the identities of the markers they
+        are found at (within a quarter of a marker gap of their last position), whatever their count.
+    gate_depth_ratio, gate_length_change, gate_sigma_ratio : float
+        Per-marker gate while tracking (relative to the marker's own running values, each divided by the median
+        of the frame's ratios so that an exposure step or a blur of the whole frame passes): a dip whose depth
+        changed by more than this factor, whose band length changed by more than this fraction, or whose fit
+        residual sigma grew by more than this factor is dropped for the frame and named (``rejected_ids``).
+    noise_window : int
+        Frames of the sliding window over which the excess localisation noise (what the dip fit's noise
+        propagation misses: clutter, blur, compression) is estimated from the markers' frame-to-frame jitter
+        about their lattice; 0 disables it.
     cross_sections : int
         Tracking: cross-sections of the thread (over the marker span, those on markers dropped) that refit the
         centreline each frame. The across-suture precision of the line (what fixes the 3D line in stereo)
@@ -81,13 +114,19 @@ class TrackerConfig:
     marker_indices: tuple[int, int] | None = None
     subpixel: str = "fit"
     ncc_min: float = 0.6
-    min_markers: int = 2
+    min_markers: int = 3
+    min_track_markers: int = 2
     acquire_downsample: int = 4
     search_px: float = 10.0
     max_spacing_change: float = 0.05
     slack_sag_px: float = 6.0
     reassign_after: int = 15
     cross_sections: int = 36
+    reidentify_frames: int = 30
+    gate_depth_ratio: float = 1.6
+    gate_length_change: float = 0.25
+    gate_sigma_ratio: float = 3.0
+    noise_window: int = 60
 
     def __post_init__(self) -> None:
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
@@ -119,6 +158,15 @@ class TrackerConfig:
                        inclusive=True)
         check_positive(self.cross_sections, name="TrackerConfig.cross_sections", integer=True, minimum=12,
                        inclusive=True)
+        check_positive(self.min_track_markers, name="TrackerConfig.min_track_markers", integer=True, minimum=2,
+                       inclusive=True)
+        check_positive(self.reidentify_frames, name="TrackerConfig.reidentify_frames", integer=True, minimum=0,
+                       inclusive=True)
+        check_positive(self.gate_depth_ratio, name="TrackerConfig.gate_depth_ratio", minimum=1.0)
+        check_positive(self.gate_length_change, name="TrackerConfig.gate_length_change")
+        check_positive(self.gate_sigma_ratio, name="TrackerConfig.gate_sigma_ratio", minimum=1.0)
+        check_positive(self.noise_window, name="TrackerConfig.noise_window", integer=True, minimum=0,
+                       inclusive=True)
 
 
 _NAN3 = np.full(3, np.nan)
@@ -138,7 +186,8 @@ class MonoObservation:
     markers_px : (N, 2) float64
         Marker centres (x, y), ordered along the suture. On ``lost``: empty.
     marker_ids : (N,) int64
-        Stable identities from acquisition on, increasing along the suture.
+        Stable identities from acquisition on, increasing along the suture (consecutive markers differ by one;
+        a gap is a marker not measured in this frame, see ``rejected_ids``).
     sigma_px : (N,) float64
         1-sigma along-line localisation uncertainty of each marker, px: the dip fit's noise propagation with
         the larger of the profile noise and the marker's own fit residual. Random error only: the image centre
@@ -163,6 +212,15 @@ class MonoObservation:
     width_px : float
         Width of the thread across the suture (median FWHM over the cross-sections between the markers), px;
         it scales as 1 / depth. NaN when unknown.
+    rejected_ids : (K,) int64
+        Identities of the track's markers NOT in ``marker_ids`` this frame (hidden by an instrument, out of the
+        view, or dropped by the per-marker gate), increasing.
+    rejected_reasons : tuple of str
+        Why, one per ``rejected_ids`` entry (e.g. ``"out of view"``, ``"correlation 0.41 < 0.6"``,
+        ``"glare: 12 saturated px"``).
+    excess_sigma_px : float
+        The excess localisation noise estimated from the data (sliding window, px), already in ``sigma_px``
+        (in quadrature); NaN while not yet estimated.
     """
 
     status: str
@@ -177,6 +235,9 @@ class MonoObservation:
     channel: int = -1
     marker_lengths_px: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
     width_px: float = float("nan")
+    rejected_ids: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+    rejected_reasons: tuple[str, ...] = ()
+    excess_sigma_px: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -186,22 +247,44 @@ class MonoObservation:
 
 @dataclass
 class _Track:
-    """Internal state of a track (mutable, private)."""
+    """Internal state of a track (mutable, private). Per-marker arrays are indexed by identity ``0..n-1``."""
 
     line_chan: ChannelChoice  # suture vs tissue (line refinement)
     chan: ChannelChoice  # markers vs thread (profile)
     fit: LineFit
-    s_markers: NDArray[np.float64]  # arc parameters of the markers along fit.line (ids 0..n-1)
+    s_markers: NDArray[np.float64]  # arc parameters along fit.line (measured, or predicted when not seen)
     ids: NDArray[np.int64]
     length_px: float
     half_width: int
     template: NDArray[np.float64]
     velocity: NDArray[np.float64]  # s per frame
     lengths: NDArray[np.float64]  # per-marker length along the profile, px
+    seen: NDArray[np.bool_] = None  # measured in the last frame
+    depth_ref: NDArray[np.float64] = None  # running dip depth (NaN: unknown)
+    sigma_ref: NDArray[np.float64] = None  # running propagated sigma (NaN: unknown)
+    lat_resid: NDArray[np.float64] = None  # running residual about the lattice, px (lens distortion, ...)
+    lat_c: float = 0.0  # perspective term of the last lattice fit (per identity step)
+
+    def __post_init__(self) -> None:
+        n = self.s_markers.size
+        if self.seen is None:
+            self.seen = np.ones(n, dtype=bool)
+        if self.depth_ref is None:
+            self.depth_ref = np.full(n, np.nan)
+        if self.sigma_ref is None:
+            self.sigma_ref = np.full(n, np.nan)
+        if self.lat_resid is None:
+            self.lat_resid = np.zeros(n)
 
 
 class SutureTracker:
     """Track the markers of one suture in one camera's frames.
+
+    Markers hidden (an instrument, glare) or out of the view while tracking are reported in ``rejected_ids``
+    with their reason; the others keep their identities, and a marker that comes back gets its own identity
+    again (its position is predicted from the projective lattice of the visible markers,
+    :mod:`mono_core.lattice`). ``sigma_px`` includes the excess noise estimated from the data
+    (:mod:`mono_core.noise`).
 
     Parameters
     ----------
@@ -227,13 +310,17 @@ class SutureTracker:
     def reset(self) -> None:
         """Forget the track, the marker count and the direction: the next frame is a fresh acquisition."""
         self._track: _Track | None = None
+        self._last: _Track | None = None  # the last track, for re-identification after a loss
+        self._last_frame = -1  # the frame of the last tracked observation
         self._n_expected: int | None = None
         self._direction: NDArray[np.float64] | None = None
         self._epoch = 0
+        self._epoch_reason = ""
         self._shape: tuple[int, ...] | None = None
         self._recount: tuple[int, int] = (0, 0)  # (count seen, consecutive acquisitions with it)
         self._frame_no = 0
         self._recount_frame = -1  # the frame that last advanced the recount (one step per frame)
+        self._noise = ExcessNoise(self.config.noise_window)
 
     # ------------------------------------------------------------------------------------------ public
     def update(self, image: NDArray[np.uint8]) -> MonoObservation:
@@ -247,6 +334,8 @@ class SutureTracker:
         Returns
         -------
         MonoObservation
+            A frame that cannot hold a suture (uniform: black, saturated, one grey level) is ``lost`` with that
+            reason and leaves the track as it was.
 
         Raises
         ------
@@ -259,13 +348,25 @@ class SutureTracker:
             self.reset()
         self._shape = img.shape
         self._frame_no += 1
+        bad = _uniform_frame(img)
+        if bad:
+            self._noise.break_sequence()
+            if self._track is not None:
+                self._track.velocity = np.zeros_like(self._track.velocity)
+            return self._lost(bad)
         if self._track is not None:
             obs = self._track_frame(img)
             if obs.status != "lost":
+                self._last_frame = self._frame_no
                 return obs
+            self._last = self._track
             self._track = None
+            self._noise.break_sequence()
             return obs
-        return self._acquire(img)
+        obs = self._acquire(img)
+        if obs.status != "lost":
+            self._last_frame = self._frame_no
+        return obs
 
     # ------------------------------------------------------------------------------------------ helpers
     def _templates(self, lengths: NDArray[np.float64], size: int) -> NDArray[np.float64]:
@@ -287,9 +388,13 @@ class SutureTracker:
         return int(_kernels.profile_half_width(float(width_px), -1 if current is None else int(current), fixed))
 
     def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
+        """Enough markers for an ``ok`` frame: the configured ``marker_indices``, else ``min_track_markers``."""
         mi = self.config.marker_indices
-        need = set(range(self._n_expected or 0)) if mi is None else set(mi)
-        missing = sorted(need - set(int(i) for i in ids))
+        if mi is None:
+            if ids.size < self.config.min_track_markers:
+                return False, f"{ids.size} marker(s) measured, need {self.config.min_track_markers}"
+            return True, ""
+        missing = sorted(set(mi) - set(int(i) for i in ids))
         if missing:
             return False, f"marker(s) {missing} not found"
         return True, ""
@@ -298,7 +403,8 @@ class SutureTracker:
         return MonoObservation("lost", reason, epoch=self._epoch)
 
     def _observation(self, trk: _Track, s_m: NDArray[np.float64], ids: NDArray[np.int64],
-                     sigma: NDArray[np.float64], lengths: NDArray[np.float64]) -> MonoObservation:
+                     sigma: NDArray[np.float64], lengths: NDArray[np.float64],
+                     rejected: dict[int, str] | None = None) -> MonoObservation:
         fit = trk.fit
         pts = fit.line.points(s_m)
         lp = fit.line.line_px()
@@ -308,9 +414,17 @@ class SutureTracker:
         status, reason = "ok", ""
         if fit.sag_px > self.config.slack_sag_px:
             status, reason = "slack", f"suture not straight: sag {fit.sag_px:.1f} px > {self.config.slack_sag_px} px"
+        elif self._epoch_reason:
+            reason, self._epoch_reason = self._epoch_reason, ""
+        excess = self._noise.update(ids, s_m, sigma)
+        if math.isfinite(excess) and excess > 0.0:
+            sigma = np.hypot(sigma, excess)
+        rej = rejected or {}
+        r_ids = np.asarray(sorted(rej), dtype=np.int64)
         return MonoObservation(status, reason, pts, ids.astype(np.int64), sigma, lp, u,  # pts: a new float64 array
                                fit.straightness_px, self._epoch, trk.chan.index,
-                               np.asarray(lengths, dtype=np.float64).copy(), float(fit.width_px))
+                               np.asarray(lengths, dtype=np.float64).copy(), float(fit.width_px),
+                               r_ids, tuple(rej[int(k)] for k in r_ids), float(excess))
 
     def _measure_markers(self, img: NDArray[np.uint8], chan: ChannelChoice, line: Centreline,
                          s0: float, s1: float, half_width: int, length_px: float,
@@ -520,11 +634,11 @@ class SutureTracker:
         # a marker is a clear dip with thread on both sides
         ok &= depth > 0.5 * chan.contrast_grey
         ok &= mlen >= 2.0  # a band shorter than 2 px is clutter (and cannot be localised)
-        s_m, sigma, mlen = s_m[ok], sigma[ok], mlen[ok]
+        s_m, sigma, mlen, depth = s_m[ok], sigma[ok], mlen[ok], depth[ok]
         if s_m.size < cfg.min_markers:
             return f"found {s_m.size} marker(s), need {cfg.min_markers}"
         order = np.argsort(s_m)
-        s_m, sigma, mlen = s_m[order], sigma[order], mlen[order]
+        s_m, sigma, mlen, depth = s_m[order], sigma[order], mlen[order], depth[order]
         line_c = fit.line
         if self._direction is not None and line_c.direction @ self._direction < 0:
             # keep the acquired direction: flip the parametrisation s -> -s
@@ -532,30 +646,118 @@ class SutureTracker:
             line_c = Centreline(line_c.origin_px, -line_c.direction, np.array([-q0, q1, -q2]))
             fit = LineFit(line_c, -fit.s_hi, -fit.s_lo, fit.width_px, fit.height, fit.straightness_px,
                           fit.sag_px, fit.inlier_frac)
-            s_m, sigma, mlen = -s_m[::-1], sigma[::-1], mlen[::-1]
-        n = s_m.size
-        if self._n_expected is not None and n != self._n_expected:
-            seen, k = self._recount
-            if self._recount_frame != self._frame_no or seen != n:  # several candidate lines in one frame: one step
-                k = k + 1 if seen == n else 1
-            self._recount = (n, k)
-            self._recount_frame = self._frame_no
-            if k < cfg.reassign_after:
-                return f"found {n} markers, expected {self._n_expected} (re-acquisition {k}/{cfg.reassign_after})"
-            log.info("marker count changed %d -> %d for %d acquisitions: new identities", self._n_expected, n, k)
-            self._n_expected = None
+            s_m, sigma, mlen, depth = -s_m[::-1], sigma[::-1], mlen[::-1], depth[::-1]
+        rel, dropped = self._lattice_ids(s_m, mlen)
+        if isinstance(rel, str):
+            return rel
+        keep = dropped
+        s_m, sigma, mlen, depth = s_m[keep], sigma[keep], mlen[keep], depth[keep]
+        span = int(rel[-1]) + 1
+        offset = None
+        why_new = ""
+        if self._n_expected is not None:
+            offset = 0 if span == self._n_expected else self._reidentify(fit, s_m, rel)
+            if offset is None:
+                seen, k = self._recount
+                if self._recount_frame != self._frame_no or seen != span:  # several lines in one frame: one step
+                    k = k + 1 if seen == span else 1
+                self._recount = (span, k)
+                self._recount_frame = self._frame_no
+                if k < cfg.reassign_after:
+                    return (f"found {span} markers, expected {self._n_expected}, and they are not where the "
+                            f"track's markers were (re-acquisition {k}/{cfg.reassign_after})")
+                why_new = (f"new marker identities: {span} markers seen in {k} re-acquisitions, the track had "
+                           f"{self._n_expected}, and their positions do not match the track's; tare again")
+                log.info("marker count changed %d -> %d for %d acquisitions: new identities", self._n_expected,
+                         span, k)
+                self._n_expected = None
         self._recount = (0, 0)
         if self._n_expected is None:
-            self._n_expected = n
+            self._n_expected = span
             self._direction = fit.line.direction.copy()
             self._epoch += 1
-        if cfg.marker_indices is not None and cfg.marker_indices[1] >= n:
-            return f"marker_indices {cfg.marker_indices} but only {n} markers found"
-        ids = np.arange(n, dtype=np.int64)
-        self._track = _Track(line_chan, chan, fit, s_m, ids, length, half_width, template, np.zeros(n), mlen)
-        log.debug("acquired %d markers, channel %d invert %s width %.1f px length %.1f px", n, chan.index,
+            self._epoch_reason = why_new
+            self._noise.reset()
+            offset = 0
+        n_exp = self._n_expected
+        ids = rel + offset
+        inside = (ids >= 0) & (ids < n_exp)  # a marker beyond the track's identities never becomes one
+        ids, s_m, sigma, mlen, depth = ids[inside], s_m[inside], sigma[inside], mlen[inside], depth[inside]
+        if ids.size < 2:
+            return f"only {ids.size} of the re-acquired markers match the track's identities"
+        if cfg.marker_indices is not None and cfg.marker_indices[1] >= n_exp:
+            return f"marker_indices {cfg.marker_indices} but only {n_exp} markers found"
+        all_ids = np.arange(n_exp, dtype=np.int64)
+        lat = fit_lattice(ids, s_m, weights=1.0 / sigma ** 2)
+        s_all = lat(all_ids) if lat is not None else np.interp(all_ids, ids, s_m)
+        s_all[ids] = s_m
+        per_step = float(np.median(mlen / np.abs(lat.gap(ids)))) if lat is not None else 1.0
+        lengths = (np.abs(lat.gap(all_ids)) * per_step if lat is not None else np.full(n_exp, float(length)))
+        if self._last is not None and self._last.lengths.size == n_exp:
+            lengths = self._last.lengths.copy()
+        lengths[ids] = mlen
+        seen = np.zeros(n_exp, dtype=bool)
+        seen[ids] = True
+        depth_ref = np.full(n_exp, np.nan)
+        sigma_ref = np.full(n_exp, np.nan)
+        depth_ref[ids], sigma_ref[ids] = depth, sigma
+        lat_resid = np.zeros(n_exp)
+        if lat is not None and ids.size >= 4:
+            lat_resid[ids] = s_m - lat(ids)
+        self._track = _Track(line_chan, chan, fit, s_all, all_ids, length, half_width, template, np.zeros(n_exp),
+                             lengths, seen, depth_ref, sigma_ref, lat_resid, 0.0 if lat is None else lat.c)
+        log.debug("acquired %d markers, channel %d invert %s width %.1f px length %.1f px", ids.size, chan.index,
                   chan.invert, width, length)
-        return self._observation(self._track, s_m, ids, sigma, mlen)
+        rejected = {int(k): "not found at acquisition" for k in all_ids[~seen]}
+        return self._observation(self._track, s_m, ids, sigma, mlen, rejected)
+
+    def _lattice_ids(self, s_m: NDArray[np.float64], mlen: NDArray[np.float64],
+                     ) -> tuple[NDArray[np.int64] | str, NDArray[np.bool_]]:
+        """Relative identities (0 for the first kept) of acquired candidates and which are kept: on the
+        projective lattice with a consistent band length per lattice step (a knot or a vessel is not a band of
+        the thread's marking), or a reason. With ``min_markers`` 2: consecutive, unchecked."""
+        n = s_m.size
+        if self.config.min_markers < 3:
+            return np.arange(n, dtype=np.int64), np.ones(n, dtype=bool)
+        keep = np.ones(n, dtype=bool)
+        for _ in range(2):
+            asg = assign_lattice(s_m[keep], min_markers=self.config.min_markers)
+            if isinstance(asg, str):
+                return asg, keep
+            idx = np.flatnonzero(keep)
+            keep[idx[~asg.keep]] = False
+            idx = idx[asg.keep]
+            ratio = mlen[idx] / np.abs(asg.lattice.gap(asg.ids))
+            odd = np.abs(ratio / np.median(ratio) - 1.0) > 0.35
+            if not odd.any():
+                return asg.ids, keep
+            keep[idx[odd]] = False
+            if keep.sum() < self.config.min_markers:
+                return (f"marker candidates' band lengths are not consistent ({odd.sum()} of {idx.size} differ "
+                        f"by > 35 % per lattice step)"), keep
+        return "marker candidates not consistent with a lattice", keep
+
+    def _reidentify(self, fit: LineFit, s_m: NDArray[np.float64], rel: NDArray[np.int64]) -> int | None:
+        """The identity offset that puts re-acquired markers (relative identities ``rel``) within a quarter of
+        a gap of where the last track's markers were, when the loss was short and that offset is unique."""
+        last = self._last
+        if last is None or self._frame_no - self._last_frame > self.config.reidentify_frames + 1:
+            return None
+        p = last.fit.line.points(last.s_markers)
+        s_old = (p - fit.line.origin_px) @ fit.line.direction
+        if s_old.size < 2 or np.any(np.diff(s_old) <= 0):
+            return None
+        gaps = np.diff(s_old)
+        found = []
+        for o in range(-int(rel[-1]), s_old.size):
+            ids = rel + o
+            m = (ids >= 0) & (ids < s_old.size)
+            if m.sum() < min(2, rel.size):
+                continue
+            local = np.interp(ids[m], np.arange(gaps.size) + 0.5, gaps)
+            if np.all(np.abs(s_m[m] - s_old[ids[m]]) < 0.25 * local):
+                found.append(o)
+        return found[0] if len(found) == 1 else None
 
     # ------------------------------------------------------------------------------------------ tracking
     def _track_frame(self, img: NDArray[np.uint8]) -> MonoObservation:
@@ -563,7 +765,30 @@ class SutureTracker:
         trk = self._track
         assert trk is not None  # internal invariant, not input validation
         L = trk.length_px
+        n = trk.ids.size
+        W = cfg.search_px
         pred = trk.s_markers + trk.velocity
+        if not trk.seen.all() and trk.seen.sum() >= 2:
+            # markers not seen last frame: where the lattice of the others (and their own residual) puts them
+            lat = fit_lattice(trk.ids[trk.seen], pred[trk.seen] - trk.lat_resid[trk.seen], c_prior=trk.lat_c)
+            if lat is not None:
+                hid = ~trk.seen
+                pred[hid] = lat(trk.ids[hid]) + trk.lat_resid[hid]
+        if np.any(np.diff(pred) <= 0):
+            return self._lost("tracking: predicted markers out of order")
+        # markers whose search window (and fit window) leaves the image are out of view
+        h, w = img.shape[:2]
+        reach = np.maximum(trk.lengths, L) + W + 10.0
+        m_across = trk.half_width + 2.0
+        ends = trk.fit.line.points(np.concatenate([pred - reach, pred + reach]))
+        inside = ((ends[:, 0] >= m_across) & (ends[:, 0] <= w - 1 - m_across) & (ends[:, 1] >= m_across)
+                  & (ends[:, 1] <= h - 1 - m_across))
+        in_view = inside[:n] & inside[n:]
+        rejected = {int(k): "out of view" for k in trk.ids[~in_view]}
+        if in_view.sum() < 2:
+            return self._lost(f"tracking: {int(in_view.sum())} marker(s) left in the view")
+        iv = np.flatnonzero(in_view)
+        pred_iv = pred[iv]
         # the line (compiled, _kernels.track_line): cross-sections between the markers, across the marker span,
         # the refit, its offset must not jump; the thread width changes with the depth: it is followed
         # (smoothed over ~4 frames), and with it the lines of the profile (with hysteresis, so that the profile
@@ -572,8 +797,8 @@ class SutureTracker:
         fixed = -1 if cfg.profile_half_width is None else int(cfg.profile_half_width)
         img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, trk.line_chan.index, trk.fit.line)
         code, value, quad, height, straight, frac, width, half_width, sag = _kernels.track_line(
-            img3, ch, bool(trk.line_chan.invert), ox, oy, ux, uy, q0, q1, q2, pred, float(L), cfg.cross_sections,
-            float(cfg.search_px), float(width), int(trk.half_width), fixed, float(trk.fit.s_lo),
+            img3, ch, bool(trk.line_chan.invert), ox, oy, ux, uy, q0, q1, q2, pred_iv, float(L),
+            cfg.cross_sections, float(cfg.search_px), float(width), int(trk.half_width), fixed, float(trk.fit.s_lo),
             float(trk.fit.s_hi), _TRACK_MIN_INLIERS)
         if code:
             return self._lost("tracking: " + (
@@ -583,27 +808,148 @@ class SutureTracker:
         line = trk.fit.line
         fit = LineFit(Centreline(line.origin_px, line.direction, quad), trk.fit.s_lo, trk.fit.s_hi, float(width),
                       float(height), float(straight), float(sag), float(frac))
-        W = cfg.search_px
-        res = self._measure_markers(img, trk.chan, fit.line, pred[0] - L - W - 8, pred[-1] + L + W + 8,
-                                    half_width, L, trk.template, pred, W, trk.lengths)
+        res = self._measure_markers(img, trk.chan, fit.line, pred_iv[0] - L - W - 8, pred_iv[-1] + L + W + 8,
+                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv])
         if isinstance(res, str):
             return self._lost(f"tracking: {res}")
         s_m, sigma, rp, depth, mlen = res
-        ok, n_ok, order_changed, change, s_new, vel, lengths = _kernels.step_gate(
-            s_m, rp, depth, float(cfg.ncc_min), 0.35 * trk.chan.contrast_grey, trk.s_markers, trk.lengths, mlen)
-        if n_ok < ok.size:
-            bad = np.flatnonzero(~ok)
-            good, why = self._required(trk.ids[ok])
-            if not good:
-                return self._lost(f"tracking: {why} (correlation {np.nanmin(rp[bad]):.2f})")
-        # gaps between consecutive usable markers must be consistent with the previous frame
-        if n_ok >= 2:
-            if order_changed:
-                return self._lost("tracking: marker order changed")
-            if change > cfg.max_spacing_change:
-                return self._lost(f"tracking: marker gaps changed by {change:.1%} in one frame (jump?)")
+        acc, why = self._gate(img, trk, fit.line, iv, pred_iv, half_width, s_m, sigma, rp, depth, mlen)
+        for j in np.flatnonzero(~acc):
+            rejected[int(trk.ids[iv[j]])] = why[j]
+        ids_acc = trk.ids[iv[acc]]
+        good, req = self._required(ids_acc)
+        if not good:
+            detail = "; ".join(f"{k}: {v}" for k, v in sorted(rejected.items()))
+            return self._lost(f"tracking: {req} ({detail})" if detail else f"tracking: {req}")
+        s_acc = s_m[acc]
+        if np.any(np.diff(s_acc) <= 0):
+            return self._lost("tracking: marker order changed")
+        # the new state: measured markers where they are, the others on the lattice of the measured ones
+        sig_acc = sigma[acc]
+        w_acc = 1.0 / sig_acc ** 2
+        lat = fit_lattice(ids_acc, s_acc - trk.lat_resid[ids_acc], weights=w_acc, c_prior=trk.lat_c)
+        s_new = pred.copy()
+        if lat is not None:
+            s_new = lat(trk.ids) + trk.lat_resid
+        s_new[ids_acc] = s_acc
+        vel = np.zeros(n)
+        vel[ids_acc] = s_acc - trk.s_markers[ids_acc]
+        lengths = trk.lengths.copy()
+        lengths[ids_acc] = mlen[acc]
+        seen = np.zeros(n, dtype=bool)
+        seen[ids_acc] = True
+        depth_ref, sigma_ref, lat_resid = trk.depth_ref.copy(), trk.sigma_ref.copy(), trk.lat_resid.copy()
+        d_old, s_old = depth_ref[ids_acc], sigma_ref[ids_acc]
+        depth_ref[ids_acc] = np.where(np.isfinite(d_old), d_old + 0.2 * (depth[acc] - d_old), depth[acc])
+        sigma_ref[ids_acc] = np.where(np.isfinite(s_old), s_old + 0.2 * (sig_acc - s_old), sig_acc)
+        lat_c = trk.lat_c
+        if ids_acc.size >= 3:
+            lat_full = fit_lattice(ids_acc, s_acc, weights=w_acc)
+            if lat_full is not None:
+                lat_c = lat_full.c
+                if ids_acc.size >= 4:  # 3 markers fit any lattice exactly: no residual to learn from
+                    r = s_acc - lat_full(ids_acc)
+                    lat_resid[ids_acc] += 0.3 * (r - lat_resid[ids_acc])
         self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, half_width, trk.template, vel,
-                             lengths)
-        if n_ok == ok.size:
-            return self._observation(self._track, s_m, trk.ids, sigma, lengths)
-        return self._observation(self._track, s_m[ok], trk.ids[ok], sigma[ok], lengths[ok])
+                             lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c)
+        return self._observation(self._track, s_acc, ids_acc, sig_acc, mlen[acc], rejected)
+
+    def _gate(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, iv: NDArray[np.intp],
+              pred: NDArray[np.float64], half_width: int, s_m: NDArray[np.float64], sigma: NDArray[np.float64],
+              rp: NDArray[np.float64], depth: NDArray[np.float64], mlen: NDArray[np.float64],
+              ) -> tuple[NDArray[np.bool_], list[str]]:
+        """The per-marker gate of a tracking step: ``(accepted (m,), reason per marker)``.
+
+        A measured marker is dropped (for this frame, named) when its dip is not a marker's: no fit, a
+        correlation below ``ncc_min``, a shallow dip; or when it is not like ITSELF in the previous frames
+        (depth, band length, fit residual sigma, each relative to its running value and divided by the frame's
+        median ratio, so that an exposure step or a blurred frame passes whole); clipped pixels at it (glare);
+        a jump against the other markers' motion; or, for a marker coming back, a position off the lattice of
+        the others."""
+        cfg = self.config
+        m = s_m.size
+        why = [""] * m
+        acc = np.isfinite(s_m) & np.isfinite(depth) & np.isfinite(sigma) & (sigma > 0)
+        for j in np.flatnonzero(~acc):
+            why[j] = "no dip fit"
+        low = acc & ~(rp >= cfg.ncc_min)
+        for j in np.flatnonzero(low):
+            why[j] = f"correlation {rp[j]:.2f} < {cfg.ncc_min}"
+        acc &= ~low
+        shallow = acc & ~(depth > 0.35 * trk.chan.contrast_grey)
+        for j in np.flatnonzero(shallow):
+            why[j] = f"dip depth {depth[j]:.0f} < {0.35 * trk.chan.contrast_grey:.0f} grey levels"
+        acc &= ~shallow
+        if not acc.any():
+            return acc, why
+
+        def relative(v: NDArray[np.float64], ref: NDArray[np.float64]) -> NDArray[np.float64]:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q = v / ref
+            ok = acc & np.isfinite(q)
+            if not ok.any():
+                return np.ones(m)
+            return np.where(np.isfinite(q), q / float(np.median(q[ok])), 1.0)
+
+        dq = relative(depth, trk.depth_ref[iv])
+        lq = relative(mlen, trk.lengths[iv])
+        sq = relative(sigma, trk.sigma_ref[iv])
+        lim_d = cfg.gate_depth_ratio
+        for j in np.flatnonzero(acc):
+            if not (1.0 / lim_d <= dq[j] <= lim_d):
+                why[j] = f"dip depth {dq[j]:.2f}x its own"
+            elif abs(lq[j] - 1.0) > cfg.gate_length_change:
+                why[j] = f"band length {lq[j]:.2f}x its own"
+            elif sq[j] > cfg.gate_sigma_ratio:
+                why[j] = f"fit residual {sq[j]:.1f}x its own"
+        acc &= np.array([not v for v in why])
+        # glare: clipped pixels of the marker channel over the band and its edges
+        if acc.any():
+            sat = self._saturated(img, trk.chan.index, line, s_m, mlen, half_width)
+            base = float(np.median(sat[acc]))
+            for j in np.flatnonzero(acc & (sat >= 3) & (sat > 2.0 * base + 2.0)):
+                why[j] = f"glare: {int(sat[j])} clipped px"
+                acc[j] = False
+        # a jump against the other markers' motion (more than max_spacing_change of a gap)
+        ids = trk.ids[iv]
+        gaps = np.abs(np.diff(trk.s_markers))
+        local = np.interp(ids, np.arange(gaps.size) + 0.5, gaps) if gaps.size else np.full(m, np.inf)
+        disp = s_m - pred
+        if acc.sum() >= 3:
+            med = float(np.median(disp[acc]))
+            for j in np.flatnonzero(acc & (np.abs(disp - med) > cfg.max_spacing_change * local)):
+                why[j] = f"jumped {disp[j] - med:+.1f} px against the other markers"
+                acc[j] = False
+        elif acc.sum() == 2:
+            j0, j1 = np.flatnonzero(acc)
+            change = abs((s_m[j1] - s_m[j0]) / (pred[j1] - pred[j0]) - 1.0)
+            if change > cfg.max_spacing_change:
+                for j in (j0, j1):
+                    why[j] = f"marker gap changed by {change:.1%} in one frame (jump?)"
+                acc[[j0, j1]] = False
+        # a marker coming back: on the lattice of the others (with its own residual)
+        back = acc & ~trk.seen[iv]
+        stay = acc & trk.seen[iv]
+        if back.any() and stay.sum() >= 2:
+            lat = fit_lattice(ids[stay], s_m[stay] - trk.lat_resid[ids[stay]], weights=1.0 / sigma[stay] ** 2,
+                              c_prior=trk.lat_c)
+            if lat is not None:
+                for j in np.flatnonzero(back):
+                    off = s_m[j] - lat(ids[j]) - trk.lat_resid[ids[j]]
+                    tol = 1.0 + 4.0 * sigma[j] + 0.02 * local[j]
+                    if abs(off) > tol:
+                        why[j] = f"coming back {off:+.1f} px off the lattice of the others (> {tol:.1f})"
+                        acc[j] = False
+        return acc, why
+
+    @staticmethod
+    def _saturated(img: NDArray[np.uint8], channel: int, line: Centreline, s_m: NDArray[np.float64],
+                   mlen: NDArray[np.float64], half_width: int) -> NDArray[np.float64]:
+        """Clipped pixels (>= 252) of ``channel`` over each band and 3 px beyond its ends, across the profile's
+        lines: (m,)."""
+        k = np.linspace(-1.0, 1.0, 15)
+        s = s_m[:, None, None] + (0.5 * mlen[:, None, None] + 3.0) * k[None, :, None]
+        t = np.arange(-half_width - 1, half_width + 2, dtype=np.float64)
+        pts = line.points(np.broadcast_to(s, (s_m.size, k.size, t.size)), t[None, None, :])
+        v = sample_bilinear(img, channel, pts[..., 0], pts[..., 1])
+        return np.sum(v >= _SATURATED, axis=(1, 2)).astype(np.float64)

@@ -123,22 +123,30 @@ def test_abrupt_jump_is_lost_then_reacquired(paper_frames):
 
 
 def test_marker_hidden_by_an_occluder(make_scene):
+    """A marker hidden by an instrument is reported absent (named, with its reason) while the others keep their
+    identities in the same epoch; when it comes back it has its own identity and position again."""
     sc0 = make_scene("paper", n_frames=4, seed=8)
     m = render_frame(sc0, 0).truth.markers_px_left
     occ = Occluder(first_frame=1, last_frame=2, center_px=(float(m[2, 0]), float(m[2, 1]) - 4.0),
                    radius_px=14.0, views=("left",))
     sc = make_scene("paper", n_frames=4, seed=8, occluders=(occ,))
     trk = SutureTracker()
-    statuses = [trk.update(render_frame(sc, i).left) for i in range(4)]
-    assert statuses[0].ok
-    assert statuses[1].status == "lost" and "2" in statuses[1].reason
-    assert statuses[2].status == "lost"
-    assert statuses[3].ok and statuses[3].epoch == statuses[0].epoch
-    # with only markers 0 and 1 required, the hidden marker 2 is just left out
-    trk = SutureTracker(TrackerConfig(marker_indices=(0, 1)))
-    obs = [trk.update(render_frame(sc, i).left) for i in range(2)]
-    assert obs[0].ok and obs[1].ok
-    assert 2 not in obs[1].marker_ids and {0, 1} <= set(obs[1].marker_ids.tolist())
+    frames = [render_frame(sc, i) for i in range(4)]
+    obs = [trk.update(fr.left) for fr in frames]
+    assert obs[0].ok and obs[0].rejected_ids.size == 0
+    for o in obs[1:3]:
+        assert o.ok and o.epoch == obs[0].epoch, o.reason
+        assert o.marker_ids.tolist() == [0, 1, 3]
+        assert o.rejected_ids.tolist() == [2] and o.rejected_reasons[0]
+    assert obs[3].ok and obs[3].epoch == obs[0].epoch
+    np.testing.assert_array_equal(obs[3].marker_ids, np.arange(sc.spec.n_markers))
+    for fr, o in zip(frames, obs):
+        a, _ = _along_errors(o, fr.truth.markers_px_left)
+        assert np.abs(a).max() < 0.1
+    # with markers 0 and 2 required, the frames without marker 2 are lost, and say why
+    trk = SutureTracker(TrackerConfig(marker_indices=(0, 2)))
+    obs = [trk.update(fr.left) for fr in frames[:2]]
+    assert obs[0].ok and obs[1].status == "lost" and "2" in obs[1].reason
 
 
 def test_suture_leaving_the_frame(paper_frames):
