@@ -100,8 +100,9 @@ def run(scene: str, condition: str, *, model_sigma_px: float, frames: int | None
         img = perturb(condition, i, img, rng, truth[i])
         w = img.shape[1] // 2
         ol, orr = tl.update(img[:, :w]), tr.update(img[:, w:])
-        if np.isfinite(ol.excess_sigma_px):
-            excess.append(ol.excess_sigma_px)
+        ex = getattr(ol, "excess_sigma_px", float("nan"))  # an older mono_core (--base) has none
+        if np.isfinite(ex):
+            excess.append(ex)
         m = est.update(ol, orr, i / 30.0)
         statuses[m.status] += 1
         if m.status != "tare":

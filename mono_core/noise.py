@@ -3,19 +3,21 @@
 The dip fit's noise propagation (``sigma_px`` before this) holds the profile's pixel noise and the marker's own
 fit residual; what it misses - clutter moving behind the thread, blur, compression, a look the model does not
 match - shows up as frame-to-frame jitter of the markers about the lattice they lie on
-(:mod:`mono_core.lattice`). Per frame, the residuals ``r_k`` of the (equal-weight) lattice fit of the measured markers
-are compared with the previous frame's (same markers): ``d_k = r_k(t) - r_k(t-1)``. The systematic part of the
-residuals (lens distortion, the perspective bias of the band centres, a non-uniform thread) changes slowly and
-cancels; the random part has variance ``(1 - h_k(t)) (sigma_k(t)^2 + e^2) + (1 - h_k(t-1)) (sigma_k(t-1)^2 + e^2)``
-(``h``: the leverage of the equal-weight fit). The excess ``e`` is the value that makes the clipped mean of
-``d^2 / var`` over a sliding window equal its expectation for honest sigmas (a robust moment estimator; the clip
-at 3.5 sigma keeps a jump or a passing highlight from inflating it), 0 when the propagated sigmas already
-explain the jitter. Two differences: over 1 frame (white noise: the sensor, compression of a moving image), and
-the second difference over :data:`SLOW_LAG` frames, ``r(t) - 2 r(t-L) + r(t-2L)`` (errors that decorrelate over
-a few frames: clutter and compression blocks fixed in the image while the thread slides over them, which the
-1-frame difference cancels; the second difference removes the linear drift of the systematic residual, ~0.01 px
-over 8 frames of a fast rotation, which a first difference would count); the larger estimate is used.
-No per-look constant: the window's data decide.
+(:mod:`mono_core.lattice`). Per frame, the residuals ``r_k`` of the (equal-weight) lattice fit of the measured
+markers are differenced over time (same markers). The systematic part of the residuals (lens distortion, the
+perspective bias of the band centres, a non-uniform thread: up to ~1.5 px at 1280x1024) drifts as the thread
+moves, by ~0.01-0.02 px per frame - as much as the noise - so the differences are of second and third order, which
+remove a linear and a quadratic drift: ``d_k = r_k(t) - 2 r_k(t-1) + r_k(t-2)`` for white noise (the sensor,
+compression of a moving image) and ``r(t) - 3 r(t-L) + 3 r(t-2L) - r(t-3L)`` with ``L =`` :data:`SLOW_LAG` for
+errors that decorrelate over a few frames (clutter and compression blocks fixed in the image while the thread
+slides over them, which a 1-frame difference cancels). The random part of ``d_k`` has variance
+``sum_j c_j^2 (1 - h_k(t_j)) (sigma_k(t_j)^2 + e^2)`` (``c``: the difference's coefficients, ``h``: the leverage of
+the equal-weight fit). The excess ``e`` is the value that makes the clipped mean of ``d^2 / var`` over a sliding
+window equal its expectation for honest sigmas (a robust moment estimator; the clip at 3.5 sigma keeps a jump or
+a passing highlight from inflating it), 0 when the propagated sigmas already explain the jitter; the larger of
+the two estimates is used. No per-look constant: the window's data decide. The orders and the lag were chosen on
+rendered ``oblique`` and ``rigid`` scenes (1280x1024 at 15 frames/s, seed 1) and small ``oblique`` ones under JPEG
+(seeds 33, 45); the tests check other seeds and looks.
 """
 
 from __future__ import annotations
@@ -30,10 +32,10 @@ from scipy import special
 from .lattice import fit_lattice, lattice_leverage
 
 _CLIP = 3.5 ** 2
-#: The lag of the second difference (frames): errors correlated over a few frames are seen
-SLOW_LAG = 6
+#: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
+SLOW_LAG = 4
 #: (frame offsets back in time, coefficients) of the two differences
-_PATTERNS = (((0, 1), (1.0, -1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG), (1.0, -2.0, 1.0)))
+_PATTERNS = (((0, 1, 2), (1.0, -2.0, 1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG, 3 * SLOW_LAG), (1.0, -3.0, 3.0, -1.0)))
 #: E[min(X, c)] for X ~ chi-square(1): E[X; X < c] + c P(X > c), with x f_1(x) = f_3(x)
 _CLIPPED_MEAN = float(special.chdtr(3, _CLIP) + _CLIP * (1.0 - special.chdtr(1, _CLIP)))
 
@@ -60,7 +62,7 @@ class ExcessNoise:
     def reset(self) -> None:
         """Forget everything (a new track)."""
         self._frames = [collections.deque(maxlen=max(1, self.window)) for _ in _PATTERNS]
-        self._hist: collections.deque = collections.deque(maxlen=2 * SLOW_LAG)
+        self._hist: collections.deque = collections.deque(maxlen=3 * SLOW_LAG)
         self._count = 0
         self.value = float("nan")
 

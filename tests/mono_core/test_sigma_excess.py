@@ -1,0 +1,77 @@
+"""The excess localisation noise estimated from the data (mono_core.noise) makes sigma_px honest on looks the
+dip fit's noise propagation does not model (compression), without a per-look constant.
+
+The estimator's constants (difference orders, lag, clip, window) were chosen on full-size ``oblique``/``rigid``
+scenes (seed 1) and small ``oblique`` ones under JPEG (seeds 33, 45); these tests use other seeds (21, 57, 68). Against the image centre of each rendered band (the tracker's target):
+the RMS of error / sigma_px of ~150 markers is 1 +- ~0.06 for honest sigmas; the bounds leave room for the
+estimator's own scatter over a 60-frame window.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mono_core.noise import ExcessNoise
+from mono_core.tracker import SutureTracker, TrackerConfig
+from service.synthetic import render_frame
+
+
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def _z_scores(sc, frames, op, config: TrackerConfig, skip: int = 20):
+    spec = sc.spec
+    trk = SutureTracker(config)
+    z, excess = [], []
+    for i, fr in enumerate(frames):
+        obs = trk.update(op(fr.left))
+        assert obs.ok, (i, obs.reason)
+        if i < skip:  # the window fills
+            continue
+        h = spec.marker_length_mm / 2
+        qa = sc.rig.project(sc.material_points_mm(i, spec.u_markers_mm - h))[0]
+        qb = sc.rig.project(sc.material_points_mm(i, spec.u_markers_mm + h))[0]
+        band = 0.5 * (qa + qb)[obs.marker_ids]
+        z.append(((obs.markers_px - band) @ obs.direction_px) / obs.sigma_px)
+        excess.append(obs.excess_sigma_px)
+    return np.concatenate(z), np.asarray(excess)
+
+
+def test_excess_noise_estimator_recovers_a_known_excess():
+    rng = np.random.default_rng(3)
+    ids = np.arange(5)
+    k = ids.astype(float)
+    for true_e in (0.0, 0.01, 0.03):
+        en = ExcessNoise(60)
+        for t in range(80):
+            s = (90.0 * k + 3.0 * t) / (0.05 * k + 1.0) + rng.normal(0.0, np.hypot(0.02, true_e), 5)
+            est = en.update(ids, s, np.full(5, 0.02))
+        # 60 frames x 5 markers: the estimate of the total variance is good to ~10 %
+        assert abs(np.hypot(0.02, est) / np.hypot(0.02, true_e) - 1.0) < 0.15, (true_e, est)
+
+
+@pytest.mark.parametrize("seed", [57, 68])
+def test_sigma_is_honest_under_jpeg_compression(make_scene, seed):
+    sc = make_scene("oblique", n_frames=60, fps=30.0, seed=seed)
+    frames = [render_frame(sc, i) for i in range(sc.n_frames)]
+    z, excess = _z_scores(sc, frames, lambda im: _jpeg(im, 25), TrackerConfig())
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert 0.75 < rms < 1.3, rms
+    assert np.mean(np.abs(z) < 2.0) >= 0.88
+    assert np.mean(excess > 0.0) > 0.5  # compression is seen
+    # without the data's excess the propagated sigma alone is too small here
+    z0, _ = _z_scores(sc, frames, lambda im: _jpeg(im, 25), TrackerConfig(noise_window=0))
+    assert np.sqrt(np.mean(z0 ** 2)) > rms
+
+
+def test_clean_look_gets_little_excess(make_scene):
+    sc = make_scene("oblique", n_frames=60, fps=30.0, seed=21)
+    frames = [render_frame(sc, i) for i in range(sc.n_frames)]
+    z, excess = _z_scores(sc, frames, lambda im: im, TrackerConfig())
+    assert 0.7 < np.sqrt(np.mean(z ** 2)) < 1.3
+    assert np.nanmax(excess) < 0.02  # px; the clean look's sigma_px is ~0.011 px
