@@ -394,8 +394,8 @@ def segment_lengths(X):  # pragma: no cover - compiled
 def prior_pairs_gate(ids_left, ids_right, prior_left, prior_right, E, f_px, xy_left, xy_right, sigma_left,
                      sigma_right, n_sigma, floor_px):  # pragma: no cover - compiled
     """The previous frame's pairing (``prior_left[k] <-> prior_right[k]`` identities) applied to this frame's
-    markers: the index pairs ``(il, ir)`` in left order, whether the right indices run by steps of +1 (or all
-    -1), and whether every pair passes the epipolar gate ``floor + n_sigma hypot(sigma_l, sigma_r)``
+    markers: the index pairs ``(il, ir)`` in left order, whether the right indices strictly increase (or all
+    decrease; gaps are markers hidden in one view), and whether every pair passes the epipolar gate ``floor + n_sigma hypot(sigma_l, sigma_r)``
     (:func:`epipolar_px`). Returns ``(il, ir, monotone, gate_ok, d_px)``."""
     nl, nr, npr = ids_left.size, ids_right.size, prior_left.size
     il = np.empty(nl, dtype=np.int64)
@@ -420,8 +420,8 @@ def prior_pairs_gate(ids_left, ids_right, prior_left, prior_right, E, f_px, xy_l
     down = True
     for k in range(m - 1):
         step = ir[k + 1] - ir[k]
-        up = up and step == 1
-        down = down and step == -1
+        up = up and step >= 1     # markers hidden in one view (stable identities) leave gaps
+        down = down and step <= -1
     xl = np.empty((m, 2))
     xr = np.empty((m, 2))
     for k in range(m):

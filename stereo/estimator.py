@@ -87,6 +87,7 @@ from stereo import adjust as adj
 from stereo import geometry as geo
 from stereo.correspondence import match_markers
 from stereo.lens import Lens
+from stereo.noise import ExcessNoise
 from stereo.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -132,6 +133,9 @@ class StereoMeasurement:
     line_sin_angle: float | None = None
     length_sigma_mm: float | None = None
     band_length_mm: float | None = None
+    rejected_ids: tuple[int, ...] = ()
+    noise_scale: float | None = None
+    segment_ids: tuple[tuple[int, int], ...] | None = None
 
 
 _BEHIND = "markers do not triangulate in front of both cameras"
@@ -170,8 +174,46 @@ class _TareFrame:
     X: NDArray[np.float64]          # (M, 3) mm
     ql: NDArray[np.float64]         # (M, 2) px
     qr: NDArray[np.float64]
-    length_mm: float                # outermost chord, and its 1-sigma: the steadiness test
+    length_mm: float                # outermost chord, and its 1-sigma
     length_sigma_mm: float
+    s: NDArray[np.float64]          # (M,) abscissae (mm) and their covariance: the per-marker reference
+    cov_s: NDArray[np.float64]
+    fr: Any = None                  # the frame's inputs, to solve it again without a rejected marker
+
+
+@dataclass(frozen=True, eq=False)
+class _FrameInput:
+    """One frame's observations, undistorted, and their correspondence (what :meth:`_geometry` solves from)."""
+
+    obs_left: Any
+    obs_right: Any
+    ql_all: NDArray[np.float64]
+    qr_all: NDArray[np.float64]
+    xyl_all: NDArray[np.float64]
+    xyr_all: NDArray[np.float64]
+    Jql_all: NDArray[np.float64]
+    Jqr_all: NDArray[np.float64]
+    sig_l: NDArray[np.float64]
+    sig_r: NDArray[np.float64]
+    ids_l: NDArray[np.int64]
+    corr: Any
+
+
+@dataclass(frozen=True, eq=False)
+class _Geometry:
+    """The 3D solution of a frame's matched markers (all of them) and of the span (``markers``) in it."""
+
+    sol: _Solution
+    ids: NDArray[np.int64]
+    ql: NDArray[np.float64]
+    qr: NDArray[np.float64]
+    residual: float
+    band_mm: float | None
+    span: NDArray[np.int64]
+    span_sol: _Solution | None
+    span_ids: NDArray[np.int64]
+    span_ql: NDArray[np.float64]
+    span_qr: NDArray[np.float64]
 
 
 class StereoStrainEstimator:
@@ -241,7 +283,9 @@ class StereoStrainEstimator:
                  epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
                  n_iter: int = 3, auto_retare: bool = False, markers: tuple[int, int] | None = None,
-                 plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = TARE_N_SIGMA) -> None:
+                 plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = TARE_N_SIGMA,
+                 adaptive_noise: bool = True, noise_window: int = 60,
+                 tare_spacing_tolerance: float | None = 0.05) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
         if int(tare_frames) < 1 and reference_length_mm is None:
@@ -290,6 +334,12 @@ class StereoStrainEstimator:
         if not tare_n_sigma > 0:
             raise InputError(f"tare_n_sigma must be > 0, got {tare_n_sigma!r}")
         self.tare_n_sigma = float(tare_n_sigma)
+        if tare_spacing_tolerance is not None and not tare_spacing_tolerance > 0:
+            raise InputError(f"tare_spacing_tolerance must be > 0 or None, got {tare_spacing_tolerance!r}")
+        self.tare_spacing_tolerance = None if tare_spacing_tolerance is None else float(tare_spacing_tolerance)
+        if int(noise_window) < 1:
+            raise InputError(f"noise_window must be >= 1, got {noise_window!r}")
+        self.noise = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)
         self._retare_needed: str | None = None
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
@@ -312,66 +362,246 @@ class StereoStrainEstimator:
         self._tare_note = ""     # what the last steadiness check said
         self._n_ref = 0          # frames behind the tare reference
         self._implausible_logged = False
-        self._ref3d: dict[tuple[int, int], float] = {}
+        self._ref_abs: dict[int, float] = {}   # marker id -> reference abscissa (mm; the smallest id at 0)
+        self._ref_n: dict[int, int] = {}       # marker id -> tare frames behind it
         self._ref_l: dict[tuple[int, int], float] = {}
         self._ref_r: dict[tuple[int, int], float] = {}
         self._ref_count: dict[tuple[int, int], int] = {}
         self._given_span: tuple[int, int] | None = None
 
     def _collect_tare(self, frame: _TareFrame) -> None:
-        """Add a tare frame; once ``tare_frames`` are in, take the reference if they are steady
-        (:func:`mono_core.strain.check_tare`), else drop the oldest and collect on."""
+        """Add a tare frame; once ``tare_frames`` are in, take the reference if they are steady and consistent,
+        else drop the oldest and collect on.
+
+        1. A robust per-marker reference over the buffered frames (:meth:`_robust_reference`: each frame's
+           abscissae = an offset + the reference; single (frame, marker) entries off by more than
+           ``tare_n_sigma`` of their propagated sigma, widened by the residuals' own robust scale, are
+           rejected: a highlight on a marker in some frames).
+        2. Steadiness (:func:`mono_core.strain.check_tare`) of each frame's scale against that reference (its
+           generalised least-squares slope over its accepted markers, times the reference span): one outlying
+           frame dropped, a drift cut off, otherwise collection goes on.
+        3. The reference again from the kept frames; markers that are inconsistent in most of their frames are
+           left out (named); with ``tare_spacing_tolerance``, markers off the regular spacing (a false marker, a
+           marker hidden under a highlight throughout) are left out when at least 3 regular ones remain, else
+           the tare is inconsistent and collection goes on.
+        """
         buf = self._tare_buf
         buf.append(frame)
         if len(buf) < self.tare_frames:
             return
-        keys = [(int(f.ids[0]), int(f.ids[-1])) for f in buf]
-        modal = max(set(keys), key=keys.count)  # frames spanning other markers are not comparable: not tested
-        tested = [k == modal for k in keys]
-        sub = [f for f, t in zip(buf, tested) if t]
-        chk = check_tare(np.array([f.length_mm for f in sub]), np.array([f.length_sigma_mm for f in sub]),
-                         n_sigma=self.tare_n_sigma, unit="mm")
-        was_unsteady = self._tare_note.startswith("tare not steady")
-        self._tare_note = chk.reason
-        # with a given reference length the tare frames only serve the visible strains: no warning
+        was_unsteady = self._tare_note.startswith(("tare not steady", "tare inconsistent"))
         level = logging.DEBUG if self._use_given else logging.WARNING
+        got = self._robust_reference(buf)
+        if not isinstance(got, str) and any(got[6]):
+            # a rejected marker also moved the frame's line (a disparity error tilts it in depth): those frames
+            # are solved again without it
+            frames = [self._without(f, bad) if bad else f for f, bad in zip(buf, got[6])]
+            got = self._robust_reference(frames)
+            if not isinstance(got, str):
+                buf[:] = frames
+        if isinstance(got, str):
+            self._tare_note = got
+            if not was_unsteady:
+                log.log(level, "%s; collecting again", got)
+            buf.pop(0)
+            return
+        ref, _, _, scale, scale_sig, _, _ = got
+        tested = np.isfinite(scale)
+        if tested.sum() < min(2, len(buf)):
+            self._tare_note = (f"tare inconsistent: {int((~tested).sum())} of {len(buf)} tare frames have fewer than "
+                               "2 markers consistent with the others")
+            if not was_unsteady:
+                log.log(level, "%s; collecting again", self._tare_note)
+            buf.pop(0)
+            return
+        chk = check_tare(scale[tested], scale_sig[tested], n_sigma=self.tare_n_sigma, unit="mm")
+        untested = [f"tare frame {i + 1}/{len(buf)} dropped (its markers inconsistent with the other frames)"
+                    for i in np.flatnonzero(~tested)]
+        if chk.reason and (~tested).any():  # the check's frame numbers are among the tested frames
+            chk = dataclasses.replace(chk, reason=chk.reason + " (among the frames tested)")
+        chk = dataclasses.replace(chk, reason="; ".join(untested + ([chk.reason] if chk.reason else [])))
+        self._tare_note = chk.reason
         if not chk.steady:
             if not was_unsteady:
                 log.log(level, "%s; collecting again", chk.reason)
             buf.pop(0)
             return
         it = iter(chk.keep.tolist())
-        kept = [f for f, t in zip(buf, tested) if not t or next(it)]
-        if chk.reason or was_unsteady:
-            log.log(level, "tare taken from %d frames%s", len(kept), f": {chk.reason}" if chk.reason else
+        kept = [f for f, t in zip(buf, tested) if t and next(it)]
+        got = self._robust_reference(kept)
+        if isinstance(got, str):
+            self._tare_note = got
+            if not was_unsteady:
+                log.log(level, "%s; collecting again", got)
+            buf.pop(0)
+            return
+        ref, n_by, note, _, _, chi2, _ = got
+        reason = "; ".join(r for r in (chk.reason, note) if r)
+        self._tare_note = reason
+        if reason or was_unsteady:
+            log.log(level, "tare taken from %d frames%s", len(kept), f": {reason}" if reason else
                     " after an unsteady start: strains are relative to the suture's state then")
         for f in kept:
             m = len(f.ids)
-            d3 = np.linalg.norm(f.X[:, None] - f.X[None], axis=-1)
             dl = np.linalg.norm(f.ql[:, None] - f.ql[None], axis=-1)
             dr = np.linalg.norm(f.qr[:, None] - f.qr[None], axis=-1)
             for i in range(m):
                 for j in range(i + 1, m):
                     key = (int(f.ids[i]), int(f.ids[j]))
-                    self._ref3d[key] = self._ref3d.get(key, 0.0) + float(d3[i, j])
                     self._ref_l[key] = self._ref_l.get(key, 0.0) + float(dl[i, j])
                     self._ref_r[key] = self._ref_r.get(key, 0.0) + float(dr[i, j])
                     self._ref_count[key] = self._ref_count.get(key, 0) + 1
+        if not self._use_given:
+            self._ref_abs, self._ref_n = ref, n_by
+            # the tare frames' own uniformity residuals seed the noise window (the reference is their mean:
+            # residuals smaller by ~(1 - 1/n))
+            n = len(kept)
+            if n >= 3:
+                for c2, dof in chi2:
+                    self.noise.add(c2 / (1.0 - 1.0 / n), dof)
         self._n_ref = len(kept)
         self._tare_buf = []
         self._tare_done = True
 
+    def _robust_reference(self, frames: list[_TareFrame]):
+        """Per-marker reference abscissae from tare frames, robust to single bad (frame, marker) entries.
+
+        Returns ``(ref, n_by_id, note, scale, scale_sigma, chi2, rejected)``: ``ref`` {id: abscissa mm, smallest id 0},
+        ``n_by_id`` {id: frames behind it}, what was left out, each frame's scale against the reference (its
+        fitted span length, mm; NaN with fewer than 2 accepted markers) and its sigma, and each frame's
+        uniformity ``(chi2, dof)`` (dof >= 1 only), each frame's rejected marker ids; or a reason (str) when the frames are inconsistent.
+        """
+        ids_all = sorted({int(k) for f in frames for k in f.ids})
+        col = {k: i for i, k in enumerate(ids_all)}
+        F, K = len(frames), len(ids_all)
+        S = np.full((F, K), np.nan)
+        V = np.full((F, K), np.nan)
+        for fi, f in enumerate(frames):
+            cols = [col[int(k)] for k in f.ids]
+            S[fi, cols] = f.s
+            V[fi, cols] = np.maximum(np.diag(f.cov_s), 1e-12) * self.noise.scale2
+        present = np.isfinite(S)
+        anchor = int(np.argmax(present.sum(axis=0)))
+        with np.errstate(all="ignore"):
+            has = present[:, anchor]
+            r = np.nanmedian((S - S[:, anchor:anchor + 1])[has], axis=0) if has.any() else np.full(K, np.nan)
+        use = present & np.isfinite(r)[None, :]
+        n_sig = self.tare_n_sigma
+        # each frame's abscissae = a_f + b_f r (an offset and a scale: a marker's disparity error also tilts the
+        # frame's line in depth, which scales the others); alternating weighted least squares, entries off by
+        # more than n_sig of their sigma (widened by the residuals' robust scale) rejected
+        a = np.zeros(F)
+        b = np.ones(F)
+        for it in range(6):
+            W = np.where(use, 1.0 / np.where(present, V, 1.0), 0.0)
+            Sz = np.where(use, S, 0.0)
+            rz = np.where(np.isfinite(r), r, 0.0)
+            sw, swr, swrr = W.sum(1), (W * rz).sum(1), (W * rz * rz).sum(1)
+            sws, swrs = (W * Sz).sum(1), (W * rz * Sz).sum(1)
+            det = sw * swrr - swr * swr
+            affine = (use.sum(1) >= 3) & (det > 1e-12 * np.maximum(sw * swrr, 1e-300))
+            with np.errstate(all="ignore"):
+                b = np.where(affine, (sw * swrs - swr * sws) / np.where(affine, det, 1.0), 1.0)
+                a = np.where(sw > 0, (sws - b * swr) / np.where(sw > 0, sw, 1.0), 0.0)
+                b = b / np.median(b[affine]) if affine.any() else b
+                r_new = (W * b[:, None] * (Sz - a[:, None])).sum(0) / (W * b[:, None] ** 2).sum(0)
+            r = np.where(W.sum(axis=0) > 0, r_new, np.nan)
+            r = r - (r[anchor] if np.isfinite(r[anchor]) else np.nanmin(r))
+            if it >= 1 and F >= 3:
+                with np.errstate(all="ignore"):
+                    z = (S - a[:, None] - b[:, None] * r[None, :]) / np.sqrt(V)
+                ok_z = present & np.isfinite(z)
+                if not ok_z.any():
+                    break
+                c = max(1.0, 1.4826 * float(np.median(np.abs(z[ok_z]))))
+                use = ok_z & (np.abs(z) <= n_sig * c)
+        notes = []
+        n_use = use.sum(axis=0)
+        n_pres = present.sum(axis=0)
+        good = (n_use >= np.maximum(min(2, F), np.ceil(0.5 * n_pres))) & np.isfinite(r)
+        for k in np.flatnonzero(~good & (n_pres > 0)):
+            notes.append(f"marker id {ids_all[k]} left out of the reference (consistent in {n_use[k]} of its "
+                         f"{n_pres[k]} tare frames: a highlight or a false marker?)")
+        n_bad_entries = int((present & good[None, :] & ~use).sum())
+        if n_bad_entries:
+            notes.insert(0, f"{n_bad_entries} inconsistent marker positions in the tare frames rejected")
+        gi = np.flatnonzero(good)
+        if len(gi) < 2:
+            return (f"tare inconsistent: fewer than 2 markers with a consistent reference (ids "
+                    f"{[ids_all[k] for k in gi]})")
+        if self.tare_spacing_tolerance is not None and len(gi) >= 3:
+            idv = np.asarray([ids_all[k] for k in gi], dtype=np.float64)
+            rv = r[gi]
+            b = float(np.median(np.diff(rv) / np.diff(idv)))
+            a0 = float(np.median(rv - b * idv))
+            dev = rv - a0 - b * idv
+            off = np.abs(dev) > self.tare_spacing_tolerance * abs(b)
+            if off.any():
+                if (~off).sum() >= 3 and (~off).sum() >= 2 * off.sum():
+                    for k, d in zip(gi[off], dev[off]):
+                        notes.append(f"marker id {ids_all[k]} left out of the reference: {d:+.2f} mm off the "
+                                     f"regular spacing ({abs(b):.2f} mm; a false marker?)")
+                    good[gi[off]] = False
+                    gi = gi[~off]
+                else:
+                    worst = int(np.argmax(np.abs(dev)))
+                    return (f"tare inconsistent: markers not regularly spaced (marker id {ids_all[gi[worst]]} "
+                            f"{dev[worst]:+.2f} mm off a spacing of {abs(b):.2f} mm; "
+                            f"{int(off.sum())} of {len(gi)} markers off by > {100 * self.tare_spacing_tolerance:g} %)")
+        r0 = r[gi[0]]
+        ref = {ids_all[k]: float(r[k] - r0) for k in gi}
+        n_by = {ids_all[k]: int(n_use[k]) for k in gi}
+        span = ref[ids_all[gi[-1]]]
+        scale = np.full(F, np.nan)
+        scale_sig = np.full(F, np.nan)
+        chi2 = []
+        for fi, f in enumerate(frames):
+            sel = [j for j, k in enumerate(f.ids) if int(k) in ref and use[fi, col[int(k)]]]
+            if len(sel) < 2:
+                continue
+            sel = np.asarray(sel)
+            rr = np.asarray([ref[int(k)] for k in f.ids[sel]])
+            beta, cov_beta, _, c2 = _k.affine_gls(np.ascontiguousarray(f.s[sel]), rr,
+                                                   np.ascontiguousarray(f.cov_s[np.ix_(sel, sel)]))
+            scale[fi] = float(beta[1]) * span
+            scale_sig[fi] = math.sqrt(max(float(cov_beta[1, 1]) * self.noise.scale2, 1e-30)) * span
+            if len(sel) >= 3:
+                chi2.append((float(c2), len(sel) - 2))
+        rejected = [{int(ids_all[k]) for k in np.flatnonzero(present[fi] & ~use[fi] & good)} for fi in range(F)]
+        return ref, n_by, "; ".join(notes), scale, scale_sig, chi2, rejected
+
+    def _without(self, f: _TareFrame, bad: set[int]) -> _TareFrame:
+        """Tare frame ``f`` solved again without markers ``bad`` (as it is when that fails)."""
+        if f.fr is None:
+            return f
+        ids_m = f.fr.ids_l[f.fr.corr.idx_left]
+        sel = np.flatnonzero(~np.isin(ids_m, list(bad)))
+        if len(sel) < 2:
+            return f
+        g = self._geometry(f.fr, sel)
+        if isinstance(g, str) or g.span_sol is None:
+            return f
+        sp = g.span_sol
+        return _TareFrame(g.span_ids, sp.X, g.span_ql, g.span_qr, sp.length_mm, sp.length_sigma_mm, np.array(sp.s),
+                          np.array(sp.cov_s), None)
+
+    def _ref_of(self, ids) -> NDArray[np.float64]:
+        """Reference abscissae (mm) of marker ``ids``; NaN for a marker without one."""
+        if self._use_given:
+            a0, b0 = self._given_span
+            step = self.reference_length_mm / (b0 - a0)  # no overflow at 1e308 mm
+            return np.asarray([(int(k) - a0) * step for k in ids], dtype=np.float64)
+        return np.asarray([self._ref_abs.get(int(k), math.nan) for k in ids], dtype=np.float64)
+
+    def _ref_frames(self, ids) -> int:
+        """Tare frames behind the reference of ``ids`` (the fewest; 0 = exact, a given length)."""
+        if self._use_given:
+            return 0
+        return min(self._ref_n.get(int(k), 0) for k in ids)
+
     def _ref(self, table: dict, key: tuple[int, int]) -> float | None:
         c = self._ref_count.get(key, 0)
         return table[key] / c if c else None
-
-    def _ref_length(self, key: tuple[int, int]) -> tuple[float | None, int]:
-        """Reference 3D length of a marker pair (mm) and the number of frames behind it (0 = exact)."""
-        if self._use_given:
-            a0, b0 = self._given_span
-            return self.reference_length_mm * ((key[1] - key[0]) / (b0 - a0)), 0  # no overflow at 1e308 mm
-        return self._ref(self._ref3d, key), self._ref_count.get(key, 0)
-
     # ------------------------------------------------------------------ solvers
     def _whitening(self, dq_dxy, direction_px, sigma_px) -> NDArray[np.float64]:
         """Whitening matrices of the markers' normalised coordinates (``adjust.whitening``): along the suture the
@@ -435,71 +665,19 @@ class StereoStrainEstimator:
         cr = _k.band_xy(self._lens_r.project(_k.band_points(Xr, Dr, h)), Jqr)
         return cl, cr, 2.0 * float(h)
 
-    def _uniformity_gate(self, sol: _Solution, ids, n0: int) -> str | None:
-        """Reason when the markers are not uniformly spaced relative to the reference, else None.
-
-        Tension is the same along a free thread, so the abscissae ``s_k`` must be an affine function of the
-        reference abscissae ``r_k``. The generalised least-squares residuals ``e`` of that fit (covariance
-        ``C_s`` of the abscissae) give ``chi2 = e^T C_s^-1 e`` with ``M - 2`` dof, which must stay below the
-        two-sided ``segment_gate_n_sigma`` quantile. A marker mislocalised along the epipolar direction
-        passes the epipolar test but fails this one.
-        """
-        fit = self._affine_fit(sol, ids)
-        if fit is None:
-            return None
-        _, _, e, chi2_s = fit
-        m = len(e)
-        inflate = 1.0 + (1.0 / n0 if n0 else 0.0)  # C = cov_s * inflate: same fit and residuals, chi2 / inflate
-        chi2 = chi2_s / inflate
-        lim = chi2_limit(m - 2, self.segment_gate_n_sigma)
-        if chi2 <= lim:
-            return None
-        k = int(np.argmax(np.abs(e) / np.sqrt(np.maximum(np.diag(sol.cov_s) * inflate, 1e-30))))
-        return (f"markers not uniformly spaced: chi-square {chi2:.1f} > {lim:.1f} ({m - 2} dof, "
-                f"{self.segment_gate_n_sigma:g} sigma); worst marker id {int(ids[k])} off by {1e3 * e[k]:.1f} um "
-                "along the suture: a marker mislocalised in one view?")
-
-    def _affine_fit(self, sol: _Solution, ids) -> tuple | None:
-        """The generalised least-squares fit ``s ~ a + b r`` of the solution's abscissae on their reference
-        (``(beta, cov_beta, e, chi2)`` with covariance ``cov_s``), or None when the reference is incomplete;
-        computed once per solution (the strain and the uniformity gate share it)."""
-        cached = self._fit_cache
-        if cached is not None and cached[0] is sol:
-            return cached[1]
-        r = self._ref_abscissae(ids)
-        fit = None if r is None else _k.affine_gls(np.ascontiguousarray(sol.s), r, np.ascontiguousarray(sol.cov_s))
-        self._fit_cache = (sol, fit)
-        return fit
-
-    def _ref_abscissae(self, ids) -> NDArray[np.float64] | None:
-        """Reference abscissae of markers ``ids`` relative to the first (mm), or None when not all known."""
-        r = [0.0]
-        for k in ids[1:]:
-            v, _ = self._ref_length((int(ids[0]), int(k)))
-            if v is None:
-                return None
-            r.append(v)
-        return np.asarray(r)
-
     def _residual_px(self, X, xyl, xyr, Jql, Jqr) -> float:
         """RMS reprojection residual (px) of the markers in both views."""
         return float(_k.residual_rms_px(self._R, self._t, *(np.ascontiguousarray(a) for a in (X, xyl, xyr, Jql, Jqr))))
 
-    def _strain_of(self, sol: _Solution, ids, L0: float, n0: int) -> tuple[float, float] | None:
-        """Strain and its sigma with the configured estimator; None when the reference is incomplete."""
-        if self.strain_estimator == "chord":
-            strain = sol.length_mm / L0 - 1.0
-            var = (sol.length_sigma_mm / L0) ** 2
-        else:
-            fit = self._affine_fit(sol, ids)
-            if fit is None:
-                return None
-            beta, cov_beta, _, _ = fit
-            strain = float(beta[1]) - 1.0
-            var = float(cov_beta[1, 1])
-        var *= 1.0 + (1.0 / n0 if n0 else 0.0)  # the tare reference is a mean of n0 such measurements
-        return float(strain), math.sqrt(var)
+    @staticmethod
+    def _fit(sol: _Solution, sel, r) -> tuple:
+        """The generalised least-squares fit ``s ~ a + b r`` of the abscissae ``sol.s[sel]`` on their reference
+        ``r`` with their covariance: ``(beta, cov_beta, e, chi2)``."""
+        return _k.affine_gls(np.ascontiguousarray(sol.s[sel]), np.ascontiguousarray(r, dtype=np.float64),
+                             np.ascontiguousarray(sol.cov_s[np.ix_(sel, sel)]))
 
+    def _gate_limit(self, dof: int) -> float:
+        return chi2_limit(dof, self.segment_gate_n_sigma) if self.segment_gate_n_sigma is not None else math.inf
     def _implausible(self, strain: float, length_mm: float, reference_mm: float) -> str | None:
         """The reason when ``strain`` is outside :attr:`plausible_strain` (logged once per reference), else None."""
         bad = plausibility_reason(strain, length=length_mm, reference=reference_mm, unit="mm", given=self._use_given,
@@ -510,15 +688,17 @@ class StereoStrainEstimator:
         return bad
 
     @staticmethod
-    def _span(sol: _Solution, i0: int, i1: int) -> _Solution:
-        """The solution of markers ``i0 .. i1 - 1`` only (their abscissae, covariance, chord and segments)."""
-        cov = sol.cov_s[i0:i1, i0:i1]
-        X = sol.X[i0:i1]
-        length = float(abs(sol.s[i1 - 1] - sol.s[i0])) if sol.method == "line" else float(np.linalg.norm(X[-1] - X[0]))
+    def _span(sol: _Solution, sel) -> _Solution:
+        """The solution of markers ``sel`` (sorted indices) only (their abscissae, covariance, chord and segments)."""
+        sel = np.asarray(sel)
+        cov = sol.cov_s[np.ix_(sel, sel)]
+        X = sol.X[sel]
+        length = float(abs(sol.s[sel[-1]] - sol.s[sel[0]])) if sol.method == "line" else float(np.linalg.norm(X[-1] - X[0]))
         var = float(cov[0, 0] + cov[-1, -1] - 2.0 * cov[0, -1])
-        return dataclasses.replace(sol, X=X, s=sol.s[i0:i1], cov_s=cov, length_mm=length,
-                                   length_sigma_mm=math.sqrt(max(var, 0.0)), seg_var=sol.seg_var[i0:i1 - 1],
-                                   cov_X=None if sol.cov_X is None else sol.cov_X[i0:i1])
+        seg_var = np.diag(cov)[:-1] + np.diag(cov)[1:] - 2.0 * np.diag(cov, 1)
+        return dataclasses.replace(sol, X=X, s=sol.s[sel], cov_s=cov, length_mm=length,
+                                   length_sigma_mm=math.sqrt(max(var, 0.0)), seg_var=seg_var,
+                                   cov_X=None if sol.cov_X is None else sol.cov_X[sel])
 
     def _swap_hint(self, ql, qr, sig_l, sig_r) -> str:
         """A hint when the markers fit the rig with the two views exchanged (left and right swapped in the
@@ -543,7 +723,7 @@ class StereoStrainEstimator:
         ----------
         obs_left, obs_right : mono_core.tracker.MonoObservation
             The two views' observations (fields ``status``, ``reason``, ``markers_px``, ``marker_ids``,
-            ``sigma_px``, ``direction_px``).
+            ``sigma_px``, ``direction_px``; optionally ``marker_lengths_px``, ``epoch``).
         t_s : float
             Time of the frame (s).
 
@@ -611,90 +791,40 @@ class StereoStrainEstimator:
                              ids_left=ids_l, ids_right=ids_r)
         if corr.status != "ok":
             return StereoMeasurement("mismatch", corr.reason + self._swap_hint(ql_all, qr_all, sig_l, sig_r), t_s)
-        il, ir = corr.idx_left, corr.idx_right
-        ql, qr = ql_all[il], qr_all[ir]
-        xyl, xyr = xyl_all[il], xyr_all[ir]
-        Jql, Jqr = Jql_all[il], Jqr_all[ir]
-        ids = ids_l[il]
-        dl = _direction(obs_left, ql)
-        dr = _direction(obs_right, qr)  # right markers are in left order now
-        if corr.reversed:
-            dr = _direction(None, qr)
-        Sl = self._whitening(Jql, dl, sig_l[il])
-        Sr = self._whitening(Jqr, dr, sig_r[ir])
-        X0 = corr.points_mm  # the matcher's Lindstrom triangulation of these pairs
-        if X0 is None:
-            v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
-            v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
-            X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
-        if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
-            return StereoMeasurement("mismatch", _BEHIND, t_s)
-        sol = None
-        if self.method != "points" and len(xyl) >= 3:
-            # seeded by the Lindstrom points directly (the points' own Gauss-Newton is not needed)
-            sol = self._solve("line", xyl, xyr, Sl, Sr, X0, n_iter=self.n_iter)
-            if sol is None:
-                log.debug("line solution failed; using points")
-        if sol is None:
-            sol = self._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=1)
-            if sol is None:
-                return StereoMeasurement("mismatch", _BEHIND, t_s)
-        band_mm = None
-        len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
-        len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
-        if self.band_correction and len_l.shape == (len(ql_all),) and len_r.shape == (len(qr_all),):
-            corr_xy = self._band_corrections(sol, len_l[il], len_r[ir], Jql, Jqr)
-            if corr_xy is not None:
-                # first-order update of the solution (the correction is ~0.1 px; the gain is dtheta/dobs)
-                xyl, xyr = xyl - corr_xy[0], xyr - corr_xy[1]
-                band_mm = corr_xy[2]
-                if sol.method == "line":
-                    g = sol.gain
-                    P0, D, s = _k.line_shifted(g.P0, g.D, g.s, g.gain, -corr_xy[0], -corr_xy[1])
-                    sol = self._solve("line", xyl, xyr, Sl, Sr, None, n_iter=0,
-                                      line=(P0, D, s, g.cov, g.gain, sol.sin_angle))
-                else:
-                    dX = -(sol.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
-                    sol = self._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)
-                if sol is None:
-                    return StereoMeasurement("mismatch", _BEHIND, t_s)
-        self._prior_pairs = np.stack([ids, ids_r[ir]], axis=1)
-        residual = self._residual_px(sol.X, xyl, xyr, Jql, Jqr)  # of every matched marker (the solution's fit)
+        self._prior_pairs = np.stack([ids_l[corr.idx_left], ids_r[corr.idx_right]], axis=1)
+        fr = _FrameInput(obs_left, obs_right, ql_all, qr_all, xyl_all, xyr_all, Jql_all, Jqr_all, sig_l, sig_r, ids_l,
+                         corr)
+        sel = np.arange(len(corr.idx_left))
+        g = self._geometry(fr, sel)
+        if isinstance(g, str):
+            return StereoMeasurement("mismatch", g, t_s)
+        reason_extra = [r for r in (note, corr.reason) if r]
         if self.markers is not None:
             a, b = self.markers
-            i0, i1 = int(np.searchsorted(ids, a)), int(np.searchsorted(ids, b, side="right"))
-            if not (i0 < len(ids) and ids[i0] == a and i1 > 0 and ids[i1 - 1] == b):
+            ids = g.ids
+            if not (a in ids and b in ids):
                 return StereoMeasurement("lost", f"markers {a} and {b} (the chosen span) are not both matched in "
                                          f"the two views (matched left marker ids {ids.tolist()})", t_s)
-            if i1 - i0 < len(ids):
-                sol = self._span(sol, i0, i1)
-                ql, qr, ids = ql[i0:i1], qr[i0:i1], ids[i0:i1]
-
-        X = sol.X
-        seg, poly = _k.segment_lengths(X)
-        angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
-        common = dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=ql,
-                      markers_px_right=qr, residual_px=residual, method=sol.method,
-                      marker_ids=ids, polyline_length_mm=poly, segment_lengths_mm=seg,
-                      line_sin_angle=sol.sin_angle, length_sigma_mm=sol.length_sigma_mm, band_length_mm=band_mm)
-        reason = "; ".join(r for r in (note, corr.reason) if r)
+        common = self._common(g, t_s)
 
         # reference collection (tare frames; also the visible-strain references)
         collecting = not self._tare_done
         if collecting:
-            self._collect_tare(_TareFrame(ids, X, ql, qr, sol.length_mm, sol.length_sigma_mm))
+            sp = g.span_sol
+            self._collect_tare(_TareFrame(g.span_ids, sp.X, g.span_ql, g.span_qr, sp.length_mm, sp.length_sigma_mm,
+                                          np.array(sp.s), np.array(sp.cov_s), fr))
         if self._use_given and self._given_span is None:
-            span = (int(ids[0]), int(ids[-1]))
+            span = (int(g.span_ids[0]), int(g.span_ids[-1]))
             if self._given_intervals is not None and span[1] - span[0] != self._given_intervals:
                 return StereoMeasurement("lost", f"reference_length_mm spans {self._given_intervals} marker intervals "
                                          f"but the re-acquired markers span {span[1] - span[0]}; re-tare", **common)
             self._given_span = span
             self._given_intervals = span[1] - span[0]
-        key = (int(ids[0]), int(ids[-1]))
+        key = (int(g.span_ids[0]), int(g.span_ids[-1]))
         vis_l = vis_r = None
         if not collecting and self._ref_count.get(key, 0):
-            (xl0, yl0), (xl1, yl1) = ql[0].tolist(), ql[-1].tolist()
-            (xr0, yr0), (xr1, yr1) = qr[0].tolist(), qr[-1].tolist()
+            (xl0, yl0), (xl1, yl1) = g.span_ql[0].tolist(), g.span_ql[-1].tolist()
+            (xr0, yr0), (xr1, yr1) = g.span_qr[0].tolist(), g.span_qr[-1].tolist()
             vis_l = math.hypot(xl1 - xl0, yl1 - yl0) / self._ref(self._ref_l, key) - 1.0
             vis_r = math.hypot(xr1 - xr0, yr1 - yr0) / self._ref(self._ref_r, key) - 1.0
         common.update(visible_strain_left=vis_l, visible_strain_right=vis_r)
@@ -702,34 +832,202 @@ class StereoStrainEstimator:
             n = self._n_ref if self._tare_done else len(self._tare_buf)
             tare_note = self._tare_note + ("; collecting again" if not self._tare_done and self._tare_note else "")
             return StereoMeasurement("tare", "; ".join(r for r in (f"collecting reference {n}/{self.tare_frames}",
-                                                                   tare_note, note) if r), **common)
+                                                                   tare_note, *reason_extra) if r), **common)
+        return self._measure(fr, g, common, reason_extra)
 
-        L0, n0 = self._ref_length(key)
-        if L0 is None:
-            return StereoMeasurement("lost", f"outermost markers (ids {key[0]}, {key[1]}) are not in the tare "
-                                     "reference; re-tare", **common)
-        common["reference_length_mm"] = L0
-        bad = self._implausible(sol.length_mm / L0 - 1.0, sol.length_mm, L0)  # the chord first: no fit on 1e308
+    def _geometry(self, fr: "_FrameInput", sel) -> "_Geometry | str":
+        """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line
+        (or points), the band-centre correction; the span's sub-solution. A reason (str) when they do not
+        triangulate."""
+        corr = fr.corr
+        il, ir = corr.idx_left[sel], corr.idx_right[sel]
+        ql, qr = fr.ql_all[il], fr.qr_all[ir]
+        xyl, xyr = fr.xyl_all[il], fr.xyr_all[ir]
+        Jql, Jqr = fr.Jql_all[il], fr.Jqr_all[ir]
+        ids = fr.ids_l[il]
+        dl = _direction(fr.obs_left, ql)
+        dr = _direction(None if corr.reversed else fr.obs_right, qr)  # right markers are in left order now
+        Sl = self._whitening(Jql, dl, fr.sig_l[il])
+        Sr = self._whitening(Jqr, dr, fr.sig_r[ir])
+        X0 = None if corr.points_mm is None else corr.points_mm[sel]  # the matcher's Lindstrom triangulation
+        if X0 is None:
+            v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
+            v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
+            X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
+        if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
+            return _BEHIND
+        sol = None
+        if self.method != "points" and len(xyl) >= 3:
+            # seeded by the Lindstrom points directly (the points' own Gauss-Newton is not needed)
+            sol = self._solve("line", xyl, xyr, Sl, Sr, np.ascontiguousarray(X0), n_iter=self.n_iter)
+            if sol is None:
+                log.debug("line solution failed; using points")
+        if sol is None:
+            sol = self._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=1)
+            if sol is None:
+                return _BEHIND
+        band_mm = None
+        len_l = np.asarray(getattr(fr.obs_left, "marker_lengths_px", ()), dtype=np.float64)
+        len_r = np.asarray(getattr(fr.obs_right, "marker_lengths_px", ()), dtype=np.float64)
+        if self.band_correction and len_l.shape == (len(fr.ql_all),) and len_r.shape == (len(fr.qr_all),):
+            corr_xy = self._band_corrections(sol, len_l[il], len_r[ir], Jql, Jqr)
+            if corr_xy is not None:
+                # first-order update of the solution (the correction is ~0.1 px; the gain is dtheta/dobs)
+                xyl, xyr = xyl - corr_xy[0], xyr - corr_xy[1]
+                band_mm = corr_xy[2]
+                if sol.method == "line":
+                    lg = sol.gain
+                    P0, D, s = _k.line_shifted(lg.P0, lg.D, lg.s, lg.gain, -corr_xy[0], -corr_xy[1])
+                    sol = self._solve("line", xyl, xyr, Sl, Sr, None, n_iter=0,
+                                      line=(P0, D, s, lg.cov, lg.gain, sol.sin_angle))
+                else:
+                    dX = -(sol.gain @ np.concatenate([corr_xy[0], corr_xy[1]], axis=1)[..., None])[..., 0]
+                    sol = self._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)
+                if sol is None:
+                    return _BEHIND
+        residual = self._residual_px(sol.X, xyl, xyr, Jql, Jqr)  # of every matched marker (the solution's fit)
+        span = np.arange(len(ids))
+        if self.markers is not None:
+            a, b = self.markers
+            span = np.flatnonzero((ids >= a) & (ids <= b))
+        span_sol = sol if len(span) == len(ids) else self._span(sol, span) if len(span) >= 2 else None
+        return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span])
+
+    @staticmethod
+    def _common(g: "_Geometry", t_s: float) -> dict:
+        X = g.span_sol.X
+        seg, poly = _k.segment_lengths(X)
+        sol = g.span_sol
+        angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
+        return dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=g.span_ql,
+                    markers_px_right=g.span_qr, residual_px=g.residual, method=sol.method, marker_ids=g.span_ids,
+                    polyline_length_mm=poly, segment_lengths_mm=seg, line_sin_angle=sol.sin_angle,
+                    length_sigma_mm=sol.length_sigma_mm, band_length_mm=g.band_mm)
+
+    def _measure(self, fr: "_FrameInput", g: "_Geometry", common: dict, reason_extra: list[str],
+                 dropped: tuple[int, str] | None = None, raw_chi2: tuple[float, int] | None = None) -> StereoMeasurement:
+        """Strain, sigma and the gates of a solved frame once the reference is known (module docstring)."""
+        sol, ids = g.span_sol, g.span_ids
+        r_all = self._ref_of(ids)
+        known = np.flatnonzero(np.isfinite(r_all))
+        unref = ids[~np.isfinite(r_all)]
+        reasons = list(reason_extra)
+        if dropped is not None:
+            reasons.append(dropped[1])
+        if len(unref):
+            reasons.append(f"marker ids {unref.tolist()} have no reference abscissa (not in the tare): not used for "
+                           "the strain")
+        rejected = () if dropped is None else (dropped[0],)
+        common.update(rejected_ids=rejected, noise_scale=self.noise.scale)
+        if len(known) < 2:
+            return StereoMeasurement("lost", "; ".join([f"fewer than 2 matched markers with a reference abscissa "
+                                                        f"(matched ids {ids.tolist()}, reference ids "
+                                                        f"{sorted(self._ref_abs) if not self._use_given else 'all'})"]
+                                                       + reasons), **common)
+        ra = r_all[known]
+        a, b = known[0], known[-1]
+        L0 = float(ra[-1] - ra[0])
+        cov = sol.cov_s
+        if sol.method == "line":
+            length = float(abs(sol.s[b] - sol.s[a]))
+        else:
+            length = float(np.linalg.norm(sol.X[b] - sol.X[a]))
+        length_var = float(cov[a, a] + cov[b, b] - 2.0 * cov[a, b])
+        n0 = self._ref_frames(ids[known])
+        inflate = 1.0 + (1.0 / n0 if n0 else 0.0)  # the tare reference is a mean of n0 such measurements
+        common.update(length_mm=length, reference_length_mm=L0, length_sigma_mm=math.sqrt(max(length_var, 0.0)))
+        bad = self._implausible(length / L0 - 1.0, length, L0)  # the chord first: no fit on 1e308
         if bad is not None:
             return StereoMeasurement("lost", bad, **common)
-        got = self._strain_of(sol, ids, L0, n0)
-        if got is None:
-            return StereoMeasurement("lost", f"markers {ids.tolist()} are not all in the tare reference; re-tare",
-                                     **common)
-        strain, sigma = got
-        bad = self._implausible(strain, sol.length_mm, L0)
+        beta, cov_beta, e, chi2 = self._fit(sol, known, ra)
+        chi2 /= inflate
+        dof = len(known) - 2
+        k2 = self.noise.scale2
+        if dof >= 1 and self.segment_gate_n_sigma is not None and chi2 / k2 > self._gate_limit(dof):
+            if dropped is None and len(known) >= 4:
+                got = self._drop_one(fr, g, known, ra, inflate, k2)
+                if got is not None:
+                    g2, why = got
+                    common2 = self._common(g2, common["t_s"])
+                    common2.update(visible_strain_left=common.get("visible_strain_left"),
+                                   visible_strain_right=common.get("visible_strain_right"))
+                    return self._measure(fr, g2, common2, reason_extra, dropped=why, raw_chi2=(chi2, dof))
+            self.noise.add(*(raw_chi2 or (chi2, dof)))
+            lim = self._gate_limit(dof)
+            sd = np.sqrt(np.maximum(np.diag(cov)[known] * inflate * k2, 1e-30))
+            k = int(np.argmax(np.abs(e) / sd))
+            return StereoMeasurement("mismatch", "; ".join([
+                f"markers not uniformly spaced: chi-square {chi2 / k2:.1f} > {lim:.1f} ({dof} dof, "
+                f"{self.segment_gate_n_sigma:g} sigma; modelled noise x {math.sqrt(k2):.2f}); worst marker id "
+                f"{int(ids[known[k]])} off by {1e3 * e[k]:+.1f} um along the suture: a marker mislocalised in one "
+                "view?"] + reasons), **common)
+        if dof >= 1:
+            self.noise.add(chi2, dof)  # the accepted fit's (a dropped marker's frame: without it)
+        kf2 = self.noise.frame_scale2(chi2, dof) if dof >= 1 else k2
+        if self.strain_estimator == "chord":
+            strain = length / L0 - 1.0
+            var = length_var / L0 ** 2
+        else:
+            strain = float(beta[1]) - 1.0
+            var = float(cov_beta[1, 1])
+        sigma = math.sqrt(var * inflate * kf2)
+        bad = self._implausible(strain, length, L0)
         if bad is not None:
             return StereoMeasurement("lost", bad, **common)
         if not sigma <= self.max_sigma_strain:
-            return StereoMeasurement("lost", f"strain too uncertain (sigma {sigma:.4g} > {self.max_sigma_strain:.4g})",
-                                     **common)
-        seg_strains = []
-        for a, b, s in zip(ids[:-1], ids[1:], seg):
-            r, _ = self._ref_length((int(a), int(b)))
-            seg_strains.append(None if r is None else float(s / r - 1.0))
-        if self.segment_gate_n_sigma is not None and len(ids) >= 3:
-            bad = self._uniformity_gate(sol, ids, n0)
-            if bad is not None:
-                return StereoMeasurement("mismatch", bad, **common)
-        return StereoMeasurement("ok", reason, strain=float(strain), strain_sigma=float(sigma),
-                                 segment_strains=tuple(seg_strains), **common)
+            return StereoMeasurement("lost", "; ".join([f"strain too uncertain (sigma {sigma:.4g} > "
+                                                        f"{self.max_sigma_strain:.4g})"] + reasons), **common)
+        seg_ids, seg_strains = self._segment_strains(sol, ids, known, ra)
+        return StereoMeasurement("ok", "; ".join(reasons), strain=float(strain), strain_sigma=float(sigma),
+                                 segment_strains=seg_strains, segment_ids=seg_ids, **common)
+
+    def _drop_one(self, fr, g, known, ra, inflate, k2):
+        """The frame without its single inconsistent marker, when dropping one makes the rest uniform:
+        ``(geometry without it, (id, reason))``, else None. The line is solved again without it (a highlight
+        also shifts a marker across the suture, which tilts the line)."""
+        sol, ids = g.span_sol, g.span_ids
+        best = None
+        for j in range(len(known)):
+            keep = np.delete(known, j)
+            c2 = self._fit(sol, keep, np.delete(ra, j))[3] / inflate
+            if best is None or c2 < best[0]:
+                best = (c2, j)
+        c2, j = best
+        if not c2 / k2 <= self._gate_limit(len(known) - 3):
+            return None
+        bad_id = int(ids[known[j]])
+        # its deletion residual: how far it is from where the others put it
+        keep = np.delete(known, j)
+        beta = self._fit(sol, keep, np.delete(ra, j))[0]
+        off = float(sol.s[known[j]] - beta[0] - beta[1] * ra[j])
+        sd = math.sqrt(max(float(sol.cov_s[known[j], known[j]]) * inflate * k2, 1e-30))
+        sel = np.flatnonzero(fr.ids_l[fr.corr.idx_left] != bad_id)
+        g2 = self._geometry(fr, sel)
+        if isinstance(g2, str):
+            return None
+        why = (f"marker id {bad_id} dropped: {1e3 * off:+.1f} um off the uniform stretch of the others along the "
+               f"suture ({abs(off) / sd:.1f} sigma; a highlight or a crossing vessel?)")
+        return g2, (bad_id, why)
+
+    def _segment_strains(self, sol, ids, known, ra):
+        """Per segment between consecutive reference markers of the span: ``(segment_ids, strains)``, a strain
+        None where a segment's markers are not both measured (hidden, dropped, outside the view)."""
+        if self._use_given:
+            a0, b0 = self._given_span
+            lo, hi = min(a0, int(ids[known[0]])), max(b0, int(ids[known[-1]]))
+            ref_ids = list(range(lo, hi + 1))
+        else:
+            ref_ids = sorted(self._ref_abs)
+        if self.markers is not None:
+            ref_ids = [k for k in ref_ids if self.markers[0] <= k <= self.markers[1]]
+        pos = {int(ids[i]): i for i in known}
+        rr = dict(zip((int(ids[i]) for i in known), ra.tolist()))
+        seg_ids, out = [], []
+        for a, b in zip(ref_ids[:-1], ref_ids[1:]):
+            seg_ids.append((a, b))
+            if a in pos and b in pos:
+                d = float(np.linalg.norm(sol.X[pos[b]] - sol.X[pos[a]]))
+                out.append(d / (rr[b] - rr[a]) - 1.0)
+            else:
+                out.append(None)
+        return tuple(seg_ids), tuple(out)

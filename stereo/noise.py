@@ -1,0 +1,104 @@
+"""The excess localisation noise, estimated from the data: a scale of the modelled abscissa covariance.
+
+The estimator's covariance of the marker abscissae comes from the trackers' ``sigma_px`` and a small prior model
+error. What that model does not hold (a look the tracker was not tuned on: a braided thread, a specular stripe,
+vessels under the markers; blur) shows in the residuals of the uniform-strain fit: for a uniformly stretched
+thread the abscissae are an affine function of their reference, and the fit's chi-square, ``M - 2`` dof, has
+the expected value ``M - 2`` only if the covariance is right. :class:`ExcessNoise` keeps the chi-squares of a
+sliding window of recent frames and estimates the scale ``k^2`` by which the modelled covariance must be
+multiplied (robustly: the median of ``chi2 / median(chi2_dof)``, so a minority of inconsistent frames does not
+move it), blended with the prior ``k^2 = 1`` worth ``prior_dof`` degrees of freedom. ``strain_sigma`` is
+multiplied by ``k``, and the uniformity gate tests ``chi2 / k^2``.
+
+A frame's own chi-square also says something about that frame (blur, a glint): :meth:`ExcessNoise.frame_scale2`
+combines the window's scale with it, ``max(k^2, (nu k^2 + chi2) / (nu + dof))``, so a frame whose residuals are
+large (but which passes the gate) gets a wider sigma, never a narrower one.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from scipy import special
+
+__all__ = ["ExcessNoise"]
+
+_MEDIAN: dict[int, float] = {}
+
+
+def chi2_median(dof: int) -> float:
+    """Median of the chi-square distribution with ``dof`` degrees of freedom."""
+    d = int(dof)
+    if d not in _MEDIAN:
+        _MEDIAN[d] = float(special.chdtri(d, 0.5))
+    return _MEDIAN[d]
+
+
+class ExcessNoise:
+    """Sliding-window estimate of the covariance scale ``k^2`` (module docstring).
+
+    Parameters
+    ----------
+    window : int
+        Frames in the window (the most recent ones).
+    prior_dof : float
+        Weight of the prior ``k^2 = 1``, in degrees of freedom (a frame of 5 markers has 3).
+    frame_dof : float
+        ``nu`` of :meth:`frame_scale2`: the weight of the window's scale against one frame's own chi-square.
+    bounds : (float, float)
+        Limits of ``k`` (not ``k^2``).
+    fixed : bool
+        ``k = 1`` always (the prior model alone; no estimate from the data).
+    """
+
+    def __init__(self, *, window: int = 60, prior_dof: float = 12.0, frame_dof: float = 10.0,
+                 bounds: tuple[float, float] = (0.6, 10.0), fixed: bool = False) -> None:
+        self.window = int(window)
+        self.prior_dof = float(prior_dof)
+        self.frame_dof = float(frame_dof)
+        self.bounds = (float(bounds[0]), float(bounds[1]))
+        self.fixed = bool(fixed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the window (the prior only)."""
+        self._v: deque[float] = deque(maxlen=self.window)
+        self._dof: deque[int] = deque(maxlen=self.window)
+        self._scale2: float | None = 1.0
+
+    def add(self, chi2: float, dof: int) -> None:
+        """One frame's uniform-strain chi-square (with the prior covariance) and its dof (>= 1)."""
+        if self.fixed or dof < 1 or not np.isfinite(chi2):
+            return
+        self._v.append(float(chi2) / chi2_median(dof))
+        self._dof.append(int(dof))
+        self._scale2 = None
+
+    @property
+    def n_frames(self) -> int:
+        """Frames in the window."""
+        return len(self._v)
+
+    @property
+    def scale2(self) -> float:
+        """``k^2``: the window's robust estimate blended with the prior 1, within :attr:`bounds`."""
+        if self._scale2 is None:
+            n = float(sum(self._dof))
+            est = float(np.median(np.fromiter(self._v, dtype=np.float64, count=len(self._v))))
+            k2 = (self.prior_dof + n * est) / (self.prior_dof + n)
+            lo, hi = self.bounds
+            self._scale2 = min(max(k2, lo * lo), hi * hi)
+        return self._scale2
+
+    @property
+    def scale(self) -> float:
+        """``k``, the factor on sigmas."""
+        return float(np.sqrt(self.scale2))
+
+    def frame_scale2(self, chi2: float, dof: int) -> float:
+        """``k^2`` for one frame: the window's, widened by the frame's own chi-square (never narrowed)."""
+        k2 = self.scale2
+        if self.fixed or dof < 1 or not np.isfinite(chi2):
+            return k2
+        return max(k2, (self.frame_dof * k2 + float(chi2)) / (self.frame_dof + dof))
