@@ -451,3 +451,26 @@ def marker_whitening(dq_dxy, d, sigma_px, sigma_floor, perp_floor, perp_fixed, e
         sp[k] = math.hypot(perp_fixed if perp_fixed > 0 else max(s, perp_floor), extra)
         dd[k, 0], dd[k, 1] = d[0], d[1]
     return whitening(dq_dxy, dd, sa, sp)
+
+
+@njit(cache=True, nogil=True)
+def whitened_chi2(R, t, X, xyl, xyr, S_left, S_right):  # pragma: no cover - compiled
+    """Chi-square of the whitened reprojection residuals of markers ``X`` (M, 3) in both views (whitening
+    ``S`` (M, 2, 2) per view, normalised coordinates), and each marker's share (M,)."""
+    n = X.shape[0]
+    per = np.zeros(n)
+    for k in range(n):
+        ex = X[k, 0] / X[k, 2] - xyl[k, 0]
+        ey = X[k, 1] / X[k, 2] - xyl[k, 1]
+        a = S_left[k, 0, 0] * ex + S_left[k, 0, 1] * ey
+        b = S_left[k, 1, 0] * ex + S_left[k, 1, 1] * ey
+        c2 = a * a + b * b
+        r0 = R[0, 0] * X[k, 0] + R[0, 1] * X[k, 1] + R[0, 2] * X[k, 2] + t[0]
+        r1 = R[1, 0] * X[k, 0] + R[1, 1] * X[k, 1] + R[1, 2] * X[k, 2] + t[1]
+        r2 = R[2, 0] * X[k, 0] + R[2, 1] * X[k, 1] + R[2, 2] * X[k, 2] + t[2]
+        ex = r0 / r2 - xyr[k, 0]
+        ey = r1 / r2 - xyr[k, 1]
+        a = S_right[k, 0, 0] * ex + S_right[k, 0, 1] * ey
+        b = S_right[k, 1, 0] * ex + S_right[k, 1, 1] * ey
+        per[k] = c2 + a * a + b * b
+    return per.sum(), per

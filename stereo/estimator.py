@@ -214,6 +214,8 @@ class _Geometry:
     span_ids: NDArray[np.int64]
     span_ql: NDArray[np.float64]
     span_qr: NDArray[np.float64]
+    adj_chi2: float                 # whitened reprojection chi-square of the adjustment, and its dof
+    adj_dof: int
 
 
 class StereoStrainEstimator:
@@ -339,7 +341,8 @@ class StereoStrainEstimator:
         self.tare_spacing_tolerance = None if tare_spacing_tolerance is None else float(tare_spacing_tolerance)
         if int(noise_window) < 1:
             raise InputError(f"noise_window must be >= 1, got {noise_window!r}")
-        self.noise = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)
+        self.noise = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)      # uniform-strain fit
+        self.noise_adj = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)  # the 3D adjustment
         self._retare_needed: str | None = None
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
@@ -364,6 +367,8 @@ class StereoStrainEstimator:
         self._implausible_logged = False
         self._ref_abs: dict[int, float] = {}   # marker id -> reference abscissa (mm; the smallest id at 0)
         self._ref_n: dict[int, int] = {}       # marker id -> tare frames behind it
+        self._ref_ids: list[int] = []          # sorted(self._ref_abs)
+        self._ref_cache: dict[bytes, NDArray[np.float64]] = {}  # ids -> their reference abscissae
         self._ref_l: dict[tuple[int, int], float] = {}
         self._ref_r: dict[tuple[int, int], float] = {}
         self._ref_count: dict[tuple[int, int], int] = {}
@@ -453,6 +458,8 @@ class StereoStrainEstimator:
                     self._ref_count[key] = self._ref_count.get(key, 0) + 1
         if not self._use_given:
             self._ref_abs, self._ref_n = ref, n_by
+            self._ref_ids = sorted(ref)
+            self._ref_cache = {}
             # the tare frames' own uniformity residuals seed the noise window (the reference is their mean:
             # residuals smaller by ~(1 - 1/n))
             n = len(kept)
@@ -591,7 +598,13 @@ class StereoStrainEstimator:
             a0, b0 = self._given_span
             step = self.reference_length_mm / (b0 - a0)  # no overflow at 1e308 mm
             return np.asarray([(int(k) - a0) * step for k in ids], dtype=np.float64)
-        return np.asarray([self._ref_abs.get(int(k), math.nan) for k in ids], dtype=np.float64)
+        key = ids.tobytes()
+        got = self._ref_cache.get(key)
+        if got is None:
+            if len(self._ref_cache) > 64:
+                self._ref_cache.clear()
+            got = self._ref_cache[key] = np.asarray([self._ref_abs.get(int(k), math.nan) for k in ids.tolist()])
+        return got
 
     def _ref_frames(self, ids) -> int:
         """Tare frames behind the reference of ``ids`` (the fewest; 0 = exact, a given length)."""
@@ -673,6 +686,8 @@ class StereoStrainEstimator:
     def _fit(sol: _Solution, sel, r) -> tuple:
         """The generalised least-squares fit ``s ~ a + b r`` of the abscissae ``sol.s[sel]`` on their reference
         ``r`` with their covariance: ``(beta, cov_beta, e, chi2)``."""
+        if len(sel) == len(sol.s):  # all of them (the usual case): no copies
+            return _k.affine_gls(sol.s, r, sol.cov_s)
         return _k.affine_gls(np.ascontiguousarray(sol.s[sel]), np.ascontiguousarray(r, dtype=np.float64),
                              np.ascontiguousarray(sol.cov_s[np.ix_(sel, sel)]))
 
@@ -799,6 +814,9 @@ class StereoStrainEstimator:
         if isinstance(g, str):
             return StereoMeasurement("mismatch", g, t_s)
         reason_extra = [r for r in (note, corr.reason) if r]
+        g, dropped = self._consistent(fr, g)
+        if isinstance(dropped, str):
+            return StereoMeasurement("mismatch", "; ".join([dropped] + reason_extra), **self._common(g, t_s))
         if self.markers is not None:
             a, b = self.markers
             ids = g.ids
@@ -832,8 +850,9 @@ class StereoStrainEstimator:
             n = self._n_ref if self._tare_done else len(self._tare_buf)
             tare_note = self._tare_note + ("; collecting again" if not self._tare_done and self._tare_note else "")
             return StereoMeasurement("tare", "; ".join(r for r in (f"collecting reference {n}/{self.tare_frames}",
-                                                                   tare_note, *reason_extra) if r), **common)
-        return self._measure(fr, g, common, reason_extra)
+                                                                   tare_note, *reason_extra,
+                                                                   dropped[1] if dropped else "") if r), **common)
+        return self._measure(fr, g, common, reason_extra, dropped=dropped)
 
     def _geometry(self, fr: "_FrameInput", sel) -> "_Geometry | str":
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line
@@ -886,12 +905,53 @@ class StereoStrainEstimator:
                 if sol is None:
                     return _BEHIND
         residual = self._residual_px(sol.X, xyl, xyr, Jql, Jqr)  # of every matched marker (the solution's fit)
+        adj_chi2, _ = _k.whitened_chi2(self._R, self._t, np.ascontiguousarray(sol.X), xyl, xyr, Sl, Sr)
+        m = len(ids)
+        adj_dof = 3 * m - 4 if sol.method == "line" else m  # 4 observations per marker; line: 4 + M unknowns
         span = np.arange(len(ids))
         if self.markers is not None:
             a, b = self.markers
             span = np.flatnonzero((ids >= a) & (ids <= b))
         span_sol = sol if len(span) == len(ids) else self._span(sol, span) if len(span) >= 2 else None
-        return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span])
+        return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span],
+                         float(adj_chi2), int(adj_dof))
+
+    def _consistent(self, fr: "_FrameInput", g: "_Geometry"):
+        """The adjustment's own gate: its whitened reprojection chi-square (``3 M - 4`` dof for the line), scaled by
+        the data-driven :attr:`noise_adj`, within the ``segment_gate_n_sigma`` quantile. A marker at odds with the
+        others in one view (a highlight, a vessel under it) fails it even when the line absorbs most of its
+        error (a disparity error tilts the line in depth and scales the abscissae: the uniformity gate alone
+        would not see it). Then the single marker whose removal makes the rest consistent is dropped (the line
+        solved again without it). Returns ``(geometry, None | (id, reason) | reason_str)``; a reason string is
+        a mismatch."""
+        if self.segment_gate_n_sigma is None or g.adj_dof < 1:
+            self.noise_adj.add(g.adj_chi2, g.adj_dof)
+            return g, None
+        k2 = self.noise_adj.scale2
+        lim = self._gate_limit(g.adj_dof)
+        if g.adj_chi2 / k2 <= lim:
+            self.noise_adj.add(g.adj_chi2, g.adj_dof)
+            return g, None
+        ids_m = fr.ids_l[fr.corr.idx_left]
+        best = None
+        if len(ids_m) >= 4:
+            for j in range(len(ids_m)):
+                g2 = self._geometry(fr, np.delete(np.arange(len(ids_m)), j))
+                if isinstance(g2, str) or g2.span_sol is None:
+                    continue
+                if best is None or g2.adj_chi2 / max(self._gate_limit(g2.adj_dof), 1e-9) < best[0]:
+                    best = (g2.adj_chi2 / max(self._gate_limit(g2.adj_dof), 1e-9), j, g2)
+        if best is not None and best[2].adj_chi2 / k2 <= self._gate_limit(best[2].adj_dof):
+            _, j, g2 = best
+            self.noise_adj.add(g2.adj_chi2, g2.adj_dof)
+            bad = int(ids_m[j])
+            return g2, (bad, f"marker id {bad} dropped: inconsistent between the views (reprojection chi-square "
+                             f"{g.adj_chi2 / k2:.1f} > {lim:.1f} with it, {g2.adj_chi2 / k2:.1f} without; a highlight "
+                             "or a crossing vessel?)")
+        self.noise_adj.add(g.adj_chi2, g.adj_dof)
+        return g, (f"markers inconsistent between the views: reprojection chi-square {g.adj_chi2 / k2:.1f} > "
+                   f"{lim:.1f} ({g.adj_dof} dof, {self.segment_gate_n_sigma:g} sigma; modelled noise x "
+                   f"{math.sqrt(k2):.2f}) and no single marker explains it")
 
     @staticmethod
     def _common(g: "_Geometry", t_s: float) -> dict:
@@ -963,7 +1023,8 @@ class StereoStrainEstimator:
                 "view?"] + reasons), **common)
         if dof >= 1:
             self.noise.add(chi2, dof)  # the accepted fit's (a dropped marker's frame: without it)
-        kf2 = self.noise.frame_scale2(chi2, dof) if dof >= 1 else k2
+        kf2 = max(self.noise.frame_scale2(chi2, dof) if dof >= 1 else k2, self.noise_adj.scale2)
+        common["noise_scale"] = math.sqrt(kf2)
         if self.strain_estimator == "chord":
             strain = length / L0 - 1.0
             var = length_var / L0 ** 2
@@ -1017,16 +1078,20 @@ class StereoStrainEstimator:
             lo, hi = min(a0, int(ids[known[0]])), max(b0, int(ids[known[-1]]))
             ref_ids = list(range(lo, hi + 1))
         else:
-            ref_ids = sorted(self._ref_abs)
+            ref_ids = self._ref_ids
         if self.markers is not None:
             ref_ids = [k for k in ref_ids if self.markers[0] <= k <= self.markers[1]]
-        pos = {int(ids[i]): i for i in known}
-        rr = dict(zip((int(ids[i]) for i in known), ra.tolist()))
+        kl = known.tolist()
+        idl = ids.tolist()
+        pos = {idl[i]: i for i in kl}
+        rr = dict(zip((idl[i] for i in kl), ra.tolist()))
+        X = sol.X.tolist()
         seg_ids, out = [], []
         for a, b in zip(ref_ids[:-1], ref_ids[1:]):
             seg_ids.append((a, b))
             if a in pos and b in pos:
-                d = float(np.linalg.norm(sol.X[pos[b]] - sol.X[pos[a]]))
+                (xa, ya, za), (xb, yb, zb) = X[pos[a]], X[pos[b]]
+                d = math.sqrt((xb - xa) ** 2 + (yb - ya) ** 2 + (zb - za) ** 2)
                 out.append(d / (rr[b] - rr[a]) - 1.0)
             else:
                 out.append(None)

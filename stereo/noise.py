@@ -17,6 +17,8 @@ large (but which passes the gate) gets a wider sigma, never a narrower one.
 
 from __future__ import annotations
 
+import bisect
+import math
 from collections import deque
 
 import numpy as np
@@ -53,7 +55,7 @@ class ExcessNoise:
     """
 
     def __init__(self, *, window: int = 60, prior_dof: float = 12.0, frame_dof: float = 10.0,
-                 bounds: tuple[float, float] = (0.6, 10.0), fixed: bool = False) -> None:
+                 bounds: tuple[float, float] = (1.0, 10.0), fixed: bool = False) -> None:
         self.window = int(window)
         self.prior_dof = float(prior_dof)
         self.frame_dof = float(frame_dof)
@@ -63,16 +65,25 @@ class ExcessNoise:
 
     def reset(self) -> None:
         """Forget the window (the prior only)."""
-        self._v: deque[float] = deque(maxlen=self.window)
-        self._dof: deque[int] = deque(maxlen=self.window)
+        self._v: deque[float] = deque()
+        self._dof: deque[int] = deque()
+        self._sorted: list[float] = []   # the window's values in order: the median in O(1)
+        self._dof_sum = 0
         self._scale2: float | None = 1.0
 
     def add(self, chi2: float, dof: int) -> None:
         """One frame's uniform-strain chi-square (with the prior covariance) and its dof (>= 1)."""
-        if self.fixed or dof < 1 or not np.isfinite(chi2):
+        if self.fixed or dof < 1 or not math.isfinite(chi2):
             return
-        self._v.append(float(chi2) / chi2_median(dof))
+        v = float(chi2) / chi2_median(dof)
+        self._v.append(v)
         self._dof.append(int(dof))
+        self._dof_sum += int(dof)
+        bisect.insort(self._sorted, v)
+        if len(self._v) > self.window:
+            old = self._v.popleft()
+            self._dof_sum -= self._dof.popleft()
+            del self._sorted[bisect.bisect_left(self._sorted, old)]
         self._scale2 = None
 
     @property
@@ -84,8 +95,9 @@ class ExcessNoise:
     def scale2(self) -> float:
         """``k^2``: the window's robust estimate blended with the prior 1, within :attr:`bounds`."""
         if self._scale2 is None:
-            n = float(sum(self._dof))
-            est = float(np.median(np.fromiter(self._v, dtype=np.float64, count=len(self._v))))
+            n = float(self._dof_sum)
+            v, m = self._sorted, len(self._sorted)
+            est = 1.0 if m == 0 else v[m // 2] if m % 2 else 0.5 * (v[m // 2 - 1] + v[m // 2])
             k2 = (self.prior_dof + n * est) / (self.prior_dof + n)
             lo, hi = self.bounds
             self._scale2 = min(max(k2, lo * lo), hi * hi)
@@ -94,11 +106,11 @@ class ExcessNoise:
     @property
     def scale(self) -> float:
         """``k``, the factor on sigmas."""
-        return float(np.sqrt(self.scale2))
+        return math.sqrt(self.scale2)
 
     def frame_scale2(self, chi2: float, dof: int) -> float:
         """``k^2`` for one frame: the window's, widened by the frame's own chi-square (never narrowed)."""
         k2 = self.scale2
-        if self.fixed or dof < 1 or not np.isfinite(chi2):
+        if self.fixed or dof < 1 or not math.isfinite(chi2):
             return k2
         return max(k2, (self.frame_dof * k2 + float(chi2)) / (self.frame_dof + dof))

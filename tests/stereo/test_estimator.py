@@ -226,7 +226,8 @@ def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
 
 
 def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
-    """A marker 6 px off along a near-epipolar suture passes the epipolar test but not the uniform-spacing gate."""
+    """A marker 6 px off along a near-epipolar suture passes the epipolar test but not the consistency gates: it is
+    dropped and named, the frame measured from the others (issue 10)."""
     rng = np.random.default_rng(7)
     P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=12.0)
     est = StereoStrainEstimator(rig, tare_frames=5, perp_sigma_px=0.02)
@@ -237,7 +238,11 @@ def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
     q = orr.markers_px.copy()
     q[0] += 6.0 * orr.direction_px
     m = est.update(ol, h.make_obs(q, 0.05), t_s=7)
-    assert m.status == "mismatch" and "not uniformly spaced" in m.reason and m.strain is None
+    assert m.status == "ok" and m.rejected_ids == (0,) and "marker id 0 dropped" in m.reason, m.reason
+    assert abs(m.strain) < 4 * m.strain_sigma and m.marker_ids.tolist() == [1, 2, 3, 4]
+    q[1] -= 6.0 * orr.direction_px  # two markers off: no single marker explains it
+    m = est.update(ol, h.make_obs(q, 0.05), t_s=8)
+    assert m.status == "mismatch" and m.strain is None and m.reason
 
 
 def test_generalised_least_squares_strain_beats_the_outermost_pair(h, rig, synth_rig):

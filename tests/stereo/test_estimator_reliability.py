@@ -149,9 +149,10 @@ def test_one_highlight_in_the_tare_is_dropped(h, rig, synth_rig):
             q[-1, 0] += 0.8
             ol = h.make_obs(q, SIGMA_PX)
         m = est.update(ol, orr, t_s=t)
-        if t == 9:
-            assert m.status == "tare" and "tare frame 5/10 dropped" in m.reason
+        if t == 4:  # the marker, not the frame: it is inconsistent between the views (issue 10)
+            assert m.status == "tare" and "marker id 4 dropped" in m.reason and "between the views" in m.reason
     assert m.status == "ok" and m.reference_length_mm == pytest.approx(40.0, abs=0.004)
+    assert est._ref_n[4] == 9 and est._ref_n[0] == 10  # marker 4's reference from the 9 frames without it
 
 
 def test_swapped_views_are_named(h, rig, synth_rig):

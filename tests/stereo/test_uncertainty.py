@@ -130,7 +130,8 @@ def test_two_inconsistent_markers_are_a_mismatch(h, rig, synth_rig):
     q[1] += 0.4 * ol.direction_px
     q[3] -= 0.4 * ol.direction_px
     m = est.update(h.make_obs(q, 0.012), orr, t_s=12)
-    assert m.status == "mismatch" and "not uniformly spaced" in m.reason and m.strain is None
+    assert m.status == "mismatch" and m.strain is None
+    assert "not uniformly spaced" in m.reason or "no single marker explains it" in m.reason
 
 
 @pytest.mark.parametrize(("left", "right", "n_common"), [
@@ -180,6 +181,32 @@ def test_fewer_than_two_common_markers_is_lost_and_says_so(h, rig, synth_rig):
         est.update(*_pair(h, synth_rig, _scene(h, i, rng), rng, **kw), t_s=i)
     m = est.update(*_pair(h, synth_rig, _scene(h, 6, rng), rng, keep_left=[0, 1], keep_right=[2, 3], **kw), t_s=6)
     assert m.status in ("mismatch", "lost") and m.strain is None and m.reason
+
+
+def test_a_highlight_sliding_along_the_thread_does_not_poison_the_tare(h, rig, synth_rig):
+    """During the 10 tare frames a highlight moves along the thread, shifting one marker after another by 0.5 px
+    (in one view): the reference is still right (the strain after it within 4 sigma of the truth), and the
+    tare says what it rejected."""
+    rng = np.random.default_rng(61)
+    est = StereoStrainEstimator(rig, tare_frames=10)
+    kw = dict(told=0.012, along=0.012, across=0.02)
+    tare_reason = ""
+    for i in range(40):
+        strain = 0.0 if i < 10 else 0.003
+        ol, orr = _pair(h, synth_rig, _scene(h, i, rng, strain), rng, **kw)
+        if i < 10:
+            q = ol.markers_px.copy()
+            q[(i // 2) % 5] += 0.5 * ol.direction_px
+            ol = h.make_obs(q, 0.012)
+        m = est.update(ol, orr, t_s=i)
+        if m.status == "tare":
+            tare_reason = m.reason
+        if i >= 12:
+            assert m.status == "ok", m.reason
+            assert abs(m.strain - 0.003) < 4 * m.strain_sigma, (i, m.strain, m.strain_sigma)
+    assert "rejected" in tare_reason or "dropped" in tare_reason, tare_reason
+    L = max(est._ref_abs.values())
+    assert L == pytest.approx(40.0, abs=0.01)
 
 
 def test_a_false_marker_in_the_tare_is_said_and_the_tare_retried(h, rig, synth_rig):
