@@ -224,7 +224,7 @@ def run_condition(name: str, *, seed: int = 0, n_frames: int | None = None, scal
     with tempfile.TemporaryDirectory(prefix="suture-cond-") as tmp:
         sc.rig.write_cameramodels(Path(tmp) / "rig")
         rig = Rig.load(Path(tmp) / "rig")
-        pipe = Pipeline(rig=rig, tare_frames=tare_frames, fps=sc.fps)
+        pipe = Pipeline(rig=rig, tare_frames=tare_frames)
         quality = getattr(sc.condition, "jpeg_quality", None)
         if quality is not None:
             from service.sources import open_source
