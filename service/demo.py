@@ -33,15 +33,17 @@ import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from mono_core.errors import InputError
 from service.argtypes import positive_int as _positive_int
+
+if TYPE_CHECKING:  # numpy and the process pool are imported by the functions that run: `demo --help` stays light
+    from concurrent.futures import Future
+
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +128,7 @@ def _worker_init() -> None:
 def _render_frames(key: tuple, frames: list[int], frames_dir: str) -> list[dict[str, Any]]:
     """Render frames as side-by-side BMPs; returns their truth records (worker process)."""
     import cv2
+    import numpy as np
 
     from service.synthetic import render_frame
 
@@ -145,6 +148,7 @@ def _render_board_view(key: tuple, T_left_board: np.ndarray, i: int, view: str,
                        boards_dir: str) -> tuple[str, np.ndarray | None]:
     """Render one chessboard view, write it (PNG), detect its corners (worker process)."""
     import cv2
+    import numpy as np
 
     from calib.detect import detect_corners
     from service.synthetic import render_chessboard
@@ -200,6 +204,8 @@ def summarise(samples: list[dict[str, Any]], truth: dict[int, dict[str, Any]], *
     truth : dict
         Frame index -> truth record (``strain`` fraction).
     """
+    import numpy as np
+
     errs, sig = [], []
     n_ok = n_lost = 0
     by_status: dict[str, int] = {}
@@ -248,7 +254,8 @@ def format_summary(s: DemoSummary) -> str:
         f"(percent points of strain), {100 * s.within_2sigma:.0f} % of ok frames within 2 sigma",
         f"[demo] calibration: RMS {s.calibration_rms_px:.3f} px per point" if s.calibration_rms_px is not None
         else "[demo] calibration: RMS unknown",
-        f"[demo] latency: capture -> receive p50 {s.latency_capture_p50_ms:.1f} / p99 {s.latency_capture_p99_ms:.1f} ms "
+        f"[demo] latency: capture -> receive p50 {s.latency_capture_p50_ms:.1f} / p99 "
+        f"{s.latency_capture_p99_ms:.1f} ms "
         f"(includes processing); publish -> receive p50 {s.latency_publish_p50_ms:.2f} / "
         f"p99 {s.latency_publish_p99_ms:.2f} ms",
         f"[demo] time: {stages}; total {s.total_s:.1f} s; serve exit {s.serve_exit}",
@@ -287,6 +294,8 @@ def _calibrate(boards_dir: Path, detections: list[tuple[str, np.ndarray | None]]
 
 def run_demo(args: argparse.Namespace) -> int:
     """Run the demo; returns 0 when the chain ran end to end and every published sample was received."""
+    import numpy as np
+
     from service.synthetic import chessboard_poses
 
     t0 = time.monotonic()
@@ -308,6 +317,7 @@ def run_demo(args: argparse.Namespace) -> int:
     poses = chessboard_poses(sc.rig, args.boards, board=BOARD, square_mm=SQUARE_MM, distance_mm=BOARD_DISTANCE_MM,
                              rng=np.random.default_rng(args.seed))
     import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
     try:
