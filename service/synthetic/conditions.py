@@ -319,7 +319,8 @@ class Glare(Condition):
         self.glint_phase = float(rng.uniform(0, 2 * math.pi))
 
     def describe(self) -> str:
-        return f"glare: a {self.length_mm:g} mm saturated highlight sliding along the thread, bloom {self.bloom_px:g} px"
+        return (f"glare: a {self.length_mm:g} mm saturated highlight sliding along the thread, "
+                f"bloom {self.bloom_px:g} px")
 
     def _u(self, sc: Scenario, frame: int, view: str) -> float:
         span = sc.spec.u_markers_mm[-1] - sc.spec.u_markers_mm[0]

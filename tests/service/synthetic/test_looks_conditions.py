@@ -10,10 +10,24 @@ import numpy as np
 import pytest
 
 from service.synthetic import frame_truth, preset, render_view, transform
-from service.synthetic.conditions import (CONDITION_NAMES, Defocus, Exposure, MotionBlur, _disc_kernel,
-                                          _line_kernel, condition_scenario)
-from service.synthetic.evaluate import (ConditionResult, _score_arrays, check_goals, encode_mjpg, make_scenario,
-                                        run_condition, scaled_rig)
+from service.synthetic.conditions import (
+    CONDITION_NAMES,
+    Defocus,
+    Exposure,
+    MotionBlur,
+    _disc_kernel,
+    _line_kernel,
+    condition_scenario,
+)
+from service.synthetic.evaluate import (
+    ConditionResult,
+    _score_arrays,
+    check_goals,
+    encode_mjpg,
+    make_scenario,
+    run_condition,
+    scaled_rig,
+)
 from service.synthetic.look import Look
 
 HALF = scaled_rig(0.5)  # 640x512, f 550 px: the same scene in mm, smaller images
