@@ -302,10 +302,10 @@ def run_measure(args: argparse.Namespace) -> int:
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
-        if src.live:  # frames arrive in real time: the compiled kernels ready before the first (a first run compiles)
+        if src.live or args.realtime:  # frames come in real time: the kernels ready before the first one
             warm_up(stereo=src.stereo)
-        # a file waits for its reader: its first frame loads the kernels it needs (fewer than a warm-up's three
-        # image layouts, and no synthetic scene to render: ~1 s less before the first record)
+        # else a file waits for its reader: its first frame loads the kernels it needs (fewer than a warm-up's three
+        # image layouts, and no scene to render: the first record 0.4-0.45 s sooner, bench/bench_startup.py)
         outs = Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                        title=f"suture strain: {name}", inputs=(args.left, args.right, args.sbs),
                        options={"out": "--out", "csv_path": "--csv", "plot": "--plot", "overlay": "--overlay"})

@@ -223,3 +223,18 @@ def test_suture_hidden_in_the_right_view_is_one_view_without_strain(tmp_path):
     assert recs[5].status == "one_view" and "right view" in recs[5].reason
     assert [r.status for r in recs[8:]] == ["ok"] * 4
     assert recs[8].reference_length_mm == pytest.approx(recs[4].reference_length_mm)   # the same reference
+
+
+def test_processing_rate_leaves_out_the_first_frame(monkeypatch):
+    """The first frame also loads the compiled kernels (~0.5 s): the summary's rate is of the frames after it."""
+    import service.pipeline as pipeline_module
+
+    pipe = Pipeline()
+    clock = iter([0.0, 5.0, 5.0, 5.1, 5.1, 5.2])  # perf_counter around each process(): 5 s, then 0.1 s each
+    monkeypatch.setattr(pipeline_module.time, "perf_counter", lambda: next(clock))
+    bad = [Frame(index=i, t_s=i / 30, t_capture_ns=0, left=None, error="corrupt") for i in range(3)]
+    pipe.process(bad[0])
+    assert pipe.summary().processing_fps == pytest.approx(1 / 5.0)   # one frame: its own time
+    pipe.process(bad[1])
+    pipe.process(bad[2])
+    assert pipe.summary().processing_fps == pytest.approx(2 / 0.2)   # 10 frames/s, not 3 / 5.2
