@@ -1,6 +1,7 @@
-"""What ``serve --preview-hz 5 --mcap`` costs the frame loop, against the publisher's own hand-off (same run).
+"""What ``serve --preview-hz 5 --mcap`` costs the frame loop, against the publisher's own ``publish`` (same run).
 
-The frame loop calls ``StrainPublisher.publish`` (baseline: a bounded queue) and, with previews or a
+The frame loop calls ``StrainPublisher.publish`` (baseline: it encodes the record and puts it on Zenoh, on the
+calling thread) and, with previews or a
 recording, ``ServeExtras.on_record`` (a queue and a preview offer). Both are timed per call over the same
 1280x1024 frames and records on a loopback Zenoh session; the preview's encoding (on its own thread) and the
 decoding of one side-by-side MJPG frame (what the loop waits for anyway) are timed for scale.

@@ -1,9 +1,12 @@
 """The view's Zenoh side: subscribe to one rig (or all) and feed :class:`service.view.hub.Hub`.
 
-Subscriptions under ``suture_strain/<rig>/v1`` (``<rig>`` may be ``*``): ``strain``, ``status``,
-``preview`` and the liveliness tokens ``alive`` (with history: rigs already up are reported at once).
-Queries: ``latest`` when the session opens (a late joiner sees the current value at once),
-``calibration`` when a rig appears or comes back, ``control/tare`` on the page's Zero button.
+Subscriptions under ``suture_strain/<rig>/v1`` (``<rig>`` may be ``*``): ``strain`` through zenoh-ext's
+advanced subscriber with history and recovery (a view opened late gets the samples still in the service's
+cache, ``serve --history-s``, and a sample lost on the way is recovered from it, as ``listen`` does),
+``status``, ``preview`` and the liveliness tokens ``alive`` (with history: rigs already up are reported at
+once). Queries: ``latest`` :data:`LATEST_DELAY_S` after the session opens, for the rigs whose history brought
+nothing (``--history-s 0``, or a publisher without a cache), ``calibration`` when a rig appears or comes
+back, ``control/tare`` on the page's Zero button.
 
 The session is opened in the background and retried until it works, so the page can say what is wrong
 (an unreachable endpoint, a rig that never appears) instead of the command failing; once open, Zenoh
@@ -24,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+import zenoh.ext as zext
 
 from service.view.hub import Hub
 from service.zenoh_config import build_config
@@ -36,6 +40,9 @@ RETRY_S = 2.0
 ABSENT_WARNING_S = 5.0
 QUERY_TIMEOUT_S = 3.0
 TARE_TIMEOUT_S = 5.0
+#: Seconds after the subscription before the ``latest`` query: the advanced subscriber's history comes first
+#: (a ``latest`` sample arriving before older history samples would look like a restarted service to the hub).
+LATEST_DELAY_S = 1.0
 
 
 class TareError(Exception):
@@ -82,6 +89,7 @@ class ZenohFeed:
         self._stop = threading.Event()
         self._jobs: queue.Queue[tuple[str, str] | None] = queue.Queue()
         self._seen: set[str] = set()
+        self._sampled: set[str] = set()  # rigs of which a strain sample (live or history) arrived
         self._thread = threading.Thread(target=self._run, name="view-zenoh", daemon=True)
         self._worker = threading.Thread(target=self._work, name="view-queries", daemon=True)
 
@@ -118,10 +126,13 @@ class ZenohFeed:
             log.error("cannot subscribe to %s: %s", self.prefix, exc)
             return
         self.hub.on_feed("connected", f"connected to {where}")
-        self._jobs.put(("latest", self.rig_id))
         t_open = time.monotonic()
+        latest_due = True
         absent_warned = False
-        while not self._stop.wait(0.5):
+        while not self._stop.wait(min(0.5, LATEST_DELAY_S)):
+            if latest_due and time.monotonic() - t_open >= LATEST_DELAY_S:
+                latest_due = False
+                self._jobs.put(("latest", self.rig_id))
             try:
                 info = self._session.info
                 n = len(list(info.peers_zid())) + len(list(info.routers_zid()))
@@ -139,8 +150,13 @@ class ZenohFeed:
 
     def _declare(self, s: zenoh.Session) -> None:
         p = self.prefix
+        strain = zext.declare_advanced_subscriber(
+            s, f"{p}/strain", self._on_strain,
+            history=zext.HistoryConfig(detect_late_publishers=True),
+            recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        )
         self._subs = [
-            s.declare_subscriber(f"{p}/strain", self._on_strain),
+            strain,
             s.declare_subscriber(f"{p}/status", self._on_status),
             s.declare_subscriber(f"{p}/preview", self._on_preview),
             s.liveliness().declare_subscriber(f"{p}/alive", self._on_alive, history=True),
@@ -162,6 +178,7 @@ class ZenohFeed:
         if rig is None or not isinstance(data, dict):
             return
         data["t_receive_ns"] = time.time_ns()
+        self._sampled.add(rig)
         self.hub.on_sample(rig, data)
         self._new_rig(rig)
 
@@ -252,7 +269,7 @@ class ZenohFeed:
         ok, _ = self._get(f"{self.prefix}/latest", QUERY_TIMEOUT_S)
         for key, data in ok:
             rig = _rig_of(key)
-            if rig is not None and isinstance(data, dict):
+            if rig is not None and rig not in self._sampled and isinstance(data, dict):  # history came first
                 data["t_receive_ns"] = time.time_ns()
                 self.hub.on_sample(rig, data, from_latest=True)
                 self._new_rig(rig)

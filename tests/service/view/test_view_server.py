@@ -231,3 +231,38 @@ def test_a_port_in_use_and_bad_options_are_clear_command_line_errors(kit, tmp_pa
         assert p.wait(30) == 2 and "expected HOST:PORT" in p.log()
     with kit.cli(tmp_path, "bad2", "view", "--rig-id", "a/b") as p:
         assert p.wait(30) == 2 and "expected a rig name" in p.log()
+
+
+def test_a_view_opened_late_shows_the_last_samples_from_the_service_history(kit):
+    """The strain subscription is zenoh-ext's advanced subscriber with history: a view started after the
+    service published 40 samples gets all of them (in order, none missing, no restart seen), not only the
+    next live one; a sample published afterwards follows without a gap."""
+    from service.publisher import StrainPublisher
+
+    ep = kit.loopback()
+    session = zenoh.open(build_config(listen=[ep]))
+    pub = StrainPublisher(session, f"suture_strain/{RIG}/v1", rig_id=RIG, history_samples=100)
+    view = None
+    try:
+        for seq in range(40):
+            pub.publish({k: v for k, v in record(seq).items() if k not in ("seq", "t_publish_ns")},
+                        t_capture_ns=time.time_ns())
+        view = start_view(rig_id="*", http=("127.0.0.1", kit.free_port()), connect=[ep])
+
+        def rig() -> dict:
+            return view.hub.snapshot()["rigs"].get(RIG) or {}
+
+        assert kit.wait_until(lambda: len(rig().get("history", [])) >= 40, 15), rig()
+        pub.publish({k: v for k, v in record(40).items() if k not in ("seq", "t_publish_ns")},
+                    t_capture_ns=time.time_ns())
+        assert kit.wait_until(lambda: len(rig()["history"]) == 41, 5), rig()["history"]
+        time.sleep(feed_module.LATEST_DELAY_S + 0.5)  # the latest query must not add or reset anything
+        state = rig()
+        seq_i = state["history_fields"].index("seq")
+        assert [h[seq_i] for h in state["history"]] == list(range(41))
+        assert state["missing"] == 0 and state["runs"] == 0 and state["last"]["seq"] == 40
+    finally:
+        if view is not None:
+            view.stop()
+        pub.close()
+        session.close()
