@@ -4,7 +4,9 @@ What runs (separate processes, loopback, scouting off):
 
 - ``serve``: ``suture-strain serve --realtime --wait-subscriber`` on a rendered 1280x1024-per-eye stereo clip
   (the ``oblique`` preset, side-by-side MJPG, its true rig): the real source, decoder, trackers, stereo stage and
-  publisher, at the clip's frame rate (``--fps``, default 30).
+  publisher, at the clip's frame rate (``--fps``, default 30); the measurement in its worker process (default).
+- ``serve-in-process``: the same with ``--measure-in-process`` (decode and measurement in the serve process,
+  as before the worker): the A/B of the cause (``docs/zenoh.md``).
 - ``minimal``: a minimal zenoh-python publisher (``declare_publisher`` + ``put`` of a JSON of the same size,
   express, nothing else in the process) at the same rate: the baseline.
 - ``minimal+serve``: the minimal publisher again, *while* ``serve`` runs (same machine load, another process).
@@ -123,7 +125,8 @@ def _result(name: str, rows_path: Path, n: int, load_before: str) -> dict:
     out = {"scenario": name, "samples": n, "received": len(rows), "lost": n - len({r["seq"] for r in rows}),
            "load_before": load_before, "load_after": _load(),
            "publish_to_receive_ms": _stats([(r["t_rx"] - r["t_publish_ns"]) / 1e6 for r in rows])}
-    if name == "serve":
+    if name.startswith("serve"):
+        out["capture_to_receive_ms"] = _stats([(r["t_rx"] - r["t_capture_ns"]) / 1e6 for r in rows])
         out["capture_to_publish_ms"] = _stats([(r["t_publish_ns"] - r["t_capture_ns"]) / 1e6 for r in rows])
     return out
 
@@ -136,7 +139,8 @@ def run_minimal(tmp: Path, n: int, fps: float, tag: str) -> tuple[subprocess.Pop
     return sub, pub
 
 
-def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool) -> list[dict]:
+def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool,
+              in_process: bool = False) -> list[dict]:
     """``serve`` with its subscriber (and optionally a minimal publisher with its own subscriber meanwhile)."""
     ep = f"tcp/127.0.0.1:{_free_port()}"
     load = _load()
@@ -145,7 +149,7 @@ def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool) 
     log = open(tmp / "serve.log", "w")  # noqa: SIM115 - closed below
     serve = _spawn("-m", "service.cli", "serve", "--rig", str(clip["rig"]), "--sbs", str(clip["video"]),
                    "--rig-id", "bench", "--listen", ep, "--realtime", "--wait-subscriber", "--fps", str(fps),
-                   stdout=log, stderr=log)
+                   *(["--measure-in-process"] if in_process else []), stdout=log, stderr=log)
     extra = []
     if with_minimal:  # once serve streams (after its start-up and warm-up), for 60 % of its run
         deadline = time.monotonic() + 120
@@ -157,7 +161,7 @@ def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool) 
     for p in (serve, sub, *[q for pair in extra for q in pair]):
         p.wait(timeout=n / fps + 180)
     log.close()
-    results = [_result("serve", tmp / "serve.json", n, load)]
+    results = [_result("serve-in-process" if in_process else "serve", tmp / "serve.json", n, load)]
     if with_minimal:
         results.append(_result("minimal+serve", tmp / "minimal_serve.json", int(0.6 * n), load))
     return results
@@ -206,6 +210,8 @@ def main() -> int:
             sub.wait(timeout=60)
             results = [_result("minimal", tmp / "minimal.json", a.frames, load)]
             results += run_serve(tmp, clip, a.frames, a.fps, with_minimal=True)
+        with tempfile.TemporaryDirectory() as d:
+            results += run_serve(Path(d), clip, a.frames, a.fps, with_minimal=False, in_process=True)
         base = results[0]["publish_to_receive_ms"].get("p99")
         for r in results:
             r["repeat"] = rep
@@ -213,15 +219,17 @@ def main() -> int:
             r["p99_vs_minimal"] = round(p99 / base, 2) if base and p99 else None
             print(json.dumps(r), flush=True)
         summary.append(results)
-    print("# repeat scenario        publish->receive p50 / p90 / p99 / max ms  (p99 / minimal p99)   "
-          "capture->publish p50 / p99 ms   lost   load before -> after")
+    print("# repeat scenario          publish->receive p50 / p90 / p99 / max ms  (p99 / minimal p99)   "
+          "capture->publish p50 / p99   capture->receive p50 / p99 ms   lost   load before -> after")
     for results in summary:
         for r in results:
             pr, cp = r["publish_to_receive_ms"], r.get("capture_to_publish_ms", {})
+            cr = r.get("capture_to_receive_ms", {})
             cap = f"{cp['p50']:.2f} / {cp['p99']:.2f}" if cp else "-"
-            print(f"# {r['repeat']:>6} {r['scenario']:<15} {pr.get('p50', 0):.3f} / {pr.get('p90', 0):.3f} / "
+            e2e = f"{cr['p50']:.2f} / {cr['p99']:.2f}" if cr else "-"
+            print(f"# {r['repeat']:>6} {r['scenario']:<17} {pr.get('p50', 0):.3f} / {pr.get('p90', 0):.3f} / "
                   f"{pr.get('p99', 0):.3f} / {pr.get('max', 0):.3f}  ({r['p99_vs_minimal']}x)   {cap:>14}   "
-                  f"{r['lost']}/{r['samples']}   {r['load_before']} -> {r['load_after']}")
+                  f"{e2e:>14}   {r['lost']}/{r['samples']}   {r['load_before']} -> {r['load_after']}")
     return 0
 
 

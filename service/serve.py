@@ -6,9 +6,13 @@ frame loop itself through a :class:`service.publisher.StrainPublisher` (an advan
 history cache; the put never waits on the network for more than Zenoh's ``wait_before_drop``), then
 written to ``--record`` (flushed per frame: measured samples are never lost).
 
-Latency (``docs/zenoh.md``, ``bench/bench_latency.py``): the reader decodes the next frame only once the
-current one is published (or after 50 ms at most), at a lower priority (nice +5), because a decode starting
-just before the frame loop put its sample delayed the put by 2-5 ms on a loaded 2-core machine.
+Latency (``docs/zenoh.md``, ``bench/bench_latency.py``): by default (:func:`run_serve`) the source is decoded
+and measured in a worker process of its own session (:mod:`service.serve_worker`); the frame loop here gets
+each frame's record through a pipe and only stamps, puts, records and reports. A process that spends 8-13 ms
+of CPU per frame before its put has used up its scheduler slice and its scheduling group's share just then,
+and the put and Zenoh's I/O threads wait for other tasks (p99 5-35 ms measured; a few ms with the worker).
+In-process (``--measure-in-process``, ``--preview-hz``, or :func:`serve_frames` called directly), the reader
+decodes the next frame only once the current one is published (or after 50 ms at most), at nice +5.
 
 ``--wait-subscriber`` holds the first frame until a subscriber matches ``<prefix>/strain`` (Zenoh
 matching status; at most ``--wait-timeout-s``, then ``no_subscriber`` and the run goes on): a
@@ -131,6 +135,10 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="hold the first frame until a subscriber matches <prefix>/strain (so that it gets every sample)")
     p.add_argument("--wait-timeout-s", type=_positive_float, default=DEFAULT_WAIT_TIMEOUT_S,
                    help="with --wait-subscriber: start anyway after this many seconds (default %(default)s s)")
+    p.add_argument("--measure-in-process", action="store_true",
+                   help="decode and measure in the serve process itself (default: in a worker process of its own "
+                        "session, so that the samples' hand-off to Zenoh does not wait for the CPU the measurement "
+                        "used; see docs/zenoh.md). --preview-hz implies it (the previews need the images)")
     add_live_output_arguments(p)
 
 
@@ -187,6 +195,10 @@ class _TareBridge:
             except queue.Empty:
                 return
 
+
+#: The options of ``serve`` that :func:`service.pipeline.pipeline_from_args` reads (passed to the worker).
+_PIPELINE_OPTIONS = ("rig", "tare_frames", "reference_length_mm", "reference_length_px", "working_distance_mm",
+                     "one_point", "markers", "subpixel", "auto_retare", "plausible_strain")
 
 _END = object()
 #: Seconds the reader waits for the frame loop to publish the previous frame before reading the next one.
@@ -460,6 +472,8 @@ def run_service(
     history_samples: int = DEFAULT_HISTORY_SAMPLES,
     connect_timeout_s: float | None = None,
     extras_options: Mapping[str, Any] | None = None,
+    warm_up_kernels: bool = True,
+    before_frames: Callable[[], None] | None = None,
     **loop_options: Any,
 ) -> ServeSummary:
     """Open the session, publish, run :func:`serve_frames`, then shut everything down cleanly.
@@ -476,6 +490,13 @@ def run_service(
         The connect timeout ``conf`` was built with (only used in the error message).
     extras_options : mapping, optional
         The keyword arguments of :class:`service.live_outputs.ServeExtras` (previews, MCAP, Foxglove).
+    warm_up_kernels : bool
+        Warm the numba kernels up in this process before the first frame (``False`` when the measurement
+        runs in a :class:`service.serve_worker.MeasurementProcess`, which warms up its own).
+    before_frames : callable, optional
+        Called once the session is open and the publisher declared, before the record file is opened (e.g.
+        :meth:`service.serve_worker.MeasurementProcess.wait_ready`); an exception it raises ends the start
+        with the record file untouched.
     **loop_options
         Passed to :func:`serve_frames`.
 
@@ -493,11 +514,19 @@ def run_service(
             # first (it may refuse: a taken port, an unwritable file); its status events go to the publisher below
             extras = ServeExtras(session, key_prefix, rig_id=rig_id,
                                  status=lambda event, **f: publisher.status(event, **f), **(extras_options or {}))
-            recorder = JsonlWriter(str(record_path), option="--record") if record_path else None
             publisher = StrainPublisher(session, key_prefix, rig_id=rig_id, calibration=calibration,
                                         history_samples=history_samples)
+            try:  # a measurement process getting ready (peers see the rig meanwhile); then the record file
+                if before_frames is not None:
+                    before_frames()
+                recorder = JsonlWriter(str(record_path), option="--record") if record_path else None
+            except BaseException:
+                publisher.close(timeout_s=0.5)
+                extras.close()
+                raise
             # the kernels before the first frame (with the session already open: peers can connect meanwhile)
-            warm_up(stereo=bool(getattr(frames, "stereo", True)))
+            if warm_up_kernels:
+                warm_up(stereo=bool(getattr(frames, "stereo", True)))
             summary = None
             try:
                 summary = serve_frames(frames, pipeline, publisher, recorder=recorder, stop=stop,
@@ -612,19 +641,34 @@ def run_serve(args: argparse.Namespace) -> int:
     stop = threading.Event()
     restore = install_signal_handlers(stop)
     history_samples = math.ceil(args.history_s * float(source.fps)) if args.history_s > 0 else 0
-    log.info("serving %s as %s (history %d samples)", source.describe(), key_prefix, history_samples)
+    in_process = bool(getattr(args, "measure_in_process", False) or getattr(args, "preview_hz", None))
+    log.info("serving %s as %s (history %d samples; measuring %s)", source.describe(), key_prefix,
+             history_samples, "in this process" if in_process else "in a worker process")
+    describe = source.describe()
+    frames: Any = source
+    if not in_process:  # the worker opens the source itself (a camera cannot be opened twice)
+        from service.serve_worker import MeasurementProcess
+
+        source.close()
+        frames = pipeline = MeasurementProcess(
+            {"left": args.left, "right": args.right, "sbs": args.sbs, "camera": args.camera,
+             "camera_right": args.camera_right, "realtime": args.realtime, "fps": args.fps},
+            {name: getattr(args, name) for name in _PIPELINE_OPTIONS if hasattr(args, name)}, args.rig,
+            stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps))
     try:
-        with source:
+        with frames:
             summary = run_service(
-                source, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id,
+                frames, pipeline, conf=conf, key_prefix=key_prefix, rig_id=args.rig_id, warm_up_kernels=in_process,
+                before_frames=None if in_process else lambda: frames.wait_ready(stop=stop),
                 calibration=calibration, record_path=args.record, stop=stop, history_samples=history_samples,
                 connect_timeout_s=args.connect_timeout_s,
                 extras_options={"preview_hz": args.preview_hz, "mcap_path": args.mcap,
                                 "foxglove_port": args.foxglove_port, "foxglove_host": args.foxglove_host},
                 stall_timeout_s=args.stall_timeout_s, live=source.live,
                 wait_subscriber_s=args.wait_timeout_s if args.wait_subscriber else None,
-                source_end_reason=lambda: source.end_reason,
-                started_info={"source": source.describe(), "key_prefix": key_prefix})
+                source_end_reason=lambda: frames.end_reason,
+                started_info={"source": describe, "key_prefix": key_prefix,
+                              "measurement": "in-process" if in_process else "worker-process"})
     except KeyboardInterrupt:
         log.warning("interrupted twice: exiting")
         return EXIT_INTERRUPTED
