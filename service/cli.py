@@ -11,6 +11,11 @@ message names the file; every complete record before it is kept; ``service.outpu
 naming the problem; nothing is written or truncated); 3 a calibration that failed its quality gate
 (``calibrate``); 130 interrupted (Ctrl-C or SIGTERM; everything measured so far is in the output files).
 Only this module configures logging (``-v`` / ``-q``).
+
+Start-up: this module and what it imports at load time are standard library and light project modules
+(``mono_core.errors``, ``mono_core.types``, ``service.argtypes``), so ``--help`` and a bad option answer at once;
+numpy, OpenCV, mrcal, numba and Zenoh are imported by the command that runs (``run_measure``, a delegated
+subcommand's module). ``bench/bench_startup.py`` measures it.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import time
 from collections.abc import Sequence
 
 from mono_core.errors import InputError, SutureStrainError
+from mono_core.types import SUBPIXEL_METHODS
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
@@ -40,7 +46,8 @@ EPILOG = ("Units: lengths in mm (or px where named), time in s; strain is a frac
           "(0.002 = 0.2 %) and percent on screen. Pixels are (x, y), (0, 0) = centre of the top-left pixel; "
           "3D points are in the left camera frame (x right, y down, z forward). See docs/conventions.md.")
 
-# name -> (module, add_arguments, run, one-line help) of the delegated subcommands
+# name -> (module, add_arguments, run, one-line help) of the delegated subcommands; a module is imported only
+# when its subcommand is the one on the command line (its arguments and its run function come from it)
 _DELEGATED = {
     "calibrate": ("calib.cli", "add_arguments", "run",
                   "calibrate a stereo rig from chessboard captures (writes left/right.cameramodel)"),
@@ -68,11 +75,6 @@ def _marker_pair(text: str) -> tuple[int, int]:
     if i < 0 or j < 0 or i == j:
         raise argparse.ArgumentTypeError(f"expected two different marker indices >= 0, got {text!r}")
     return (min(i, j), max(i, j))
-
-
-def _subpixel_methods() -> tuple[str, ...]:
-    from mono_core.markers import SUBPIXEL_METHODS
-    return tuple(SUBPIXEL_METHODS)
 
 
 def _is_device_or_pipe(path: str) -> bool:
@@ -154,8 +156,8 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
     trk.add_argument("--one-point", action="store_true",
                      help="mono: one end of the suture is fixed; the first chosen marker is taken as fixed at its "
                           "tare position (Martell et al. one-point tracking) instead of tracking both markers")
-    trk.add_argument("--subpixel", choices=_subpixel_methods(), metavar="METHOD",
-                     help="sub-pixel marker estimator: " + ", ".join(_subpixel_methods())
+    trk.add_argument("--subpixel", choices=SUBPIXEL_METHODS, metavar="METHOD",
+                     help="sub-pixel marker estimator: " + ", ".join(SUBPIXEL_METHODS)
                           + " (quadratic5 = the paper's eq. 3; default: the tracker's)")
     out = p.add_argument_group("more outputs")
     out.add_argument("--csv", metavar="FILE.csv", type=_suffix(".csv", streams=True),
@@ -172,13 +174,23 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _add_render_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", required=True, metavar="NAME",
-                   help="scenario: paper, oblique, rigid or still (see service.synthetic)")
+    p.add_argument("--preset", metavar="NAME",
+                   help="scenario: paper, oblique, rigid or still (see service.synthetic); required unless "
+                        "--condition")
+    p.add_argument("--condition", metavar="NAME",
+                   help="an adverse condition on the oblique motion, with ground truth (truth.jsonl also lists "
+                        "the markers visible in each view): occlusion, leave_view, glare, motion_blur, defocus, "
+                        "smoke, exposure, compress (MJPG at JPEG quality 20); see service.synthetic.conditions")
+    p.add_argument("--randomize", type=int, metavar="SEED",
+                   help="a randomised look drawn from SEED (thread material and colour, specular stripe, marker "
+                        "ink and edges, tissue, vessels, blood, specular spots, vignetting, exposure, gamma; "
+                        "see service.synthetic.look); the geometry and the truth are unchanged")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--frames", type=_positive_int, metavar="N", help="number of frames (default: the preset's)")
     p.add_argument("--layout", choices=("sbs", "pair", "png"), default="sbs",
                    help="sbs: one side-by-side video; pair: left and right videos; png: PNG sequences")
-    p.add_argument("--codec", choices=("FFV1", "MJPG"), default="FFV1", help="video codec (FFV1 is lossless)")
+    p.add_argument("--codec", choices=("FFV1", "MJPG"),
+                   help="video codec (default FFV1, lossless; --condition compress: MJPG)")
     p.add_argument("--mono", action="store_true", help="left view only (with --layout pair or png)")
     p.add_argument("--fps", type=_positive_float, default=30.0, metavar="F", help="frames/s (default 30)")
     p.add_argument("--noise-grey", type=_non_negative_float, metavar="G",
@@ -187,14 +199,11 @@ def _add_render_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _delegated(name: str):
-    """(add_arguments, run) of a delegated subcommand, or a str saying why it is not available."""
+    """(add_arguments, run) of a delegated subcommand; its module's import errors propagate (a broken install
+    is a traceback naming the missing module, never a usage error)."""
     module, add, run, _ = _DELEGATED[name]
-    try:
-        mod = importlib.import_module(module)
-        return getattr(mod, add), getattr(mod, run)
-    except (ImportError, AttributeError) as exc:
-        log.debug("subcommand %s unavailable: %r", name, exc)
-        return f"the '{name}' subcommand is not available yet ({module}: {exc})"
+    mod = importlib.import_module(module)
+    return getattr(mod, add), getattr(mod, run)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -215,12 +224,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     for name, (_, _, _, help_) in _DELEGATED.items():
         sp = sub.add_parser(name, help=help_, description=help_, epilog=EPILOG)
         if name == command:
-            got = _delegated(name)
-            if isinstance(got, str):
-                sp.set_defaults(func=_unavailable(got), _unavailable=True)
-            else:
-                got[0](sp)
-                sp.set_defaults(func=got[1])
+            add_arguments, run = _delegated(name)
+            add_arguments(sp)
+            sp.set_defaults(func=run)
     r = sub.add_parser("render", help="write a synthetic scenario (video + truth.jsonl + rig/) to disk",
                        description="Render a synthetic scenario of service.synthetic: video(s), ground truth "
                                    "JSONL (strain as a fraction, markers in mm and px) and the true rig.",
@@ -228,13 +234,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _add_render_arguments(r)
     r.set_defaults(func=run_render)
     return p
-
-
-def _unavailable(message: str):
-    def run(args: argparse.Namespace) -> int:
-        print(f"{PROG}: {message}", file=sys.stderr)
-        return 2
-    return run
 
 
 # ---------------------------------------------------------------------------------------- commands
@@ -313,7 +312,10 @@ def run_measure(args: argparse.Namespace) -> int:
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
-        warm_up(stereo=src.stereo)  # the compiled kernels before the first frame (compiled on a first run)
+        if src.live:  # frames arrive in real time: the compiled kernels ready before the first (a first run compiles)
+            warm_up(stereo=src.stereo)
+        # a file waits for its reader: its first frame loads the kernels it needs (fewer than a warm-up's three
+        # image layouts, and no synthetic scene to render: ~1 s less before the first record)
         outs = Outputs(out=args.out, csv_path=args.csv, plot=args.plot, overlay=args.overlay, fps=src.fps,
                        title=f"suture strain: {name}", inputs=(args.left, args.right, args.sbs),
                        options={"out": "--out", "csv_path": "--csv", "plot": "--plot", "overlay": "--overlay"})
@@ -380,23 +382,40 @@ def run_measure(args: argparse.Namespace) -> int:
 
 def run_render(args: argparse.Namespace) -> int:
     """The ``render`` subcommand: ``service.synthetic.write_scenario``."""
-    from service.synthetic import preset, write_scenario
+    from service.synthetic import Look, condition_scenario, preset, write_scenario
 
     overrides = {}
     if args.noise_grey is not None:
         overrides["noise_grey"] = args.noise_grey
     if args.seed is not None:
         overrides["seed"] = args.seed
-    sc = preset(args.preset, fps=args.fps, n_frames=args.frames, **overrides)
+    if args.randomize is not None:
+        overrides["look"] = Look.random(args.randomize)
+    if args.condition is not None:
+        if args.preset not in (None, "oblique"):
+            raise InputError(f"--condition is on the oblique motion; it does not go with --preset {args.preset}")
+        sc = condition_scenario(args.condition, fps=args.fps, n_frames=args.frames, **overrides)
+    elif args.preset is None:
+        raise InputError("render needs --preset NAME or --condition NAME")
+    else:
+        sc = preset(args.preset, fps=args.fps, n_frames=args.frames, **overrides)
     if args.mono and args.layout == "sbs":
         raise InputError("--mono needs --layout pair or png (a side-by-side video has two views)")
+    quality = getattr(sc.condition, "jpeg_quality", None)
+    if quality is not None and (args.codec == "FFV1" or args.layout == "png"):
+        raise InputError(f"--condition {args.condition} is an MJPG video: it needs --codec MJPG (the default) "
+                         "and --layout sbs or pair")
+    codec = args.codec or ("MJPG" if quality is not None else "FFV1")
     t0 = time.monotonic()
-    paths = write_scenario(sc, args.out, layout=args.layout, codec=args.codec,
-                           views=("left",) if args.mono else ("left", "right"))
+    paths = write_scenario(sc, args.out, layout=args.layout, codec=codec,
+                           views=("left",) if args.mono else ("left", "right"), jpeg_quality=quality)
     if not args.quiet:
         for key, path in sorted(paths.items()):
             print(f"{PROG}: {key}: {path}", file=sys.stderr)
-        print(f"{PROG}: rendered {sc.n_frames} frames of preset {args.preset!r} in "
+        what = f"condition {args.condition!r}" if args.condition else f"preset {args.preset!r}"
+        if sc.look is not None:
+            print(f"{PROG}: {sc.look.describe()}", file=sys.stderr)
+        print(f"{PROG}: rendered {sc.n_frames} frames of {what} in "
               f"{time.monotonic() - t0:.1f} s", file=sys.stderr)
     return 0
 
@@ -430,9 +449,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
     try:
-        args, unknown = parser.parse_known_args(argv)
-        if unknown and not getattr(args, "_unavailable", False):
-            parser.parse_args(argv)  # reports the unknown arguments (exit 2)
+        args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
     handler = _configure_logging(args.verbose, args.quiet)
