@@ -196,10 +196,6 @@ class _TareBridge:
                 return
 
 
-#: The options of ``serve`` that :func:`service.pipeline.pipeline_from_args` reads (passed to the worker).
-_PIPELINE_OPTIONS = ("rig", "tare_frames", "reference_length_mm", "reference_length_px", "working_distance_mm",
-                     "one_point", "markers", "subpixel", "auto_retare", "plausible_strain")
-
 _END = object()
 #: Seconds the reader waits for the frame loop to publish the previous frame before reading the next one.
 _GATE_TIMEOUT_S = 0.05
@@ -653,7 +649,7 @@ def run_serve(args: argparse.Namespace) -> int:
         frames = pipeline = MeasurementProcess(
             {"left": args.left, "right": args.right, "sbs": args.sbs, "camera": args.camera,
              "camera_right": args.camera_right, "realtime": args.realtime, "fps": args.fps},
-            {name: getattr(args, name) for name in _PIPELINE_OPTIONS if hasattr(args, name)}, args.rig,
+            {k: v for k, v in vars(args).items() if not callable(v)}, args.rig,  # what pipeline_from_args reads
             stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps))
     try:
         with frames:
