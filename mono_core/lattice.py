@@ -157,8 +157,8 @@ def assign_lattice(s: NDArray[np.float64], *, min_markers: int = 3, tol_frac: fl
     or a knot) and gaps of up to ``max_gap`` lattice steps allowed (a hidden marker) so that every kept
     candidate lies within ``tol_frac`` of its local lattice step of the fitted lattice, with at least
     ``min_markers`` kept, and at least one marker beyond three per gap (three points with a gap always fit some
-    projective lattice: a gap must be checked by a redundant marker). Among the consistent assignments: most markers kept, then fewest gaps, then the
-    smallest residual. With fewer than 3 candidates nothing can be checked: a reason.
+    projective lattice: a gap must be checked by a redundant marker). Among the consistent assignments: most
+    markers kept, then fewest gaps, then the smallest residual. With fewer than 3 candidates nothing can be checked: a reason.
 
     Returns
     -------

@@ -2,7 +2,8 @@
 dip fit's noise propagation does not model (compression), without a per-look constant.
 
 The estimator's constants (difference orders, lag, clip, window) were chosen on full-size ``oblique``/``rigid``
-scenes (seed 1) and small ``oblique`` ones under JPEG (seeds 33, 45); these tests use other seeds (21, 57, 68). Against the image centre of each rendered band (the tracker's target):
+scenes (seed 1) and small ``oblique`` ones under JPEG (seeds 33, 45); these tests use other seeds (21, 57, 68).
+Against the image centre of each rendered band (the tracker's target):
 the RMS of error / sigma_px of ~150 markers is 1 +- ~0.06 for honest sigmas; the bounds leave room for the
 estimator's own scatter over a 60-frame window.
 """
