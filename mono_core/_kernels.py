@@ -772,3 +772,486 @@ def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L,
     if not (math.isfinite(noise) and noise > 0):
         return 7, e1, e1, e1, e1, e1
     return 0, s[0] + pos, sigma, rp, depth, lengths
+
+
+# ------------------------------------------------------------------------------------------ lattice and gate
+# (issue 10: partial visibility; their plain-numpy references are in mono_core._reference)
+
+@njit(cache=True, nogil=True)
+def _solve3(M, v):  # pragma: no cover - compiled
+    """Solve a 3x3 system by Cramer's rule; (ok, x)."""
+    det = (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+           + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
+    x = np.zeros(3)
+    if not (abs(det) > 1e-300) or not math.isfinite(det):
+        return False, x
+    for j in range(3):
+        A = M.copy()
+        for i in range(3):
+            A[i, j] = v[i]
+        x[j] = (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]) - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+                + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0])) / det
+    return True, x
+
+
+@njit(cache=True, nogil=True)
+def lattice_fit(ids, s, w, c_prior, iterations):  # pragma: no cover - compiled
+    """:func:`mono_core.lattice.fit_lattice` (weighted projective lattice ``s = (a k + b) / (c k + 1)``, ``k``
+    from the weighted mean identity ``k0``) by normal equations: ``(ok, a, b, c, k0, rms)``. Two distinct
+    identities: ``c = c_prior`` fixed (0 for an affine lattice)."""
+    n = ids.size
+    if n < 2:
+        return False, 0.0, 0.0, 0.0, 0.0, np.nan
+    sw = 0.0
+    swk = 0.0
+    n_distinct = 1
+    for i in range(n):
+        sw += w[i]
+        swk += w[i] * ids[i]
+        if i > 0 and ids[i] != ids[i - 1]:
+            n_distinct += 1
+    if n_distinct < 2:
+        return False, 0.0, 0.0, 0.0, 0.0, np.nan
+    k0 = swk / sw
+    if n_distinct == 2:
+        c = c_prior
+        # min sum w (a kk + b - s (c kk + 1))^2
+        s00 = s01 = s11 = r0 = r1 = 0.0
+        for i in range(n):
+            kk = ids[i] - k0
+            y = s[i] * (c * kk + 1.0)
+            s00 += w[i] * kk * kk
+            s01 += w[i] * kk
+            s11 += w[i]
+            r0 += w[i] * kk * y
+            r1 += w[i] * y
+        det = s00 * s11 - s01 * s01
+        if not abs(det) > 1e-300:
+            return False, 0.0, 0.0, 0.0, 0.0, np.nan
+        a = (r0 * s11 - r1 * s01) / det
+        b = (s00 * r1 - s01 * r0) / det
+        return True, a, b, c, k0, np.nan
+    M = np.zeros((3, 3))
+    v = np.zeros(3)
+    row = np.zeros(3)
+    for i in range(n):
+        kk = ids[i] - k0
+        row[0], row[1], row[2] = kk, 1.0, -kk * s[i]
+        for p in range(3):
+            v[p] += w[i] * row[p] * s[i]
+            for q in range(3):
+                M[p, q] += w[i] * row[p] * row[q]
+    ok, x = _solve3(M, v)
+    if not ok:
+        return False, 0.0, 0.0, 0.0, 0.0, np.nan
+    a, b, c = x[0], x[1], x[2]
+    for _ in range(iterations):
+        M[:, :] = 0.0
+        v[:] = 0.0
+        for i in range(n):
+            kk = ids[i] - k0
+            den = c * kk + 1.0
+            if den <= 0.05:
+                return False, 0.0, 0.0, 0.0, 0.0, np.nan
+            pred = (a * kk + b) / den
+            row[0], row[1], row[2] = kk / den, 1.0 / den, -pred * kk / den
+            r = s[i] - pred
+            for p in range(3):
+                v[p] += w[i] * row[p] * r
+                for q in range(3):
+                    M[p, q] += w[i] * row[p] * row[q]
+        ok, x = _solve3(M, v)
+        if not ok:
+            return False, 0.0, 0.0, 0.0, 0.0, np.nan
+        a, b, c = a + x[0], b + x[1], c + x[2]
+    ss = 0.0
+    for i in range(n):
+        kk = ids[i] - k0
+        den = c * kk + 1.0
+        if den <= 0.05 or not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+            return False, 0.0, 0.0, 0.0, 0.0, np.nan
+        r = s[i] - (a * kk + b) / den
+        ss += r * r
+    return True, a, b, c, k0, math.sqrt(ss / n)
+
+
+@njit(cache=True, nogil=True)
+def lattice_residuals(ids, s):  # pragma: no cover - compiled
+    """Equal-weight lattice fit of ``(ids, s)`` (>= 3 distinct ids): ``(ok, residuals, 1 - leverage)``, the
+    per-frame terms of :class:`mono_core.noise.ExcessNoise` (:func:`mono_core.lattice.lattice_leverage`)."""
+    n = ids.size
+    r = np.zeros(n)
+    q = np.ones(n)
+    w = np.ones(n)
+    ok, a, b, c, k0, _ = lattice_fit(ids, s, w, 0.0, 2)
+    if not ok or n < 3:
+        return False, r, q
+    J = np.zeros((n, 3))
+    M = np.zeros((3, 3))
+    for i in range(n):
+        kk = ids[i] - k0
+        den = c * kk + 1.0
+        pred = (a * kk + b) / den
+        r[i] = s[i] - pred
+        J[i, 0], J[i, 1], J[i, 2] = kk / den, 1.0 / den, -pred * kk / den
+        for p in range(3):
+            for qq in range(3):
+                M[p, qq] += J[i, p] * J[i, qq]
+    e = np.zeros(3)
+    cols = np.zeros((3, 3))
+    for j in range(3):
+        e[:] = 0.0
+        e[j] = 1.0
+        good, x = _solve3(M, e)
+        if not good:
+            return False, r, q
+        cols[:, j] = x
+    for i in range(n):
+        h = 0.0
+        for p in range(3):
+            for qq in range(3):
+                h += J[i, p] * cols[p, qq] * J[i, qq]
+        q[i] = min(1.0, max(0.0, 1.0 - h))
+    return True, r, q
+
+
+@njit(cache=True, nogil=True)
+def saturated_counts(img, ch, ox, oy, ux, uy, q0, q1, q2, s_m, mlen, half_width, level):  # pragma: no cover
+    """Pixels ``>= level`` of channel ``ch`` (not inverted) over each band ``s_m +- (mlen / 2 + 3)`` (15 samples
+    along) and the profile's lines ``-half_width - 1 .. half_width + 1`` across: (m,) float64. As
+    :meth:`mono_core.tracker.SutureTracker._saturated` (its numpy reference)."""
+    m = s_m.size
+    t = np.arange(-half_width - 1, half_width + 2).astype(np.float64)
+    out = np.zeros(m)
+    s = np.empty(15)
+    for j in range(m):
+        h = 0.5 * mlen[j] + 3.0
+        for k in range(15):
+            s[k] = s_m[j] + h * (-1.0 + k * (2.0 / 14.0))
+        v = strip_samples(img, ch, ox, oy, ux, uy, q0, q1, q2, s, t, False)
+        cnt = 0
+        for a in range(v.shape[0]):
+            for b in range(v.shape[1]):
+                if v[a, b] >= level:
+                    cnt += 1
+        out[j] = cnt
+    return out
+
+
+@njit(cache=True, nogil=True)
+def excess_solve(d2, A, B, clip, target):  # pragma: no cover - compiled
+    """The excess ``e`` (px) with ``mean(min(d2 / (A + B e^2), clip)) = target`` (bisection; 0 when the
+    propagated variances already explain ``d2``): :meth:`mono_core.noise.ExcessNoise._estimate`."""
+    n = d2.size
+
+    def stat(e2):
+        acc = 0.0
+        for i in range(n):
+            acc += min(d2[i] / (A[i] + B[i] * e2), clip)
+        return acc / n - target
+
+    if stat(0.0) <= 0.0:
+        return 0.0
+    tmp = np.empty(n)
+    for i in range(n):
+        tmp[i] = d2[i] / B[i]
+    lo, hi = 0.0, float(np.median(tmp)) + 1e-12
+    while stat(hi) > 0.0:
+        hi *= 4.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if stat(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-4 * hi:
+            break
+    return math.sqrt(0.5 * (lo + hi))
+
+
+@njit(cache=True, nogil=True)
+def _median_of(v, mask):  # pragma: no cover - compiled
+    n = 0
+    for i in range(v.size):
+        if mask[i]:
+            n += 1
+    tmp = np.empty(n)
+    n = 0
+    for i in range(v.size):
+        if mask[i]:
+            tmp[n] = v[i]
+            n += 1
+    return float(np.median(tmp))
+
+
+@njit(cache=True, nogil=True)
+def _relative(v, ref, acc):  # pragma: no cover - compiled
+    m = v.size
+    q = np.empty(m)
+    ok = np.zeros(m, dtype=np.bool_)
+    any_ok = False
+    for j in range(m):
+        q[j] = v[j] / ref[j] if ref[j] != 0.0 else (np.inf if v[j] != 0.0 else np.nan)
+        ok[j] = acc[j] and math.isfinite(q[j])
+        any_ok = any_ok or ok[j]
+    out = np.ones(m)
+    if not any_ok:
+        return out
+    med = _median_of(q, ok)
+    for j in range(m):
+        if math.isfinite(q[j]):
+            out[j] = q[j] / med
+    return out
+
+
+@njit(cache=True, nogil=True)
+def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, len_ref, sigma_ref, lat_resid,
+                 s_all, ncc_min, depth_min, lim_d, lim_l, lim_s, max_change, c_prior):  # pragma: no cover
+    """The per-marker gate of a tracking step (:meth:`mono_core.tracker.SutureTracker._gate`, whose numpy
+    reference is :func:`mono_core._reference.gate_markers`): per measured marker a code (0 accepted; 1 no dip
+    fit, 2 correlation, 3 shallow dip, 4 depth ratio, 5 band length ratio, 6 fit residual ratio, 7 glare,
+    8 jump against the others, 9 the gap of the only two changed, 10 coming back off the lattice) and the value
+    behind it (``value2``: the tolerance of code 10). ``depth_ref``, ``len_ref``, ``sigma_ref``, ``lat_resid``
+    and ``seen`` are per identity (``ids`` index them); ``s_all`` the previous abscissae of every identity."""
+    m = s_m.size
+    code = np.zeros(m, dtype=np.int64)
+    val = np.zeros(m)
+    val2 = np.zeros(m)
+    acc = np.ones(m, dtype=np.bool_)
+    for j in range(m):
+        if not (math.isfinite(s_m[j]) and math.isfinite(depth[j]) and math.isfinite(sigma[j]) and sigma[j] > 0):
+            code[j], acc[j] = 1, False
+        elif not rp[j] >= ncc_min:
+            code[j], val[j], acc[j] = 2, rp[j], False
+        elif not depth[j] > depth_min:
+            code[j], val[j], acc[j] = 3, depth[j], False
+    n_acc = 0
+    for j in range(m):
+        if acc[j]:
+            n_acc += 1
+    if n_acc == 0:
+        return code, val, val2
+    dref = np.empty(m)
+    lref = np.empty(m)
+    sref = np.empty(m)
+    for j in range(m):
+        dref[j] = depth_ref[ids[j]]
+        lref[j] = len_ref[ids[j]]
+        sref[j] = sigma_ref[ids[j]]
+    dq = _relative(depth, dref, acc)
+    lq = _relative(mlen, lref, acc)
+    sq = _relative(sigma, sref, acc)
+    for j in range(m):
+        if not acc[j]:
+            continue
+        if not (1.0 / lim_d <= dq[j] <= lim_d):
+            code[j], val[j] = 4, dq[j]
+        elif abs(lq[j] - 1.0) > lim_l:
+            code[j], val[j] = 5, lq[j]
+        elif sq[j] > lim_s:
+            code[j], val[j] = 6, sq[j]
+    for j in range(m):
+        if code[j] != 0:
+            acc[j] = False
+    n_acc = 0
+    for j in range(m):
+        if acc[j]:
+            n_acc += 1
+    if n_acc > 0:
+        base = _median_of(sat, acc)
+        for j in range(m):
+            if acc[j] and sat[j] >= 3.0 and sat[j] > 2.0 * base + 2.0:
+                code[j], val[j], acc[j] = 7, sat[j], False
+    # local gap at each identity (np.interp of the gaps at their mid-identities)
+    G = s_all.size - 1
+    local = np.empty(m)
+    for j in range(m):
+        if G < 1:
+            local[j] = np.inf
+            continue
+        k = float(ids[j])
+        if k <= 0.5:
+            local[j] = abs(s_all[1] - s_all[0])
+        elif k >= G - 0.5:
+            local[j] = abs(s_all[G] - s_all[G - 1])
+        else:
+            i0 = int(math.floor(k - 0.5))
+            f = k - 0.5 - i0
+            local[j] = abs(s_all[i0 + 1] - s_all[i0]) * (1.0 - f) + abs(s_all[i0 + 2] - s_all[i0 + 1]) * f
+    n_acc = 0
+    for j in range(m):
+        if acc[j]:
+            n_acc += 1
+    disp = s_m - pred
+    if n_acc >= 3:
+        med = _median_of(disp, acc)
+        for j in range(m):
+            if acc[j] and abs(disp[j] - med) > max_change * local[j]:
+                code[j], val[j], acc[j] = 8, disp[j] - med, False
+    elif n_acc == 2:
+        j0, j1 = -1, -1
+        for j in range(m):
+            if acc[j]:
+                if j0 < 0:
+                    j0 = j
+                else:
+                    j1 = j
+        change = abs((s_m[j1] - s_m[j0]) / (pred[j1] - pred[j0]) - 1.0)
+        if change > max_change:
+            code[j0], val[j0], acc[j0] = 9, change, False
+            code[j1], val[j1], acc[j1] = 9, change, False
+    n_back, n_stay = 0, 0
+    for j in range(m):
+        if acc[j]:
+            if seen[ids[j]]:
+                n_stay += 1
+            else:
+                n_back += 1
+    if n_back > 0 and n_stay >= 2:
+        ks = np.empty(n_stay)
+        ss = np.empty(n_stay)
+        ws = np.empty(n_stay)
+        q = 0
+        for j in range(m):
+            if acc[j] and seen[ids[j]]:
+                ks[q] = ids[j]
+                ss[q] = s_m[j] - lat_resid[ids[j]]
+                ws[q] = 1.0 / (sigma[j] * sigma[j])
+                q += 1
+        ok, a, b, c, k0, _ = lattice_fit(ks, ss, ws, c_prior, 2)
+        if ok:
+            for j in range(m):
+                if acc[j] and not seen[ids[j]]:
+                    kk = ids[j] - k0
+                    off = s_m[j] - (a * kk + b) / (c * kk + 1.0) - lat_resid[ids[j]]
+                    tol = 1.0 + 4.0 * sigma[j] + 0.02 * local[j]
+                    if abs(off) > tol:
+                        code[j], val[j], val2[j], acc[j] = 10, off, tol, False
+    return code, val, val2
+
+
+@njit(cache=True, nogil=True)
+def markers_in_view(ox, oy, ux, uy, q0, q1, q2, pred, lengths, L, W, margin, width, height):  # pragma: no cover
+    """Which predicted markers have their search and fit window (``pred +- (max(length, L) + W + 10)`` along
+    the centreline) inside the image shrunk by ``margin``: (n,) bool (the tracker's "out of view" test)."""
+    n = pred.size
+    out = np.empty(n, dtype=np.bool_)
+    nx, ny = -uy, ux
+    for k in range(n):
+        reach = max(lengths[k], L) + W + 10.0
+        good = True
+        for sgn in (-1.0, 1.0):
+            s = pred[k] + sgn * reach
+            d = q0 + s * (q1 + s * q2)
+            x = ox + s * ux + d * nx
+            y = oy + s * uy + d * ny
+            if not (x >= margin and x <= width - 1 - margin and y >= margin and y <= height - 1 - margin):
+                good = False
+        out[k] = good
+    return out
+
+
+@njit(cache=True, nogil=True)
+def track_state(s_prev, pred, lengths_prev, depth_ref, sigma_ref, lat_resid, lat_c, ids_acc, s_acc, sig_acc,
+                len_acc, depth_acc):  # pragma: no cover - compiled
+    """The new per-identity state of a tracking step (:meth:`mono_core.tracker.SutureTracker._track_frame`):
+    measured markers where they are, the others on the lattice of the measured ones (each with its own running
+    residual); velocities, band lengths, running depth and sigma (smoothing 0.2), the running lattice residual
+    (0.3, from fits of >= 4 markers) and the perspective term (>= 3 markers).
+    Returns ``(s_new, velocity, lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c)``."""
+    n = s_prev.size
+    m = ids_acc.size
+    w = np.empty(m)
+    ss = np.empty(m)
+    kk = np.empty(m)
+    for j in range(m):
+        w[j] = 1.0 / (sig_acc[j] * sig_acc[j])
+        ss[j] = s_acc[j] - lat_resid[ids_acc[j]]
+        kk[j] = ids_acc[j]
+    ok, a, b, c, k0, _ = lattice_fit(kk, ss, w, lat_c, 2)
+    s_new = pred.copy()
+    if ok:
+        for i in range(n):
+            x = i - k0
+            s_new[i] = (a * x + b) / (c * x + 1.0) + lat_resid[i]
+    vel = np.zeros(n)
+    lengths = lengths_prev.copy()
+    seen = np.zeros(n, dtype=np.bool_)
+    d_ref = depth_ref.copy()
+    s_ref = sigma_ref.copy()
+    resid = lat_resid.copy()
+    for j in range(m):
+        i = ids_acc[j]
+        s_new[i] = s_acc[j]
+        vel[i] = s_acc[j] - s_prev[i]
+        lengths[i] = len_acc[j]
+        seen[i] = True
+        d_ref[i] = d_ref[i] + 0.2 * (depth_acc[j] - d_ref[i]) if math.isfinite(d_ref[i]) else depth_acc[j]
+        s_ref[i] = s_ref[i] + 0.2 * (sig_acc[j] - s_ref[i]) if math.isfinite(s_ref[i]) else sig_acc[j]
+    c_new = lat_c
+    if m >= 3:
+        ok2, a2, b2, c2, k02, _ = lattice_fit(kk, s_acc, w, 0.0, 2)
+        if ok2:
+            c_new = c2
+            if m >= 4:  # 3 markers fit any lattice exactly: no residual to learn from
+                for j in range(m):
+                    x = kk[j] - k02
+                    r = s_acc[j] - (a2 * x + b2) / (c2 * x + 1.0)
+                    i = ids_acc[j]
+                    resid[i] += 0.3 * (r - resid[i])
+    return s_new, vel, lengths, seen, d_ref, s_ref, resid, c_new
+
+
+@njit(cache=True, nogil=True)
+def excess_from_ring(R, QV, Q, key, t_last, n_frames, window, lag, clip, target, min_samples):  # pragma: no cover
+    """The excess noise estimate of :class:`mono_core.noise.ExcessNoise` from its ring buffers (frame ``t`` in
+    row ``t % S``; per identity: lattice residual ``R``, ``(1 - h) sigma^2`` ``QV``, ``1 - h`` ``Q``, NaN when not
+    measured; ``key``: the frame's set of identities, -1 when unusable): over the last ``window`` frames, the
+    second difference (lag 1) and the third difference (lag ``lag``) of every marker measured in all the frames
+    involved, when those frames measured the same set; the larger of the two :func:`excess_solve` estimates
+    (NaN when fewer than ``min_samples`` terms)."""
+    S, n = R.shape
+    best = np.nan
+    for pat in range(2):
+        if pat == 0:
+            offs = np.array([0, 1, 2])
+            coef = np.array([1.0, -2.0, 1.0])
+        else:
+            offs = np.array([0, lag, 2 * lag, 3 * lag])
+            coef = np.array([1.0, -3.0, 3.0, -1.0])
+        span = offs[-1]
+        cap = window * n
+        d2 = np.empty(cap)
+        A = np.empty(cap)
+        B = np.empty(cap)
+        m = 0
+        t0 = max(t_last - window + 1, t_last - n_frames + 1 + span)
+        for t in range(t0, t_last + 1):
+            k0 = key[t % S]
+            if k0 < 0:
+                continue
+            same = True
+            for o in offs[1:]:
+                if key[(t - o) % S] != k0:
+                    same = False
+            if not same:
+                continue
+            for i in range(n):
+                if not math.isfinite(R[t % S, i]):
+                    continue
+                d = 0.0
+                a = 0.0
+                b = 0.0
+                for j in range(offs.size):
+                    row = (t - offs[j]) % S
+                    d += coef[j] * R[row, i]
+                    a += coef[j] * coef[j] * QV[row, i]
+                    b += coef[j] * coef[j] * Q[row, i]
+                if b > 1e-3 and m < cap:
+                    d2[m], A[m], B[m] = d * d, a, b
+                    m += 1
+        if m >= min_samples:
+            e = excess_solve(d2[:m], A[:m], B[:m], clip, target)
+            if not math.isfinite(best) or e > best:
+                best = e
+    return best

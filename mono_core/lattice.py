@@ -10,17 +10,19 @@ abscissae ``s_k`` along the image line follow a 1-D projective map of their iden
 is, checks that a marker that comes back is the one it claims to be, and assigns identities at acquisition
 (gaps included: a marker hidden at acquisition leaves a gap of two lattice steps).
 
-Everything here is plain numpy on a handful of markers (microseconds); no compiled kernel.
+The fit is compiled (:func:`mono_core._kernels.lattice_fit`; its numpy reference in :mod:`mono_core._reference`):
+the tracker fits a few lattices per frame.
 """
 
 from __future__ import annotations
 
 import itertools
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from . import _kernels
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,7 @@ def fit_lattice(ids: NDArray[np.float64], s: NDArray[np.float64], *, weights: ND
     Parameters
     ----------
     ids : (n,) int or float
-        Marker identities (integers along the suture; gaps allowed).
+        Marker identities, increasing (integers along the suture; gaps allowed).
     s : (n,) float
         Their abscissae along the image line, px.
     weights : (n,) float, optional
@@ -76,40 +78,12 @@ def fit_lattice(ids: NDArray[np.float64], s: NDArray[np.float64], *, weights: ND
     Lattice or None
         None with fewer than 2 markers, or when the fit is degenerate.
     """
-    k = np.asarray(ids, dtype=np.float64)
-    x = np.asarray(s, dtype=np.float64)
-    n = k.size
-    if n < 2 or np.unique(k).size < 2:
-        return None
-    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
-    k0 = float(np.average(k, weights=w))
-    kk = k - k0
-    sw = np.sqrt(w)
-    if n == 2 or np.unique(k).size == 2:
-        c = 0.0 if c_prior is None else float(c_prior)
-        # s (c k + 1) = a k + b, c fixed: linear in (a, b)
-        A = np.stack([kk, np.ones(n)], axis=1) * sw[:, None]
-        rhs = x * (c * kk + 1.0) * sw
-        sol, *_ = np.linalg.lstsq(A, rhs, rcond=None)
-        return Lattice(float(sol[0]), float(sol[1]), c, k0, float("nan"))
-    # DLT: a k + b - c k s = s
-    A = np.stack([kk, np.ones(n), -kk * x], axis=1) * sw[:, None]
-    sol, *_ = np.linalg.lstsq(A, x * sw, rcond=None)
-    a, b, c = (float(v) for v in sol)
-    for _ in range(iterations):
-        den = c * kk + 1.0
-        if np.any(den <= 0.05):
-            return None
-        pred = (a * kk + b) / den
-        J = np.stack([kk / den, 1.0 / den, -pred * kk / den], axis=1)
-        r = x - pred
-        step, *_ = np.linalg.lstsq(J * sw[:, None], r * sw, rcond=None)
-        a, b, c = a + step[0], b + step[1], c + step[2]
-    den = c * kk + 1.0
-    if np.any(den <= 0.05) or not all(math.isfinite(v) for v in (a, b, c)):
-        return None
-    r = x - (a * kk + b) / den
-    return Lattice(a, b, c, k0, float(np.sqrt(np.mean(r * r))))
+    k = np.ascontiguousarray(ids, dtype=np.float64)
+    x = np.ascontiguousarray(s, dtype=np.float64)
+    w = np.ones(k.size) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    ok, a, b, c, k0, rms = _kernels.lattice_fit(k, x, w, 0.0 if c_prior is None else float(c_prior),
+                                                int(iterations))
+    return Lattice(a, b, c, k0, rms) if ok else None
 
 
 def lattice_leverage(lat: Lattice, ids: NDArray[np.float64], weights: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -158,7 +132,8 @@ def assign_lattice(s: NDArray[np.float64], *, min_markers: int = 3, tol_frac: fl
     candidate lies within ``tol_frac`` of its local lattice step of the fitted lattice, with at least
     ``min_markers`` kept, and at least one marker beyond three per gap (three points with a gap always fit some
     projective lattice: a gap must be checked by a redundant marker). Among the consistent assignments: most
-    markers kept, then fewest gaps, then the smallest residual. With fewer than 3 candidates nothing can be checked: a reason.
+    markers kept, then fewest gaps, then the smallest residual. With fewer than 3 candidates nothing can be
+    checked: a reason.
 
     Returns
     -------

@@ -22,14 +22,13 @@ rendered ``oblique`` and ``rigid`` scenes (1280x1024 at 15 frames/s, seed 1) and
 
 from __future__ import annotations
 
-import collections
 import math
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import special
 
-from .lattice import fit_lattice, lattice_leverage
+from . import _kernels
 
 _CLIP = 3.5 ** 2
 #: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
@@ -51,9 +50,15 @@ class ExcessNoise:
         Fewest residual differences before an estimate is given.
     every : int
         Re-estimate every this many frames (the window changes slowly).
+
+    Notes
+    -----
+    Per frame only the lattice residuals are computed (compiled) and written into ring buffers indexed by
+    identity; the differences and the estimate are one compiled call every ``every`` frames
+    (:func:`mono_core._kernels.excess_from_ring`; numpy reference :meth:`estimate_reference`).
     """
 
-    def __init__(self, window: int = 60, *, min_samples: int = 24, every: int = 3) -> None:
+    def __init__(self, window: int = 60, *, min_samples: int = 24, every: int = 5) -> None:
         self.window = int(window)
         self.min_samples = int(min_samples)
         self.every = max(1, int(every))
@@ -61,14 +66,24 @@ class ExcessNoise:
 
     def reset(self) -> None:
         """Forget everything (a new track)."""
-        self._frames = [collections.deque(maxlen=max(1, self.window)) for _ in _PATTERNS]
-        self._hist: collections.deque = collections.deque(maxlen=3 * SLOW_LAG)
+        self._S = self.window + 3 * SLOW_LAG + 1
+        self._alloc(0)
+        self._t = -1  # the last frame's index
+        self._n = 0  # frames in the rings (consecutive ones: a break restarts the count)
         self._count = 0
         self.value = float("nan")
 
+    def _alloc(self, n: int) -> None:
+        self._R = np.full((self._S, n), np.nan)
+        self._QV = np.full((self._S, n), np.nan)
+        self._Q = np.full((self._S, n), np.nan)
+        self._key = np.full(self._S, -1, dtype=np.int64)
+
     def break_sequence(self) -> None:
         """The next frame does not follow the last one (a lost frame): no difference across the gap."""
-        self._hist.append(None)
+        self._t += 1
+        self._n = 0
+        self._key[self._t % self._S] = -1
 
     def update(self, ids: NDArray[np.int64], s: NDArray[np.float64], sigma: NDArray[np.float64]) -> float:
         """Add one frame's measured markers (identities, abscissae px, propagated sigmas px); return the
@@ -76,57 +91,56 @@ class ExcessNoise:
         if self.window <= 0:
             return float("nan")
         ids = np.asarray(ids, dtype=np.int64)
-        cur = None
-        if ids.size >= 4:
+        self._t += 1
+        row = self._t % self._S
+        self._n += 1
+        self._key[row] = -1
+        if ids.size and int(ids[-1]) >= self._R.shape[1]:
+            self._alloc(max(int(ids[-1]) + 1, 8))
+            self._n = 1
+        self._R[row] = np.nan
+        self._QV[row] = np.nan
+        self._Q[row] = np.nan
+        if 4 <= ids.size and int(ids[-1]) < 63:
             # equal weights: a fit whose weights changed between the frames would move the (systematic, ~0.1 px)
             # residual pattern by more than the noise
-            lat = fit_lattice(ids, s)
-            if lat is not None:
-                r = np.asarray(s, dtype=np.float64) - lat(ids)
-                q = np.clip(1.0 - lattice_leverage(lat, ids, np.ones(ids.size)), 0.0, 1.0)
-                cur = (ids, r, q, np.asarray(sigma, dtype=np.float64))
-        if cur is not None:
-            for (offsets, coef), buf in zip(_PATTERNS, self._frames):
-                past = [cur] + [self._hist[-o] if len(self._hist) >= o else None for o in offsets[1:]]
-                # the markers measured in all these frames (the fits differ otherwise)
-                if any(f is None or not np.array_equal(f[0], cur[0]) for f in past):
-                    continue
-                d = sum(c * f[1] for c, f in zip(coef, past))
-                A = sum(c * c * f[2] * f[3] ** 2 for c, f in zip(coef, past))
-                B = sum(c * c * f[2] for c, f in zip(coef, past))
-                good = B > 1e-3
-                buf.append((d[good] ** 2, A[good], B[good]))
-        self._hist.append(cur)
+            ok, r, q = _kernels.lattice_residuals(np.ascontiguousarray(ids, dtype=np.float64),
+                                                  np.ascontiguousarray(s, dtype=np.float64))
+            if ok:
+                self._R[row, ids] = r
+                self._QV[row, ids] = q * np.asarray(sigma, dtype=np.float64) ** 2
+                self._Q[row, ids] = q
+                self._key[row] = int(np.bitwise_or.reduce(np.left_shift(1, ids)))
         self._count += 1
         if self._count % self.every == 0 or not math.isfinite(self.value):
-            ests = [self._estimate(buf) for buf in self._frames]
-            ests = [e for e in ests if math.isfinite(e)]
-            self.value = max(ests) if ests else float("nan")
+            self.value = float(_kernels.excess_from_ring(self._R, self._QV, self._Q, self._key, self._t, self._n,
+                                                         self.window, SLOW_LAG, _CLIP, _CLIPPED_MEAN,
+                                                         self.min_samples))
         return self.value
 
-    def _estimate(self, frames: collections.deque) -> float:
-        if not frames:
-            return float("nan")
-        d2 = np.concatenate([f[0] for f in frames])
-        if d2.size < self.min_samples:
-            return float("nan")
-        A = np.concatenate([f[1] for f in frames])
-        B = np.concatenate([f[2] for f in frames])
+    def estimate_reference(self) -> float:
+        """:func:`mono_core._kernels.excess_from_ring` on the current rings with array operations (tests)."""
+        from ._reference import excess_solve
 
-        def excess_stat(e2: float) -> float:
-            return float(np.mean(np.minimum(d2 / (A + B * e2), _CLIP))) - _CLIPPED_MEAN
-
-        if excess_stat(0.0) <= 0.0:
-            return 0.0
-        lo, hi = 0.0, float(np.median(d2 / B)) + 1e-12
-        while excess_stat(hi) > 0.0:
-            hi *= 4.0
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            if excess_stat(mid) > 0.0:
-                lo = mid
-            else:
-                hi = mid
-            if hi - lo < 1e-4 * hi:
-                break
-        return math.sqrt(0.5 * (lo + hi))
+        best = float("nan")
+        S = self._S
+        for offs, coef in _PATTERNS:
+            terms = []
+            t0 = max(self._t - self.window + 1, self._t - self._n + 1 + offs[-1])
+            for t in range(t0, self._t + 1):
+                rows = [(t - o) % S for o in offs]
+                if self._key[rows[0]] < 0 or any(self._key[r] != self._key[rows[0]] for r in rows):
+                    continue
+                c = np.asarray(coef)[:, None]
+                d = (c * self._R[rows]).sum(axis=0)
+                A = (c * c * self._QV[rows]).sum(axis=0)
+                B = (c * c * self._Q[rows]).sum(axis=0)
+                good = np.isfinite(self._R[rows[0]]) & (B > 1e-3)
+                terms.append((d[good] ** 2, A[good], B[good]))
+            if not terms:
+                continue
+            d2, A, B = (np.concatenate([x[k] for x in terms]) for k in range(3))
+            if d2.size >= self.min_samples:
+                e = excess_solve(d2, A, B, _CLIP, _CLIPPED_MEAN)
+                best = e if not math.isfinite(best) else max(best, e)
+        return best

@@ -23,12 +23,35 @@ from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .noise import ExcessNoise
-from .profile import Centreline, kernel_line_args, line_profile, sample_bilinear
+from .profile import Centreline, kernel_line_args, line_profile
 
 log = logging.getLogger(__name__)
 
 _TRACK_MIN_INLIERS = 0.6  # fewest cross-sections (fraction) whose centre agrees with the tracking refit
 _SATURATED = 252  # grey level from which a pixel is taken as clipped (glare)
+
+
+def _gate_reason(code: int, value: float, value2: float, cfg: TrackerConfig, depth_min: float) -> str:
+    """The reason of a per-marker gate code (:func:`mono_core._kernels.gate_markers`)."""
+    if code == 1:
+        return "no dip fit"
+    if code == 2:
+        return f"correlation {value:.2f} < {cfg.ncc_min}"
+    if code == 3:
+        return f"dip depth {value:.0f} < {depth_min:.0f} grey levels"
+    if code == 4:
+        return f"dip depth {value:.2f}x its own"
+    if code == 5:
+        return f"band length {value:.2f}x its own"
+    if code == 6:
+        return f"fit residual {value:.1f}x its own"
+    if code == 7:
+        return f"glare: {int(value)} clipped px"
+    if code == 8:
+        return f"jumped {value:+.1f} px against the other markers"
+    if code == 9:
+        return f"marker gap changed by {value:.1%} in one frame (jump?)"
+    return f"coming back {value:+.1f} px off the lattice of the others (> {value2:.1f})"
 
 
 def _uniform_frame(img: NDArray[np.uint8]) -> str:
@@ -348,21 +371,23 @@ class SutureTracker:
             self.reset()
         self._shape = img.shape
         self._frame_no += 1
-        bad = _uniform_frame(img)
-        if bad:
-            self._noise.break_sequence()
-            if self._track is not None:
-                self._track.velocity = np.zeros_like(self._track.velocity)
-            return self._lost(bad)
         if self._track is not None:
             obs = self._track_frame(img)
             if obs.status != "lost":
                 self._last_frame = self._frame_no
                 return obs
+            bad = _uniform_frame(img)
+            if bad:  # nothing to see in this frame: the track stays, at rest
+                self._noise.break_sequence()
+                self._track.velocity = np.zeros_like(self._track.velocity)
+                return self._lost(bad)
             self._last = self._track
             self._track = None
             self._noise.break_sequence()
             return obs
+        bad = _uniform_frame(img)
+        if bad:
+            return self._lost(bad)
         obs = self._acquire(img)
         if obs.status != "lost":
             self._last_frame = self._frame_no
@@ -765,7 +790,6 @@ class SutureTracker:
         trk = self._track
         assert trk is not None  # internal invariant, not input validation
         L = trk.length_px
-        n = trk.ids.size
         W = cfg.search_px
         pred = trk.s_markers + trk.velocity
         if not trk.seen.all() and trk.seen.sum() >= 2:
@@ -778,13 +802,11 @@ class SutureTracker:
             return self._lost("tracking: predicted markers out of order")
         # markers whose search window (and fit window) leaves the image are out of view
         h, w = img.shape[:2]
-        reach = np.maximum(trk.lengths, L) + W + 10.0
-        m_across = trk.half_width + 2.0
-        ends = trk.fit.line.points(np.concatenate([pred - reach, pred + reach]))
-        inside = ((ends[:, 0] >= m_across) & (ends[:, 0] <= w - 1 - m_across) & (ends[:, 1] >= m_across)
-                  & (ends[:, 1] <= h - 1 - m_across))
-        in_view = inside[:n] & inside[n:]
-        rejected = {int(k): "out of view" for k in trk.ids[~in_view]}
+        (ox, oy), (ux, uy), (q0, q1, q2) = (trk.fit.line.origin_px.tolist(), trk.fit.line.direction.tolist(),
+                                            trk.fit.line.quad.tolist())
+        in_view = _kernels.markers_in_view(ox, oy, ux, uy, q0, q1, q2, pred, trk.lengths, float(L), float(W),
+                                           trk.half_width + 2.0, w, h)
+        rejected = {} if in_view.all() else {int(k): "out of view" for k in trk.ids[~in_view]}
         if in_view.sum() < 2:
             return self._lost(f"tracking: {int(in_view.sum())} marker(s) left in the view")
         iv = np.flatnonzero(in_view)
@@ -824,32 +846,11 @@ class SutureTracker:
         s_acc = s_m[acc]
         if np.any(np.diff(s_acc) <= 0):
             return self._lost("tracking: marker order changed")
-        # the new state: measured markers where they are, the others on the lattice of the measured ones
+        # the new state (compiled): measured markers where they are, the others on the lattice of the measured ones
         sig_acc = sigma[acc]
-        w_acc = 1.0 / sig_acc ** 2
-        lat = fit_lattice(ids_acc, s_acc - trk.lat_resid[ids_acc], weights=w_acc, c_prior=trk.lat_c)
-        s_new = pred.copy()
-        if lat is not None:
-            s_new = lat(trk.ids) + trk.lat_resid
-        s_new[ids_acc] = s_acc
-        vel = np.zeros(n)
-        vel[ids_acc] = s_acc - trk.s_markers[ids_acc]
-        lengths = trk.lengths.copy()
-        lengths[ids_acc] = mlen[acc]
-        seen = np.zeros(n, dtype=bool)
-        seen[ids_acc] = True
-        depth_ref, sigma_ref, lat_resid = trk.depth_ref.copy(), trk.sigma_ref.copy(), trk.lat_resid.copy()
-        d_old, s_old = depth_ref[ids_acc], sigma_ref[ids_acc]
-        depth_ref[ids_acc] = np.where(np.isfinite(d_old), d_old + 0.2 * (depth[acc] - d_old), depth[acc])
-        sigma_ref[ids_acc] = np.where(np.isfinite(s_old), s_old + 0.2 * (sig_acc - s_old), sig_acc)
-        lat_c = trk.lat_c
-        if ids_acc.size >= 3:
-            lat_full = fit_lattice(ids_acc, s_acc, weights=w_acc)
-            if lat_full is not None:
-                lat_c = lat_full.c
-                if ids_acc.size >= 4:  # 3 markers fit any lattice exactly: no residual to learn from
-                    r = s_acc - lat_full(ids_acc)
-                    lat_resid[ids_acc] += 0.3 * (r - lat_resid[ids_acc])
+        s_new, vel, lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c = _kernels.track_state(
+            trk.s_markers, pred, trk.lengths, trk.depth_ref, trk.sigma_ref, trk.lat_resid, float(trk.lat_c),
+            ids_acc, s_acc, sig_acc, mlen[acc], depth[acc])
         self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, half_width, trk.template, vel,
                              lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c)
         return self._observation(self._track, s_acc, ids_acc, sig_acc, mlen[acc], rejected)
@@ -863,93 +864,28 @@ class SutureTracker:
         A measured marker is dropped (for this frame, named) when its dip is not a marker's: no fit, a
         correlation below ``ncc_min``, a shallow dip; or when it is not like ITSELF in the previous frames
         (depth, band length, fit residual sigma, each relative to its running value and divided by the frame's
-        median ratio, so that an exposure step or a blurred frame passes whole); clipped pixels at it (glare);
-        a jump against the other markers' motion; or, for a marker coming back, a position off the lattice of
-        the others."""
+        median ratio, so that an exposure step or a blurred frame passes whole); clipped pixels at it (glare:
+        more than twice the frame's median count, so an over-exposed white thread passes whole); a jump
+        against the other markers' motion (more than ``max_spacing_change`` of a gap); or, for a marker coming
+        back, a position off the lattice of the others. Compiled (:func:`mono_core._kernels.gate_markers`,
+        :func:`mono_core._kernels.saturated_counts`; numpy references in :mod:`mono_core._reference`)."""
         cfg = self.config
-        m = s_m.size
-        why = [""] * m
-        acc = np.isfinite(s_m) & np.isfinite(depth) & np.isfinite(sigma) & (sigma > 0)
+        img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, trk.chan.index, line)
+        sat = _kernels.saturated_counts(img3, ch, ox, oy, ux, uy, q0, q1, q2, s_m, mlen, int(half_width),
+                                        float(_SATURATED))
+        args = (s_m, sigma, rp, depth, mlen, sat, pred, trk.ids[iv], trk.seen, trk.depth_ref, trk.lengths,
+                trk.sigma_ref, trk.lat_resid, trk.s_markers, float(cfg.ncc_min), 0.35 * trk.chan.contrast_grey,
+                float(cfg.gate_depth_ratio), float(cfg.gate_length_change), float(cfg.gate_sigma_ratio),
+                float(cfg.max_spacing_change), float(trk.lat_c))
+        code, val, val2 = self._gate_codes(args)
+        acc = code == 0
+        why = [""] * s_m.size
         for j in np.flatnonzero(~acc):
-            why[j] = "no dip fit"
-        low = acc & ~(rp >= cfg.ncc_min)
-        for j in np.flatnonzero(low):
-            why[j] = f"correlation {rp[j]:.2f} < {cfg.ncc_min}"
-        acc &= ~low
-        shallow = acc & ~(depth > 0.35 * trk.chan.contrast_grey)
-        for j in np.flatnonzero(shallow):
-            why[j] = f"dip depth {depth[j]:.0f} < {0.35 * trk.chan.contrast_grey:.0f} grey levels"
-        acc &= ~shallow
-        if not acc.any():
-            return acc, why
-
-        def relative(v: NDArray[np.float64], ref: NDArray[np.float64]) -> NDArray[np.float64]:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                q = v / ref
-            ok = acc & np.isfinite(q)
-            if not ok.any():
-                return np.ones(m)
-            return np.where(np.isfinite(q), q / float(np.median(q[ok])), 1.0)
-
-        dq = relative(depth, trk.depth_ref[iv])
-        lq = relative(mlen, trk.lengths[iv])
-        sq = relative(sigma, trk.sigma_ref[iv])
-        lim_d = cfg.gate_depth_ratio
-        for j in np.flatnonzero(acc):
-            if not (1.0 / lim_d <= dq[j] <= lim_d):
-                why[j] = f"dip depth {dq[j]:.2f}x its own"
-            elif abs(lq[j] - 1.0) > cfg.gate_length_change:
-                why[j] = f"band length {lq[j]:.2f}x its own"
-            elif sq[j] > cfg.gate_sigma_ratio:
-                why[j] = f"fit residual {sq[j]:.1f}x its own"
-        acc &= np.array([not v for v in why])
-        # glare: clipped pixels of the marker channel over the band and its edges
-        if acc.any():
-            sat = self._saturated(img, trk.chan.index, line, s_m, mlen, half_width)
-            base = float(np.median(sat[acc]))
-            for j in np.flatnonzero(acc & (sat >= 3) & (sat > 2.0 * base + 2.0)):
-                why[j] = f"glare: {int(sat[j])} clipped px"
-                acc[j] = False
-        # a jump against the other markers' motion (more than max_spacing_change of a gap)
-        ids = trk.ids[iv]
-        gaps = np.abs(np.diff(trk.s_markers))
-        local = np.interp(ids, np.arange(gaps.size) + 0.5, gaps) if gaps.size else np.full(m, np.inf)
-        disp = s_m - pred
-        if acc.sum() >= 3:
-            med = float(np.median(disp[acc]))
-            for j in np.flatnonzero(acc & (np.abs(disp - med) > cfg.max_spacing_change * local)):
-                why[j] = f"jumped {disp[j] - med:+.1f} px against the other markers"
-                acc[j] = False
-        elif acc.sum() == 2:
-            j0, j1 = np.flatnonzero(acc)
-            change = abs((s_m[j1] - s_m[j0]) / (pred[j1] - pred[j0]) - 1.0)
-            if change > cfg.max_spacing_change:
-                for j in (j0, j1):
-                    why[j] = f"marker gap changed by {change:.1%} in one frame (jump?)"
-                acc[[j0, j1]] = False
-        # a marker coming back: on the lattice of the others (with its own residual)
-        back = acc & ~trk.seen[iv]
-        stay = acc & trk.seen[iv]
-        if back.any() and stay.sum() >= 2:
-            lat = fit_lattice(ids[stay], s_m[stay] - trk.lat_resid[ids[stay]], weights=1.0 / sigma[stay] ** 2,
-                              c_prior=trk.lat_c)
-            if lat is not None:
-                for j in np.flatnonzero(back):
-                    off = s_m[j] - lat(ids[j]) - trk.lat_resid[ids[j]]
-                    tol = 1.0 + 4.0 * sigma[j] + 0.02 * local[j]
-                    if abs(off) > tol:
-                        why[j] = f"coming back {off:+.1f} px off the lattice of the others (> {tol:.1f})"
-                        acc[j] = False
+            why[j] = _gate_reason(int(code[j]), float(val[j]), float(val2[j]), cfg,
+                                  0.35 * trk.chan.contrast_grey)
         return acc, why
 
     @staticmethod
-    def _saturated(img: NDArray[np.uint8], channel: int, line: Centreline, s_m: NDArray[np.float64],
-                   mlen: NDArray[np.float64], half_width: int) -> NDArray[np.float64]:
-        """Clipped pixels (>= 252) of ``channel`` over each band and 3 px beyond its ends, across the profile's
-        lines: (m,)."""
-        k = np.linspace(-1.0, 1.0, 15)
-        s = s_m[:, None, None] + (0.5 * mlen[:, None, None] + 3.0) * k[None, :, None]
-        t = np.arange(-half_width - 1, half_width + 2, dtype=np.float64)
-        pts = line.points(np.broadcast_to(s, (s_m.size, k.size, t.size)), t[None, None, :])
-        v = sample_bilinear(img, channel, pts[..., 0], pts[..., 1])
-        return np.sum(v >= _SATURATED, axis=(1, 2)).astype(np.float64)
+    def _gate_codes(args: tuple) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        """:func:`mono_core._kernels.gate_markers` (a method so that a test can compare it with the reference)."""
+        return _kernels.gate_markers(*args)

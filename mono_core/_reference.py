@@ -1,0 +1,161 @@
+"""Plain-numpy references of the compiled kernels added for issue 10 (:mod:`mono_core._kernels`): the same
+formulas written with array operations, for the tests that compare the two on rendered frames
+(``tests/mono_core/test_kernels_reference.py``). Not used on the per-frame path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .profile import Centreline, sample_bilinear
+
+
+def lattice_fit(ids, s, w, c_prior: float, iterations: int):
+    """:func:`mono_core._kernels.lattice_fit`: ``(ok, a, b, c, k0, rms)`` by (weighted) least squares."""
+    k = np.asarray(ids, dtype=np.float64)
+    x = np.asarray(s, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    n = k.size
+    if n < 2 or np.unique(k).size < 2:
+        return False, 0.0, 0.0, 0.0, 0.0, float("nan")
+    k0 = float(np.average(k, weights=w))
+    kk = k - k0
+    sw = np.sqrt(w)
+    if np.unique(k).size == 2:
+        c = float(c_prior)
+        A = np.stack([kk, np.ones(n)], axis=1) * sw[:, None]
+        sol, *_ = np.linalg.lstsq(A, x * (c * kk + 1.0) * sw, rcond=None)
+        return True, float(sol[0]), float(sol[1]), c, k0, float("nan")
+    A = np.stack([kk, np.ones(n), -kk * x], axis=1) * sw[:, None]
+    sol, *_ = np.linalg.lstsq(A, x * sw, rcond=None)
+    a, b, c = (float(v) for v in sol)
+    for _ in range(iterations):
+        den = c * kk + 1.0
+        if np.any(den <= 0.05):
+            return False, 0.0, 0.0, 0.0, 0.0, float("nan")
+        pred = (a * kk + b) / den
+        J = np.stack([kk / den, 1.0 / den, -pred * kk / den], axis=1)
+        step, *_ = np.linalg.lstsq(J * sw[:, None], (x - pred) * sw, rcond=None)
+        a, b, c = a + step[0], b + step[1], c + step[2]
+    den = c * kk + 1.0
+    if np.any(den <= 0.05) or not all(math.isfinite(v) for v in (a, b, c)):
+        return False, 0.0, 0.0, 0.0, 0.0, float("nan")
+    r = x - (a * kk + b) / den
+    return True, a, b, c, k0, float(np.sqrt(np.mean(r * r)))
+
+
+def lattice_residuals(ids, s):
+    """:func:`mono_core._kernels.lattice_residuals`: equal-weight fit, ``(ok, residuals, 1 - leverage)``."""
+    ids = np.asarray(ids, dtype=np.float64)
+    n = ids.size
+    ok, a, b, c, k0, _ = lattice_fit(ids, s, np.ones(n), 0.0, 2)
+    if not ok or n < 3:
+        return False, np.zeros(n), np.ones(n)
+    kk = ids - k0
+    den = c * kk + 1.0
+    pred = (a * kk + b) / den
+    J = np.stack([kk / den, 1.0 / den, -pred * kk / den], axis=1)
+    h = np.einsum("ij,jk,ik->i", J, np.linalg.inv(J.T @ J), J)
+    return True, np.asarray(s) - pred, np.clip(1.0 - h, 0.0, 1.0)
+
+
+def saturated_counts(image, channel: int, line: Centreline, s_m, mlen, half_width: int, level: float):
+    """:func:`mono_core._kernels.saturated_counts`: clipped pixels over each band and 3 px beyond its ends."""
+    s_m = np.asarray(s_m, dtype=np.float64)
+    k = np.linspace(-1.0, 1.0, 15)
+    s = s_m[:, None, None] + (0.5 * np.asarray(mlen)[:, None, None] + 3.0) * k[None, :, None]
+    t = np.arange(-half_width - 1, half_width + 2, dtype=np.float64)
+    pts = line.points(np.broadcast_to(s, (s_m.size, k.size, t.size)), t[None, None, :])
+    v = sample_bilinear(image, channel, pts[..., 0], pts[..., 1])
+    return np.sum(v >= level, axis=(1, 2)).astype(np.float64)
+
+
+def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, len_ref, sigma_ref, lat_resid,
+                 s_all, ncc_min, depth_min, lim_d, lim_l, lim_s, max_change, c_prior):
+    """:func:`mono_core._kernels.gate_markers` with array operations: ``(code, value, value2)``."""
+    m = s_m.size
+    code = np.zeros(m, dtype=np.int64)
+    val = np.zeros(m)
+    val2 = np.zeros(m)
+    with np.errstate(invalid="ignore"):
+        fin = np.isfinite(s_m) & np.isfinite(depth) & np.isfinite(sigma) & (sigma > 0)
+        low = fin & ~(rp >= ncc_min)
+        shallow = fin & ~low & ~(depth > depth_min)
+    code[~fin] = 1
+    code[low], val[low] = 2, rp[low]
+    code[shallow], val[shallow] = 3, depth[shallow]
+    acc = code == 0
+    if not acc.any():
+        return code, val, val2
+
+    def relative(v, ref):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q = v / ref
+        ok = acc & np.isfinite(q)
+        if not ok.any():
+            return np.ones(m)
+        return np.where(np.isfinite(q), q / float(np.median(q[ok])), 1.0)
+
+    dq = relative(depth, depth_ref[ids])
+    lq = relative(mlen, len_ref[ids])
+    sq = relative(sigma, sigma_ref[ids])
+    c4 = acc & ~((1.0 / lim_d <= dq) & (dq <= lim_d))
+    c5 = acc & ~c4 & (np.abs(lq - 1.0) > lim_l)
+    c6 = acc & ~c4 & ~c5 & (sq > lim_s)
+    code[c4], val[c4] = 4, dq[c4]
+    code[c5], val[c5] = 5, lq[c5]
+    code[c6], val[c6] = 6, sq[c6]
+    acc = code == 0
+    if acc.any():
+        base = float(np.median(sat[acc]))
+        c7 = acc & (sat >= 3) & (sat > 2.0 * base + 2.0)
+        code[c7], val[c7] = 7, sat[c7]
+    acc = code == 0
+    gaps = np.abs(np.diff(s_all))
+    local = np.interp(ids, np.arange(gaps.size) + 0.5, gaps) if gaps.size else np.full(m, np.inf)
+    disp = s_m - pred
+    if acc.sum() >= 3:
+        med = float(np.median(disp[acc]))
+        c8 = acc & (np.abs(disp - med) > max_change * local)
+        code[c8], val[c8] = 8, (disp - med)[c8]
+    elif acc.sum() == 2:
+        j0, j1 = np.flatnonzero(acc)
+        change = abs((s_m[j1] - s_m[j0]) / (pred[j1] - pred[j0]) - 1.0)
+        if change > max_change:
+            code[[j0, j1]], val[[j0, j1]] = 9, change
+    acc = code == 0
+    back = acc & ~seen[ids]
+    stay = acc & seen[ids]
+    if back.any() and stay.sum() >= 2:
+        ok, a, b, c, k0, _ = lattice_fit(ids[stay].astype(np.float64), s_m[stay] - lat_resid[ids[stay]],
+                                         1.0 / sigma[stay] ** 2, c_prior, 2)
+        if ok:
+            kk = ids - k0
+            off = s_m - (a * kk + b) / (c * kk + 1.0) - lat_resid[ids]
+            tol = 1.0 + 4.0 * sigma + 0.02 * local
+            c10 = back & (np.abs(off) > tol)
+            code[c10], val[c10], val2[c10] = 10, off[c10], tol[c10]
+    return code, val, val2
+
+
+def excess_solve(d2, A, B, clip: float, target: float) -> float:
+    """:func:`mono_core._kernels.excess_solve` with array operations."""
+    def stat(e2):
+        return float(np.mean(np.minimum(d2 / (A + B * e2), clip))) - target
+
+    if stat(0.0) <= 0.0:
+        return 0.0
+    lo, hi = 0.0, float(np.median(d2 / B)) + 1e-12
+    while stat(hi) > 0.0:
+        hi *= 4.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if stat(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-4 * hi:
+            break
+    return math.sqrt(0.5 * (lo + hi))
