@@ -64,12 +64,59 @@ def lattice_residuals(ids, s):
 def saturated_counts(image, channel: int, line: Centreline, s_m, mlen, half_width: int, level: float):
     """:func:`mono_core._kernels.saturated_counts`: clipped pixels over each band and 3 px beyond its ends."""
     s_m = np.asarray(s_m, dtype=np.float64)
+    mlen = np.where(np.isfinite(mlen), mlen, 0.0)
     k = np.linspace(-1.0, 1.0, 15)
     s = s_m[:, None, None] + (0.5 * np.asarray(mlen)[:, None, None] + 3.0) * k[None, :, None]
     t = np.arange(-half_width - 1, half_width + 2, dtype=np.float64)
     pts = line.points(np.broadcast_to(s, (s_m.size, k.size, t.size)), t[None, None, :])
+    bad = ~np.isfinite(pts).all(axis=-1)
+    pts = np.where(bad[..., None], -1.0, pts)  # outside: NaN samples (a failed fit's NaN position)
     v = sample_bilinear(image, channel, pts[..., 0], pts[..., 1])
     return np.sum(v >= level, axis=(1, 2)).astype(np.float64)
+
+
+def markers_in_view(line: Centreline, pred, lengths, L: float, W: float, margin: float, width: int, height: int):
+    """:func:`mono_core._kernels.markers_in_view` with array operations."""
+    reach = np.maximum(lengths, L) + W + 10.0
+    n = pred.size
+    ends = line.points(np.concatenate([pred - reach, pred + reach]))
+    inside = ((ends[:, 0] >= margin) & (ends[:, 0] <= width - 1 - margin) & (ends[:, 1] >= margin)
+              & (ends[:, 1] <= height - 1 - margin))
+    return inside[:n] & inside[n:]
+
+
+def track_state(s_prev, pred, lengths_prev, depth_ref, sigma_ref, lat_resid, lat_c, ids_acc, s_acc, sig_acc,
+                len_acc, depth_acc):
+    """:func:`mono_core._kernels.track_state` with array operations."""
+    n = s_prev.size
+    w = 1.0 / sig_acc ** 2
+    kk = ids_acc.astype(np.float64)
+    ok, a, b, c, k0, _ = lattice_fit(kk, s_acc - lat_resid[ids_acc], w, lat_c, 2)
+    s_new = pred.copy()
+    if ok:
+        x = np.arange(n) - k0
+        s_new = (a * x + b) / (c * x + 1.0) + lat_resid
+    s_new[ids_acc] = s_acc
+    vel = np.zeros(n)
+    vel[ids_acc] = s_acc - s_prev[ids_acc]
+    lengths = lengths_prev.copy()
+    lengths[ids_acc] = len_acc
+    seen = np.zeros(n, dtype=bool)
+    seen[ids_acc] = True
+    d_ref, s_ref, resid = depth_ref.copy(), sigma_ref.copy(), lat_resid.copy()
+    d_old, s_old = d_ref[ids_acc], s_ref[ids_acc]
+    d_ref[ids_acc] = np.where(np.isfinite(d_old), d_old + 0.2 * (depth_acc - d_old), depth_acc)
+    s_ref[ids_acc] = np.where(np.isfinite(s_old), s_old + 0.2 * (sig_acc - s_old), sig_acc)
+    c_new = lat_c
+    if ids_acc.size >= 3:
+        ok2, a2, b2, c2, k02, _ = lattice_fit(kk, s_acc, w, 0.0, 2)
+        if ok2:
+            c_new = c2
+            if ids_acc.size >= 4:
+                x = kk - k02
+                r = s_acc - (a2 * x + b2) / (c2 * x + 1.0)
+                resid[ids_acc] += 0.3 * (r - resid[ids_acc])
+    return s_new, vel, lengths, seen, d_ref, s_ref, resid, c_new
 
 
 def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, len_ref, sigma_ref, lat_resid,
