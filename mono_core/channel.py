@@ -94,14 +94,25 @@ def choose_marker_channel(image: NDArray[np.uint8], line: Centreline, s: NDArray
     The thread/tissue channel of :func:`choose_channel` is not always the best for the markers (a blue thread
     with black markers is dark in red, and so are its markers). For each channel and sign, the profile along
     ``line`` at ``s`` (M,) px is scored by ``(median - 2nd percentile) / noise``; ``invert`` is chosen so the
-    markers are *dark*. Returns None when the profile leaves the image.
+    markers are *dark*. Samples clipped in every channel (a white highlight, glare) are left out. Returns None
+    when the profile leaves the image.
     """
     nch = 1 if image.ndim == 2 else 3
-    best: ChannelChoice | None = None
+    profs = []
     for ch in range(nch):
         p = line_profile(image, ch, line, s, half_width=half_width)
         if not np.isfinite(p).all():
             return None
+        profs.append(p)
+    # glare: samples clipped (>= 245) in every channel, and 3 samples around them, are not the thread (a white
+    # highlight would otherwise be the deepest "dip" of an inverted channel, and its depth the contrast)
+    clipped = np.logical_and.reduce([p >= 245.0 for p in profs])
+    if clipped.any():
+        clipped = np.convolve(clipped.astype(np.float64), np.ones(7), mode="same") > 0
+    use = ~clipped if (~clipped).sum() > 16 else np.ones(clipped.size, dtype=bool)
+    best: ChannelChoice | None = None
+    for ch in range(nch):
+        p = profs[ch][use]
         noise = max(0.5, profile_noise(p)) if p.size > 16 else 1.0
         med = float(np.median(p))
         for inv, q in ((False, p), (True, 255.0 - p)):

@@ -23,7 +23,7 @@ from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .noise import ExcessNoise
-from .profile import Centreline, kernel_line_args, line_profile
+from .profile import Centreline, kernel_line_args, line_profile, s_range_in_image
 
 log = logging.getLogger(__name__)
 
@@ -287,6 +287,7 @@ class _Track:
     sigma_ref: NDArray[np.float64] = None  # running propagated sigma (NaN: unknown)
     lat_resid: NDArray[np.float64] = None  # running residual about the lattice, px (lens distortion, ...)
     lat_c: float = 0.0  # perspective term of the last lattice fit (per identity step)
+    strikes: NDArray[np.int64] = None  # consecutive frames dropped for not being like itself
 
     def __post_init__(self) -> None:
         n = self.s_markers.size
@@ -659,6 +660,14 @@ class SutureTracker:
         # a marker is a clear dip with thread on both sides
         ok &= depth > 0.5 * chan.contrast_grey
         ok &= mlen >= 2.0  # a band shorter than 2 px is clutter (and cannot be localised)
+        if ok.sum() >= 2:
+            # glare: a candidate with clipped pixels at it (more than the others: an over-exposed white thread
+            # passes whole) is no identity (its position is biased)
+            img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, chan.index, fit.line)
+            sat = _kernels.saturated_counts(img3, ch, ox, oy, ux, uy, q0, q1, q2, np.where(ok, s_m, np.nan),
+                                            np.where(ok, mlen, 0.0), int(half_width), float(_SATURATED))
+            base = float(np.median(sat[ok]))
+            ok &= ~((sat >= 3) & (sat > 2.0 * base + 2.0))
         s_m, sigma, mlen, depth = s_m[ok], sigma[ok], mlen[ok], depth[ok]
         if s_m.size < cfg.min_markers:
             return f"found {s_m.size} marker(s), need {cfg.min_markers}"
@@ -811,6 +820,14 @@ class SutureTracker:
             return self._lost(f"tracking: {int(in_view.sum())} marker(s) left in the view")
         iv = np.flatnonzero(in_view)
         pred_iv = pred[iv]
+        pred_line = pred_iv
+        if iv.size < pred.size:
+            # markers out of view: the line from the whole visible thread, not only the span of the markers
+            # still in view (two markers' span fixes the line's direction and bend poorly)
+            R = math.ceil(W + (trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0) / 2 + 4) + 2.0
+            lo, hi = s_range_in_image(trk.fit.line.origin_px, trk.fit.line.direction, w, h, margin_px=R)
+            if np.isfinite(lo) and hi - lo > 6.0 * L:
+                pred_line = np.clip(pred, lo + 2.0 * L + 2.0, hi - 2.0 * L - 2.0)
         # the line (compiled, _kernels.track_line): cross-sections between the markers, across the marker span,
         # the refit, its offset must not jump; the thread width changes with the depth: it is followed
         # (smoothed over ~4 frames), and with it the lines of the profile (with hysteresis, so that the profile
@@ -819,7 +836,7 @@ class SutureTracker:
         fixed = -1 if cfg.profile_half_width is None else int(cfg.profile_half_width)
         img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, trk.line_chan.index, trk.fit.line)
         code, value, quad, height, straight, frac, width, half_width, sag = _kernels.track_line(
-            img3, ch, bool(trk.line_chan.invert), ox, oy, ux, uy, q0, q1, q2, pred_iv, float(L),
+            img3, ch, bool(trk.line_chan.invert), ox, oy, ux, uy, q0, q1, q2, pred_line, float(L),
             cfg.cross_sections, float(cfg.search_px), float(width), int(trk.half_width), fixed, float(trk.fit.s_lo),
             float(trk.fit.s_hi), _TRACK_MIN_INLIERS)
         if code:
@@ -851,8 +868,20 @@ class SutureTracker:
         s_new, vel, lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c = _kernels.track_state(
             trk.s_markers, pred, trk.lengths, trk.depth_ref, trk.sigma_ref, trk.lat_resid, float(trk.lat_c),
             ids_acc, s_acc, sig_acc, mlen[acc], depth[acc])
+        # a marker dropped for not being like itself (depth, length, residual) for 5 frames in a row, while on
+        # the lattice: its running values were taken when it was not itself (glare, half hidden): take them anew
+        strikes = np.zeros(trk.ids.size, dtype=np.int64) if trk.strikes is None else trk.strikes.copy()
+        strikes[ids_acc] = 0
+        rel = np.flatnonzero((self._last_codes >= 4) & (self._last_codes <= 6))
+        if rel.size:
+            ids_rel = trk.ids[iv[rel]]
+            strikes[ids_rel] += 1
+            for j, k in zip(rel, ids_rel):
+                if strikes[k] >= 5:
+                    depth_ref[k], lengths[k], sigma_ref[k] = depth[j], mlen[j], sigma[j]
+                    strikes[k] = 0
         self._track = _Track(trk.line_chan, trk.chan, fit, s_new, trk.ids, L, half_width, trk.template, vel,
-                             lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c)
+                             lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c, strikes)
         return self._observation(self._track, s_acc, ids_acc, sig_acc, mlen[acc], rejected)
 
     def _gate(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, iv: NDArray[np.intp],
@@ -878,6 +907,7 @@ class SutureTracker:
                 float(cfg.gate_depth_ratio), float(cfg.gate_length_change), float(cfg.gate_sigma_ratio),
                 float(cfg.max_spacing_change), float(trk.lat_c))
         code, val, val2 = self._gate_codes(args)
+        self._last_codes = code
         acc = code == 0
         why = [""] * s_m.size
         for j in np.flatnonzero(~acc):
