@@ -395,8 +395,8 @@ def prior_pairs_gate(ids_left, ids_right, prior_left, prior_right, E, f_px, xy_l
                      sigma_right, n_sigma, floor_px):  # pragma: no cover - compiled
     """The previous frame's pairing (``prior_left[k] <-> prior_right[k]`` identities) applied to this frame's
     markers: the index pairs ``(il, ir)`` in left order, whether the right indices strictly increase (or all
-    decrease; gaps are markers hidden in one view), and whether every pair passes the epipolar gate ``floor + n_sigma hypot(sigma_l, sigma_r)``
-    (:func:`epipolar_px`). Returns ``(il, ir, monotone, gate_ok, d_px)``."""
+    decrease; gaps are markers hidden in one view), and whether every pair passes the epipolar gate
+    ``floor + n_sigma hypot(sigma_l, sigma_r)`` (:func:`epipolar_px`). Returns ``(il, ir, monotone, gate_ok, d_px)``."""
     nl, nr, npr = ids_left.size, ids_right.size, prior_left.size
     il = np.empty(nl, dtype=np.int64)
     ir = np.empty(nl, dtype=np.int64)

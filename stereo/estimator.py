@@ -29,40 +29,60 @@
 
 What ``strain`` is. Markers are at abscissae ``s_k`` (mm) along the suture's 3D direction (``line``: exactly
 on the fitted line; ``points``: projected on the outermost chord). The reference gives each marker id a
-reference abscissa ``r_k`` (mm, relative to the first marker present): from the tare frames (mean pairwise
-3D distances) or, with ``reference_length_mm``, ``(id_k - id_0) * reference_length_mm / intervals``.
-With ``strain_estimator="fit"`` (default) the strain is the generalised least-squares scale of the markers'
-positions against their reference positions, ``s_k ~ a + (1 + strain) r_k`` over ALL matched markers, weighted
-by the full covariance of the abscissae (the joint adjustment's, strongly correlated through the line's own
-uncertainty): exact for a uniformly stretched thread (the same tension all along, which the gate below
-checks); on the rendered presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With
-``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost pair only). ``length_mm`` is always the
-3D chord between the two outermost matched markers and ``reference_length_mm`` its reference; ``segment_strains``
-are per consecutive pair. With ``markers=(I, J)`` all of this is of the span I..J (left tracker ids) only; the
-3D line is still fitted to every matched marker.
+reference abscissa ``r_k`` (mm, the smallest id at 0): from the tare frames (below) or, with
+``reference_length_mm``, ``(id_k - id_0) * reference_length_mm / intervals``. With ``strain_estimator="fit"``
+(default) the strain is the generalised least-squares scale of the markers' positions against their reference
+positions, ``s_k ~ a + (1 + strain) r_k`` over the matched markers that have a reference, weighted by the full
+covariance of the abscissae (the joint adjustment's, strongly correlated through the line's own uncertainty):
+exact for a uniformly stretched thread (the same tension all along, which the gates below check); on the rendered
+presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With ``"chord"`` it is
+``length_mm / reference_length_mm - 1`` (the outermost pair only). ``length_mm`` is the 3D chord between the two
+outermost measured markers and ``reference_length_mm`` its reference; ``segment_strains`` are per consecutive
+pair of the REFERENCE's markers (``segment_ids``), null where a segment's markers are not both measured. With
+``markers=(I, J)`` all of this is of the span I..J (left tracker ids) only; the 3D line is still fitted to every
+matched marker.
+
+Partial visibility. Any >= 2 markers matched in both views with a reference abscissa measure (an instrument
+hiding some, a marker out of one view): the same identities (the trackers' ids; the previous frame's pairing is
+kept through gaps) and the same reference, with the wider sigma of fewer markers; markers without a reference
+are named and not used. Fewer than 2 is ``lost`` with the reason.
+
+Tare. The reference is taken only from steady, consistent frames: (1) per-marker reference abscissae, robust to
+single bad (frame, marker) entries (each frame = an offset + a scale + the reference, alternating weighted least
+squares, entries beyond ``tare_n_sigma`` of their sigma, widened by the residuals' robust scale, rejected);
+(2) :func:`mono_core.strain.check_tare` on each frame's fitted scale (one outlier frame dropped, a drift cut off,
+otherwise collection goes on); (3) markers inconsistent in most of their frames, or off the regular spacing by more
+than ``tare_spacing_tolerance`` (a false marker), are left out and named when >= 3 regular ones remain, else the
+tare is inconsistent, says so and collects again (status ``tare``). A tare frame whose one marker is inconsistent
+between the views (the adjustment gate below) is collected without it.
 
 Trust. A strain outside ``plausible_strain`` (-5 % .. +30 %) is not a suture's: the frame is ``lost`` with a
 reason naming the reference and the measured length (a given reference length that disagrees with the suture,
-misidentified markers). The tare reference is taken only from steady frames (:func:`mono_core.strain.check_tare`
-on each frame's outermost chord and its propagated sigma: one outlier dropped, a drift cut off, otherwise
-collection goes on). A correspondence failure whose markers fit the rig with the views exchanged says the views
-look swapped.
+misidentified markers). A correspondence failure whose markers fit the rig with the views exchanged says the
+views look swapped.
 
-Uniformity gate. The residuals of that fit must be consistent with their propagated covariance (chi-square,
-``M - 2`` dof, at the two-sided ``segment_gate_n_sigma`` level), else the frame is a ``mismatch``: a marker
-mislocalised along the epipolar direction passes the epipolar test but not this one.
+Gates (``segment_gate_n_sigma``, a two-sided normal level; chi-squares scaled by the data-driven noise below):
+- the adjustment's: the whitened reprojection chi-square of the 3D solution (``3 M - 4`` dof for the line). A
+  marker at odds with the others in ONE view (a highlight, a vessel under it) fails it even when the line absorbs
+  most of its error (a disparity error tilts the line in depth and so scales the other abscissae: the uniformity
+  test alone barely sees it);
+- uniformity: the residuals of the strain fit (chi-square, ``M - 2`` dof): tension is the same along a free
+  thread, so a marker mislocalised along the epipolar direction fails it.
+When one fails, the single marker whose removal makes the rest consistent is dropped (the line solved again
+without it) and named in ``reason`` (``rejected_ids``); otherwise the frame is a ``mismatch``.
 
 Uncertainty. ``strain_sigma`` is the linear propagation of the observation covariances through the solver
 (the Gauss-Newton covariance ``H^-1`` of the abscissae; analytic Jacobians, checked against finite differences
-and Monte-Carlo in ``tests/stereo/test_adjust.py``): along the suture ``sigma_px`` of the tracker (honest on
-rendered oblique frames: RMS of error / sigma ~1.05 against the band centres), not below ``sigma_floor_px``;
-across it ``perp_sigma_px``, or by default ``max(sigma_px, perp_floor_px = 0.03 px)`` (the tracker does not
-report its across-line precision; measured 0.015-0.03 px RMS on the rendered ``oblique`` preset, correlated
-between neighbouring markers); plus, in quadrature, ``model_sigma_px`` (a per-marker model error, 0.008 px)
-and ``calibration_sigma_px`` (0 by default; the service pipeline sets the calibration report's projection
-uncertainty at the working distance, ``Rig.projection_sigma_px``: with a tare a fixed calibration error
-largely, but at this precision not entirely, cancels in the ratio). The tare reference's own noise (a mean
-of N frames) is included.
+and Monte-Carlo in ``tests/stereo/test_adjust.py``): along the suture ``sigma_px`` of the tracker, not below
+``sigma_floor_px``; across it ``perp_sigma_px``, or by default ``max(sigma_px, perp_floor_px = 0.03 px)``; plus,
+in quadrature, ``model_sigma_px`` (a prior per-marker model error, 0.008 px) and ``calibration_sigma_px`` (the
+service sets the calibration report's projection uncertainty, ``Rig.projection_sigma_px``). That model is then
+scaled from the data (:mod:`stereo.noise`): the chi-squares of the uniform-strain fit and of the adjustment over a
+sliding window of recent frames (``noise_window``, median-based, the prior ``k = 1`` worth 12 dof, seeded by the
+tare frames) give scales ``k`` >= 1 of the modelled covariance; ``strain_sigma`` takes the larger of the two, the
+uniformity one widened by the frame's own chi-square (a blurred frame), and the gates test ``chi2 / k^2``: a
+look the tracker was not tuned on widens the sigma instead of failing the gates. ``noise_scale`` reports the
+factor. The tare reference's own noise (a mean of N frames) is included.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
@@ -108,7 +128,8 @@ class StereoMeasurement:
     ``marker_ids`` (left tracker ids), ``polyline_length_mm``, ``segment_lengths_mm``,
     ``line_sin_angle`` (conditioning of the line method; NaN for points), ``length_sigma_mm`` (1-sigma of
     ``length_mm``), ``band_length_mm`` (3D marker band length behind the band-centre correction; None when not
-    applied). ``strain`` is defined in the module docstring (least-squares scale over all markers by default).
+    applied), ``rejected_ids`` (markers dropped as inconsistent, named in ``reason``), ``noise_scale`` (the
+    data-driven factor on the modelled sigma), ``segment_ids`` (the marker id pairs of ``segment_strains``). ``strain`` is defined in the module docstring (least-squares scale over all markers by default).
     """
 
     status: str
@@ -245,10 +266,9 @@ class StereoStrainEstimator:
     calibration_sigma_px : float
         Extra isotropic pixel sigma for calibration error, added in quadrature (px).
     model_sigma_px : float
-        Per-marker model error, isotropic, added in quadrature (px): what the tracker's random ``sigma_px``
-        does not hold (the band-centre correction's residual, clutter biases). Set, on rendered scenes, so
-        that the strain's sigma covers its errors: 0 gives 90 % within 2 sigma on ``oblique``, 0.008 px
-        gives 96 % (``rigid`` 98 %, the demo's calibrated rig 93 %).
+        Prior per-marker model error, isotropic, added in quadrature (px): what the tracker's random ``sigma_px``
+        does not hold (the band-centre correction's residual, clutter biases); the data-driven scale
+        (``adaptive_noise``) widens the whole model where the residuals say it is too small, never narrows it.
     epipolar_n_sigma, epipolar_floor_px : float
         Correspondence gate: ``floor + n_sigma * hypot(sigma_left, sigma_right)`` px.
     min_line_sin : float
@@ -272,6 +292,14 @@ class StereoStrainEstimator:
         +30 %) is not physically possible: the frame is ``lost`` with a reason naming the reference and the
         measured length (a given reference that disagrees with the suture, or misidentified markers), never
         ``ok``. Checked on the chord first, so an absurd reference (1e308 mm) never reaches the fit.
+    adaptive_noise : bool
+        Scale the modelled covariance from the data (module docstring, :mod:`stereo.noise`); False: the prior
+        model alone.
+    noise_window : int
+        Frames in the sliding window of that estimate.
+    tare_spacing_tolerance : float or None
+        Markers whose tare reference is off the regular spacing by more than this fraction of it are left out
+        (a false marker), or the tare is retried; None: no spacing test (irregularly marked sutures).
     tare_n_sigma : float
         Level of the tare's steadiness tests (:func:`mono_core.strain.check_tare`: chi-square, trend, one
         outlier, on each tare frame's outermost chord and its propagated sigma). An unsteady tare is not
@@ -489,9 +517,12 @@ class StereoStrainEstimator:
             V[fi, cols] = np.maximum(np.diag(f.cov_s), 1e-12) * self.noise.scale2
         present = np.isfinite(S)
         anchor = int(np.argmax(present.sum(axis=0)))
-        with np.errstate(all="ignore"):
-            has = present[:, anchor]
-            r = np.nanmedian((S - S[:, anchor:anchor + 1])[has], axis=0) if has.any() else np.full(K, np.nan)
+        has = present[:, anchor]
+        D = (S - S[:, anchor:anchor + 1])[has]
+        r = np.full(K, np.nan)
+        seen = np.isfinite(D).any(axis=0)
+        if seen.any():
+            r[seen] = np.nanmedian(D[:, seen], axis=0)
         use = present & np.isfinite(r)[None, :]
         n_sig = self.tare_n_sigma
         # each frame's abscissae = a_f + b_f r (an offset and a scale: a marker's disparity error also tilts the
@@ -854,7 +885,7 @@ class StereoStrainEstimator:
                                                                    dropped[1] if dropped else "") if r), **common)
         return self._measure(fr, g, common, reason_extra, dropped=dropped)
 
-    def _geometry(self, fr: "_FrameInput", sel) -> "_Geometry | str":
+    def _geometry(self, fr: _FrameInput, sel) -> _Geometry | str:
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line
         (or points), the band-centre correction; the span's sub-solution. A reason (str) when they do not
         triangulate."""
@@ -916,7 +947,7 @@ class StereoStrainEstimator:
         return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span],
                          float(adj_chi2), int(adj_dof))
 
-    def _consistent(self, fr: "_FrameInput", g: "_Geometry"):
+    def _consistent(self, fr: _FrameInput, g: _Geometry):
         """The adjustment's own gate: its whitened reprojection chi-square (``3 M - 4`` dof for the line), scaled by
         the data-driven :attr:`noise_adj`, within the ``segment_gate_n_sigma`` quantile. A marker at odds with the
         others in one view (a highlight, a vessel under it) fails it even when the line absorbs most of its
@@ -954,7 +985,7 @@ class StereoStrainEstimator:
                    f"{math.sqrt(k2):.2f}) and no single marker explains it")
 
     @staticmethod
-    def _common(g: "_Geometry", t_s: float) -> dict:
+    def _common(g: _Geometry, t_s: float) -> dict:
         X = g.span_sol.X
         seg, poly = _k.segment_lengths(X)
         sol = g.span_sol
@@ -964,7 +995,7 @@ class StereoStrainEstimator:
                     polyline_length_mm=poly, segment_lengths_mm=seg, line_sin_angle=sol.sin_angle,
                     length_sigma_mm=sol.length_sigma_mm, band_length_mm=g.band_mm)
 
-    def _measure(self, fr: "_FrameInput", g: "_Geometry", common: dict, reason_extra: list[str],
+    def _measure(self, fr: _FrameInput, g: _Geometry, common: dict, reason_extra: list[str],
                  dropped: tuple[int, str] | None = None, raw_chi2: tuple[float, int] | None = None) -> StereoMeasurement:
         """Strain, sigma and the gates of a solved frame once the reference is known (module docstring)."""
         sol, ids = g.span_sol, g.span_ids

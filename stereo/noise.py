@@ -21,7 +21,6 @@ import bisect
 import math
 from collections import deque
 
-import numpy as np
 from scipy import special
 
 __all__ = ["ExcessNoise"]
