@@ -202,6 +202,21 @@ class _TareFrame:
     fr: Any = None                  # the frame's inputs, to solve it again without a rejected marker
 
 
+class _Reversed:
+    """A mono observation with its markers in the opposite order (the tracker re-acquired them the other way)."""
+
+    def __init__(self, obs: Any) -> None:
+        self._obs = obs
+
+    def __getattr__(self, name: str) -> Any:
+        v = getattr(self._obs, name)
+        if name in ("markers_px", "marker_ids", "sigma_px", "marker_lengths_px"):
+            return np.asarray(v)[::-1].copy()
+        if name == "direction_px":
+            return -np.asarray(v, dtype=np.float64)
+        return v
+
+
 @dataclass(frozen=True, eq=False)
 class _FrameInput:
     """One frame's observations, undistorted, and their correspondence (what :meth:`_geometry` solves from)."""
@@ -297,6 +312,10 @@ class StereoStrainEstimator:
         model alone.
     noise_window : int
         Frames in the sliding window of that estimate.
+    max_remap_gap_s : float
+        When the left tracker re-assigns its identities (a new ``epoch``), the new markers are matched to the
+        previous ones by their 3D positions (same reference, no re-tare) if the markers were measured at most
+        this long before and the match is unambiguous; otherwise ``lost`` until a tare, with the reason.
     tare_spacing_tolerance : float or None
         Markers whose tare reference is off the regular spacing by more than this fraction of it are left out
         (a false marker), or the tare is retried; None: no spacing test (irregularly marked sutures).
@@ -314,7 +333,7 @@ class StereoStrainEstimator:
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
                  n_iter: int = 3, auto_retare: bool = False, markers: tuple[int, int] | None = None,
                  plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = TARE_N_SIGMA,
-                 adaptive_noise: bool = True, noise_window: int = 60,
+                 adaptive_noise: bool = True, noise_window: int = 60, max_remap_gap_s: float = 2.0,
                  tare_spacing_tolerance: float | None = 0.05) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
@@ -372,6 +391,12 @@ class StereoStrainEstimator:
         self.noise = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)      # uniform-strain fit
         self.noise_adj = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)  # the 3D adjustment
         self._retare_needed: str | None = None
+        self._remap_pending: tuple[float, int, int] | None = None  # (t, old epoch, new epoch) to match
+        self._id_rule: tuple[int, int] | None = None   # reference id = sign * left tracker id + delta
+        self._remap_note = ""
+        self._last_X: dict[int, NDArray[np.float64]] = {}  # the last solved frame's markers (reference ids)
+        self._last_t = -math.inf
+        self.max_remap_gap_s = float(max_remap_gap_s)
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
         self._epochs: tuple[int, int] | None = None
@@ -385,6 +410,8 @@ class StereoStrainEstimator:
         """Re-zero: collect a new reference from the next ``tare_frames`` usable frames."""
         self._use_given = False
         self._retare_needed = None
+        self._id_rule = None
+        self._remap_pending = None
         self._clear_reference()
 
     def _clear_reference(self) -> None:
@@ -783,11 +810,20 @@ class StereoStrainEstimator:
         if self._epochs is not None and epochs != self._epochs:
             self._prior_pairs = None  # identities were reassigned
             had_reference = self._n_ref or self._tare_buf or self._given_span is not None
-            if epochs[0] != self._epochs[0] and had_reference:
+            if (epochs[0] != self._epochs[0] and self._tare_done and not self._use_given and not self.auto_retare
+                    and self._last_X):
+                # the left tracker re-assigned its identities: they are matched to the previous ones by the markers'
+                # 3D positions on the next solved frame (same reference, no re-tare), unless that is ambiguous
+                self._remap_pending = (t_s, self._epochs[0], epochs[0])
+                self._id_rule = None
+                log.info("left tracker epoch %d -> %d: matching the new marker identities to the previous ones",
+                         self._epochs[0], epochs[0])
+            elif epochs[0] != self._epochs[0] and had_reference:
                 # the reference is keyed by left identities: it no longer applies. A given length is re-derived;
                 # a tare reference is NOT silently re-taken (the suture may be loaded now, and a strain relative
                 # to that state would be shown as the strain) unless auto_retare: the caller must tare again.
                 self._clear_reference()
+                self._id_rule = None
                 if self._use_given or self.auto_retare:
                     note = "left tracker re-acquired the markers: reference restarted"
                 else:
@@ -810,9 +846,14 @@ class StereoStrainEstimator:
             side, st, why = ("left", st_l, obs_left.reason) if st_l != "ok" else ("right", st_r, obs_right.reason)
             return StereoMeasurement("one_view", f"suture seen in one view only: {side} view {st} ({why})", t_s)
 
+        raw_left = obs_left
+        if self._id_rule is not None and self._id_rule[0] < 0:
+            obs_left = _Reversed(obs_left)  # the tracker now orders the markers the other way: the reference's order
         ql_all = geo.check_points("obs_left.markers_px", obs_left.markers_px)
         qr_all = geo.check_points("obs_right.markers_px", obs_right.markers_px)
         ids_l = np.asarray(obs_left.marker_ids, dtype=np.int64)
+        if self._id_rule is not None:  # the left tracker's identities since a re-acquisition -> the reference's
+            ids_l = self._id_rule[0] * ids_l + self._id_rule[1]
         ids_r = np.asarray(obs_right.marker_ids, dtype=np.int64)
         sig_l = np.asarray(obs_left.sigma_px, dtype=np.float64)
         sig_r = np.asarray(obs_right.sigma_px, dtype=np.float64)
@@ -845,9 +886,25 @@ class StereoStrainEstimator:
         if isinstance(g, str):
             return StereoMeasurement("mismatch", g, t_s)
         reason_extra = [r for r in (note, corr.reason) if r]
+        if self._remap_pending is not None:
+            why = self._match_identities(g, t_s)
+            if why is None:
+                return self.update(raw_left, obs_right, t_s)  # with the identities matched
+            t0, e0, e1 = self._remap_pending
+            self._remap_pending = None
+            self._clear_reference()
+            self._retare_needed = (f"marker identities changed at t = {t0:.3f} s (re-acquisition, left epoch {e0} -> "
+                                   f"{e1}) and cannot be matched to the previous ones: {why}; tare again to measure")
+            log.warning("%s", self._retare_needed)
+            return StereoMeasurement("lost", self._retare_needed, t_s)
         g, dropped = self._consistent(fr, g)
         if isinstance(dropped, str):
             return StereoMeasurement("mismatch", "; ".join([dropped] + reason_extra), **self._common(g, t_s))
+        self._last_X = dict(zip(g.ids.tolist(), g.sol.X))
+        self._last_t = t_s
+        if self._remap_note:
+            reason_extra.append(self._remap_note)
+            self._remap_note = ""
         if self.markers is not None:
             a, b = self.markers
             ids = g.ids
@@ -946,6 +1003,44 @@ class StereoStrainEstimator:
         span_sol = sol if len(span) == len(ids) else self._span(sol, span) if len(span) >= 2 else None
         return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span],
                          float(adj_chi2), int(adj_dof))
+
+    def _match_identities(self, g: _Geometry, t_s: float) -> str | None:
+        """After the left tracker re-assigned its identities: the rule ``old = sign * new + delta`` that puts this
+        frame's markers (new ids) where the previous frame's were (3D, the same reference), set in
+        :attr:`_id_rule`; or why not (the reason). Unambiguous only when the best rule is within 0.3 of the marker
+        spacing and every other one at least twice as far (and 0.6 spacings), within ``max_remap_gap_s``."""
+        ref = np.asarray([self._ref_abs[k] for k in self._ref_ids])
+        idv = np.asarray(self._ref_ids, dtype=np.float64)
+        spacing = float(np.median(np.diff(ref) / np.diff(idv))) if len(ref) >= 2 else math.nan
+        gap = t_s - self._last_t
+        if not gap <= self.max_remap_gap_s:
+            return f"the markers were last measured {gap:.2f} s before (more than {self.max_remap_gap_s:g} s)"
+        new = g.ids.tolist()
+        old = self._last_X
+        costs = []
+        for sign in (1, -1):
+            for d in sorted({o - sign * n for o in old for n in new}):
+                pairs = [(k, sign * n + d) for k, n in enumerate(new) if sign * n + d in old]
+                if len(pairs) < 2:
+                    continue
+                dist = [float(np.linalg.norm(g.sol.X[k] - old[o])) for k, o in pairs]
+                costs.append((float(np.median(dist)), sign, d, len(pairs)))
+        if not costs:
+            return "no overlap with the previously measured markers"
+        costs.sort()
+        best = costs[0]
+        second = costs[1][0] if len(costs) > 1 else math.inf
+        if not (best[0] <= 0.3 * spacing and second >= max(2.0 * best[0], 0.6 * spacing)):
+            return (f"ambiguous: the best match is {best[0]:.2f} mm from the previous positions, the next "
+                    f"{second:.2f} mm (marker spacing {spacing:.2f} mm)")
+        _, sign, d, n = best
+        self._id_rule = (sign, d)
+        self._remap_pending = None
+        self._prior_pairs = None
+        self._remap_note = (f"left tracker re-assigned its marker identities: matched to the previous ones by their 3D "
+                            f"positions ({n} markers, median {1e3 * best[0]:.0f} um; next best {second:.2f} mm)")
+        log.info("%s", self._remap_note)
+        return None
 
     def _consistent(self, fr: _FrameInput, g: _Geometry):
         """The adjustment's own gate: its whitened reprojection chi-square (``3 M - 4`` dof for the line), scaled by

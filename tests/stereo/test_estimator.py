@@ -203,26 +203,53 @@ def test_epipolar_distance_is_pixels(h, rig, synth_rig):
 
 
 def test_left_reacquisition_restarts_the_reference(h, rig, synth_rig):
-    """A new left epoch (identities reassigned) must not reuse the old reference; by default it does not take a
-    new one silently either (the suture may be loaded): lost until tare(); with auto_retare it re-tares."""
+    """A new left epoch (identities reassigned) must not reuse the old reference blindly. When the new markers can
+    be matched to the previous ones by their 3D positions (the next frame, within max_remap_gap_s), the same
+    reference goes on (issue 10: no re-tare, no run of lost); when they cannot (here: 3 s later), the estimator
+    does not take a new one silently either (the suture may be loaded): lost until tare(); with auto_retare it
+    re-tares."""
     import dataclasses
 
     ql, qr = synth_rig.project(h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0))
     ol, orr = h.make_obs(ql, 0.05), h.make_obs(qr, 0.05)
-    ol2 = dataclasses.replace(ol, epoch=1)
+    ol2 = dataclasses.replace(ol, epoch=1, marker_ids=ol.marker_ids + 7)           # renumbered
+    ol3 = dataclasses.replace(h.make_obs(ql[::-1], 0.05), epoch=2)                 # and the other way round
     est = StereoStrainEstimator(rig, tare_frames=1)
     assert [est.update(ol, orr, t).status for t in (0, 1)] == ["tare", "ok"]
-    for t in (2, 3):
-        m = est.update(ol2, orr, t)
-        assert m.status == "lost" and "tare again" in m.reason and m.strain is None
+    m = est.update(ol2, orr, 1.5)
+    assert m.status == "ok" and "matched to the previous ones" in m.reason, m.reason
+    assert m.marker_ids.tolist() == [0, 1, 2, 3, 4] and abs(m.strain) < 1e-6
+    m = est.update(ol3, orr, 2.0)
+    assert m.status == "ok" and "matched to the previous ones" in m.reason, m.reason
+    assert m.marker_ids.tolist() == [0, 1, 2, 3, 4] and abs(m.strain) < 1e-6
+    assert est.update(ol3, orr, 2.1).status == "ok"
+    ol4 = dataclasses.replace(ol, epoch=3)
+    for t in (5.2, 5.3):  # 3 s after the last measured frame: not matched
+        m = est.update(ol4, orr, t)
+        assert m.status == "lost" and "tare again" in m.reason and "last measured" in m.reason and m.strain is None
     est.tare()
-    assert [est.update(ol2, orr, t).status for t in (4, 5)] == ["tare", "ok"]
+    assert [est.update(ol4, orr, t).status for t in (6, 7)] == ["tare", "ok"]
 
     auto = StereoStrainEstimator(rig, tare_frames=1, auto_retare=True)
     assert [auto.update(ol, orr, t).status for t in (0, 1)] == ["tare", "ok"]
     m = auto.update(ol2, orr, 2)
     assert m.status == "tare" and "re-acquired" in m.reason and m.strain is None
     assert auto.update(ol2, orr, 3).status == "ok"
+
+
+def test_reacquisition_that_is_ambiguous_says_why(h, rig, synth_rig):
+    """Re-acquired while the suture slid half a marker spacing along itself: no identity rule fits: lost, with
+    the reason."""
+    import dataclasses
+
+    P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=60.0)
+    d = (P[1] - P[0]) / np.linalg.norm(P[1] - P[0])
+    ql, qr = synth_rig.project(P)
+    est = StereoStrainEstimator(rig, tare_frames=1)
+    assert [est.update(h.make_obs(ql, 0.05), h.make_obs(qr, 0.05), t).status for t in (0, 1)] == ["tare", "ok"]
+    ql2, qr2 = synth_rig.project(P + 5.0 * d)
+    m = est.update(dataclasses.replace(h.make_obs(ql2, 0.05), epoch=1), h.make_obs(qr2, 0.05), 1.1)
+    assert m.status == "lost" and "ambiguous" in m.reason and "tare again" in m.reason
 
 
 def test_mislocalised_marker_is_rejected(h, rig, synth_rig):
