@@ -73,10 +73,12 @@ def _empty_int() -> NDArray[np.int64]:
 
 def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, n_sigma, floor_px, min_pairs,
                       max_depth_mm, prior_pairs, ids_left, ids_right) -> Correspondence | None:
-    """The previous frame's pairing, when it still holds for all of the smaller view's markers.
+    """The previous frame's pairing applied to this frame's identities, when every pair still holds (epipolar
+    gate, in front, in order; gaps allowed: markers hidden in one view keep their identities).
 
-    It is then the answer of the full search too (no hypothesis has more pairs, and a tie is resolved by the
-    previous frame's identities, which only this hypothesis matches entirely), at a fraction of the cost.
+    When it pairs all of the smaller view's markers it is the answer of the full search too (no hypothesis has
+    more pairs, and a tie is resolved by the previous frame's identities, which only this hypothesis matches
+    entirely), at a fraction of the cost.
     """
     nl, nr = len(xy_left), len(xy_right)
     E, f_px = rig_constants(rig)[:2]
@@ -86,7 +88,7 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
         np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
         np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
         float(n_sigma), float(floor_px))
-    if len(il_a) < max(min_pairs, min(nl, nr)) or not monotone or not gate_ok:
+    if len(il_a) < min_pairs or not monotone or not gate_ok:
         return None
     xl, xr = xy_left[il_a], xy_right[ir_a]
     v0 = np.ones((len(il_a), 3))
@@ -156,8 +158,14 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
         fast = _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
                                  floor_px=floor_px, min_pairs=min_pairs, max_depth_mm=max_depth_mm,
                                  prior_pairs=prior_pairs, ids_left=ids_left, ids_right=ids_right)
-        if fast is not None:
+        if fast is not None and not (len(fast.unmatched_left) and len(fast.unmatched_right)):
             return fast
+        # markers unpaired in both views (one that came back with a new identity in one tracker): the search
+        # may pair more; the previous pairing otherwise (it keeps stable identities through gaps)
+        if fast is not None:
+            full = match_markers(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
+                                 floor_px=floor_px, min_pairs=min_pairs, max_depth_mm=max_depth_mm)
+            return full if full.status == "ok" and len(full.idx_left) > len(fast.idx_left) else fast
     # all pairs at once: epipolar distance and depth
     d_px = epipolar_distance_px(rig, xy_left[:, None, :], xy_right[None, :, :])
     thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[:, None], np.asarray(sigma_right_px)[None, :])

@@ -878,6 +878,7 @@ class StereoStrainEstimator:
                              ids_left=ids_l, ids_right=ids_r)
         if corr.status != "ok":
             return StereoMeasurement("mismatch", corr.reason + self._swap_hint(ql_all, qr_all, sig_l, sig_r), t_s)
+        view_rej = self._view_rejections(raw_left, obs_right)  # named with the previous frame's pairs
         self._prior_pairs = np.stack([ids_l[corr.idx_left], ids_r[corr.idx_right]], axis=1)
         fr = _FrameInput(obs_left, obs_right, ql_all, qr_all, xyl_all, xyr_all, Jql_all, Jqr_all, sig_l, sig_r, ids_l,
                          corr)
@@ -885,7 +886,7 @@ class StereoStrainEstimator:
         g = self._geometry(fr, sel)
         if isinstance(g, str):
             return StereoMeasurement("mismatch", g, t_s)
-        reason_extra = [r for r in (note, corr.reason) if r]
+        reason_extra = [r for r in (note, corr.reason, view_rej) if r]
         if self._remap_pending is not None:
             why = self._match_identities(g, t_s)
             if why is None:
@@ -1003,6 +1004,26 @@ class StereoStrainEstimator:
         span_sol = sol if len(span) == len(ids) else self._span(sol, span) if len(span) >= 2 else None
         return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span],
                          float(adj_chi2), int(adj_dof))
+
+    def _view_rejections(self, obs_left: Any, obs_right: Any) -> str:
+        """The markers each tracker did not measure this frame and why (``rejected_ids``/``rejected_reasons``), in
+        the reference's identities (a right marker by the left id it was paired with; ``right #k`` if never)."""
+        out = []
+        pairs = {} if self._prior_pairs is None else {int(b): int(a) for a, b in self._prior_pairs}
+        for side, obs in (("left", obs_left), ("right", obs_right)):
+            rej = np.asarray(getattr(obs, "rejected_ids", ()), dtype=np.int64)
+            if not rej.size:
+                continue
+            why = tuple(getattr(obs, "rejected_reasons", ())) + ("",) * rej.size
+            items = []
+            for k, w in zip(rej.tolist(), why):
+                if side == "left":
+                    name = str(k if self._id_rule is None else self._id_rule[0] * k + self._id_rule[1])
+                else:
+                    name = str(pairs[k]) if k in pairs else f"right #{k}"
+                items.append(f"{name} ({w})" if w else name)
+            out.append(f"{side} view: marker ids {', '.join(items)} not measured")
+        return "; ".join(out)
 
     def _match_identities(self, g: _Geometry, t_s: float) -> str | None:
         """After the left tracker re-assigned its identities: the rule ``old = sign * new + delta`` that puts this

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -26,6 +27,8 @@ class Obs:
     direction_px: NDArray[np.float64]
     straightness_px: float = 0.0
     epoch: int = 0
+    rejected_ids: NDArray[np.int64] = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    rejected_reasons: tuple[str, ...] = ()
 
 
 def make_obs(q_px: NDArray[np.float64], sigma_px: float, *, ids: NDArray[np.int64] | None = None,

@@ -226,3 +226,23 @@ def test_a_false_marker_in_the_tare_is_said_and_the_tare_retried(h, rig, synth_r
     assert all(s != "ok" for s, _ in reasons[:8])
     assert reasons[-1][0] == "ok", reasons[-1]
     assert sorted(est._ref_abs) == [0, 1, 2, 3, 4]
+
+
+def test_markers_a_tracker_did_not_measure_are_named(h, rig, synth_rig):
+    """The trackers' per-marker rejections (``rejected_ids``/``rejected_reasons``) are named in the stereo reason,
+    in the reference's identities."""
+    import dataclasses
+
+    rng = np.random.default_rng(71)
+    est = StereoStrainEstimator(rig, tare_frames=5)
+    kw = dict(told=0.012, along=0.012, across=0.02)
+    for i in range(6):
+        est.update(*_pair(h, synth_rig, _scene(h, i, rng), rng, **kw), t_s=i)
+    ol, orr = _pair(h, synth_rig, _scene(h, 6, rng), rng, keep_left=[0, 1, 3, 4], keep_right=[0, 1, 2, 3], **kw)
+    ol = dataclasses.replace(ol, rejected_ids=np.array([2]), rejected_reasons=("hidden: correlation 0.41 < 0.6",))
+    orr = dataclasses.replace(orr, rejected_ids=np.array([4]), rejected_reasons=("out of view",))
+    m = est.update(ol, orr, t_s=6)
+    assert m.status == "ok", m.reason
+    assert "left view: marker ids 2 (hidden: correlation 0.41 < 0.6) not measured" in m.reason
+    assert "right view: marker ids 4 (out of view) not measured" in m.reason
+    assert m.marker_ids.tolist() == [0, 1, 3]
