@@ -1,0 +1,62 @@
+"""The stereo measurement under the conditions of issue 10, end to end at reduced size (the production pipeline on
+rendered frames: ``service.synthetic.evaluate.run_condition``, 640x512 per eye, 80 frames, seed 7: a seed no
+constant was chosen on).
+
+Asserted for every condition (the stereo contract; tolerances from the noise: binomial sd of a fraction over the
+ok frames, Poisson for counts):
+- no ``error`` record, a reason on every frame that is not ok;
+- a frame beyond 4 of its own sigma is rare (goal < 0.5 %);
+- ``wrong_ok`` (ok frames off by > 0.2 % strain) no more than the frames' own sigmas predict (the precision at
+  half size is ~2x worse than at full size: the 0.2 % goal itself is for full-size frames, bench_conditions);
+- within 2 sigma 90-98 % where the thread is fully visible (the random looks, the degraded conditions);
+- coverage >= 97 % (random look) and >= 90 % (blur, defocus, smoke, exposure, compression).
+Not asserted here (tracker shortfalls at the time of writing, reported by bench/bench_conditions.py): coverage under
+``glare`` (the trackers lose the thread), ``occlusion`` and ``leave_view`` (trackers lose or re-acquire), and the
+within-2-sigma band there (a bias of ~0.08 % at half size before the occlusion: see the report).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+evaluate = pytest.importorskip("service.synthetic.evaluate")
+
+SCALE, N_FRAMES, SEED = 0.5, 80, 7
+FULLY_VISIBLE_HONEST = ("random", "motion_blur", "defocus", "smoke", "exposure", "compress")
+COVERAGE = {"random": 0.97, "motion_blur": 0.90, "defocus": 0.90, "smoke": 0.90, "exposure": 0.90, "compress": 0.90}
+
+
+def _sd(p: float, n: int) -> float:
+    return math.sqrt(p * (1.0 - p) / max(n, 1))
+
+
+@pytest.mark.parametrize("name", ["random", "occlusion", "leave_view", "glare", "motion_blur", "defocus", "smoke",
+                                  "exposure", "compress"])
+def test_condition(name):
+    r = evaluate.run_condition(name, seed=SEED, n_frames=N_FRAMES, scale=SCALE)
+    assert "error" not in r.counts, [x for s, x in zip(r.status, r.reason) if s == "error"][:3]
+    assert all(x for s, x in zip(r.status, r.reason) if s != "ok"), "a frame that is not ok without a reason"
+    ok = np.array([s == "ok" for s in r.status]) & np.isfinite(r.strain)
+    if r.tare_end is not None:
+        ok[:r.tare_end] = False
+    n_ok = int(ok.sum())
+    if name in COVERAGE:
+        assert r.tare_end is not None, f"{name}: the tare never completed ({r.counts})"
+        lo = COVERAGE[name] - 3 * _sd(COVERAGE[name], r.frames - r.tare_end)
+        assert r.coverage >= lo, (name, r.coverage, r.counts)
+    if n_ok < 20:
+        return
+    err, sig = r.strain[ok] - r.truth[ok], r.sigma[ok]
+    beyond4 = float(np.mean(np.abs(err) > 4 * sig))
+    assert beyond4 <= 0.005 + 3 * math.sqrt(0.005 / n_ok), (name, beyond4)
+    from scipy.special import ndtr
+
+    expected = float(np.sum(2.0 * ndtr(-evaluate.WRONG_STRAIN / sig)))  # from each frame's own sigma
+    assert r.wrong_ok <= expected + 3.0 * math.sqrt(expected) + 1.0, (name, r.wrong_ok, expected)
+    if name in FULLY_VISIBLE_HONEST:
+        within = float(np.mean(np.abs(err) < 2 * sig))
+        tol = 3 * _sd(0.94, n_ok)
+        assert 0.90 - tol <= within <= 0.98 + tol, (name, within, n_ok)
