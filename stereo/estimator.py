@@ -1009,11 +1009,14 @@ class StereoStrainEstimator:
         """The markers each tracker did not measure this frame and why (``rejected_ids``/``rejected_reasons``), in
         the reference's identities (a right marker by the left id it was paired with; ``right #k`` if never)."""
         out = []
-        pairs = {} if self._prior_pairs is None else {int(b): int(a) for a, b in self._prior_pairs}
+        pairs = None
         for side, obs in (("left", obs_left), ("right", obs_right)):
-            rej = np.asarray(getattr(obs, "rejected_ids", ()), dtype=np.int64)
-            if not rej.size:
+            rej = getattr(obs, "rejected_ids", ())
+            if not len(rej):
                 continue
+            rej = np.asarray(rej, dtype=np.int64)
+            if pairs is None:
+                pairs = {} if self._prior_pairs is None else {int(b): int(a) for a, b in self._prior_pairs.tolist()}
             why = tuple(getattr(obs, "rejected_reasons", ())) + ("",) * rej.size
             items = []
             for k, w in zip(rej.tolist(), why):
@@ -1116,8 +1119,13 @@ class StereoStrainEstimator:
         """Strain, sigma and the gates of a solved frame once the reference is known (module docstring)."""
         sol, ids = g.span_sol, g.span_ids
         r_all = self._ref_of(ids)
-        known = np.flatnonzero(np.isfinite(r_all))
-        unref = ids[~np.isfinite(r_all)]
+        fin = np.isfinite(r_all)
+        if fin.all():
+            known = np.arange(len(ids))
+            unref = ids[:0]
+        else:
+            known = np.flatnonzero(fin)
+            unref = ids[~fin]
         reasons = list(reason_extra)
         if dropped is not None:
             reasons.append(dropped[1])
