@@ -29,40 +29,60 @@
 
 What ``strain`` is. Markers are at abscissae ``s_k`` (mm) along the suture's 3D direction (``line``: exactly
 on the fitted line; ``points``: projected on the outermost chord). The reference gives each marker id a
-reference abscissa ``r_k`` (mm, relative to the first marker present): from the tare frames (mean pairwise
-3D distances) or, with ``reference_length_mm``, ``(id_k - id_0) * reference_length_mm / intervals``.
-With ``strain_estimator="fit"`` (default) the strain is the generalised least-squares scale of the markers'
-positions against their reference positions, ``s_k ~ a + (1 + strain) r_k`` over ALL matched markers, weighted
-by the full covariance of the abscissae (the joint adjustment's, strongly correlated through the line's own
-uncertainty): exact for a uniformly stretched thread (the same tension all along, which the gate below
-checks); on the rendered presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With
-``"chord"`` it is ``length_mm / reference_length_mm - 1`` (the outermost pair only). ``length_mm`` is always the
-3D chord between the two outermost matched markers and ``reference_length_mm`` its reference; ``segment_strains``
-are per consecutive pair. With ``markers=(I, J)`` all of this is of the span I..J (left tracker ids) only; the
-3D line is still fitted to every matched marker.
+reference abscissa ``r_k`` (mm, the smallest id at 0): from the tare frames (below) or, with
+``reference_length_mm``, ``(id_k - id_0) * reference_length_mm / intervals``. With ``strain_estimator="fit"``
+(default) the strain is the generalised least-squares scale of the markers' positions against their reference
+positions, ``s_k ~ a + (1 + strain) r_k`` over the matched markers that have a reference, weighted by the full
+covariance of the abscissae (the joint adjustment's, strongly correlated through the line's own uncertainty):
+exact for a uniformly stretched thread (the same tension all along, which the gates below check); on the rendered
+presets 2-2.7x less noisy than an equal-weight fit or the outermost pair alone. With ``"chord"`` it is
+``length_mm / reference_length_mm - 1`` (the outermost pair only). ``length_mm`` is the 3D chord between the two
+outermost measured markers and ``reference_length_mm`` its reference; ``segment_strains`` are per consecutive
+pair of the REFERENCE's markers (``segment_ids``), null where a segment's markers are not both measured. With
+``markers=(I, J)`` all of this is of the span I..J (left tracker ids) only; the 3D line is still fitted to every
+matched marker.
+
+Partial visibility. Any >= 2 markers matched in both views with a reference abscissa measure (an instrument
+hiding some, a marker out of one view): the same identities (the trackers' ids; the previous frame's pairing is
+kept through gaps) and the same reference, with the wider sigma of fewer markers; markers without a reference
+are named and not used. Fewer than 2 is ``lost`` with the reason.
+
+Tare. The reference is taken only from steady, consistent frames: (1) per-marker reference abscissae, robust to
+single bad (frame, marker) entries (each frame = an offset + a scale + the reference, alternating weighted least
+squares, entries beyond ``tare_n_sigma`` of their sigma, widened by the residuals' robust scale, rejected);
+(2) :func:`mono_core.strain.check_tare` on each frame's fitted scale (one outlier frame dropped, a drift cut off,
+otherwise collection goes on); (3) markers inconsistent in most of their frames, or off the regular spacing by more
+than ``tare_spacing_tolerance`` (a false marker), are left out and named when >= 3 regular ones remain, else the
+tare is inconsistent, says so and collects again (status ``tare``). A tare frame whose one marker is inconsistent
+between the views (the adjustment gate below) is collected without it.
 
 Trust. A strain outside ``plausible_strain`` (-5 % .. +30 %) is not a suture's: the frame is ``lost`` with a
 reason naming the reference and the measured length (a given reference length that disagrees with the suture,
-misidentified markers). The tare reference is taken only from steady frames (:func:`mono_core.strain.check_tare`
-on each frame's outermost chord and its propagated sigma: one outlier dropped, a drift cut off, otherwise
-collection goes on). A correspondence failure whose markers fit the rig with the views exchanged says the views
-look swapped.
+misidentified markers). A correspondence failure whose markers fit the rig with the views exchanged says the
+views look swapped.
 
-Uniformity gate. The residuals of that fit must be consistent with their propagated covariance (chi-square,
-``M - 2`` dof, at the two-sided ``segment_gate_n_sigma`` level), else the frame is a ``mismatch``: a marker
-mislocalised along the epipolar direction passes the epipolar test but not this one.
+Gates (``segment_gate_n_sigma``, a two-sided normal level; chi-squares scaled by the data-driven noise below):
+- the adjustment's: the whitened reprojection chi-square of the 3D solution (``3 M - 4`` dof for the line). A
+  marker at odds with the others in ONE view (a highlight, a vessel under it) fails it even when the line absorbs
+  most of its error (a disparity error tilts the line in depth and so scales the other abscissae: the uniformity
+  test alone barely sees it);
+- uniformity: the residuals of the strain fit (chi-square, ``M - 2`` dof): tension is the same along a free
+  thread, so a marker mislocalised along the epipolar direction fails it.
+When one fails, the single marker whose removal makes the rest consistent is dropped (the line solved again
+without it) and named in ``reason`` (``rejected_ids``); otherwise the frame is a ``mismatch``.
 
 Uncertainty. ``strain_sigma`` is the linear propagation of the observation covariances through the solver
 (the Gauss-Newton covariance ``H^-1`` of the abscissae; analytic Jacobians, checked against finite differences
-and Monte-Carlo in ``tests/stereo/test_adjust.py``): along the suture ``sigma_px`` of the tracker (honest on
-rendered oblique frames: RMS of error / sigma ~1.05 against the band centres), not below ``sigma_floor_px``;
-across it ``perp_sigma_px``, or by default ``max(sigma_px, perp_floor_px = 0.03 px)`` (the tracker does not
-report its across-line precision; measured 0.015-0.03 px RMS on the rendered ``oblique`` preset, correlated
-between neighbouring markers); plus, in quadrature, ``model_sigma_px`` (a per-marker model error, 0.008 px)
-and ``calibration_sigma_px`` (0 by default; the service pipeline sets the calibration report's projection
-uncertainty at the working distance, ``Rig.projection_sigma_px``: with a tare a fixed calibration error
-largely, but at this precision not entirely, cancels in the ratio). The tare reference's own noise (a mean
-of N frames) is included.
+and Monte-Carlo in ``tests/stereo/test_adjust.py``): along the suture ``sigma_px`` of the tracker, not below
+``sigma_floor_px``; across it ``perp_sigma_px``, or by default ``max(sigma_px, perp_floor_px = 0.03 px)``; plus,
+in quadrature, ``model_sigma_px`` (a prior per-marker model error, 0.008 px) and ``calibration_sigma_px`` (the
+service sets the calibration report's projection uncertainty, ``Rig.projection_sigma_px``). That model is then
+scaled from the data (:mod:`stereo.noise`): the chi-squares of the uniform-strain fit and of the adjustment over a
+sliding window of recent frames (``noise_window``, median-based, the prior ``k = 1`` worth 12 dof, seeded by the
+tare frames) give scales ``k`` >= 1 of the modelled covariance; ``strain_sigma`` takes the larger of the two, the
+uniformity one widened by the frame's own chi-square (a blurred frame), and the gates test ``chi2 / k^2``: a
+look the tracker was not tuned on widens the sigma instead of failing the gates. ``noise_scale`` reports the
+factor. The tare reference's own noise (a mean of N frames) is included.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
@@ -108,7 +128,8 @@ class StereoMeasurement:
     ``marker_ids`` (left tracker ids), ``polyline_length_mm``, ``segment_lengths_mm``,
     ``line_sin_angle`` (conditioning of the line method; NaN for points), ``length_sigma_mm`` (1-sigma of
     ``length_mm``), ``band_length_mm`` (3D marker band length behind the band-centre correction; None when not
-    applied). ``strain`` is defined in the module docstring (least-squares scale over all markers by default).
+    applied), ``rejected_ids`` (markers dropped as inconsistent, named in ``reason``), ``noise_scale`` (the
+    data-driven factor on the modelled sigma), ``segment_ids`` (the marker id pairs of ``segment_strains``). ``strain`` is defined in the module docstring (least-squares scale over all markers by default).
     """
 
     status: str
@@ -181,6 +202,21 @@ class _TareFrame:
     fr: Any = None                  # the frame's inputs, to solve it again without a rejected marker
 
 
+class _Reversed:
+    """A mono observation with its markers in the opposite order (the tracker re-acquired them the other way)."""
+
+    def __init__(self, obs: Any) -> None:
+        self._obs = obs
+
+    def __getattr__(self, name: str) -> Any:
+        v = getattr(self._obs, name)
+        if name in ("markers_px", "marker_ids", "sigma_px", "marker_lengths_px"):
+            return np.asarray(v)[::-1].copy()
+        if name == "direction_px":
+            return -np.asarray(v, dtype=np.float64)
+        return v
+
+
 @dataclass(frozen=True, eq=False)
 class _FrameInput:
     """One frame's observations, undistorted, and their correspondence (what :meth:`_geometry` solves from)."""
@@ -245,10 +281,9 @@ class StereoStrainEstimator:
     calibration_sigma_px : float
         Extra isotropic pixel sigma for calibration error, added in quadrature (px).
     model_sigma_px : float
-        Per-marker model error, isotropic, added in quadrature (px): what the tracker's random ``sigma_px``
-        does not hold (the band-centre correction's residual, clutter biases). Set, on rendered scenes, so
-        that the strain's sigma covers its errors: 0 gives 90 % within 2 sigma on ``oblique``, 0.008 px
-        gives 96 % (``rigid`` 98 %, the demo's calibrated rig 93 %).
+        Prior per-marker model error, isotropic, added in quadrature (px): what the tracker's random ``sigma_px``
+        does not hold (the band-centre correction's residual, clutter biases); the data-driven scale
+        (``adaptive_noise``) widens the whole model where the residuals say it is too small, never narrows it.
     epipolar_n_sigma, epipolar_floor_px : float
         Correspondence gate: ``floor + n_sigma * hypot(sigma_left, sigma_right)`` px.
     min_line_sin : float
@@ -272,6 +307,18 @@ class StereoStrainEstimator:
         +30 %) is not physically possible: the frame is ``lost`` with a reason naming the reference and the
         measured length (a given reference that disagrees with the suture, or misidentified markers), never
         ``ok``. Checked on the chord first, so an absurd reference (1e308 mm) never reaches the fit.
+    adaptive_noise : bool
+        Scale the modelled covariance from the data (module docstring, :mod:`stereo.noise`); False: the prior
+        model alone.
+    noise_window : int
+        Frames in the sliding window of that estimate.
+    max_remap_gap_s : float
+        When the left tracker re-assigns its identities (a new ``epoch``), the new markers are matched to the
+        previous ones by their 3D positions (same reference, no re-tare) if the markers were measured at most
+        this long before and the match is unambiguous; otherwise ``lost`` until a tare, with the reason.
+    tare_spacing_tolerance : float or None
+        Markers whose tare reference is off the regular spacing by more than this fraction of it are left out
+        (a false marker), or the tare is retried; None: no spacing test (irregularly marked sutures).
     tare_n_sigma : float
         Level of the tare's steadiness tests (:func:`mono_core.strain.check_tare`: chi-square, trend, one
         outlier, on each tare frame's outermost chord and its propagated sigma). An unsteady tare is not
@@ -286,7 +333,7 @@ class StereoStrainEstimator:
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
                  n_iter: int = 3, auto_retare: bool = False, markers: tuple[int, int] | None = None,
                  plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = TARE_N_SIGMA,
-                 adaptive_noise: bool = True, noise_window: int = 60,
+                 adaptive_noise: bool = True, noise_window: int = 60, max_remap_gap_s: float = 2.0,
                  tare_spacing_tolerance: float | None = 0.05) -> None:
         if not isinstance(rig, Rig):
             raise InputError(f"rig must be a stereo.rig.Rig, got {type(rig).__name__}")
@@ -344,6 +391,12 @@ class StereoStrainEstimator:
         self.noise = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)      # uniform-strain fit
         self.noise_adj = ExcessNoise(window=int(noise_window), fixed=not adaptive_noise)  # the 3D adjustment
         self._retare_needed: str | None = None
+        self._remap_pending: tuple[float, int, int] | None = None  # (t, old epoch, new epoch) to match
+        self._id_rule: tuple[int, int] | None = None   # reference id = sign * left tracker id + delta
+        self._remap_note = ""
+        self._last_X: dict[int, NDArray[np.float64]] = {}  # the last solved frame's markers (reference ids)
+        self._last_t = -math.inf
+        self.max_remap_gap_s = float(max_remap_gap_s)
         self._use_given = self.reference_length_mm is not None
         self._prior_pairs: NDArray[np.int64] | None = None  # (M, 2) (left id, right id) of the last frame
         self._epochs: tuple[int, int] | None = None
@@ -357,6 +410,8 @@ class StereoStrainEstimator:
         """Re-zero: collect a new reference from the next ``tare_frames`` usable frames."""
         self._use_given = False
         self._retare_needed = None
+        self._id_rule = None
+        self._remap_pending = None
         self._clear_reference()
 
     def _clear_reference(self) -> None:
@@ -489,9 +544,12 @@ class StereoStrainEstimator:
             V[fi, cols] = np.maximum(np.diag(f.cov_s), 1e-12) * self.noise.scale2
         present = np.isfinite(S)
         anchor = int(np.argmax(present.sum(axis=0)))
-        with np.errstate(all="ignore"):
-            has = present[:, anchor]
-            r = np.nanmedian((S - S[:, anchor:anchor + 1])[has], axis=0) if has.any() else np.full(K, np.nan)
+        has = present[:, anchor]
+        D = (S - S[:, anchor:anchor + 1])[has]
+        r = np.full(K, np.nan)
+        seen = np.isfinite(D).any(axis=0)
+        if seen.any():
+            r[seen] = np.nanmedian(D[:, seen], axis=0)
         use = present & np.isfinite(r)[None, :]
         n_sig = self.tare_n_sigma
         # each frame's abscissae = a_f + b_f r (an offset and a scale: a marker's disparity error also tilts the
@@ -752,11 +810,20 @@ class StereoStrainEstimator:
         if self._epochs is not None and epochs != self._epochs:
             self._prior_pairs = None  # identities were reassigned
             had_reference = self._n_ref or self._tare_buf or self._given_span is not None
-            if epochs[0] != self._epochs[0] and had_reference:
+            if (epochs[0] != self._epochs[0] and self._tare_done and not self._use_given and not self.auto_retare
+                    and self._last_X):
+                # the left tracker re-assigned its identities: they are matched to the previous ones by the markers'
+                # 3D positions on the next solved frame (same reference, no re-tare), unless that is ambiguous
+                self._remap_pending = (t_s, self._epochs[0], epochs[0])
+                self._id_rule = None
+                log.info("left tracker epoch %d -> %d: matching the new marker identities to the previous ones",
+                         self._epochs[0], epochs[0])
+            elif epochs[0] != self._epochs[0] and had_reference:
                 # the reference is keyed by left identities: it no longer applies. A given length is re-derived;
                 # a tare reference is NOT silently re-taken (the suture may be loaded now, and a strain relative
                 # to that state would be shown as the strain) unless auto_retare: the caller must tare again.
                 self._clear_reference()
+                self._id_rule = None
                 if self._use_given or self.auto_retare:
                     note = "left tracker re-acquired the markers: reference restarted"
                 else:
@@ -779,9 +846,14 @@ class StereoStrainEstimator:
             side, st, why = ("left", st_l, obs_left.reason) if st_l != "ok" else ("right", st_r, obs_right.reason)
             return StereoMeasurement("one_view", f"suture seen in one view only: {side} view {st} ({why})", t_s)
 
+        raw_left = obs_left
+        if self._id_rule is not None and self._id_rule[0] < 0:
+            obs_left = _Reversed(obs_left)  # the tracker now orders the markers the other way: the reference's order
         ql_all = geo.check_points("obs_left.markers_px", obs_left.markers_px)
         qr_all = geo.check_points("obs_right.markers_px", obs_right.markers_px)
         ids_l = np.asarray(obs_left.marker_ids, dtype=np.int64)
+        if self._id_rule is not None:  # the left tracker's identities since a re-acquisition -> the reference's
+            ids_l = self._id_rule[0] * ids_l + self._id_rule[1]
         ids_r = np.asarray(obs_right.marker_ids, dtype=np.int64)
         sig_l = np.asarray(obs_left.sigma_px, dtype=np.float64)
         sig_r = np.asarray(obs_right.sigma_px, dtype=np.float64)
@@ -806,6 +878,7 @@ class StereoStrainEstimator:
                              ids_left=ids_l, ids_right=ids_r)
         if corr.status != "ok":
             return StereoMeasurement("mismatch", corr.reason + self._swap_hint(ql_all, qr_all, sig_l, sig_r), t_s)
+        view_rej = self._view_rejections(raw_left, obs_right)  # named with the previous frame's pairs
         self._prior_pairs = np.stack([ids_l[corr.idx_left], ids_r[corr.idx_right]], axis=1)
         fr = _FrameInput(obs_left, obs_right, ql_all, qr_all, xyl_all, xyr_all, Jql_all, Jqr_all, sig_l, sig_r, ids_l,
                          corr)
@@ -813,10 +886,26 @@ class StereoStrainEstimator:
         g = self._geometry(fr, sel)
         if isinstance(g, str):
             return StereoMeasurement("mismatch", g, t_s)
-        reason_extra = [r for r in (note, corr.reason) if r]
+        reason_extra = [r for r in (note, corr.reason, view_rej) if r]
+        if self._remap_pending is not None:
+            why = self._match_identities(g, t_s)
+            if why is None:
+                return self.update(raw_left, obs_right, t_s)  # with the identities matched
+            t0, e0, e1 = self._remap_pending
+            self._remap_pending = None
+            self._clear_reference()
+            self._retare_needed = (f"marker identities changed at t = {t0:.3f} s (re-acquisition, left epoch {e0} -> "
+                                   f"{e1}) and cannot be matched to the previous ones: {why}; tare again to measure")
+            log.warning("%s", self._retare_needed)
+            return StereoMeasurement("lost", self._retare_needed, t_s)
         g, dropped = self._consistent(fr, g)
         if isinstance(dropped, str):
             return StereoMeasurement("mismatch", "; ".join([dropped] + reason_extra), **self._common(g, t_s))
+        self._last_X = dict(zip(g.ids.tolist(), g.sol.X))
+        self._last_t = t_s
+        if self._remap_note:
+            reason_extra.append(self._remap_note)
+            self._remap_note = ""
         if self.markers is not None:
             a, b = self.markers
             ids = g.ids
@@ -854,7 +943,7 @@ class StereoStrainEstimator:
                                                                    dropped[1] if dropped else "") if r), **common)
         return self._measure(fr, g, common, reason_extra, dropped=dropped)
 
-    def _geometry(self, fr: "_FrameInput", sel) -> "_Geometry | str":
+    def _geometry(self, fr: _FrameInput, sel) -> _Geometry | str:
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line
         (or points), the band-centre correction; the span's sub-solution. A reason (str) when they do not
         triangulate."""
@@ -916,7 +1005,68 @@ class StereoStrainEstimator:
         return _Geometry(sol, ids, ql, qr, residual, band_mm, span, span_sol, ids[span], ql[span], qr[span],
                          float(adj_chi2), int(adj_dof))
 
-    def _consistent(self, fr: "_FrameInput", g: "_Geometry"):
+    def _view_rejections(self, obs_left: Any, obs_right: Any) -> str:
+        """The markers each tracker did not measure this frame and why (``rejected_ids``/``rejected_reasons``), in
+        the reference's identities (a right marker by the left id it was paired with; ``right #k`` if never)."""
+        out = []
+        pairs = None
+        for side, obs in (("left", obs_left), ("right", obs_right)):
+            rej = getattr(obs, "rejected_ids", ())
+            if not len(rej):
+                continue
+            rej = np.asarray(rej, dtype=np.int64)
+            if pairs is None:
+                pairs = {} if self._prior_pairs is None else {int(b): int(a) for a, b in self._prior_pairs.tolist()}
+            why = tuple(getattr(obs, "rejected_reasons", ())) + ("",) * rej.size
+            items = []
+            for k, w in zip(rej.tolist(), why):
+                if side == "left":
+                    name = str(k if self._id_rule is None else self._id_rule[0] * k + self._id_rule[1])
+                else:
+                    name = str(pairs[k]) if k in pairs else f"right #{k}"
+                items.append(f"{name} ({w})" if w else name)
+            out.append(f"{side} view: marker ids {', '.join(items)} not measured")
+        return "; ".join(out)
+
+    def _match_identities(self, g: _Geometry, t_s: float) -> str | None:
+        """After the left tracker re-assigned its identities: the rule ``old = sign * new + delta`` that puts this
+        frame's markers (new ids) where the previous frame's were (3D, the same reference), set in
+        :attr:`_id_rule`; or why not (the reason). Unambiguous only when the best rule is within 0.3 of the marker
+        spacing and every other one at least twice as far (and 0.6 spacings), within ``max_remap_gap_s``."""
+        ref = np.asarray([self._ref_abs[k] for k in self._ref_ids])
+        idv = np.asarray(self._ref_ids, dtype=np.float64)
+        spacing = float(np.median(np.diff(ref) / np.diff(idv))) if len(ref) >= 2 else math.nan
+        gap = t_s - self._last_t
+        if not gap <= self.max_remap_gap_s:
+            return f"the markers were last measured {gap:.2f} s before (more than {self.max_remap_gap_s:g} s)"
+        new = g.ids.tolist()
+        old = self._last_X
+        costs = []
+        for sign in (1, -1):
+            for d in sorted({o - sign * n for o in old for n in new}):
+                pairs = [(k, sign * n + d) for k, n in enumerate(new) if sign * n + d in old]
+                if len(pairs) < 2:
+                    continue
+                dist = [float(np.linalg.norm(g.sol.X[k] - old[o])) for k, o in pairs]
+                costs.append((float(np.median(dist)), sign, d, len(pairs)))
+        if not costs:
+            return "no overlap with the previously measured markers"
+        costs.sort()
+        best = costs[0]
+        second = costs[1][0] if len(costs) > 1 else math.inf
+        if not (best[0] <= 0.3 * spacing and second >= max(2.0 * best[0], 0.6 * spacing)):
+            return (f"ambiguous: the best match is {best[0]:.2f} mm from the previous positions, the next "
+                    f"{second:.2f} mm (marker spacing {spacing:.2f} mm)")
+        _, sign, d, n = best
+        self._id_rule = (sign, d)
+        self._remap_pending = None
+        self._prior_pairs = None
+        self._remap_note = (f"left tracker re-assigned its marker identities: matched to the previous ones by their 3D "
+                            f"positions ({n} markers, median {1e3 * best[0]:.0f} um; next best {second:.2f} mm)")
+        log.info("%s", self._remap_note)
+        return None
+
+    def _consistent(self, fr: _FrameInput, g: _Geometry):
         """The adjustment's own gate: its whitened reprojection chi-square (``3 M - 4`` dof for the line), scaled by
         the data-driven :attr:`noise_adj`, within the ``segment_gate_n_sigma`` quantile. A marker at odds with the
         others in one view (a highlight, a vessel under it) fails it even when the line absorbs most of its
@@ -954,7 +1104,7 @@ class StereoStrainEstimator:
                    f"{math.sqrt(k2):.2f}) and no single marker explains it")
 
     @staticmethod
-    def _common(g: "_Geometry", t_s: float) -> dict:
+    def _common(g: _Geometry, t_s: float) -> dict:
         X = g.span_sol.X
         seg, poly = _k.segment_lengths(X)
         sol = g.span_sol
@@ -964,13 +1114,18 @@ class StereoStrainEstimator:
                     polyline_length_mm=poly, segment_lengths_mm=seg, line_sin_angle=sol.sin_angle,
                     length_sigma_mm=sol.length_sigma_mm, band_length_mm=g.band_mm)
 
-    def _measure(self, fr: "_FrameInput", g: "_Geometry", common: dict, reason_extra: list[str],
+    def _measure(self, fr: _FrameInput, g: _Geometry, common: dict, reason_extra: list[str],
                  dropped: tuple[int, str] | None = None, raw_chi2: tuple[float, int] | None = None) -> StereoMeasurement:
         """Strain, sigma and the gates of a solved frame once the reference is known (module docstring)."""
         sol, ids = g.span_sol, g.span_ids
         r_all = self._ref_of(ids)
-        known = np.flatnonzero(np.isfinite(r_all))
-        unref = ids[~np.isfinite(r_all)]
+        fin = np.isfinite(r_all)
+        if fin.all():
+            known = np.arange(len(ids))
+            unref = ids[:0]
+        else:
+            known = np.flatnonzero(fin)
+            unref = ids[~fin]
         reasons = list(reason_extra)
         if dropped is not None:
             reasons.append(dropped[1])
