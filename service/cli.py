@@ -144,6 +144,10 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                           "frame whose strain is outside it is 'lost' with the reason, never 'ok'; a given "
                           "--reference-length-mm/-px that disagrees with the measured length by more is refused "
                           "at the first frames (stereo always; mono with a given reference)")
+    ref.add_argument("--max-strain-sigma", type=_positive_float, metavar="PCT", default=None,
+                     help="stereo: the largest strain sigma of an 'ok' frame, in %% strain (default 0.05: 4 sigma = "
+                          "0.2 %%); a less precise frame (blur, defocus, smoke, few markers) is 'lost' with the "
+                          "reason 'strain too uncertain'")
     ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
                      help="mono only: reference visible length between the tracked markers (px); with --rig, px of "
                           "the undistorted image")
@@ -291,6 +295,8 @@ def run_measure(args: argparse.Namespace) -> int:
     from service.sources import open_source
     from service.warmup import warm_up
 
+    if getattr(args, "max_strain_sigma", None) is not None:  # given in %, a fraction from here on
+        args.max_strain_sigma = args.max_strain_sigma / 100.0
     if args.plausible_strain is not None:
         from mono_core.strain import check_strain_window
 

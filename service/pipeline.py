@@ -250,6 +250,10 @@ class Pipeline:
         Physically possible strain window (fractions; default :data:`mono_core.strain.PLAUSIBLE_STRAIN`,
         -5 % .. +30 %): outside it a frame is ``lost`` with a reason naming the reference and the measured length
         (stereo: always; mono: with a given reference, see :class:`mono_core.strain.VisibleStrainMeter`).
+    max_strain_sigma : float, optional
+        Stereo: the largest ``strain_sigma`` (fraction) of an ``ok`` frame; a less precise frame is ``lost``
+        ("strain too uncertain"). Default :data:`stereo.estimator.MAX_SIGMA_STRAIN` (0.05 %: 4 sigma = 0.2 %
+        strain, so an ``ok`` strain off by more than 0.2 % needs a > 4-sigma error).
 
     Raises
     ------
@@ -262,7 +266,8 @@ class Pipeline:
                  tare_frames: int = 10, reference_length_mm: float | None = None,
                  reference_length_px: float | None = None, working_distance_mm: float | None = None,
                  one_point: bool = False, markers: tuple[int, int] | None = None,
-                 auto_retare: bool = False, plausible_strain: tuple[float, float] | None = None) -> None:
+                 auto_retare: bool = False, plausible_strain: tuple[float, float] | None = None,
+                 max_strain_sigma: float | None = None) -> None:
         from mono_core.strain import PLAUSIBLE_STRAIN, check_marker_pair, check_strain_window
 
         plausible_strain = check_strain_window(PLAUSIBLE_STRAIN if plausible_strain is None else plausible_strain)
@@ -306,10 +311,12 @@ class Pipeline:
         self.one_point = bool(one_point)
         self.markers = markers
         self.plausible_strain = plausible_strain
+        if max_strain_sigma is not None and not (math.isfinite(max_strain_sigma) and max_strain_sigma > 0):
+            raise InputError(f"max_strain_sigma must be a positive fraction, got {max_strain_sigma!r}")
         self._left = SutureTracker(tracker_config)
         self._right = None
         if self.mode == "stereo":
-            from stereo.estimator import StereoStrainEstimator
+            from stereo.estimator import MAX_SIGMA_STRAIN, StereoStrainEstimator
 
             self._right = SutureTracker(tracker_config)
             # Calibration uncertainty: the calibration's projection uncertainty enters strain_sigma. Against an
@@ -330,7 +337,9 @@ class Pipeline:
             self._estimator = StereoStrainEstimator(rig, tare_frames=self.tare_frames,
                                                     reference_length_mm=reference_length_mm,
                                                     calibration_sigma_px=cal_sigma or 0.0, auto_retare=auto_retare,
-                                                    markers=markers, plausible_strain=plausible_strain)
+                                                    markers=markers, plausible_strain=plausible_strain,
+                                                    max_sigma_strain=(MAX_SIGMA_STRAIN if max_strain_sigma is None
+                                                                      else max_strain_sigma))
         else:
             source = ""
             if reference_length_mm is not None:
@@ -551,7 +560,8 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
                           working_distance_mm: float | None = None, one_point: bool = False,
                           markers: tuple[int, int] | None = None, subpixel: str | None = None,
                           rig: Any = None, auto_retare: bool = False,
-                          plausible_strain: tuple[float, float] | None = None) -> Pipeline:
+                          plausible_strain: tuple[float, float] | None = None,
+                          max_strain_sigma: float | None = None) -> Pipeline:
     """The :class:`Pipeline` of the command-line options shared by ``measure`` and ``serve``.
 
     Loads the rig directory and checks its image size against the source: stereo,
@@ -570,7 +580,7 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     rig_dir : str or Path, optional
         ``--rig DIR``: required in stereo; in mono the left camera's model (undistortion).
     tare_frames, reference_length_mm, reference_length_px, working_distance_mm, one_point, markers, auto_retare
-    plausible_strain
+    plausible_strain, max_strain_sigma
         As :class:`Pipeline` (``None``: its default).
     subpixel : str, optional
         ``TrackerConfig.subpixel`` (``None``: the tracker's default).
@@ -607,14 +617,15 @@ def pipeline_from_options(*, stereo: bool, frame_size: tuple[int, int], source_n
     return Pipeline(rig=rig, camera=camera, tracker_config=config, reference_length_mm=reference_length_mm,
                     reference_length_px=reference_length_px, working_distance_mm=working_distance_mm,
                     one_point=one_point, markers=markers, auto_retare=auto_retare,
-                    plausible_strain=plausible_strain, **kwargs)
+                    plausible_strain=plausible_strain, max_strain_sigma=max_strain_sigma, **kwargs)
 
 
 def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
     """:func:`pipeline_from_options` from parsed arguments (missing attributes: defaults) and an open source.
 
     Reads ``args.rig``, ``tare_frames``, ``reference_length_mm``, ``reference_length_px``,
-    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``, ``auto_retare``, ``plausible_strain``;
+    ``working_distance_mm``, ``one_point``, ``markers``, ``subpixel``, ``auto_retare``, ``plausible_strain``,
+    ``max_strain_sigma``;
     and ``source.stereo``, ``source.frame_size``, ``source.describe()``. ``rig``: an already loaded stereo rig
     of ``args.rig`` (see :func:`pipeline_from_options`).
     """
@@ -627,4 +638,4 @@ def pipeline_from_args(args: Any, source: Any, *, rig: Any = None) -> Pipeline:
         reference_length_px=opt("reference_length_px"), working_distance_mm=opt("working_distance_mm"),
         one_point=bool(opt("one_point", False)), markers=opt("markers"), subpixel=opt("subpixel"),
         rig=rig, auto_retare=bool(opt("auto_retare", False)),
-        plausible_strain=opt("plausible_strain"))
+        plausible_strain=opt("plausible_strain"), max_strain_sigma=opt("max_strain_sigma"))

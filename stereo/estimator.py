@@ -116,6 +116,9 @@ __all__ = ["StereoMeasurement", "StereoStrainEstimator", "METHODS", "STRAIN_ESTI
 
 METHODS = ("auto", "points", "line")
 STRAIN_ESTIMATORS = ("fit", "chord")
+#: the largest strain sigma (fraction) of an ``ok`` frame: 4 sigma = 0.2 % strain, the error issue 10 calls a
+#: wrong number presented as right; a frame less precise than that is ``lost`` with "strain too uncertain"
+MAX_SIGMA_STRAIN = 0.0005
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,7 +292,10 @@ class StereoStrainEstimator:
     min_line_sin : float
         Unused (kept for compatibility): the joint line adjustment does not need the planes to intersect.
     max_sigma_strain : float
-        Frames whose strain sigma exceeds this (fraction) are ``lost`` (untrustworthy), not ``ok``.
+        Frames whose strain sigma exceeds this (fraction) are ``lost`` ("strain too uncertain"), not ``ok``.
+        The library's default (1 %) only rejects nonsense; ``measure`` and ``serve`` pass
+        :data:`MAX_SIGMA_STRAIN` (0.05 % strain, ``--max-strain-sigma``): an ``ok`` strain then promises an error
+        below 0.2 % strain at 4 of its sigma (issue 10: a wrong number presented as right is worse than none).
     segment_gate_n_sigma : float or None
         Uniform-spacing gate (module docstring), as a two-sided normal level; None disables it (a suture with
         knots / non-uniform material).

@@ -183,13 +183,34 @@ def test_stereo_absolute_reference_carries_the_calibration_uncertainty(still_ste
     (reported / "calibration.json").write_text(json.dumps({"cameras": cams}))
     L = float(still_stereo[0][1].length_mm)
     for kw, n in ((dict(reference_length_mm=L), 3), (dict(tare_frames=2), 4)):
-        recs = {d.name: [Pipeline(rig=Rig.load(d), **kw)] for d in (bare, reported)}
+        # the 0.05 % bound of an ok frame (next test) would reject the weak calibration's frames: lifted here
+        recs = {d.name: [Pipeline(rig=Rig.load(d), max_strain_sigma=0.01, **kw)] for d in (bare, reported)}
         sig = {}
         for name, (pipe,) in recs.items():
             out = [pipe.process(f) for f, _ in still_stereo[:n]]
             assert out[-1].status == "ok", (kw, out[-1].reason)
             sig[name] = out[-1].strain_sigma
         assert sig["reported"] > 1.5 * sig["bare"], (kw, sig)  # 0.2 px dominates the ~0.01-0.03 px marker noise
+
+
+def test_an_ok_frame_is_precise_to_0_05_percent_by_default(still_stereo, tmp_path):
+    """A rig whose calibration is uncertain to 0.2 px cannot give an absolute strain to 0.2 % (its strain sigma is
+    ~0.3 %): with the default bound (MAX_SIGMA_STRAIN) the frames are lost, saying why, never ok; the bare rig's
+    frames (sigma ~0.01 %) stay ok."""
+    import json
+
+    from stereo.estimator import MAX_SIGMA_STRAIN
+    from stereo.rig import Rig
+    bare, reported = tmp_path / "bare", tmp_path / "reported"
+    for d in (bare, reported):
+        SMALL.write_cameramodels(d)
+    cams = {v: {"projection_uncertainty_px": {"centre": 0.2}} for v in ("left", "right")}
+    (reported / "calibration.json").write_text(json.dumps({"cameras": cams}))
+    L = float(still_stereo[0][1].length_mm)
+    weak = [Pipeline(rig=Rig.load(reported), reference_length_mm=L).process(f) for f, _ in still_stereo[:3]]
+    assert all(r.status == "lost" and "strain too uncertain" in r.reason and r.strain is None for r in weak), weak
+    good = [Pipeline(rig=Rig.load(bare), reference_length_mm=L).process(f) for f, _ in still_stereo[:3]]
+    assert good[-1].status == "ok" and good[-1].strain_sigma <= MAX_SIGMA_STRAIN, good[-1].reason
 
 
 def test_auto_retare_option_reaches_both_meters(tmp_path):

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from stereo.estimator import StereoStrainEstimator
+from stereo.estimator import MAX_SIGMA_STRAIN, StereoStrainEstimator
 
 SIGMA_PX = 0.01  # px, along and across the suture (the rendered scenes: 0.01-0.03)
 
@@ -167,3 +167,21 @@ def test_swapped_views_are_named(h, rig, synth_rig):
     m = est.update(ol, bad, t_s=1)
     assert m.status == "mismatch" and "swapped" not in m.reason
     assert est.update(ol, orr, t_s=2).status == "tare"
+
+
+@pytest.mark.parametrize(("sigma_px", "expect"), [(0.01, "ok"), (0.3, "lost")])
+def test_an_imprecise_frame_is_not_ok(h, rig, synth_rig, sigma_px, expect):
+    """An ok strain promises |error| < 0.2 % strain at 4 of its sigma (issue 10): a frame whose markers are
+    located to 0.3 px (heavy blur: strain sigma ~0.2 %) is lost ("strain too uncertain") with the service's
+    bound, one at 0.01 px is ok. The reference is given, so each frame stands on its own."""
+    rng = np.random.default_rng(21)
+    est = StereoStrainEstimator(rig, perp_sigma_px=sigma_px, reference_length_mm=40.0,
+                                max_sigma_strain=MAX_SIGMA_STRAIN)
+    P = h.suture_points(angle_deg=30.0, depth_mm=60.0, azimuth_deg=70.0, n=5)
+    for t in range(10):
+        m = est.update(*_obs(h, synth_rig, P, rng, sigma=sigma_px), t_s=t)
+        assert m.status == expect, m.reason
+        if expect == "lost":
+            assert "strain too uncertain" in m.reason and m.strain is None
+        else:
+            assert m.strain_sigma <= MAX_SIGMA_STRAIN and abs(m.strain) < 4 * m.strain_sigma
