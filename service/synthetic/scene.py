@@ -272,7 +272,13 @@ def _still(*, rig: SyntheticRig | None, spec: SutureSpec, fps: float, n_frames: 
                     u_anchor_mm=u_mid, **kw)
 
 
-_PRESETS = {"paper": _paper, "oblique": _oblique, "rigid": _rigid, "still": _still}
+def _curved(**kw: Any) -> Scenario:
+    """A curved suture (bow, S, bent around an edge): :func:`service.synthetic.curved.curved_preset`."""
+    from .curved import curved_preset  # imports this module: not at the top
+    return curved_preset(**kw)
+
+
+_PRESETS = {"paper": _paper, "oblique": _oblique, "rigid": _rigid, "still": _still, "curved": _curved}
 PRESET_NAMES = tuple(_PRESETS)
 
 _SPEC_FIELDS = {f for f in SutureSpec.__dataclass_fields__}
@@ -280,7 +286,8 @@ _SPEC_FIELDS = {f for f in SutureSpec.__dataclass_fields__}
 
 def preset(name: str, *, rig: SyntheticRig | None = None, fps: float = 30.0, n_frames: int | None = None,
            **overrides: Any) -> Scenario:
-    """A named scenario: ``paper``, ``oblique``, ``rigid`` or ``still``.
+    """A named scenario: ``paper``, ``oblique``, ``rigid``, ``still`` or ``curved`` (``shape="bow"``, ``"s"``,
+    ``"edge"``: :mod:`service.synthetic.curved`).
 
     Parameters
     ----------
