@@ -26,13 +26,15 @@ a marker order that runs back along the thread (a loop, a crossing); consecutive
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
 
-__all__ = ["CurveFit", "fit_curve", "arc_strain", "ArcStrain", "MAX_TURN_DEG", "MAX_CURVATURE_PER_MM"]
+__all__ = ["CurveFit", "fit_curve", "arc_strain", "ArcStrain", "MAX_TURN_DEG", "MAX_CURVATURE_PER_MM", "CurveReference",
+           "curved_view", "measure_curved"]
 
 #: Largest angle between consecutive marker chords (deg) for which the thread between them is measured.
 MAX_TURN_DEG = 60.0
@@ -285,3 +287,233 @@ def arc_strain(fit: CurveFit, reference_segments_mm: NDArray[np.float64], *, n_r
             chi2 = float("inf")
     return ArcStrain(strain, math.sqrt(max(var, 0.0)), seg_strain, np.sqrt(np.maximum(np.diag(cov_ss), 0.0)), R,
                      chi2)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the estimator's curved path
+
+
+def curved_view(obs: Any) -> bool:
+    """True when a mono observation carries a curved image centreline (``centreline_px``, (K >= 2, 2) finite):
+    the tracker found the thread not straight and measured its markers along the curve."""
+    c = getattr(obs, "centreline_px", None)
+    if c is None:
+        return False
+    c = np.asarray(c)
+    return c.ndim == 2 and c.shape[0] >= 2 and c.shape[1] == 2 and bool(np.isfinite(c).all())
+
+
+def _local_tangents(q: NDArray[np.float64], centre: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """(M, 2) unit image tangents at the markers ``q`` (M, 2), in marker order: of the centreline polyline's
+    nearest segment when given, else of the marker polyline (central differences)."""
+    M = len(q)
+    order_dir = q[-1] - q[0]
+    if centre is not None and len(centre) >= 2:
+        c = np.asarray(centre, dtype=np.float64)
+        seg = np.diff(c, axis=0)
+        mid = 0.5 * (c[1:] + c[:-1])
+        j = np.argmin(((q[:, None, :] - mid[None]) ** 2).sum(axis=2), axis=1)
+        t = seg[j]
+    else:
+        t = np.empty((M, 2))
+        t[1:-1] = q[2:] - q[:-2]
+        t[0], t[-1] = q[1] - q[0], q[-1] - q[-2]
+    t = t / np.linalg.norm(t, axis=1, keepdims=True)
+    flip = (t @ order_dir) < 0
+    t[flip] = -t[flip]
+    return t
+
+
+@dataclass
+class CurveReference:
+    """The arc-length reference of a curved suture: per consecutive marker pair, the tare's mean arc length
+    (and of the image chords between the outermost markers, for the visible strains), from steady frames."""
+
+    tare_frames: int
+    n_sigma: float
+    buf: list = field(default_factory=list)          # (ids, seg_arc, arc, arc_sigma, chord_l, chord_r, ratio)
+    seg: dict = field(default_factory=dict)          # (id_a, id_b) -> mean arc mm
+    vis: dict = field(default_factory=dict)          # (id_first, id_last) -> (left px, right px)
+    ratio: dict = field(default_factory=dict)        # (id_first, id_last) -> (chord / arc, its sigma)
+    n: int = 0
+    note: str = ""
+
+    @property
+    def done(self) -> bool:
+        return self.n > 0
+
+    def clear(self) -> None:
+        self.buf, self.seg, self.vis, self.ratio, self.n, self.note = [], {}, {}, {}, 0, ""
+
+    def add(self, ids, seg_arc, arc, arc_sigma, chord_l, chord_r, ratio) -> None:
+        """Add one frame; once ``tare_frames`` are in, take the reference if they are steady
+        (:func:`mono_core.strain.check_tare` on the arc length between the outermost markers)."""
+        from mono_core.strain import check_tare
+        self.buf.append((tuple(int(i) for i in ids), seg_arc, arc, arc_sigma, chord_l, chord_r, ratio))
+        if len(self.buf) < self.tare_frames:
+            return
+        keys = [b[0] for b in self.buf]
+        modal = max(set(keys), key=keys.count)
+        sub = [b for b in self.buf if b[0] == modal]
+        chk = check_tare(np.array([b[2] for b in sub]), np.array([b[3] for b in sub]), n_sigma=self.n_sigma,
+                         unit="mm")
+        self.note = chk.reason
+        if not chk.steady:
+            self.buf.pop(0)
+            return
+        kept = [b for b, k in zip(sub, chk.keep.tolist()) if k]
+        ids = modal
+        segs = np.mean([b[1] for b in kept], axis=0)
+        for a, b, s in zip(ids[:-1], ids[1:], segs):
+            self.seg[(a, b)] = float(s)
+        self.vis[(ids[0], ids[-1])] = (float(np.mean([b[4] for b in kept])), float(np.mean([b[5] for b in kept])))
+        ratios = np.array([b[6] for b in kept])
+        self.ratio[(ids[0], ids[-1])] = (float(ratios.mean()), float(ratios.std(ddof=1)) if len(ratios) > 1 else 0.0)
+        self.n = len(kept)
+        self.buf = []
+
+
+def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, pairs, X0, obs_left, obs_right,
+                   t_s: float, note: str, corr_reason: str) -> Any:
+    """The curved-suture path of :class:`stereo.estimator.StereoStrainEstimator` (its ``update`` calls it when a
+    view's tracker reports a curved centreline): markers triangulated one by one (weighted Gauss-Newton with
+    each marker's own along/across-thread pixel sigma, rotated to the curve's local tangent), a 3D spline through
+    them (:func:`fit_curve`), the arc-length strain against the curved reference (:class:`CurveReference`, or a
+    straight tare's consecutive-pair lengths, or ``reference_length_mm``), ``slack`` when the thread is not under
+    tension. Returns a ``StereoMeasurement``."""
+    from mono_core.strain import chi2_limit
+    from stereo import _kernels as _k
+    from stereo.estimator import StereoMeasurement
+
+    tl = _local_tangents(ql, getattr(obs_left, "centreline_px", None) if curved_view(obs_left) else None)
+    tr = _local_tangents(qr, getattr(obs_right, "centreline_px", None) if curved_view(obs_right) else None)
+    extra = math.hypot(est.calibration_sigma_px, est.model_sigma_px)
+    perp = -1.0 if est.perp_sigma_px is None else float(est.perp_sigma_px)
+
+    def whiten(J, t, s):
+        out = np.empty((len(s), 2, 2))
+        for k in range(len(s)):
+            out[k] = _k.marker_whitening(J[k: k + 1], np.ascontiguousarray(t[k]), s[k: k + 1], est.sigma_floor_px,
+                                         est.perp_floor_px, perp, extra)[0]
+        return out
+
+    Sl, Sr = whiten(Jql, tl, sig_l), whiten(Jqr, tr, sig_r)
+    sol = est._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=2)
+    if sol is None:
+        return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
+    X, C = sol.X, sol.cov_X
+    residual = est._residual_px(X, xyl, xyr, Jql, Jqr)
+    est._prior_pairs = pairs
+    i0, i1 = 0, len(ids)
+    if est.markers is not None:
+        a, b = est.markers
+        i0, i1 = int(np.searchsorted(ids, a)), int(np.searchsorted(ids, b, side="right"))
+        if not (i0 < len(ids) and ids[i0] == a and i1 > 0 and ids[i1 - 1] == b):
+            return StereoMeasurement("lost", f"markers {a} and {b} (the chosen span) are not both matched in "
+                                     f"the two views (matched left marker ids {ids.tolist()})", t_s)
+    chord_vec = X[i1 - 1] - X[i0]
+    angle = math.degrees(math.asin(min(1.0, abs(float(chord_vec[2])) / float(np.linalg.norm(chord_vec)))))
+    common = dict(t_s=t_s, angle_deg=angle, markers_mm=X[i0:i1], markers_px_left=ql[i0:i1],
+                  markers_px_right=qr[i0:i1], residual_px=residual, method="curve", marker_ids=ids[i0:i1],
+                  chord_mm=float(np.linalg.norm(chord_vec)))
+    fit = fit_curve(X, C)
+    if isinstance(fit, str):
+        return StereoMeasurement("lost", f"curved suture: {fit}", **common)
+    seg_all = fit.segment_arc_mm
+    sl = slice(i0, i1 - 1)
+    span_ids = ids[i0:i1]
+    seg = seg_all[sl]
+    cov = fit.cov_segments[sl, sl]
+    arc = float(seg.sum())
+    arc_sigma = math.sqrt(max(float(cov.sum()), 0.0))
+    samples = fit.samples_mm[i0 * _SAMPLES: (i1 - 1) * _SAMPLES + 1]
+    kmax = fit.curvature_max_per_mm
+    common.update(length_mm=arc, length_sigma_mm=arc_sigma, segment_lengths_mm=seg, polyline_length_mm=float(
+        np.linalg.norm(np.diff(X[i0:i1], axis=0), axis=1).sum()), curvature_max_per_mm=kmax, centreline_mm=samples)
+    ratio = common["chord_mm"] / arc
+    key = (int(span_ids[0]), int(span_ids[-1]))
+    chord_l = float(np.linalg.norm(ql[i1 - 1] - ql[i0]))
+    chord_r = float(np.linalg.norm(qr[i1 - 1] - qr[i0]))
+    ref: CurveReference = est._curve_ref
+    reason_parts = [r for r in (note, corr_reason) if r]
+    if not ref.done and not est._use_given:
+        straight = _straight_reference(est, span_ids)
+        if straight is None:
+            n_before = len(ref.buf)
+            ref.add(span_ids, seg, arc, arc_sigma, chord_l, chord_r, ratio)
+            if True:  # this frame is a tare frame, also the one that completes the reference (as a straight tare)
+                why = f"collecting curved reference {ref.n if ref.done else len(ref.buf)}/{ref.tare_frames}"
+                del n_before
+                return StereoMeasurement("tare", "; ".join([why] + ([ref.note] if ref.note else []) + reason_parts),
+                                         **common)
+    vis = ref.vis.get(key)
+    if vis is not None:
+        common.update(visible_strain_left=chord_l / vis[0] - 1.0, visible_strain_right=chord_r / vis[1] - 1.0)
+    r_seg, n0 = _segment_reference(est, ref, span_ids)
+    if r_seg is None:
+        return StereoMeasurement("lost", f"markers {span_ids.tolist()} are not all in the curved reference; re-tare",
+                                 **common)
+    sub = CurveFit(X[i0:i1], seg, cov, arc, arc_sigma, common["chord_mm"], fit.abscissae_mm[i0:i1] -
+                   fit.abscissae_mm[i0], fit.cov_abscissae[i0:i1, i0:i1], kmax, fit.turn_deg, samples,
+                   fit.jacobian[sl])
+    st = arc_strain(sub, r_seg, n_reference=n0)
+    common["reference_length_mm"] = st.reference_arc_mm
+    bad = est._implausible(st.strain, arc, st.reference_arc_mm)
+    if bad is not None:
+        return StereoMeasurement("lost", bad, **common)
+    if not st.strain_sigma <= est.max_sigma_strain:
+        return StereoMeasurement("lost", f"strain too uncertain (sigma {st.strain_sigma:.4g} > "
+                                 f"{est.max_sigma_strain:.4g})", **common)
+    if est.segment_gate_n_sigma is not None and len(seg) >= 2:
+        lim = chi2_limit(len(seg) - 1, est.segment_gate_n_sigma)
+        if st.chi2 > lim:
+            k = int(np.argmax(np.abs(st.segment_strains - st.strain) / np.maximum(st.segment_sigmas, 1e-12)))
+            return StereoMeasurement("mismatch", f"curved suture: segment strains not uniform (chi-square "
+                                     f"{st.chi2:.1f} > {lim:.1f}, {len(seg) - 1} dof); worst segment {k} "
+                                     f"({100 * st.segment_strains[k]:+.3f} % vs {100 * st.strain:+.3f} % in total): a "
+                                     "knot, or a marker mislocalised in one view?", **common)
+    # slack: not under tension. The arc length at or below the reference (within 2 sigma) while the thread bows
+    # more than at the tare (its chord / arc ratio lower by more than 3 sigma): pushed together, not pulled.
+    r0 = ref.ratio.get(key)
+    if r0 is not None and st.strain <= 2.0 * st.strain_sigma:
+        ratio_sigma = math.hypot(r0[1], arc_sigma / arc)
+        if ratio < r0[0] - 3.0 * max(ratio_sigma, 1e-5):
+            return StereoMeasurement("slack", f"curved suture not under tension: arc length {arc:.3f} mm at or "
+                                     f"below its reference {st.reference_arc_mm:.3f} mm (strain "
+                                     f"{100 * st.strain:+.3f} +- {100 * st.strain_sigma:.3f} %) while it bows more "
+                                     f"than at the tare (chord / arc {ratio:.4f} vs {r0[0]:.4f})", **common)
+    reason = "; ".join([f"curved suture under tension: arc-length strain (chord {common['chord_mm']:.2f} mm, arc "
+                        f"{arc:.2f} mm, largest curvature {kmax:.3g} /mm)"] + reason_parts)
+    return StereoMeasurement("ok", reason, strain=st.strain, strain_sigma=st.strain_sigma,
+                             segment_strains=tuple(float(v) for v in st.segment_strains), **common)
+
+
+def _straight_reference(est: Any, ids) -> dict | None:
+    """The straight tare's consecutive-pair lengths (a straight thread's chord is its arc), if it has them all."""
+    if not getattr(est, "_tare_done", False) or est._use_given:
+        return None
+    out = {}
+    for a, b in zip(ids[:-1], ids[1:]):
+        v = est._ref(est._ref3d, (int(a), int(b)))
+        if v is None:
+            return None
+        out[(int(a), int(b))] = v
+    return out
+
+
+def _segment_reference(est: Any, ref: CurveReference, ids) -> tuple[NDArray[np.float64] | None, int]:
+    """Reference arc length of each segment of ``ids`` (mm) and the frames behind it (0 = a given length)."""
+    pairs = [(int(a), int(b)) for a, b in zip(ids[:-1], ids[1:])]
+    if est._use_given:
+        if est._given_span is None:
+            est._given_span = (int(ids[0]), int(ids[-1]))
+            est._given_intervals = est._given_span[1] - est._given_span[0]
+        a0, b0 = est._given_span
+        per = est.reference_length_mm / (b0 - a0)
+        return np.array([per * (b - a) for a, b in pairs]), 0
+    if ref.done and all(p in ref.seg for p in pairs):
+        return np.array([ref.seg[p] for p in pairs]), ref.n
+    straight = _straight_reference(est, ids)
+    if straight is not None:
+        return np.array([straight[p] for p in pairs]), est._n_ref
+    return None, 0

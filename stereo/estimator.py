@@ -86,6 +86,7 @@ from stereo import _kernels as _k
 from stereo import adjust as adj
 from stereo import geometry as geo
 from stereo.correspondence import match_markers
+from stereo.curve import CurveReference, curved_view, measure_curved
 from stereo.lens import Lens
 from stereo.rig import Rig
 
@@ -132,6 +133,9 @@ class StereoMeasurement:
     line_sin_angle: float | None = None
     length_sigma_mm: float | None = None
     band_length_mm: float | None = None
+    chord_mm: float | None = None
+    curvature_max_per_mm: float | None = None
+    centreline_mm: NDArray[np.float64] | None = None
 
 
 _BEHIND = "markers do not triangulate in front of both cameras"
@@ -317,6 +321,7 @@ class StereoStrainEstimator:
         self._ref_r: dict[tuple[int, int], float] = {}
         self._ref_count: dict[tuple[int, int], int] = {}
         self._given_span: tuple[int, int] | None = None
+        self._curve_ref = CurveReference(self.tare_frames, self.tare_n_sigma)  # a curved suture's (stereo.curve)
 
     def _collect_tare(self, frame: _TareFrame) -> None:
         """Add a tare frame; once ``tare_frames`` are in, take the reference if they are steady
@@ -629,6 +634,10 @@ class StereoStrainEstimator:
             X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
         if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
             return StereoMeasurement("mismatch", _BEHIND, t_s)
+        if curved_view(obs_left) or curved_view(obs_right):  # a curved thread: arc lengths (stereo.curve)
+            return measure_curved(self, xyl=xyl, xyr=xyr, Jql=Jql, Jqr=Jqr, ql=ql, qr=qr, sig_l=sig_l[il],
+                                  sig_r=sig_r[ir], ids=ids, pairs=np.stack([ids, ids_r[ir]], axis=1), X0=X0,
+                                  obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason)
         sol = None
         if self.method != "points" and len(xyl) >= 3:
             # seeded by the Lindstrom points directly (the points' own Gauss-Newton is not needed)
@@ -673,7 +682,8 @@ class StereoStrainEstimator:
         X = sol.X
         seg, poly = _k.segment_lengths(X)
         angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
-        common = dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=ql,
+        common = dict(t_s=t_s, length_mm=sol.length_mm, chord_mm=sol.length_mm, angle_deg=angle, markers_mm=X,
+                      markers_px_left=ql,
                       markers_px_right=qr, residual_px=residual, method=sol.method,
                       marker_ids=ids, polyline_length_mm=poly, segment_lengths_mm=seg,
                       line_sin_angle=sol.sin_angle, length_sigma_mm=sol.length_sigma_mm, band_length_mm=band_mm)

@@ -130,3 +130,120 @@ def test_refusals(case, match):
         X[3] = X[2]
     got = fit_curve(X, _iso(len(X)))
     assert isinstance(got, str) and match in got
+
+
+# ------------------------------------------------------------------------------------------ the estimator's path
+from dataclasses import dataclass, field  # noqa: E402
+
+from stereo.estimator import StereoStrainEstimator  # noqa: E402
+
+
+@dataclass(frozen=True, eq=False)
+class CurvedObs:
+    """A tracker's observation of a curved thread: markers and the image centreline."""
+
+    markers_px: np.ndarray
+    sigma_px: np.ndarray
+    centreline_px: np.ndarray
+    marker_ids: np.ndarray = field(default_factory=lambda: np.arange(5, dtype=np.int64))
+    status: str = "ok"
+    reason: str = ""
+    epoch: int = 1
+
+    @property
+    def direction_px(self):
+        d = self.markers_px[-1] - self.markers_px[0]
+        return d / np.linalg.norm(d)
+
+
+def _tangents(c, q):
+    seg = np.diff(c, axis=0)
+    mid = 0.5 * (c[1:] + c[:-1])
+    j = np.argmin(((q[:, None] - mid[None]) ** 2).sum(2), axis=1)
+    t = seg[j]
+    return t / np.linalg.norm(t, axis=1, keepdims=True)
+
+
+def _observe(sc, frame, rng, sigma_along=0.02, sigma_across=0.03):
+    """Both views' observations of ``frame``: projected markers with noise along / across the curve."""
+    m = sc.markers_mm(frame)
+    u = np.linspace(*sc.spec.u_range_mm, 400)
+    dense = sc.material_points_mm(frame, u)
+    out = []
+    for k in (0, 1):
+        q = sc.rig.project(m)[k]
+        c = sc.rig.project(dense)[k]
+        t = _tangents(c, q)
+        n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+        qn = q + t * (sigma_along * rng.standard_normal(5))[:, None] + n * (sigma_across * rng.standard_normal(5))[:, None]
+        out.append(CurvedObs(qn, np.full(5, sigma_along), c))
+    return out
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_estimator_curved_strain(rig, shape):
+    """Through the estimator, with the tracker's noise (0.02 px along, 0.03 px across the thread): the
+    arc-length strain follows the material strain (RMSE <= 0.1 %: markers triangulated one by one, 0.06-0.08 %
+    measured), 2-sigma coverage 85-99.5 %, length_mm is the arc (within 4 sigma), chord_mm the chord; the
+    straight-chord strain on the same frames is worse (bow, S)."""
+    rng = np.random.default_rng(5)
+    sc = preset("curved", shape=shape)
+    est = StereoStrainEstimator(rig, tare_frames=10)
+    err, z, chord_err = [], [], []
+    c0 = None
+    for f in range(0, sc.n_frames, 2):
+        ol, orr = _observe(sc, f, rng)
+        m = est.update(ol, orr, sc.t_s(f))
+        ct = curve_truth(sc, f)
+        if f < 20:
+            assert m.status == "tare", m.reason
+            c0 = ct.chord_mm if c0 is None else c0
+            continue
+        assert m.status == "ok", m.reason
+        assert m.method == "curve" and "curved suture under tension" in m.reason
+        assert m.length_mm == pytest.approx(ct.arc_mm, abs=4 * m.length_sigma_mm)
+        assert m.chord_mm == pytest.approx(ct.chord_mm, abs=4 * m.length_sigma_mm)
+        # a second derivative of 5 noisy markers (+-0.002 /mm of noise on 10 mm spacing; the S's two lobes are
+        # undersampled, its ends extrapolated): within a factor 2
+        assert 0.5 * ct.curvature_max_per_mm - 0.002 < m.curvature_max_per_mm < 2 * ct.curvature_max_per_mm + 0.002
+        err.append(m.strain - ct.strain)
+        z.append((m.strain - ct.strain) / m.strain_sigma)
+        chord_err.append(m.chord_mm / c0 - 1 - ct.strain)
+        assert len(m.segment_strains) == 4
+    rmse = float(np.sqrt(np.mean(np.square(err))))
+    within = float(np.mean(np.abs(z) < 2))
+    assert rmse <= 1e-3, rmse
+    assert 0.85 <= within <= 0.995, within
+    assert abs(np.mean(err)) < 2e-4  # no bias: the chord's is systematic (+0.05 % on average, bow and S)
+    if shape != "edge":
+        assert np.mean(chord_err) > 4e-4
+
+
+def test_estimator_slack_when_pushed(rig):
+    """A curved thread pushed together (same arc, more bow than at the tare) is slack, with the reason."""
+    rng = np.random.default_rng(6)
+    sc = preset("curved", shape="bow", n_frames=30)
+    est = StereoStrainEstimator(rig, tare_frames=10)
+    for f in range(10):
+        est.update(*_observe(sc, f, rng), sc.t_s(f))
+    pushed = sc.with_(amplitude_mm=np.full(sc.n_frames, 3.0))  # twice the bow, the same arc length
+    m = est.update(*_observe(pushed, 15, rng), 0.5)
+    assert m.status == "slack" and "not under tension" in m.reason and m.strain is None
+    m = est.update(*_observe(sc, 16, rng), 0.53)
+    assert m.status == "ok"
+
+
+def test_estimator_refuses_a_loop(rig):
+    rng = np.random.default_rng(7)
+    sc = preset("curved", shape="bow", n_frames=12)
+    est = StereoStrainEstimator(rig, tare_frames=10)
+    for f in range(10):
+        est.update(*_observe(sc, f, rng), sc.t_s(f))
+    ol, orr = _observe(sc, 11, rng)
+    # markers 2 and 3 exchanged in both views: the thread would run back
+    sw = [3, 2]
+    ol2 = CurvedObs(ol.markers_px[[0, 1, 3, 2, 4]], ol.sigma_px, ol.centreline_px)
+    or2 = CurvedObs(orr.markers_px[[0, 1, 3, 2, 4]], orr.sigma_px, orr.centreline_px)
+    del sw
+    m = est.update(ol2, or2, 1.0)
+    assert m.status in ("lost", "mismatch") and m.strain is None and m.reason
