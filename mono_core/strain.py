@@ -447,6 +447,10 @@ class VisibleStrainMeter:
         """Visible strain of one observation."""
         if obs.status != "ok":
             return VisibleStrain(obs.status, obs.reason or obs.status)
+        if len(getattr(obs, "centreline_px", ())):  # a curved thread (mono_core.curve): its image chord is no strain
+            return VisibleStrain("slack", "suture not straight (followed as a curve): the single-camera visible "
+                                 "strain is a chord between markers, not the thread's strain (stereo measures its "
+                                 "arc length)")
         if self._epoch is not None and obs.epoch != self._epoch:
             if self._given or self.auto_retare:
                 log.info("marker identities re-assigned (epoch %s -> %s): re-tare", self._epoch, obs.epoch)

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _kernels
+from . import curve as _curve
 from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
@@ -73,6 +74,10 @@ class TrackerConfig:
         Tracking: cross-sections of the thread (over the marker span, those on markers dropped) that refit the
         centreline each frame. The across-suture precision of the line (what fixes the 3D line in stereo)
         improves as 1/sqrt of their number; the cost grows linearly.
+    curve : bool
+        Follow a thread that is not straight as a curve (:mod:`mono_core.curve`: when the straight model is
+        ``slack``, or the ridge continues curved beyond its ends at an acquisition); False: the straight model
+        only (``slack`` when it does not fit).
     """
 
     profile_half_width: int | None = None
@@ -88,6 +93,7 @@ class TrackerConfig:
     slack_sag_px: float = 6.0
     reassign_after: int = 15
     cross_sections: int = 36
+    curve: bool = True
 
     def __post_init__(self) -> None:
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
@@ -163,6 +169,9 @@ class MonoObservation:
     width_px : float
         Width of the thread across the suture (median FWHM over the cross-sections between the markers), px;
         it scales as 1 / depth. NaN when unknown.
+    centreline_px : (K, 2) float64
+        A curved thread (:mod:`mono_core.curve`): the knots of its image centreline, in marker order; the markers
+        lie on it and ``line_px`` / ``direction_px`` are then their chord's. Empty for a straight thread.
     """
 
     status: str
@@ -177,6 +186,7 @@ class MonoObservation:
     channel: int = -1
     marker_lengths_px: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
     width_px: float = float("nan")
+    centreline_px: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 2)))
 
     @property
     def ok(self) -> bool:
@@ -234,6 +244,7 @@ class SutureTracker:
         self._recount: tuple[int, int] = (0, 0)  # (count seen, consecutive acquisitions with it)
         self._frame_no = 0
         self._recount_frame = -1  # the frame that last advanced the recount (one step per frame)
+        self._curve = None  # a curved thread's mono_core.curve.CurveTracker
 
     # ------------------------------------------------------------------------------------------ public
     def update(self, image: NDArray[np.uint8]) -> MonoObservation:
@@ -259,13 +270,15 @@ class SutureTracker:
             self.reset()
         self._shape = img.shape
         self._frame_no += 1
+        if self._curve is not None:  # a curved thread (mono_core.curve)
+            return _curve.track_curve(self, img)
         if self._track is not None:
             obs = self._track_frame(img)
             if obs.status != "lost":
-                return obs
+                return obs if obs.status != "slack" else _curve.start_curve(self, img, obs, acquired=False)
             self._track = None
             return obs
-        return self._acquire(img)
+        return _curve.start_curve(self, img, self._acquire(img), acquired=True)
 
     # ------------------------------------------------------------------------------------------ helpers
     def _templates(self, lengths: NDArray[np.float64], size: int) -> NDArray[np.float64]:

@@ -63,15 +63,25 @@ def test_grey_input_and_tracking_cost_is_a_strip(paper_frames):
 
 
 def test_slack_is_reported_without_strain(make_scene):
+    """A sagging thread: the straight model alone says slack; by default it is followed as a curve (markers
+    on its centreline), and the single-camera visible strain (a chord) is still not given."""
     sc = make_scene("paper", n_frames=3, sag_mm=1.0, seed=4)
-    trk = SutureTracker()
-    meter = VisibleStrainMeter(tare_frames=1)
+    trk = SutureTracker(TrackerConfig(curve=False))
+    curved = SutureTracker()
+    meter, meter_c = VisibleStrainMeter(tare_frames=1), VisibleStrainMeter(tare_frames=1)
     for i in range(3):
-        obs = trk.update(render_frame(sc, i).left)
+        img = render_frame(sc, i).left
+        obs = trk.update(img)
         assert obs.status == "slack" and "sag" in obs.reason
         assert obs.straightness_px > 1.0
         vs = meter.update(obs)
         assert vs.status == "slack" and vs.strain is None
+        obs = curved.update(img)
+        assert obs.status == "ok" and len(obs.centreline_px) > 10
+        q = sc.rig.project(sc.markers_mm(i))[0]
+        np.testing.assert_allclose(obs.markers_px, q, atol=0.3)  # paper preset: fronto-parallel, px
+        vs = meter_c.update(obs)
+        assert vs.status == "slack" and vs.strain is None and "curve" in vs.reason
 
 
 def test_slight_sag_is_not_slack(make_scene):

@@ -1,0 +1,547 @@
+"""A suture that is not straight in the image: its centreline as a smooth curve, and the markers along it.
+
+The straight-line model (Hough line, quadratic offset) of :mod:`mono_core.line` cannot follow a thread that bows,
+makes an S or bends around a tissue edge: it is ``slack`` or lost. Here the centreline is a cubic spline of arc
+length through knots every ``_STEP_PX`` (an :class:`ImageCurve`), refined by ridge detection across the thread
+at every knot along the curve's LOCAL normal (:func:`mono_core.line.ridge_centres`; a robust least-squares
+B-spline of the offsets keeps it smooth), found at acquisition by tracing the ridge from a straight seed beyond
+both its ends (:func:`trace`) and tracked frame to frame by refining the previous curve. The intensity profile
+is sampled along the curve, the paper's ``+-N`` lines becoming offsets along the local normal, and the markers
+are found in it as on a straight thread (normalised cross-correlation with a blurred-box template, the dip fit
+of :func:`mono_core.markers.subpixel_fit` for the sub-pixel centre and its sigma): a marker centre is an arc
+abscissa of the curve, sub-pixel, and its image point the curve's point there.
+
+:class:`CurveTracker` is what :class:`mono_core.tracker.SutureTracker` hands a thread to when its straight model
+does not fit (``slack``), or when, at acquisition, the ridge continues beyond the straight fit's ends and leaves
+its line (:func:`continues_curved`); a straight thread never gets here, so it stays exactly as accurate and as
+fast as before. All geometry in image px (``docs/conventions.md``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.interpolate import CubicSpline, LSQUnivariateSpline
+
+from .channel import ChannelChoice
+from .line import ridge_centres
+from .markers import dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at, profile_noise, subpixel_fit
+from .profile import Centreline, sample_bilinear
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ImageCurve", "CurveTracker", "trace", "refine_curve", "continues_curved", "curve_profile"]
+
+_STEP_PX = 6.0          # knot spacing of the centreline, px
+_SMOOTH_KNOT_PX = 24.0  # knot spacing of the B-spline that smooths the ridge offsets, px
+_REACQUIRE_FRAMES = 10  # frames a lost curved track is searched for around its last curve
+_MAX_TURN_PER_STEP = math.radians(12.0)  # tracing: largest tangent change between knots (a radius of ~30 px)
+
+
+@dataclass(frozen=True, eq=False)
+class ImageCurve:
+    """A smooth image curve through ``points_px`` (K, 2), knots in order along the suture, parametrised by arc
+    length ``sigma`` (px, 0 at the first knot)."""
+
+    points_px: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.points_px, dtype=np.float64)
+        d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        keep = np.concatenate([[True], d > 1e-6])
+        p = p[keep]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        object.__setattr__(self, "points_px", p)
+        object.__setattr__(self, "_s", s)
+        object.__setattr__(self, "_cs", CubicSpline(s, p, bc_type="natural") if len(p) >= 3 else None)
+
+    @property
+    def length_px(self) -> float:
+        return float(self._s[-1])
+
+    def at(self, sigma: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Points (..., 2) at arc lengths ``sigma`` (px; extrapolated linearly beyond the ends)."""
+        sigma = np.asarray(sigma, dtype=np.float64)
+        if self._cs is None:
+            p0, p1 = self.points_px[0], self.points_px[-1]
+            u = (p1 - p0) / max(self.length_px, 1e-9)
+            return p0 + sigma[..., None] * u
+        L = self.length_px
+        inside = np.clip(sigma, 0.0, L)
+        out = self._cs(inside)
+        beyond = sigma - inside
+        if np.any(beyond):
+            out = out + beyond[..., None] * self.tangent(inside)
+        return out
+
+    def tangent(self, sigma: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Unit tangents (..., 2) at ``sigma`` (in the knot order)."""
+        sigma = np.clip(np.asarray(sigma, dtype=np.float64), 0.0, self.length_px)
+        if self._cs is None:
+            u = self.points_px[-1] - self.points_px[0]
+            return np.broadcast_to(u / np.linalg.norm(u), sigma.shape + (2,)).copy()
+        d = self._cs(sigma, 1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def normal(self, sigma: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Left unit normals ``(-t_y, t_x)`` (..., 2) at ``sigma``."""
+        t = self.tangent(sigma)
+        return np.stack([-t[..., 1], t[..., 0]], axis=-1)
+
+    def resampled(self, step_px: float = _STEP_PX, lo: float = 0.0, hi: float | None = None) -> "ImageCurve":
+        """The same curve with knots every ``step_px`` from ``lo`` to ``hi`` (arc lengths, px)."""
+        hi = self.length_px if hi is None else hi
+        n = max(2, int(round((hi - lo) / step_px)) + 1)
+        return ImageCurve(self.at(np.linspace(lo, hi, n)))
+
+    def reversed(self) -> "ImageCurve":
+        return ImageCurve(self.points_px[::-1].copy())
+
+    def project(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Arc lengths (M,) of the points of the curve nearest to ``q`` (M, 2) (a few Newton steps)."""
+        q = np.asarray(q, dtype=np.float64)
+        mid = 0.5 * (self.points_px[1:] + self.points_px[:-1])
+        j = np.argmin(((q[:, None, :] - mid[None]) ** 2).sum(axis=2), axis=1)
+        s = 0.5 * (self._s[j] + self._s[j + 1])
+        for _ in range(3):
+            s = s + ((q - self.at(s)) * self.tangent(s)).sum(axis=1)
+        return s
+
+    def max_turn_deg(self) -> float:
+        """Total turning of the tangent from the first to the last knot (deg, absolute sum)."""
+        t = np.diff(self.points_px, axis=0)
+        a = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+        return float(np.degrees(np.abs(np.diff(a)).sum()))
+
+
+def curve_strip(image: NDArray[np.uint8], channel: int, invert: bool, curve: ImageCurve,
+                sigma: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Samples ``(K, M)`` at arc lengths ``sigma`` (M,) and offsets ``t`` (K,) along the local normals;
+    ``255 - v`` when ``invert``; NaN outside the image."""
+    p = curve.at(sigma)
+    n = curve.normal(sigma)
+    x = p[None, :, 0] + t[:, None] * n[None, :, 0]
+    y = p[None, :, 1] + t[:, None] * n[None, :, 1]
+    v = sample_bilinear(image, channel, x, y)
+    return 255.0 - v if invert else v
+
+
+def curve_profile(image: NDArray[np.uint8], channel: int, invert: bool, curve: ImageCurve,
+                  sigma: NDArray[np.float64], *, half_width: int) -> NDArray[np.float64]:
+    """The multi-line profile along the curve: the mean of ``2 N + 1`` lines at offsets ``-N..N`` px along the
+    local normal, at arc lengths ``sigma`` (M,); NaN where a line leaves the image."""
+    t = np.arange(-half_width, half_width + 1, dtype=np.float64)
+    return curve_strip(image, channel, invert, curve, sigma, t).mean(axis=0)
+
+
+def _ridges(image, chan: ChannelChoice, curve: ImageCurve, sigma, search_px: float, width_px: float):
+    hw = max(1.5, 0.5 * width_px + 1.5)
+    R = int(math.ceil(search_px + hw + 5))
+    t = np.arange(-R, R + 1, dtype=np.float64)
+    strip = curve_strip(image, chan.index, chan.invert, curve, sigma, t)
+    centre, height = ridge_centres(strip, t, half_window=hw)
+    centre = np.where(np.abs(centre) <= search_px, centre, np.nan)
+    return centre, height
+
+
+def _robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[np.bool_], knot_px: float,
+                   ) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
+    """A least-squares cubic B-spline of ``d(s)`` over the ``ok`` samples with MAD rejection; its values at every
+    ``s``, or None when too few samples agree."""
+    ok = ok & np.isfinite(d)
+    for _ in range(4):
+        if ok.sum() < 8:
+            return None, ok
+        ss, dd = s[ok], d[ok]
+        n_int = max(1, int((ss[-1] - ss[0]) / knot_px))
+        knots = np.linspace(ss[0], ss[-1], n_int + 1)[1:-1]
+        try:
+            spl = LSQUnivariateSpline(ss, dd, knots, k=3)
+        except ValueError:  # knots without data between them (a long gap): fewer knots
+            try:
+                spl = LSQUnivariateSpline(ss, dd, knots[::2], k=3)
+            except ValueError:
+                return None, ok
+        res = d - spl(s)
+        r = res[ok]
+        tol = max(0.4, 3.5 * 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+        new = ok & (np.abs(res) <= tol)
+        if new.sum() == ok.sum():
+            break
+        ok = new
+    return spl(s), ok
+
+
+def refine_curve(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, search_px: float,
+                 width_px: float, min_inlier_frac: float = 0.4) -> tuple[ImageCurve, float, float] | str:
+    """Move the curve onto the thread's ridge: cross-sections at every knot along the local normal, ridge
+    centres within ``search_px``, a robust B-spline of the offsets. Returns ``(curve, inlier fraction, median
+    ridge height)`` or a reason."""
+    c = curve.resampled()
+    s = c._s
+    centre, height = _ridges(image, chan, c, s, search_px, width_px)
+    good = np.isfinite(centre) & (height > 0)
+    if good.sum() < 8:
+        return "no suture ridge along the curve"
+    hmed = float(np.median(height[good]))
+    strong = good & (height > 0.5 * hmed)
+    off, inl = _robust_smooth(s, centre, strong, _SMOOTH_KNOT_PX)
+    if off is None:
+        return "suture centre not consistent along the curve"
+    # the thread's extent: from the first to the last knot on its ridge (the ends move as the thread does)
+    ii = np.flatnonzero(inl)
+    a, b = int(ii[0]), int(ii[-1]) + 1
+    frac = float(inl.sum()) / max(b - a, 1)
+    if frac < min_inlier_frac:
+        return f"suture centre not consistent along the curve (inliers {frac:.0%} < {min_inlier_frac:.0%})"
+    new = ImageCurve((c.points_px + off[:, None] * c.normal(s))[a:b])
+    return new, frac, hmed
+
+
+def trace(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, width_px: float, height: float,
+          max_steps: int = 400, misses: int = 3, search_px: float = 3.0, margin_px: float = 6.0) -> ImageCurve:
+    """Extend ``curve`` at both ends along the thread's ridge (knots every ``_STEP_PX``): predict along the end
+    tangent, find the ridge across it, accept it when at least half ``height`` (the thread's ridge height),
+    stop after ``misses`` consecutive misses, a sharp turn, or at the image border. The ends are where the last
+    accepted ridge was."""
+    h, w = image.shape[:2]
+    pts = list(curve.resampled().points_px)
+    for end in (1, 0):
+        if end == 0:
+            pts = pts[::-1]
+        tang = pts[-1] - pts[-4] if len(pts) >= 4 else pts[-1] - pts[0]
+        tang = tang / np.linalg.norm(tang)
+        miss = 0
+        last_ok = len(pts)
+        for _ in range(max_steps):
+            pred = pts[-1] + _STEP_PX * tang
+            if not (margin_px <= pred[0] <= w - 1 - margin_px and margin_px <= pred[1] <= h - 1 - margin_px):
+                break
+            seg = ImageCurve(np.array([pred - tang, pred + tang]))
+            centre, hgt = _ridges(image, chan, seg, np.array([1.0]), search_px, width_px)
+            if np.isfinite(centre[0]) and hgt[0] > 0.5 * height:
+                nrm = np.array([-tang[1], tang[0]])
+                p = pred + centre[0] * nrm
+                new_t = p - pts[-3] if len(pts) >= 3 else p - pts[-1]
+                new_t = new_t / np.linalg.norm(new_t)
+                if math.acos(max(-1.0, min(1.0, float(new_t @ tang)))) > 2 * _MAX_TURN_PER_STEP:
+                    break
+                pts.append(p)
+                tang = new_t
+                miss = 0
+                last_ok = len(pts)
+            else:
+                miss += 1
+                if miss > misses:
+                    break
+                pts.append(pred)
+        pts = pts[:last_ok]
+        if end == 0:
+            pts = pts[::-1]
+    return ImageCurve(np.array(pts))
+
+
+def continues_curved(image: NDArray[np.uint8], chan: ChannelChoice, line: Centreline, s_lo: float, s_hi: float,
+                     *, width_px: float, height: float, depart_px: float = 2.5, steps: int = 8) -> bool:
+    """Acquisition check of a straight fit: does the thread's ridge continue beyond either end of the fitted
+    extent ``[s_lo, s_hi]`` and leave the line by more than ``depart_px`` (a curved thread the line caught only
+    a straight part of)? A few cross-sections beyond each end, along the traced ridge."""
+    s0 = np.linspace(s_lo, s_hi, 9)
+    seed = ImageCurve(line.points(s0))
+    ext = trace(image, chan, seed, width_px=width_px, height=height, max_steps=steps, misses=1)
+    if ext.length_px <= seed.length_px + 2 * _STEP_PX:
+        return False
+    p = ext.points_px
+    n = line.normal
+    u = line.direction
+    ds = (p - line.origin_px) @ u
+    d = (p - line.origin_px) @ n - line.offset(ds)
+    outside = (ds < s_lo - _STEP_PX) | (ds > s_hi + _STEP_PX)
+    return bool(outside.any() and np.abs(d[outside]).max() > depart_px)
+
+
+# ----------------------------------------------------------------------------------------------- markers
+
+
+@dataclass(frozen=True, eq=False)
+class CurveMarkers:
+    """Markers found along a curve: abscissae ``sigma_px`` (arc lengths of the curve), ``sigma_sd_px`` (their
+    1-sigma), ``ncc``, ``depth`` (dip depth, grey levels), ``lengths_px`` (band lengths along the curve)."""
+
+    sigma_px: NDArray[np.float64]
+    sigma_sd_px: NDArray[np.float64]
+    ncc: NDArray[np.float64]
+    depth: NDArray[np.float64]
+    lengths_px: NDArray[np.float64]
+
+
+def measure_markers(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, half_width: int,
+                    length_px: float | None, blur_px: float, ncc_min: float,
+                    predicted: NDArray[np.float64] | None = None, lengths: NDArray[np.float64] | None = None,
+                    window_px: float = 10.0) -> CurveMarkers | str:
+    """Markers along ``curve``: the profile (1 px steps of arc length), NCC peaks (all of them, or one near each
+    ``predicted`` abscissa within ``window_px``), the dip fit. ``length_px`` None: measured from the dark runs."""
+    L = curve.length_px
+    # beyond the thread's ends too (the curve's end tangents): a marker near an end keeps its template's window
+    ext = float(np.ceil(2.5 * (length_px if length_px is not None else 20.0) + window_px + 8.0))
+    s = np.arange(-ext, L + ext + 0.5, 1.0)
+    prof = curve_profile(image, chan.index, chan.invert, curve, s, half_width=half_width)
+    good = np.isfinite(prof)
+    if good.sum() < 30:
+        return "suture profile leaves the image"
+    ii = np.flatnonzero(good)
+    s, prof = s[ii[0]: ii[-1] + 1], prof[ii[0]: ii[-1] + 1]
+    if not np.isfinite(prof).all():
+        prof = np.interp(np.arange(prof.size), np.flatnonzero(np.isfinite(prof)), prof[np.isfinite(prof)])
+    lo_in, hi_in = int(np.searchsorted(s, 0.0)), int(np.searchsorted(s, L, side="right"))  # on the thread
+    if length_px is None:
+        _, lens, _, _ = dark_runs(prof, lo_in, hi_in)
+        lens = lens[lens >= 2.0]
+        if lens.size == 0:
+            return "no dark marker runs along the curve"
+        length_px = float(np.median(lens))
+    longest = length_px if lengths is None else max(length_px, float(np.nanmax(lengths)))
+    template = dip_template(length_px, blur_sigma_px=blur_px)
+    if longest > length_px:  # the size of the longest marker's template (odd), for all of them
+        size = dip_template(longest, blur_sigma_px=blur_px).size
+        pad = (size - template.size) // 2
+        template = np.pad(template, pad, mode="edge")
+    T2 = template.size // 2
+    n_r = prof.size - template.size + 1
+    if n_r < 5:
+        return "suture too short along the curve"
+    if predicted is None:
+        r = ncc(prof, template)
+        peaks = local_maxima(r, min_value=ncc_min, min_separation=max(3, int(1.5 * length_px)))
+        peaks = peaks[(peaks >= 2) & (peaks < n_r - 2) & (peaks + T2 >= lo_in) & (peaks + T2 < hi_in)]
+        if peaks.size == 0:
+            return "no marker found along the curve"
+        rp = r[peaks]
+        start = (peaks + T2).astype(np.float64)
+        start_len = np.full(peaks.size, length_px)
+        iters = 3
+    else:
+        p_idx = np.asarray(predicted, dtype=np.float64) - s[0]
+        k_pred = np.rint(p_idx).astype(np.intp) - T2
+        W = int(math.ceil(window_px))
+        if k_pred.min() - W < 0 or k_pred.max() + W >= n_r:
+            return "a marker is predicted outside the profile"
+        ks = k_pred[:, None] + np.arange(-W, W + 1)[None, :]
+        # one template per marker, with its own (perspective-foreshortened) band length
+        tm = template if lengths is None else dip_templates(np.asarray(lengths, dtype=np.float64), template.size,
+                                                            blur_sigma_px=blur_px)
+        rw = ncc_at(prof, tm, ks) if lengths is None else ncc_at(prof, tm, ks)
+        j = np.argmax(rw, axis=1)
+        peaks = k_pred - W + j
+        rp = rw[np.arange(j.size), j]
+        start = np.where(np.abs(p_idx - (peaks + T2)) <= 1.0, p_idx, peaks + T2).astype(np.float64)
+        start_len = np.full(peaks.size, length_px) if lengths is None else np.asarray(lengths, dtype=np.float64)
+        iters = 2
+    pos, depth, unit, mlen, resid = subpixel_fit(prof, start, length_px=start_len, blur_px=blur_px,
+                                                 iterations=iters, return_residual=True)
+    hwin = int(math.ceil(length_px / 2 + 4))
+    excl = np.zeros(prof.size, dtype=bool)
+    for ck in np.rint(np.where(np.isfinite(pos), pos, start)).astype(np.intp).tolist():
+        excl[max(0, ck - hwin): ck + hwin + 1] = True
+    noise = profile_noise(prof, exclude=excl)
+    if not (np.isfinite(noise) and noise > 0):
+        return "cannot estimate the profile noise along the curve"
+    resid = np.where(np.isnan(resid), noise, resid)
+    sd = unit * np.where(resid > 1.5 * noise, resid, noise)
+    return CurveMarkers(s[0] + pos, sd, rp, depth, mlen)
+
+
+# ----------------------------------------------------------------------------------------------- tracker
+
+
+@dataclass
+class CurveTracker:
+    """The curve model of one view's thread, tracked frame to frame (created by ``SutureTracker``).
+
+    Attributes
+    ----------
+    curve : ImageCurve
+        The centreline, knots in marker order.
+    line_chan, chan : ChannelChoice
+        Thread-vs-tissue channel (ridges), marker channel (profile).
+    sigma_m : (N,) float
+        Marker abscissae along ``curve`` (px).
+    q_m : (N, 2) float
+        Their image points.
+    lengths : (N,) float
+        Band lengths along the curve (px).
+    """
+
+    curve: ImageCurve
+    line_chan: ChannelChoice
+    chan: ChannelChoice
+    q_m: NDArray[np.float64]
+    lengths: NDArray[np.float64]
+    length_px: float
+    width_px: float
+    height: float
+    half_width: int
+    blur_px: float
+    ncc_min: float
+    search_px: float
+    max_spacing_change: float
+    velocity: NDArray[np.float64] | None = None
+    lost: int = 0  # consecutive frames since the track was lost (re-acquired from the last curve meanwhile)
+
+    @classmethod
+    def acquire(cls, image: NDArray[np.uint8], line_chan: ChannelChoice, chan: ChannelChoice, seed: ImageCurve, *,
+                width_px: float, half_width: int, length_px: float | None, blur_px: float, ncc_min: float,
+                search_px: float, max_spacing_change: float, direction: NDArray[np.float64] | None = None,
+                seed_search_px: float = 4.0) -> tuple["CurveTracker", CurveMarkers] | str:
+        """Find the whole curved thread from a ``seed`` (a part of it, within ``seed_search_px``): refine, trace
+        both ends, refine again; then the markers along it. ``direction`` (2,) orients the curve (marker order)."""
+        got = refine_curve(image, line_chan, seed, search_px=seed_search_px, width_px=width_px, min_inlier_frac=0.3)
+        if isinstance(got, str):
+            return got
+        curve, _, height = got
+        for _ in range(2):
+            curve = trace(image, line_chan, curve, width_px=width_px, height=height)
+            got = refine_curve(image, line_chan, curve, search_px=3.0, width_px=width_px, min_inlier_frac=0.5)
+            if isinstance(got, str):
+                return got
+            curve, _, height = got
+        if direction is not None and float((curve.points_px[-1] - curve.points_px[0]) @ direction) < 0:
+            curve = curve.reversed()
+        mk = measure_markers(image, chan, curve, half_width=half_width, length_px=length_px, blur_px=blur_px,
+                             ncc_min=ncc_min)
+        if isinstance(mk, str):
+            return mk
+        ok = np.isfinite(mk.sigma_px) & np.isfinite(mk.depth) & (mk.depth > 0.5 * chan.contrast_grey)
+        ok &= mk.lengths_px >= 2.0
+        if ok.sum() < 2:
+            return f"found {int(ok.sum())} marker(s) along the curve, need 2"
+        mk = CurveMarkers(*(a[ok] for a in (mk.sigma_px, mk.sigma_sd_px, mk.ncc, mk.depth, mk.lengths_px)))
+        L = float(np.median(mk.lengths_px))
+        trk = cls(curve, line_chan, chan, curve.at(mk.sigma_px), mk.lengths_px, L, width_px, height, half_width,
+                  blur_px, ncc_min, search_px, max_spacing_change)
+        return trk, mk
+
+    def track(self, image: NDArray[np.uint8]) -> CurveMarkers | str:
+        """The next frame: the curve refined from the last one (a wide search, then a narrow one; its ends traced
+        again), the markers near their predicted abscissae. Returns the markers or a reason (the track is lost)."""
+        got = refine_curve(image, self.line_chan, self.curve, search_px=self.search_px, width_px=self.width_px)
+        if isinstance(got, str):
+            return got
+        curve = trace(image, self.line_chan, got[0], width_px=self.width_px, height=self.height, max_steps=12)
+        got = refine_curve(image, self.line_chan, curve, search_px=2.5, width_px=self.width_px)
+        if isinstance(got, str):
+            return got
+        curve, _, height = got
+        pred_q = self.q_m if self.velocity is None else self.q_m + self.velocity
+        pred = curve.project(pred_q)
+        mk = measure_markers(image, self.chan, curve, half_width=self.half_width, length_px=self.length_px,
+                             blur_px=self.blur_px, ncc_min=self.ncc_min, predicted=pred, lengths=self.lengths,
+                             window_px=self.search_px)
+        if isinstance(mk, str):
+            return mk
+        bad = ~(np.isfinite(mk.sigma_px) & (mk.ncc >= self.ncc_min) & (mk.depth > 0.35 * self.chan.contrast_grey))
+        if bad.any():
+            return f"marker(s) {np.flatnonzero(bad).tolist()} not found along the curve"
+        if (np.diff(mk.sigma_px) <= 0).any():
+            return "marker order changed along the curve"
+        old = np.diff(self.curve.project(self.q_m))
+        new = np.diff(mk.sigma_px)
+        change = float(np.max(np.abs(new / old - 1.0)))
+        if change > self.max_spacing_change:
+            return f"marker gaps changed by {change:.1%} in one frame (jump?)"
+        q = curve.at(mk.sigma_px)
+        self.velocity = q - self.q_m
+        self.q_m, self.curve, self.height = q, curve, height
+        self.lengths = np.where(np.isfinite(mk.lengths_px), mk.lengths_px, self.lengths)
+        return mk
+
+
+# ----------------------------------------------------------------------------------------------- the hook
+
+
+def _observation(trk: "object", ct: CurveTracker, mk: CurveMarkers) -> "object":
+    """The ``MonoObservation`` of a curved thread: markers on the curve, the centreline's knots."""
+    from .tracker import MonoObservation
+    q = ct.q_m
+    d = q[-1] - q[0]
+    d = d / np.linalg.norm(d)
+    a, b = -d[1], d[0]
+    lp = np.array([a, b, -(a * q[:, 0].mean() + b * q[:, 1].mean())])
+    ids = np.arange(len(q), dtype=np.int64)
+    return MonoObservation("ok", "", q.copy(), ids, np.asarray(mk.sigma_sd_px, dtype=np.float64).copy(), lp, d,
+                           float("nan"), trk._epoch, ct.chan.index, np.asarray(ct.lengths, dtype=np.float64).copy(),
+                           float(ct.width_px), centreline_px=ct.curve.points_px.copy())
+
+
+def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquired: bool) -> "object":
+    """After the straight model's frame: hand the thread to a :class:`CurveTracker` when the straight model does
+    not fit (``slack``) or, at an acquisition, when the ridge continues curved beyond the straight fit. Returns
+    the observation to report (``obs`` itself for a straight thread)."""
+    t = getattr(trk, "_track", None)
+    if t is None or not trk.config.curve:
+        return obs
+    if obs.status != "slack":
+        if not (acquired and obs.status == "ok"):
+            return obs
+        fit = t.fit
+        if not continues_curved(img, t.line_chan, fit.line, fit.s_lo, fit.s_hi, width_px=fit.width_px,
+                                height=fit.height):
+            return obs
+    cfg = trk.config
+    fit = t.fit
+    seed = ImageCurve(fit.line.points(np.linspace(fit.s_lo, fit.s_hi, 24)))
+    got = CurveTracker.acquire(img, t.line_chan, t.chan, seed, width_px=fit.width_px, half_width=t.half_width,
+                               length_px=cfg.marker_length_px, blur_px=cfg.template_blur_px, ncc_min=cfg.ncc_min,
+                               search_px=cfg.search_px, max_spacing_change=cfg.max_spacing_change,
+                               direction=trk._direction)
+    if isinstance(got, str):
+        if obs.status == "slack":
+            return type(obs)("slack", f"{obs.reason}; as a curve: {got}", epoch=trk._epoch)
+        return obs
+    ct, mk = got
+    n = len(ct.q_m)
+    if cfg.marker_indices is not None and cfg.marker_indices[1] >= n:
+        return type(obs)("lost", f"curved suture: marker_indices {cfg.marker_indices} but only {n} markers found",
+                         epoch=trk._epoch)
+    if trk._n_expected != n:
+        log.info("curved suture: %d markers along the curve (the straight model saw %s): new identities", n,
+                 trk._n_expected)
+        trk._n_expected = n
+        trk._epoch += 1
+    trk._curve = ct
+    trk._track = None
+    log.debug("curved suture acquired: %d markers, curve %.0f px, turning %.0f deg", n, ct.curve.length_px,
+              ct.curve.max_turn_deg())
+    return _observation(trk, ct, mk)
+
+
+def track_curve(trk: "object", img: NDArray[np.uint8]) -> "object":
+    """A frame of a curved track. After a loss the thread is searched again around its last curve (same marker
+    count: the same identities) for ``_REACQUIRE_FRAMES`` frames, then the tracker acquires afresh."""
+    from .tracker import MonoObservation
+    ct: CurveTracker = trk._curve
+    if ct.lost:
+        cfg = trk.config
+        got = CurveTracker.acquire(img, ct.line_chan, ct.chan, ct.curve, width_px=ct.width_px,
+                                   half_width=ct.half_width, length_px=ct.length_px, blur_px=ct.blur_px,
+                                   ncc_min=ct.ncc_min, search_px=ct.search_px, max_spacing_change=ct.max_spacing_change,
+                                   direction=ct.curve.points_px[-1] - ct.curve.points_px[0],
+                                   seed_search_px=2.0 * cfg.search_px)
+        if not isinstance(got, str) and len(got[0].q_m) == trk._n_expected:
+            trk._curve = got[0]
+            return _observation(trk, got[0], got[1])
+        why = got if isinstance(got, str) else f"found {len(got[0].q_m)} markers, expected {trk._n_expected}"
+        ct.lost += 1
+        if ct.lost > _REACQUIRE_FRAMES:
+            trk._curve = None
+        return MonoObservation("lost", f"re-acquiring the curved suture ({ct.lost}/{_REACQUIRE_FRAMES}): {why}",
+                               epoch=trk._epoch)
+    mk = ct.track(img)
+    if isinstance(mk, str):
+        ct.lost = 1
+        return MonoObservation("lost", f"tracking (curved suture): {mk}", epoch=trk._epoch)
+    return _observation(trk, ct, mk)

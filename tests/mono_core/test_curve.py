@@ -1,0 +1,100 @@
+"""mono_core.curve: the centreline of a curved thread, its markers along the curve, the tracker's hand-over."""
+
+import numpy as np
+import pytest
+
+from mono_core.curve import ImageCurve
+from mono_core.tracker import SutureTracker, TrackerConfig
+from service.synthetic import preset, render_view
+from service.synthetic.curved import SHAPES
+
+
+def _along_across(curve, q_meas, q_true):
+    s = curve.project(q_true)
+    t = curve.tangent(s)
+    e = q_meas - q_true
+    return (e * t).sum(1), e[:, 0] * -t[:, 1] + e[:, 1] * t[:, 0]
+
+
+def test_image_curve_geometry():
+    """Arc length, tangents and the projection of points on a circle of radius 200 px."""
+    phi = np.linspace(0, 1.0, 60)
+    c = ImageCurve(np.stack([300 + 200 * np.sin(phi), 300 + 200 * (1 - np.cos(phi))], axis=1))
+    assert c.length_px == pytest.approx(200.0, rel=1e-4)
+    s = np.array([20.0, 100.0, 180.0])
+    # the parameter is the knots' chord length: the arc length to 1e-5 of it at this knot spacing
+    np.testing.assert_allclose(c.at(s), np.stack([300 + 200 * np.sin(s / 200), 300 + 200 * (1 - np.cos(s / 200))], 1),
+                               atol=5e-3)
+    np.testing.assert_allclose(c.tangent(s), np.stack([np.cos(s / 200), np.sin(s / 200)], 1), atol=1e-4)
+    np.testing.assert_allclose(c.project(c.at(s) + 3.0 * c.normal(s)), s, atol=1e-3)
+    assert c.max_turn_deg() == pytest.approx(np.degrees(1.0), rel=0.02)
+
+
+@pytest.fixture(scope="module")
+def tracked():
+    """Every other frame of the first 60 of each curved shape (left view), tracked."""
+    out = {}
+    for shape in SHAPES:
+        sc = preset("curved", shape=shape, n_frames=60)
+        trk = SutureTracker()
+        out[shape] = (sc, [(i, trk.update(render_view(sc, i, "left"))) for i in range(0, 60, 2)])
+    return out
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_curved_thread_is_tracked(tracked, shape):
+    """A curved thread is followed, not slack: every frame ok with all 5 markers, the centreline within 0.05 px of
+    the projected thread (median; 1 px at worst), the markers within 0.3 px along and 0.2 px RMS across (the perspective bias of band centres, 0.04-0.12 px, is
+    the stereo stage's to correct) and with a sigma of a few hundredths of a px."""
+    sc, rows = tracked[shape]
+    acr = []
+    for i, obs in rows:
+        assert obs.status == "ok", (i, obs.reason)
+        assert len(obs.markers_px) == 5 and obs.centreline_px.shape[1] == 2 and len(obs.centreline_px) > 50
+        assert obs.epoch == rows[0][1].epoch  # identities kept
+        q = sc.rig.project(sc.markers_mm(i))[0]
+        dense = sc.rig.project(sc.material_points_mm(i, np.linspace(0.0, 40.0, 2000)))[0]
+        curve = ImageCurve(obs.centreline_px)
+        inside = (curve.project(dense) > 0) & (curve.project(dense) < curve.length_px)
+        d = np.linalg.norm(curve.at(curve.project(dense[inside])) - dense[inside], axis=1)
+        # locally worse where a vessel crosses the thread
+        assert np.median(d) < 0.05 and np.percentile(d, 90) < 0.25 and d.max() < 1.0
+        along, across = _along_across(curve, obs.markers_px, q)
+        assert (np.abs(along) < 0.3 + 4 * obs.sigma_px).all()  # a marker the fit finds worse says so
+        acr.append(across)
+        assert (obs.sigma_px > 0.002).all() and (obs.sigma_px < 0.5).all()
+        d_chord = obs.markers_px[-1] - obs.markers_px[0]
+        assert obs.direction_px @ d_chord > 0
+    # across the thread: 0.2 px RMS per marker; the edge's last marker, where a vessel crosses the thread near the
+    # bend, up to 0.6 px (a known shortfall: the curve follows the vessel's edge there)
+    rms = np.sqrt(np.mean(np.square(acr), axis=0))
+    limit = np.array([0.2, 0.2, 0.2, 0.2, 0.6 if shape == "edge" else 0.2])
+    assert (rms < limit).all(), rms
+
+
+def test_straight_thread_stays_straight():
+    """The oblique (straight) preset never enters the curve model: no centreline, the same observations as with
+    the curve model disabled."""
+    sc = preset("oblique", n_frames=8)
+    a, b = SutureTracker(), SutureTracker(TrackerConfig(curve=False))
+    for i in range(8):
+        img = render_view(sc, i, "left")
+        oa, ob = a.update(img), b.update(img)
+        assert oa.status == ob.status == "ok"
+        assert len(oa.centreline_px) == 0
+        np.testing.assert_array_equal(oa.markers_px, ob.markers_px)
+        np.testing.assert_array_equal(oa.sigma_px, ob.sigma_px)
+
+
+def test_lost_curve_is_reacquired_with_the_same_identities():
+    """A frame without the thread (a blank image) loses the curved track; the next frames find it again around
+    its last curve, with the same identities (epoch unchanged)."""
+    sc = preset("curved", shape="bow", n_frames=10)
+    trk = SutureTracker()
+    obs = [trk.update(render_view(sc, i, "left")) for i in range(3)]
+    assert obs[-1].status == "ok"
+    blank = np.full_like(render_view(sc, 3, "left"), 128)
+    lost = trk.update(blank)
+    assert lost.status == "lost" and "curved" in lost.reason
+    back = trk.update(render_view(sc, 4, "left"))
+    assert back.status == "ok" and back.epoch == obs[-1].epoch and len(back.markers_px) == 5
