@@ -39,29 +39,31 @@ def _rig(sc) -> Rig:
     return Rig.load(d)
 
 
-def run(sc, rig: Rig, *, curve: bool = True) -> tuple[list, float, float]:
-    """Render, track, estimate every frame: [(measurement, frame)], median tracker time per pair, stereo time."""
-    cfg = TrackerConfig(curve=curve)
-    tl, tr = SutureTracker(cfg), SutureTracker(cfg)
-    est = StereoStrainEstimator(rig, tare_frames=10)
-    rows, t_trk, t_st = [], [], []
+def run(sc, rig: Rig, curves: tuple[bool, ...] = (True, False)) -> list[tuple[list, float, float]]:
+    """Render every frame once; for each ``TrackerConfig(curve=...)`` in ``curves``: track both views, estimate.
+    Returns per config ([(measurement, frame)], median tracker time per pair, median stereo time)."""
+    runs = []
+    for curve in curves:
+        cfg = TrackerConfig(curve=curve)
+        runs.append((SutureTracker(cfg), SutureTracker(cfg), StereoStrainEstimator(rig, tare_frames=10), [], [], []))
     for i in range(sc.n_frames):
         fr = render_frame(sc, i)
-        t0 = time.perf_counter()
-        ol, orr = tl.update(fr.left), tr.update(fr.right)
-        t1 = time.perf_counter()
-        m = est.update(ol, orr, sc.t_s(i))
-        t2 = time.perf_counter()
-        t_trk.append(t1 - t0)
-        t_st.append(t2 - t1)
-        rows.append((m, i))
-    return rows, float(np.median(t_trk[1:])), float(np.median(t_st[12:]))
+        for tl, tr, est, rows, t_trk, t_st in runs:
+            t0 = time.perf_counter()
+            ol, orr = tl.update(fr.left), tr.update(fr.right)
+            t1 = time.perf_counter()
+            m = est.update(ol, orr, sc.t_s(i))
+            t2 = time.perf_counter()
+            t_trk.append(t1 - t0)
+            t_st.append(t2 - t1)
+            rows.append((m, i))
+    return [(rows, float(np.median(t_trk[1:])), float(np.median(t_st[12:]))) for *_, rows, t_trk, t_st in runs]
 
 
 def curved_report(shape: str, n_frames: int | None) -> dict:
     sc = preset("curved", shape=shape, n_frames=n_frames)
     rig = _rig(sc)
-    rows, t_trk, t_st = run(sc, rig)
+    (rows, t_trk, t_st), (rows0, _, _) = run(sc, rig)
     statuses: dict[str, int] = {}
     err, seg_err, z, chord_err = [], [], [], []
     after_tare = 0
@@ -82,7 +84,6 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
         z.append((m.strain - ct.strain) / m.strain_sigma)
         seg_err.extend(np.asarray(m.segment_strains, dtype=float) - ct.segment_strains)
         chord_err.append(m.chord_mm / np.mean(tare_chords) - 1.0 - ct.strain)
-    rows0, _, _ = run(sc, rig, curve=False)
     st0: dict[str, int] = {}
     for m, _ in rows0:
         st0[m.status] = st0.get(m.status, 0) + 1
@@ -125,8 +126,7 @@ def straight_report(name: str, n_frames: int | None) -> None:
     rig = _rig(sc)
     dec = decode_time(sc)
     print(f"\n== B. '{name}' ({sc.n_frames} frames): curve model allowed vs straight only ==")
-    for label, curve in (("curve allowed (default)", True), ("straight only", False)):
-        rows, t_trk, t_st = run(sc, rig, curve=curve)
+    for label, (rows, t_trk, t_st) in zip(("curve allowed (default)", "straight only"), run(sc, rig)):
         err = [m.strain - sc.strain[i] for m, i in rows if m.status == "ok"]
         n_ok = len(err)
         rmse = float(np.sqrt(np.mean(np.square(err)))) if err else float("nan")
@@ -143,7 +143,7 @@ def main() -> None:
     ap.add_argument("--no-straight", action="store_true", help="skip part B")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    for shape in args.shapes.split(","):
+    for shape in [s for s in args.shapes.split(",") if s]:
         curved_report(shape, args.frames)
     if not args.no_straight:
         for name in ("oblique", "rigid"):

@@ -52,7 +52,7 @@ LIBRARY = "suture-strain"
 _NUM = {"type": ["number", "null"]}
 _POINTS = {"type": ["array", "null"], "items": {"type": "array", "items": {"type": "number"}}}
 
-#: JSON schema of the strain channel (the record ``suture_strain/v1`` plus the Zenoh fields).
+#: JSON schema of the strain channel (the record ``suture_strain/v2`` plus the Zenoh fields).
 STRAIN_JSON_SCHEMA: dict[str, Any] = {
     "title": STRAIN_SCHEMA,
     "description": "One frame's suture strain measurement; strain values are fractions (0.002 = 0.2 %), "
@@ -78,6 +78,9 @@ STRAIN_JSON_SCHEMA: dict[str, Any] = {
         "visible_strain_left": _NUM,
         "visible_strain_right": _NUM,
         "residual_px": _NUM,
+        "chord_mm": _NUM,
+        "curvature_max_per_mm": _NUM,
+        "centreline_mm": _POINTS,
         "seq": {"type": "integer", "minimum": 0},
         "t_capture_ns": {"type": "integer"},
         "t_publish_ns": {"type": "integer"},

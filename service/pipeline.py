@@ -421,7 +421,9 @@ class Pipeline:
             length_mm=_f(m.length_mm), reference_length_mm=_f(m.reference_length_mm), angle_deg=_f(m.angle_deg),
             markers_mm=m.markers_mm, markers_px_left=m.markers_px_left, markers_px_right=m.markers_px_right,
             visible_strain_left=_f(m.visible_strain_left), visible_strain_right=_f(m.visible_strain_right),
-            residual_px=_f(m.residual_px), **base)
+            residual_px=_f(m.residual_px), chord_mm=_f(getattr(m, "chord_mm", None)),
+            curvature_max_per_mm=_f(getattr(m, "curvature_max_per_mm", None)),
+            centreline_mm=getattr(m, "centreline_mm", None), **base)
 
     def _mono_record(self, obs: Any, base: dict) -> StrainRecord:
         markers = None

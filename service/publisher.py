@@ -50,10 +50,10 @@ import zenoh
 import zenoh.ext as zext
 
 from mono_core.errors import InputError
+from service.schema import SCHEMA as STRAIN_SCHEMA  # the record's version
 
 log = logging.getLogger(__name__)
 
-STRAIN_SCHEMA = "suture_strain/v1"
 STATUS_SCHEMA = "suture_strain/status/v1"
 TARE_SCHEMA = "suture_strain/tare/v1"
 #: Samples kept for late joiners and recovery when the caller gives no history (10 s at 30 frames/s).

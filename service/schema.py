@@ -1,4 +1,4 @@
-"""The versioned per-frame record ``suture_strain/v1``.
+"""The versioned per-frame record ``suture_strain/v2`` (reads ``suture_strain/v1`` too).
 
 One record per processed frame: a JSONL line of ``suture-strain measure`` and the payload of the Zenoh
 ``.../strain`` topic. Fields are listed in ``docs/architecture.md``; frames, units and the status
@@ -7,7 +7,8 @@ vocabulary in ``docs/conventions.md``. Strain values are dimensionless fractions
 Validation rules (enforced by :class:`StrainRecord` on construction, hence also by
 :meth:`StrainRecord.from_dict`):
 
-- ``schema`` is exactly ``"suture_strain/v1"``;
+- ``schema`` is ``"suture_strain/v2"`` (written) or ``"suture_strain/v1"`` (read: a v1 record has none of the
+  fields new in v2);
 - ``frame`` is an ``int >= 0`` (0-based index in the source), ``t_s`` a finite number;
 - ``status`` is one of :data:`STATUSES`, ``reason`` a string;
 - ``strain``, ``strain_sigma`` and ``segment_strains`` are ``null`` unless ``status == "ok"``, and
@@ -19,7 +20,16 @@ Validation rules (enforced by :class:`StrainRecord` on construction, hence also 
 - ``received`` (added by a subscriber, e.g. ``suture-strain listen --format json``: where and when the
   sample was received) is an object with ``key`` (the Zenoh key, a non-empty string), ``t_receive_ns``
   (wall clock, an int >= 0) and optionally ``rig_id`` (a string or null), nothing else;
+- ``chord_mm`` > 0, ``curvature_max_per_mm`` >= 0, ``centreline_mm`` a list of ``[x, y, z]`` (mm) (v2);
 - unknown fields are rejected (a new field means a new schema version).
+
+Versions. ``suture_strain/v2`` (issue 11, curved sutures) adds ``chord_mm`` (the 3D distance between the
+outermost markers), ``curvature_max_per_mm`` (the largest curvature of the thread over the span, 1/mm; null on
+the straight line model) and ``centreline_mm`` (a few samples of the 3D curve, left camera frame; null unless
+curved), and ``length_mm`` becomes the ARC length between the outermost markers along the thread (the chord in
+v1; the same number for a straight thread, the line model). A v1 reader (which accepts exactly
+``suture_strain/v1``) is told clearly: ``record field 'schema': expected 'suture_strain/v1', got
+'suture_strain/v2'``; this module reads both (:data:`READABLE`).
 
 Every violation raises :class:`mono_core.errors.InputError` naming the field and the bad value.
 """
@@ -37,12 +47,16 @@ import numpy as np
 
 from mono_core.errors import InputError
 
-SCHEMA = "suture_strain/v1"
+SCHEMA = "suture_strain/v2"
+#: Schemas :meth:`StrainRecord.from_dict` accepts (the fields new in v2 must be absent or null in a v1 record).
+READABLE = ("suture_strain/v1", "suture_strain/v2")
+#: Fields added by ``suture_strain/v2``.
+V2_FIELDS = ("chord_mm", "curvature_max_per_mm", "centreline_mm")
 
 #: Per-frame status vocabulary (docs/conventions.md).
 STATUSES = frozenset({"ok", "tare", "lost", "slack", "one_view", "mismatch", "error"})
 
-__all__ = ["SCHEMA", "STATUSES", "StrainRecord"]
+__all__ = ["SCHEMA", "READABLE", "STATUSES", "StrainRecord", "V2_FIELDS"]
 
 _FLOAT_FIELDS = (
     "strain",
@@ -54,10 +68,12 @@ _FLOAT_FIELDS = (
     "visible_strain_left",
     "visible_strain_right",
     "residual_px",
+    "chord_mm",
+    "curvature_max_per_mm",
 )
-_POSITIVE = frozenset({"length_mm", "reference_length_mm"})
-_NON_NEGATIVE = frozenset({"strain_sigma", "residual_px"})
-_POINT_FIELDS = {"markers_mm": 3, "markers_px": 2, "markers_px_left": 2, "markers_px_right": 2}
+_POSITIVE = frozenset({"length_mm", "reference_length_mm", "chord_mm"})
+_NON_NEGATIVE = frozenset({"strain_sigma", "residual_px", "curvature_max_per_mm"})
+_POINT_FIELDS = {"markers_mm": 3, "markers_px": 2, "markers_px_left": 2, "markers_px_right": 2, "centreline_mm": 3}
 _OK_ONLY = ("strain", "strain_sigma", "segment_strains")
 _ZENOH_INT_FIELDS = ("seq", "t_capture_ns", "t_publish_ns")
 _RECEIVED_KEYS = frozenset({"key", "rig_id", "t_receive_ns"})
@@ -118,7 +134,7 @@ def _points(name: str, value: Any, dim: int) -> tuple[tuple[float, ...], ...]:
 
 @dataclass(frozen=True)
 class StrainRecord:
-    """One frame's measurement, schema ``suture_strain/v1``.
+    """One frame's measurement, schema ``suture_strain/v2`` (module docstring: versions).
 
     Construct with keyword arguments; numpy scalars and arrays are accepted and normalised to plain
     Python floats and tuples. Optional fields default to ``None`` (``null`` in JSON).
@@ -140,7 +156,8 @@ class StrainRecord:
     segment_strains : tuple of (float or None) or None
         Strain of each segment between consecutive markers (fraction).
     length_mm, reference_length_mm : float or None
-        Current and reference length between the tracked markers (mm). Mono mode: ``length_mm`` is
+        Current and reference length between the tracked markers (mm): the ARC length along the thread (v2; a
+        straight thread's chord; v1: always the chord). Mono mode: ``length_mm`` is
         null and ``reference_length_mm`` is the given ``--reference-length-mm`` (converted to px with the
         working distance) or null (a px reference from tare frames, reported only through ``visible_strain``).
     angle_deg : float or None
@@ -153,6 +170,12 @@ class StrainRecord:
         The in-image strain a single camera sees (the seed paper's measurement; fraction).
     residual_px : float or None
         RMS reprojection residual of the triangulated markers (px).
+    chord_mm : float or None
+        3D distance between the outermost markers (mm); v2.
+    curvature_max_per_mm : float or None
+        Largest curvature of the thread over the span (1/mm); null on the straight line model; v2.
+    centreline_mm : tuple of (x, y, z) or None
+        Samples of the curved thread's 3D centreline (left camera frame, mm); null unless curved; v2.
     seq, t_capture_ns, t_publish_ns : int or None
         Added by the Zenoh publisher only (sequence number, capture and publish wall-clock times in ns).
     received : dict or None
@@ -177,6 +200,9 @@ class StrainRecord:
     visible_strain_left: float | None = None
     visible_strain_right: float | None = None
     residual_px: float | None = None
+    chord_mm: float | None = None
+    curvature_max_per_mm: float | None = None
+    centreline_mm: tuple[tuple[float, float, float], ...] | None = None
     seq: int | None = None
     t_capture_ns: int | None = None
     t_publish_ns: int | None = None
@@ -185,8 +211,12 @@ class StrainRecord:
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen)
+        if self.schema not in READABLE:
+            raise InputError(f"record field 'schema': expected {SCHEMA!r} (or {READABLE[0]!r}), got {self.schema!r}")
         if self.schema != SCHEMA:
-            raise InputError(f"record field 'schema': expected {SCHEMA!r}, got {self.schema!r}")
+            for name in V2_FIELDS:
+                if getattr(self, name) is not None:
+                    raise InputError(f"record field {name!r}: not in schema {self.schema} (new in {SCHEMA})")
         if not _is_int(self.frame) or self.frame < 0:
             raise InputError(f"record field 'frame': expected an int >= 0, got {self.frame!r}")
         set_("frame", int(self.frame))
@@ -247,6 +277,8 @@ class StrainRecord:
             value = getattr(self, f.name)
             if (f.name in _ZENOH_INT_FIELDS or f.name == "received") and value is None:
                 continue
+            if f.name in V2_FIELDS and self.schema != SCHEMA:  # a v1 record stays v1
+                continue
             if f.name == "received":
                 value = dict(value)
             if f.name in _POINT_FIELDS and value is not None:
@@ -271,7 +303,7 @@ class StrainRecord:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise InputError(f"record field {unknown[0]!r}: unknown in schema {SCHEMA}")
+            raise InputError(f"record field {unknown[0]!r}: unknown in schema {data.get('schema', SCHEMA)}")
         for required in ("schema", "frame", "t_s", "status"):
             if required not in data:
                 raise InputError(f"record field {required!r}: missing")

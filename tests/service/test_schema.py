@@ -1,4 +1,4 @@
-"""Round trips and invalid samples for the suture_strain/v1 record."""
+"""Round trips and invalid samples for the suture_strain/v2 record (and v1 records read)."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mono_core.errors import InputError, SutureStrainError
-from service.schema import SCHEMA, STATUSES, StrainRecord
+from service.schema import READABLE, SCHEMA, STATUSES, V2_FIELDS, StrainRecord
 
 
 def _stereo_ok(rng):
@@ -55,7 +55,7 @@ def _valid():
 
 
 @pytest.mark.parametrize(("field", "value", "match"), [
-    ("schema", "suture_strain/v2", "'schema'"),
+    ("schema", "suture_strain/v0", "'schema'"),
     ("frame", -1, "'frame'"),
     ("frame", 1.5, "'frame'"),
     ("frame", True, "'frame'"),
@@ -76,6 +76,11 @@ def _valid():
     ("markers_px_left", [[1.0, float("nan")]], r"'markers_px_left\[0\]'"),
     ("segment_strains", 0.1, "'segment_strains'"),
     ("seq", -2, "'seq'"),
+    ("chord_mm", 0.0, "'chord_mm'"),
+    ("chord_mm", float("nan"), "'chord_mm'"),
+    ("curvature_max_per_mm", -0.01, "'curvature_max_per_mm'"),
+    ("centreline_mm", [[1.0, 2.0]], r"'centreline_mm'\[0\]"),
+    ("schema", "suture_strain/v3", "'schema'.*v2"),
 ])
 def test_invalid_field_is_named(field, value, match):
     d = _valid()
@@ -123,3 +128,36 @@ def test_record_is_frozen_and_replace_revalidates():
     with pytest.raises(InputError, match="'strain'"):
         rec.replace(status="ok")
     assert rec.replace(status="ok", strain=0.001, reason="").strain == pytest.approx(0.001)
+
+
+def test_v2_curved_fields_round_trip():
+    """A curved suture's record: the arc length, the chord, the curvature and a few 3D centreline samples."""
+    rng = np.random.default_rng(3)
+    rec = _stereo_ok(rng).replace(length_mm=40.27, chord_mm=40.21, curvature_max_per_mm=0.0047,
+                                  centreline_mm=rng.normal(size=(9, 3)) + [0.0, 0.0, 60.0])
+    assert SCHEMA == "suture_strain/v2" and rec.schema == SCHEMA
+    d = rec.to_dict()
+    assert d["chord_mm"] == 40.21 and len(d["centreline_mm"]) == 9 and len(d["centreline_mm"][0]) == 3
+    assert StrainRecord.from_json(rec.to_json()) == rec
+    straight = _stereo_ok(rng).to_dict()
+    assert straight["chord_mm"] is None and straight["curvature_max_per_mm"] is None  # written as null
+
+
+def test_v1_records_are_read_and_stay_v1():
+    """A v1 record (written before the curved-suture fields) is read as it is and written back as v1; a v1 record
+    holding a v2 field is refused, naming it."""
+    v1 = {"schema": READABLE[0], "frame": 3, "t_s": 0.1, "status": "ok", "reason": "", "strain": 0.002,
+          "strain_sigma": 0.0001, "length_mm": 40.1}
+    rec = StrainRecord.from_dict(v1)
+    assert rec.schema == "suture_strain/v1" and rec.chord_mm is None
+    out = rec.to_dict()
+    assert out["schema"] == "suture_strain/v1" and not set(V2_FIELDS) & set(out)
+    for name, value in (("chord_mm", 40.0), ("curvature_max_per_mm", 0.01), ("centreline_mm", [[0, 0, 60]])):
+        with pytest.raises(InputError, match=f"'{name}'.*not in schema suture_strain/v1"):
+            StrainRecord.from_dict({**v1, name: value})
+
+
+def test_a_v1_reader_is_told_clearly():
+    """What a reader that accepts exactly v1 (the previous version of this module) says about a v2 record."""
+    d = _stereo_ok(np.random.default_rng(4)).to_dict()
+    assert d["schema"] != READABLE[0]  # the check such a reader makes first: "expected 'suture_strain/v1'"

@@ -27,7 +27,7 @@ import zenoh
 
 from service.client import StrainClient
 from service.publisher import key_prefix_for
-from service.schema import STATUSES, StrainRecord
+from service.schema import SCHEMA, STATUSES, StrainRecord
 from service.serve import run_service
 from service.synthetic import SyntheticRig, preset, write_scenario
 from service.zenoh_config import DEFAULT_LISTEN, _get, build_config
@@ -477,7 +477,7 @@ def test_soak_three_serve_two_listen_router_restarted_twice_every_seq_accounted_
         assert [x["seq"] for x in read_jsonl(recs[r])] == list(range(n)), r
     for name in listeners:
         out = read_jsonl(tmp_path / f"{name}.out")
-        records = [StrainRecord.from_dict(x) for x in out if x.get("schema") == "suture_strain/v1"]
+        records = [StrainRecord.from_dict(x) for x in out if x.get("schema") == SCHEMA]
         missed = [x for x in out if x.get("event") == "samples_missed"]
         for r in SOAK_RIGS:
             seqs = [rec.seq for rec in records if rec.received["rig_id"] == r]

@@ -21,7 +21,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from service.mcap_out import STRAIN_JSON_SCHEMA
-from service.schema import StrainRecord
+from service.schema import SCHEMA, StrainRecord
 
 
 def read_mcap(path: Path) -> tuple[dict, dict[str, list]]:
@@ -60,8 +60,8 @@ def test_measure_mcap_holds_every_record_in_order_with_its_status_events(scene, 
     assert times == sorted(times)
     assert abs((times[-1] - times[0]) / 1e9 - (records[-1]["t_s"] - records[0]["t_s"])) < 1e-6  # the recording's clock
     sch = schemas["/suture_strain/measure/strain"]
-    assert sch.name == "suture_strain/v1" and sch.encoding == "jsonschema"
-    assert json.loads(sch.data)["title"] == "suture_strain/v1"
+    assert sch.name == SCHEMA and sch.encoding == "jsonschema"
+    assert json.loads(sch.data)["title"] == SCHEMA
     events = [m["event"] for _, _, m in msgs["/suture_strain/measure/status"]]
     assert events[0] == "started" and events[-1] == "source_ended"
     assert "tracking_acquired" in events and "tare_done" in events
@@ -160,7 +160,7 @@ def test_foxglove_port_serves_the_channels_live_and_a_taken_port_is_a_clear_erro
         adv = msgs[1]
         assert adv["op"] == "advertise"
         channels = {c["topic"]: c for c in adv["channels"]}
-        assert channels["/suture_strain/fx/strain"]["schemaName"] == "suture_strain/v1"
+        assert channels["/suture_strain/fx/strain"]["schemaName"] == SCHEMA
         assert channels["/suture_strain/fx/strain"]["encoding"] == "json"
         assert "/suture_strain/fx/status" in channels
         # a second service asking for the same port: exit 2 with a message, before measuring anything
