@@ -41,6 +41,11 @@ MAX_TURN_DEG = 60.0
 #: Largest curvature (1/mm) of the interpolated thread (a radius below 2 mm: a knot, a loop, a wrap).
 MAX_CURVATURE_PER_MM = 0.5
 
+#: Across-thread pixel sigma floor of a marker on a CURVED thread (px): the tracker's curve is pinned by ridge
+#: centres smoothed over ~24 px, and at the markers it is off the projected thread by 0.01-0.1 px RMS on the
+#: rendered ``curved`` preset (0.3-0.6 px where a vessel crosses it), against 0.015-0.03 px for a straight line.
+CURVE_PERP_FLOOR_PX = 0.06
+
 _XG, _WG = np.polynomial.legendre.leggauss(8)
 _SAMPLES = 8  # curve samples per segment for the curvature and the reported centreline
 
@@ -377,7 +382,8 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
                    t_s: float, note: str, corr_reason: str) -> Any:
     """The curved-suture path of :class:`stereo.estimator.StereoStrainEstimator` (its ``update`` calls it when a
     view's tracker reports a curved centreline): markers triangulated one by one (weighted Gauss-Newton with
-    each marker's own along/across-thread pixel sigma, rotated to the curve's local tangent), a 3D spline through
+    each marker's own along/across-thread pixel sigma, rotated to the curve's local tangent; across, not below
+    :data:`CURVE_PERP_FLOOR_PX`), a 3D spline through
     them (:func:`fit_curve`), the arc-length strain against the curved reference (:class:`CurveReference`, or a
     straight tare's consecutive-pair lengths, or ``reference_length_mm``), ``slack`` when the thread is not under
     tension. Returns a ``StereoMeasurement``."""
@@ -394,7 +400,7 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
         out = np.empty((len(s), 2, 2))
         for k in range(len(s)):
             out[k] = _k.marker_whitening(J[k: k + 1], np.ascontiguousarray(t[k]), s[k: k + 1], est.sigma_floor_px,
-                                         est.perp_floor_px, perp, extra)[0]
+                                         max(est.perp_floor_px, CURVE_PERP_FLOOR_PX), perp, extra)[0]
         return out
 
     Sl, Sr = whiten(Jql, tl, sig_l), whiten(Jqr, tr, sig_r)

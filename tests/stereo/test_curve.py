@@ -164,7 +164,7 @@ def _tangents(c, q):
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
-def _observe(sc, frame, rng, sigma_along=0.02, sigma_across=0.03):
+def _observe(sc, frame, rng, sigma_along=0.02, sigma_across=0.06):
     """Both views' observations of ``frame``: projected markers with noise along / across the curve."""
     m = sc.markers_mm(frame)
     u = np.linspace(*sc.spec.u_range_mm, 400)
@@ -182,14 +182,14 @@ def _observe(sc, frame, rng, sigma_along=0.02, sigma_across=0.03):
 
 @pytest.mark.parametrize("shape", SHAPES)
 def test_estimator_curved_strain(rig, shape):
-    """Through the estimator, with the tracker's noise (0.02 px along, 0.03 px across the thread): the
-    arc-length strain follows the material strain (RMSE <= 0.1 %: markers triangulated one by one, 0.06-0.08 %
-    measured), 2-sigma coverage 85-99.5 %, length_mm is the arc (within 4 sigma), chord_mm the chord; the
+    """Through the estimator, with the curve tracker's noise (0.02 px along, 0.06 px across the thread): the
+    arc-length strain follows the material strain (RMSE within the propagated sigma: markers triangulated one by
+    one, 0.06-0.12 % measured), 2-sigma coverage 85-99.5 %, length_mm is the arc (within 4 sigma), chord_mm the chord; the
     straight-chord strain on the same frames is worse (bow, S)."""
     rng = np.random.default_rng(5)
     sc = preset("curved", shape=shape)
     est = StereoStrainEstimator(rig, tare_frames=10)
-    err, z, chord_err = [], [], []
+    err, z, chord_err, sig = [], [], [], []
     c0 = None
     for f in range(0, sc.n_frames, 2):
         ol, orr = _observe(sc, f, rng)
@@ -208,11 +208,13 @@ def test_estimator_curved_strain(rig, shape):
         assert 0.5 * ct.curvature_max_per_mm - 0.002 < m.curvature_max_per_mm < 2 * ct.curvature_max_per_mm + 0.002
         err.append(m.strain - ct.strain)
         z.append((m.strain - ct.strain) / m.strain_sigma)
+        sig.append(m.strain_sigma)
         chord_err.append(m.chord_mm / c0 - 1 - ct.strain)
         assert len(m.segment_strains) == 4
     rmse = float(np.sqrt(np.mean(np.square(err))))
     within = float(np.mean(np.abs(z) < 2))
-    assert rmse <= 1e-3, rmse
+    # the error is the propagated noise (and the spline's 0.02 %): RMSE within 1.25 x the RMS sigma, <= 0.15 %
+    assert rmse <= 1.25 * float(np.sqrt(np.mean(np.square(sig)))) and rmse <= 1.5e-3, rmse
     assert 0.85 <= within <= 0.995, within
     assert abs(np.mean(err)) < 2e-4  # no bias: the chord's is systematic (+0.05 % on average, bow and S)
     if shape != "edge":
