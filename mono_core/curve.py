@@ -481,10 +481,18 @@ def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquire
     """After the straight model's frame: hand the thread to a :class:`CurveTracker` when the straight model does
     not fit (``slack``) or, at an acquisition, when the ridge continues curved beyond the straight fit. Returns
     the observation to report (``obs`` itself for a straight thread)."""
-    t = getattr(trk, "_track", None)
-    if t is None or not trk.config.curve:
+    if not trk.config.curve:
         return obs
-    if obs.status != "slack":
+    t = getattr(trk, "_track", None)
+    if t is None:
+        if not (acquired and obs.status == "lost" and "marker" in obs.reason):
+            return obs
+        # the straight acquisition found the thread but too few markers on its line: perhaps a curved thread
+        # whose straight part the line caught
+        t = _straight_seed(trk, img)
+        if t is None:
+            return obs
+    elif obs.status != "slack":
         if not (acquired and obs.status == "ok"):
             return obs
         fit = t.fit
@@ -493,6 +501,10 @@ def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquire
             return obs
     cfg = trk.config
     fit = t.fit
+    if obs.status == "lost":  # from _straight_seed: the ridge must continue curved beyond the line's part
+        if not continues_curved(img, t.line_chan, fit.line, fit.s_lo, fit.s_hi, width_px=fit.width_px,
+                                height=fit.height):
+            return obs
     seed = ImageCurve(fit.line.points(np.linspace(fit.s_lo, fit.s_hi, 24)))
     got = CurveTracker.acquire(img, t.line_chan, t.chan, seed, width_px=fit.width_px, half_width=t.half_width,
                                length_px=cfg.marker_length_px, blur_px=cfg.template_blur_px, ncc_min=cfg.ncc_min,
@@ -517,6 +529,52 @@ def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquire
     log.debug("curved suture acquired: %d markers, curve %.0f px, turning %.0f deg", n, ct.curve.length_px,
               ct.curve.max_turn_deg())
     return _observation(trk, ct, mk)
+
+
+@dataclass(frozen=True)
+class _Seed:
+    """What a curve acquisition needs from the straight model: its line fit and channels."""
+
+    fit: object
+    line_chan: ChannelChoice
+    chan: ChannelChoice
+    half_width: int
+
+
+def _straight_seed(trk: "object", img: NDArray[np.uint8]) -> _Seed | None:
+    """The straight model's best line of a frame where its acquisition found too few markers: Hough candidates,
+    the thread's channel, the refined line (>= 20 % inliers) and the marker channel; None when there is none."""
+    from .channel import choose_channel, choose_marker_channel
+    from .line import hough_candidates, image_extent, refine_line
+    cfg = trk.config
+    h, w = img.shape[:2]
+    f = cfg.acquire_downsample
+    best = None
+    for line in hough_candidates(img, downsample=f)[:6]:
+        s_lo, s_hi = image_extent(line, w, h, margin_px=2.0)
+        if not np.isfinite(s_lo) or s_hi - s_lo < 40:
+            continue
+        ch = choose_channel(img, line, np.linspace(s_lo + 4, s_hi - 4, 32), half_width_px=2.0 * f + 2)
+        if best is None or ch.contrast > best[0].contrast:
+            best = (ch, line, s_lo, s_hi)
+    if best is None or best[0].contrast < 3.0:
+        return None
+    chan, line, s_lo, s_hi = best
+    s = np.arange(s_lo + 3, s_hi - 3, 3.0)
+    fit = refine_line(img, chan.index, chan.invert, line, s, search_px=3.0 * f + 4, min_inlier_frac=0.2)
+    if isinstance(fit, str):
+        return None
+    width = fit.width_px if np.isfinite(fit.width_px) else 4.0
+    fit = refine_line(img, chan.index, chan.invert, fit.line, s, search_px=max(6.0, 1.5 * width + 4),
+                      width_px=width, min_inlier_frac=0.2)
+    if isinstance(fit, str) or not np.isfinite(fit.width_px):
+        return None
+    half_width = trk._half_width(fit.width_px, None)
+    mchan = choose_marker_channel(img, fit.line, np.arange(np.floor(fit.s_lo), np.ceil(fit.s_hi) + 1.0),
+                                  half_width=half_width)
+    if mchan is None:
+        return None
+    return _Seed(fit, chan, mchan, half_width)
 
 
 def track_curve(trk: "object", img: NDArray[np.uint8]) -> "object":

@@ -498,13 +498,10 @@ def _straight_reference(est: Any, ids) -> dict | None:
     """The straight tare's consecutive-pair lengths (a straight thread's chord is its arc), if it has them all."""
     if not getattr(est, "_tare_done", False) or est._use_given:
         return None
-    out = {}
-    for a, b in zip(ids[:-1], ids[1:]):
-        v = est._ref(est._ref3d, (int(a), int(b)))
-        if v is None:
-            return None
-        out[(int(a), int(b))] = v
-    return out
+    r = np.asarray(est._ref_of(np.asarray(ids, dtype=np.int64)), dtype=np.float64)
+    if not np.isfinite(r).all():
+        return None
+    return {(int(a), int(b)): float(d) for a, b, d in zip(ids[:-1], ids[1:], np.diff(r))}
 
 
 def _segment_reference(est: Any, ref: CurveReference, ids) -> tuple[NDArray[np.float64] | None, int]:
@@ -521,5 +518,5 @@ def _segment_reference(est: Any, ref: CurveReference, ids) -> tuple[NDArray[np.f
         return np.array([ref.seg[p] for p in pairs]), ref.n
     straight = _straight_reference(est, ids)
     if straight is not None:
-        return np.array([straight[p] for p in pairs]), est._n_ref
+        return np.array([straight[p] for p in pairs]), est._ref_frames(np.asarray(ids, dtype=np.int64))
     return None, 0

@@ -87,14 +87,14 @@ def test_straight_thread_stays_straight():
 
 
 def test_lost_curve_is_reacquired_with_the_same_identities():
-    """A frame without the thread (a blank image) loses the curved track; the next frames find it again around
-    its last curve, with the same identities (epoch unchanged)."""
+    """A frame where the thread jumped away (the image shifted by 300 px) loses the curved track; the next frame
+    finds it again around its last curve, with the same identities (epoch unchanged)."""
     sc = preset("curved", shape="bow", n_frames=10)
     trk = SutureTracker()
     obs = [trk.update(render_view(sc, i, "left")) for i in range(3)]
     assert obs[-1].status == "ok"
-    blank = np.full_like(render_view(sc, 3, "left"), 128)
-    lost = trk.update(blank)
+    jumped = np.roll(render_view(sc, 3, "left"), 300, axis=0)
+    lost = trk.update(jumped)
     assert lost.status == "lost" and "curved" in lost.reason
     back = trk.update(render_view(sc, 4, "left"))
     assert back.status == "ok" and back.epoch == obs[-1].epoch and len(back.markers_px) == 5
