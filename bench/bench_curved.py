@@ -68,6 +68,7 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
     err, seg_err, z, chord_err = [], [], [], []
     after_tare = 0
     tare_chords = []
+    methods: dict[str, int] = {}
     for m, i in rows:
         statuses[m.status] = statuses.get(m.status, 0) + 1
         ct = curve_truth(sc, i)
@@ -82,7 +83,8 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
             continue
         err.append(m.strain - ct.strain)
         z.append((m.strain - ct.strain) / m.strain_sigma)
-        seg_err.extend(np.asarray(m.segment_strains, dtype=float) - ct.segment_strains)
+        seg_err.extend(np.asarray(m.segment_strains, dtype=float) - ct.strain)  # uniform: every segment's
+        methods[m.method] = methods.get(m.method, 0) + 1
         chord_err.append(m.chord_mm / np.mean(tare_chords) - 1.0 - ct.strain)
     st0: dict[str, int] = {}
     for m, _ in rows0:
@@ -94,7 +96,7 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
                chord_max=float(np.max(np.abs(chord_err))) if chord_err else float("nan"), straight_only=st0,
                t_trk=t_trk, t_st=t_st)
     print(f"\n== A. curved '{shape}' ({sc.n_frames} frames) ==")
-    print(f"  statuses {statuses}")
+    print(f"  statuses {statuses}; ok frames by 3D model {methods}")
     print(f"  total strain RMSE {100 * out['rmse']:.4f} % (bias {100 * out['bias']:+.4f} %), per-segment RMSE "
           f"{100 * out['seg_rmse']:.4f} %, within 2 sigma {100 * out['within2']:.1f} %, coverage "
           f"{100 * out['coverage']:.1f} % of {after_tare} frames after the tare")
