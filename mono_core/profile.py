@@ -105,7 +105,8 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
     channel : int
         Channel index (0..2, BGR) for a 3-channel image; ignored for a grey image.
     x_px, y_px : array of float
-        Sample points, pixel centres at integers. Points outside ``[0, W-1] x [0, H-1]`` give NaN.
+        Sample points, pixel centres at integers. Points outside ``[0, W-1] x [0, H-1]``, and NaN points, give
+        NaN.
 
     Returns
     -------
@@ -136,8 +137,8 @@ def sample_bilinear(image: NDArray[np.uint8], channel: int, x_px: NDArray[np.flo
         bot = v10 + fx * (flat[base + (rs + nc)] - v10)
         return top + fy * (bot - top)
     inside = (x >= 0.0) & (x <= w - 1) & (y >= 0.0) & (y <= h - 1)
-    xc = np.clip(x, 0.0, w - 1.000001)
-    yc = np.clip(y, 0.0, h - 1.000001)
+    xc = np.clip(np.where(inside, x, 0.0), 0.0, w - 1.000001)  # NaN points: outside, never a wild index
+    yc = np.clip(np.where(inside, y, 0.0), 0.0, h - 1.000001)
     x0 = xc.astype(np.intp)
     y0 = yc.astype(np.intp)
     fx = xc - x0

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _kernels
+from . import curve as _curve
 from ._checks import check_image, check_positive
 from .channel import ChannelChoice, choose_channel, choose_marker_channel
 from .errors import InputError
@@ -129,6 +130,10 @@ class TrackerConfig:
         Tracking: cross-sections of the thread (over the marker span, those on markers dropped) that refit the
         centreline each frame. The across-suture precision of the line (what fixes the 3D line in stereo)
         improves as 1/sqrt of their number; the cost grows linearly.
+    curve : bool
+        Follow a thread that is not straight as a curve (:mod:`mono_core.curve`: when the straight model is
+        ``slack``, or the ridge continues curved beyond its ends at an acquisition); False: the straight model
+        only (``slack`` when it does not fit).
     """
 
     profile_half_width: int | None = None
@@ -150,8 +155,11 @@ class TrackerConfig:
     gate_length_change: float = 0.25
     gate_sigma_ratio: float = 3.0
     noise_window: int = 60
+    curve: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.curve, bool):
+            raise InputError(f"TrackerConfig.curve must be True or False, got {self.curve!r}")
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
                        integer=True, inclusive=True)
         check_positive(self.marker_length_px, name="TrackerConfig.marker_length_px", allow_none=True,
@@ -244,6 +252,9 @@ class MonoObservation:
     excess_sigma_px : float
         The excess localisation noise estimated from the data (sliding window, px), already in ``sigma_px``
         (in quadrature); NaN while not yet estimated.
+    centreline_px : (K, 2) float64
+        A curved thread (:mod:`mono_core.curve`): the knots of its image centreline, in marker order; the markers
+        lie on it and ``line_px`` / ``direction_px`` are then their chord's. Empty for a straight thread.
     """
 
     status: str
@@ -261,6 +272,7 @@ class MonoObservation:
     rejected_ids: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, dtype=np.int64))
     rejected_reasons: tuple[str, ...] = ()
     excess_sigma_px: float = float("nan")
+    centreline_px: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 2)))
 
     @property
     def ok(self) -> bool:
@@ -345,6 +357,7 @@ class SutureTracker:
         self._frame_no = 0
         self._recount_frame = -1  # the frame that last advanced the recount (one step per frame)
         self._noise = ExcessNoise(self.config.noise_window)
+        self._curve = None  # a curved thread's mono_core.curve.CurveTracker
 
     # ------------------------------------------------------------------------------------------ public
     def update(self, image: NDArray[np.uint8]) -> MonoObservation:
@@ -372,11 +385,17 @@ class SutureTracker:
             self.reset()
         self._shape = img.shape
         self._frame_no += 1
+        if self._curve is not None:  # a curved thread (mono_core.curve)
+            bad = _uniform_frame(img)
+            if bad:  # nothing to see in this frame: the curve stays
+                self._noise.break_sequence()
+                return self._lost(bad)
+            return _curve.track_curve(self, img)
         if self._track is not None:
             obs = self._track_frame(img)
             if obs.status != "lost":
                 self._last_frame = self._frame_no
-                return obs
+                return obs if obs.status != "slack" else _curve.start_curve(self, img, obs, acquired=False)
             bad = _uniform_frame(img)
             if bad:  # nothing to see in this frame: the track stays, at rest
                 self._noise.break_sequence()
@@ -392,7 +411,7 @@ class SutureTracker:
         obs = self._acquire(img)
         if obs.status != "lost":
             self._last_frame = self._frame_no
-        return obs
+        return _curve.start_curve(self, img, obs, acquired=True)
 
     # ------------------------------------------------------------------------------------------ helpers
     def _templates(self, lengths: NDArray[np.float64], size: int) -> NDArray[np.float64]:

@@ -106,6 +106,7 @@ from stereo import _kernels as _k
 from stereo import adjust as adj
 from stereo import geometry as geo
 from stereo.correspondence import match_markers
+from stereo.curve import CurveReference, curved_view, measure_curved
 from stereo.lens import Lens
 from stereo.noise import ExcessNoise
 from stereo.rig import Rig
@@ -132,7 +133,11 @@ class StereoMeasurement:
     ``line_sin_angle`` (conditioning of the line method; NaN for points), ``length_sigma_mm`` (1-sigma of
     ``length_mm``), ``band_length_mm`` (3D marker band length behind the band-centre correction; None when not
     applied), ``rejected_ids`` (markers dropped as inconsistent, named in ``reason``), ``noise_scale`` (the
-    data-driven factor on the modelled sigma), ``segment_ids`` (the marker id pairs of ``segment_strains``). ``strain`` is defined in the module docstring (least-squares scale over all markers by default).
+    data-driven factor on the modelled sigma), ``segment_ids`` (the marker id pairs of ``segment_strains``).
+    ``strain`` is defined in the module docstring (least-squares scale over all markers by default). A curved
+    suture (``method="curve"``, :mod:`stereo.curve`): ``length_mm`` is the ARC length between the outermost
+    markers, ``chord_mm`` their 3D distance (the line model: the same), ``curvature_max_per_mm`` the largest
+    curvature over the span (None on the line model), ``centreline_mm`` (K, 3) samples of the 3D curve.
     """
 
     status: str
@@ -160,6 +165,9 @@ class StereoMeasurement:
     rejected_ids: tuple[int, ...] = ()
     noise_scale: float | None = None
     segment_ids: tuple[tuple[int, int], ...] | None = None
+    chord_mm: float | None = None
+    curvature_max_per_mm: float | None = None
+    centreline_mm: NDArray[np.float64] | None = None
 
 
 _BEHIND = "markers do not triangulate in front of both cameras"
@@ -434,6 +442,7 @@ class StereoStrainEstimator:
         self._ref_r: dict[tuple[int, int], float] = {}
         self._ref_count: dict[tuple[int, int], int] = {}
         self._given_span: tuple[int, int] | None = None
+        self._curve_ref = CurveReference(self.tare_frames, self.tare_n_sigma)  # a curved suture's (stereo.curve)
 
     def _collect_tare(self, frame: _TareFrame) -> None:
         """Add a tare frame; once ``tare_frames`` are in, take the reference if they are steady and consistent,
@@ -886,6 +895,9 @@ class StereoStrainEstimator:
             return StereoMeasurement("mismatch", corr.reason + self._swap_hint(ql_all, qr_all, sig_l, sig_r), t_s)
         view_rej = self._view_rejections(raw_left, obs_right)  # named with the previous frame's pairs
         self._prior_pairs = np.stack([ids_l[corr.idx_left], ids_r[corr.idx_right]], axis=1)
+        if curved_view(obs_left) or curved_view(obs_right):  # a curved thread: arc lengths (stereo.curve)
+            return self._update_curved(obs_left, obs_right, ql_all, qr_all, xyl_all, xyr_all, Jql_all, Jqr_all,
+                                       sig_l, sig_r, ids_l, corr, t_s, note)
         fr = _FrameInput(obs_left, obs_right, ql_all, qr_all, xyl_all, xyr_all, Jql_all, Jqr_all, sig_l, sig_r, ids_l,
                          corr)
         sel = np.arange(len(corr.idx_left))
@@ -948,6 +960,22 @@ class StereoStrainEstimator:
                                                                    tare_note, *reason_extra,
                                                                    dropped[1] if dropped else "") if r), **common)
         return self._measure(fr, g, common, reason_extra, dropped=dropped)
+
+    def _update_curved(self, obs_left, obs_right, ql_all, qr_all, xyl_all, xyr_all, Jql_all, Jqr_all, sig_l, sig_r,
+                       ids_l, corr, t_s: float, note: str) -> StereoMeasurement:
+        """A curved thread's frame: :func:`stereo.curve.measure_curved` on the matched markers."""
+        il, ir = corr.idx_left, corr.idx_right
+        xyl, xyr = xyl_all[il], xyr_all[ir]
+        X0 = corr.points_mm
+        if X0 is None:
+            v0 = np.concatenate([xyl, np.ones((len(xyl), 1))], axis=1)
+            v1 = np.concatenate([xyr, np.ones((len(xyr), 1))], axis=1)
+            X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
+        if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
+            return StereoMeasurement("mismatch", _BEHIND, t_s)
+        return measure_curved(self, xyl=xyl, xyr=xyr, Jql=Jql_all[il], Jqr=Jqr_all[ir], ql=ql_all[il], qr=qr_all[ir],
+                              sig_l=sig_l[il], sig_r=sig_r[ir], ids=ids_l[il], pairs=self._prior_pairs, X0=X0,
+                              obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason)
 
     def _geometry(self, fr: _FrameInput, sel) -> _Geometry | str:
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line
@@ -1115,7 +1143,8 @@ class StereoStrainEstimator:
         seg, poly = _k.segment_lengths(X)
         sol = g.span_sol
         angle = math.degrees(math.asin(min(1.0, abs(float(sol.direction[2])))))
-        return dict(t_s=t_s, length_mm=sol.length_mm, angle_deg=angle, markers_mm=X, markers_px_left=g.span_ql,
+        return dict(t_s=t_s, length_mm=sol.length_mm, chord_mm=sol.length_mm, angle_deg=angle, markers_mm=X,
+                    markers_px_left=g.span_ql,
                     markers_px_right=g.span_qr, residual_px=g.residual, method=sol.method, marker_ids=g.span_ids,
                     polyline_length_mm=poly, segment_lengths_mm=seg, line_sin_angle=sol.sin_angle,
                     length_sigma_mm=sol.length_sigma_mm, band_length_mm=g.band_mm)

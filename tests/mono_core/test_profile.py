@@ -97,3 +97,10 @@ def test_compiled_strip_equals_bilinear_everywhere(kind):
     got = sample_strip(img, ch, edge, sv, np.zeros(1))
     ref = sample_bilinear(img, ch, np.full(sv.size, w - 1.0), sv)[None, :]
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-3)
+
+
+def test_sample_bilinear_nan_points_give_nan():
+    """A NaN point (a degenerate line under glare) is outside the image: NaN, not an IndexError from a wild index."""
+    img = np.arange(40 * 30 * 3, dtype=np.uint8).reshape(40, 30, 3)
+    v = sample_bilinear(img, 2, np.array([np.nan, 3.0, 5.5]), np.array([4.0, np.nan, 6.0]))
+    assert np.isnan(v[:2]).all() and np.isfinite(v[2])
