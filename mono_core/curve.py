@@ -288,6 +288,10 @@ def measure_markers(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageC
     L = curve.length_px
     # beyond the thread's ends too (the curve's end tangents): a marker near an end keeps its template's window
     ext = float(np.ceil(2.5 * (length_px if length_px is not None else 20.0) + window_px + 8.0))
+    span_max = 4.0 * math.hypot(*image.shape[:2])  # a curve (or a band) longer than that is not a thread here
+    if not (math.isfinite(L) and 0.0 < L <= span_max and math.isfinite(ext) and ext <= span_max):
+        return f"degenerate curve: arc length {L:.4g} px, marker band {length_px} px (image diagonal x 4 = " \
+               f"{span_max:.0f} px)"
     s = np.arange(-ext, L + ext + 0.5, 1.0)
     prof = curve_profile(image, chan.index, chan.invert, curve, s, half_width=half_width)
     good = np.isfinite(prof)

@@ -197,7 +197,8 @@ def _holds(true_strain: NDArray[np.float64], min_len: int = 10) -> list[NDArray[
 
 
 def run_condition(name: str, *, seed: int = 0, n_frames: int | None = None, scale: float = 1.0,
-                  look: Look | None = None, tare_frames: int = 10) -> ConditionResult:
+                  look: Look | None = None, tare_frames: int = 10,
+                  max_strain_sigma: float | None = None) -> ConditionResult:
     """Render condition ``name``, measure it with the production pipeline, score it.
 
     Parameters
@@ -216,6 +217,9 @@ def run_condition(name: str, *, seed: int = 0, n_frames: int | None = None, scal
         A look for the condition or preset (default: the default look; ``random``: ``Look.random(seed)``).
     tare_frames : int
         As ``measure --tare-frames``.
+    max_strain_sigma : float, optional
+        As ``measure --max-strain-sigma`` (a fraction; default: the production bound,
+        :data:`stereo.estimator.MAX_SIGMA_STRAIN`).
     """
     from service.pipeline import Pipeline
     from stereo.rig import Rig
@@ -226,7 +230,7 @@ def run_condition(name: str, *, seed: int = 0, n_frames: int | None = None, scal
     with tempfile.TemporaryDirectory(prefix="suture-cond-") as tmp:
         sc.rig.write_cameramodels(Path(tmp) / "rig")
         rig = Rig.load(Path(tmp) / "rig")
-        pipe = Pipeline(rig=rig, tare_frames=tare_frames)
+        pipe = Pipeline(rig=rig, tare_frames=tare_frames, max_strain_sigma=max_strain_sigma)
         quality = getattr(sc.condition, "jpeg_quality", None)
         if quality is not None:
             from service.sources import open_source

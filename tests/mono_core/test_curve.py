@@ -98,3 +98,15 @@ def test_lost_curve_is_reacquired_with_the_same_identities():
     assert lost.status == "lost" and "curved" in lost.reason
     back = trk.update(render_view(sc, 4, "left"))
     assert back.status == "ok" and back.epoch == obs[-1].epoch and len(back.markers_px) == 5
+
+
+def test_a_degenerate_curve_is_a_reason_not_an_allocation():
+    """A curve whose arc length blew up (seen on a random look: 2.6e9 px, a 19 GiB profile) is refused with a
+    reason before anything is sampled."""
+    from types import SimpleNamespace
+
+    from mono_core.curve import measure_markers
+    img = np.zeros((64, 80), np.uint8)
+    got = measure_markers(img, None, SimpleNamespace(length_px=2.6e9), half_width=2, length_px=12.0, blur_px=1.0,
+                          ncc_min=0.6)
+    assert isinstance(got, str) and "degenerate curve" in got
