@@ -30,7 +30,9 @@ def _source_kwargs(clip: dict[str, Path]) -> dict:
 
 
 def test_the_worker_runs_in_its_own_session_and_measures_what_the_in_process_pipeline_measures(clip):
-    args = {"rig": str(clip["rig"]), "tare_frames": 3}
+    # max_strain_sigma lifted (a fraction): the small clip's frames are less precise than the 0.05 % bound, and
+    # the point here is the same numbers from the worker, so ok frames are wanted
+    args = {"rig": str(clip["rig"]), "tare_frames": 3, "max_strain_sigma": 0.01}
     src = open_source(**_source_kwargs(clip), prefetch=0)
     with src:
         pipeline = pipeline_from_args(type("A", (), args)(), src, rig=Rig.load(clip["rig"]))

@@ -48,8 +48,10 @@ def test_the_strain_schema_names_every_record_field():
 
 def test_measure_mcap_holds_every_record_in_order_with_its_status_events(scene, kit, tmp_path):
     out, mc = tmp_path / "m.jsonl", tmp_path / "m.mcap"
+    # the half-size scene's oblique frames are less precise than the 0.05 % bound of an ok frame: lifted here, so
+    # that the only loss of tracking is the blank frames this test looks for
     with kit.cli(tmp_path, "measure", "measure", *kit.source_args(scene), "--out", str(out), "--mcap", str(mc),
-                 "--max-frames", "180") as p:
+                 "--max-frames", "180", "--max-strain-sigma", "1") as p:
         assert p.wait(240) == 0, p.log()
     records = kit.read_jsonl(out)
     schemas, msgs = read_mcap(mc)
