@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from service.synthetic import chessboard_poses, frame_truth, preset, render_chessboard_pair, render_frame, write_scenario
+from service.synthetic.evaluate import holds
 from stereo.estimator import StereoStrainEstimator
 from stereo.rig import Rig
 
@@ -58,17 +59,6 @@ def _obs(q, rng, s_along, s_perp):
     return _Obs("ok", "", qn, np.arange(len(q)), np.full(len(q), s_along), np.full(3, np.nan), d)
 
 
-def _holds(true_strain: np.ndarray, min_len: int = 10) -> list[np.ndarray]:
-    """Index arrays of runs of constant true strain (>= min_len frames)."""
-    runs, start = [], 0
-    for i in range(1, len(true_strain) + 1):
-        if i == len(true_strain) or abs(true_strain[i] - true_strain[start]) > 1e-12:
-            if i - start >= min_len:
-                runs.append(np.arange(start, i))
-            start = i
-    return runs
-
-
 def _report(label: str, rows: list, *, extra: str = "") -> dict:
     """Print one line of figures for ``rows`` = [(measurement, truth), ...]; return them."""
     st = [m.status for m, _ in rows]
@@ -84,7 +74,7 @@ def _report(label: str, rows: list, *, extra: str = "") -> dict:
     for i, m, _ in ok:
         meas[i] = m.strain
     var, n = 0.0, 0
-    for h in _holds(true):
+    for h in holds(true):
         v = meas[h][np.isfinite(meas[h])]
         if v.size >= 5:
             var += float(np.sum((v - v.mean()) ** 2))

@@ -186,7 +186,9 @@ def encode_mjpg(sc: Scenario, path: str | Path, quality: int) -> Path:
     return path
 
 
-def _holds(true_strain: NDArray[np.float64], min_len: int = 10) -> list[NDArray[np.intp]]:
+def holds(true_strain: NDArray[np.float64], min_len: int = 10) -> list[NDArray[np.intp]]:
+    """Index arrays of the runs of constant true strain (>= ``min_len`` frames): the holds of the minimum
+    detectable strain (also ``bench/bench_stereo.py``'s)."""
     runs, start = [], 0
     for i in range(1, len(true_strain) + 1):
         if i == len(true_strain) or abs(true_strain[i] - true_strain[start]) > 1e-12:
@@ -292,7 +294,7 @@ def _score_arrays(name: str, *, seed: int, scale: float, look: str, condition: s
     var, dof = 0.0, 0
     for rid in np.unique(run_id):
         idx = np.flatnonzero(run_id == rid)
-        for h in _holds(truth[idx]):
+        for h in holds(truth[idx]):
             v = meas[idx[h]]
             v = v[np.isfinite(v)]
             if v.size >= 5:
