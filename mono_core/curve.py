@@ -40,6 +40,9 @@ _STEP_PX = 6.0          # knot spacing of the centreline, px
 _SMOOTH_KNOT_PX = 24.0  # knot spacing of the B-spline that smooths the ridge offsets, px
 _REACQUIRE_FRAMES = 10  # frames a lost curved track is searched for around its last curve
 _MAX_TURN_PER_STEP = math.radians(12.0)  # tracing: largest tangent change between knots (a radius of ~30 px)
+_MIN_BEYOND_KNOTS = 3   # knots of ridge beyond a straight fit's end that must leave its line (continues_curved)
+_MIN_CURVE_MARKERS = 3  # a new curved track needs as many markers as a straight acquisition (mono_core.lattice)
+_GAP_RATIO = 1.4        # a new curved track: consecutive marker gaps within this ratio (a split or missed gap: 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -246,13 +249,24 @@ def trace(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, w
 
 
 def continues_curved(image: NDArray[np.uint8], chan: ChannelChoice, line: Centreline, s_lo: float, s_hi: float,
-                     *, width_px: float, height: float, depart_px: float = 2.5, steps: int = 8) -> bool:
+                     *, width_px: float, height: float, depart_px: float = 2.5, steps: int = 8,
+                     min_knots: int = _MIN_BEYOND_KNOTS) -> bool:
     """Acquisition check of a straight fit: does the thread's ridge continue beyond either end of the fitted
-    extent ``[s_lo, s_hi]`` and leave the line by more than ``depart_px`` (a curved thread the line caught only
-    a straight part of)? A few cross-sections beyond each end, along the traced ridge."""
-    s0 = np.linspace(s_lo, s_hi, 9)
-    seed = ImageCurve(line.points(s0))
-    ext = trace(image, chan, seed, width_px=width_px, height=height, max_steps=steps, misses=1)
+    extent ``[s_lo, s_hi]`` for at least ``min_knots`` knots and leave the line there by more than ``depart_px``,
+    departing steadily (a curved thread the line caught only a straight part of)? A few cross-sections beyond each
+    end, along the traced ridge; up to 3 misses in a row (a dark marker band on the thread's continuation).
+
+    Necessary, not sufficient: a vessel that leaves the thread's end at an angle passes it too, which is why
+    :func:`start_curve` keeps the straight model unless the curve finds more markers than the line did."""
+    seed = ImageCurve(line.points(np.linspace(s_lo, s_hi, 9)))
+    # the line's ends onto the ridge first: a quadratic caught on a straight part of an S leaves its ends a few
+    # px off the thread, beyond the trace's search
+    got = refine_curve(image, chan, seed, search_px=max(4.0, 1.5 * width_px + 2.0), width_px=width_px,
+                       min_inlier_frac=0.3)
+    if isinstance(got, str):
+        return False
+    seed = got[0]
+    ext = trace(image, chan, seed, width_px=width_px, height=height, max_steps=steps, misses=3)
     if ext.length_px <= seed.length_px + 2 * _STEP_PX:
         return False
     p = ext.points_px
@@ -260,8 +274,16 @@ def continues_curved(image: NDArray[np.uint8], chan: ChannelChoice, line: Centre
     u = line.direction
     ds = (p - line.origin_px) @ u
     d = (p - line.origin_px) @ n - line.offset(ds)
-    outside = (ds < s_lo - _STEP_PX) | (ds > s_hi + _STEP_PX)
-    return bool(outside.any() and np.abs(d[outside]).max() > depart_px)
+    for sel in (ds < s_lo - _STEP_PX, ds > s_hi + _STEP_PX):
+        dd = d[sel] if sel[-1] else d[sel][::-1]  # outward from the fitted end
+        if dd.size < min_knots or abs(dd[-1]) <= depart_px:
+            continue
+        # steadily away from the line: a curve's offset grows outward; single knots off it (noise, a crossing
+        # vessel's edge at the end) do not count
+        grow = np.sign(dd[-1]) * np.diff(dd)
+        if (grow > -0.5).all():
+            return True
+    return False
 
 
 # ----------------------------------------------------------------------------------------------- markers
@@ -514,6 +536,11 @@ def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquire
                                length_px=cfg.marker_length_px, blur_px=cfg.template_blur_px, ncc_min=cfg.ncc_min,
                                search_px=cfg.search_px, max_spacing_change=cfg.max_spacing_change,
                                direction=trk._direction)
+    if not isinstance(got, str):
+        why = _new_track_reason(got[0], obs)
+        if why is not None:
+            log.debug("curve hand-over refused: %s", why)
+            got = why
     if isinstance(got, str):
         if obs.status == "slack":
             return type(obs)("slack", f"{obs.reason}; as a curve: {got}", epoch=trk._epoch)
@@ -533,6 +560,27 @@ def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquire
     log.debug("curved suture acquired: %d markers, curve %.0f px, turning %.0f deg", n, ct.curve.length_px,
               ct.curve.max_turn_deg())
     return _observation(trk, ct, mk)
+
+
+def _new_track_reason(ct: CurveTracker, obs: "object") -> str | None:
+    """Why a curve just acquired must not replace the straight model's frame ``obs`` (None: it may). It needs as
+    many markers as a straight acquisition, evenly spaced along the arc (a false dip on a vessel the curve
+    followed splits a gap), and, where the line measured the frame (``ok``), MORE markers than the line: a curve
+    that finds the same markers adds nothing and would only cost the straight model's precision and speed (a
+    vessel leaving a straight thread's end passes :func:`continues_curved`)."""
+    n = len(ct.q_m)
+    if n < _MIN_CURVE_MARKERS:
+        return f"{n} markers along the curve, need {_MIN_CURVE_MARKERS}"
+    gaps = np.diff(ct.curve.project(ct.q_m))
+    ratio = gaps[1:] / gaps[:-1]  # perspective changes consecutive gaps by 10-20 % on a thread at 55 deg
+    if not ((gaps > 0).all() and (np.abs(np.log(ratio)) <= math.log(_GAP_RATIO)).all()):
+        k = int(np.argmax(np.abs(np.log(np.maximum(ratio, 1e-9)))))
+        return (f"markers along the curve not evenly spaced (gaps {k} and {k + 1}: {gaps[k]:.0f} and "
+                f"{gaps[k + 1]:.0f} px)")
+    n_line = len(obs.markers_px) if obs.status == "ok" else 0
+    if n <= n_line:
+        return f"the curve finds {n} markers, the straight line {n_line}: the thread is straight enough"
+    return None
 
 
 @dataclass(frozen=True)
