@@ -45,6 +45,8 @@ MAX_CURVATURE_PER_MM = 0.5
 #: centres smoothed over ~24 px, and at the markers it is off the projected thread by 0.01-0.1 px RMS on the
 #: rendered ``curved`` preset (0.3-0.6 px where a vessel crosses it), against 0.015-0.03 px for a straight line.
 CURVE_PERP_FLOOR_PX = 0.06
+#: Along-thread pixel sigma floor of a marker on a curved thread (px).
+CURVE_ALONG_FLOOR_PX = 0.0
 
 _XG, _WG = np.polynomial.legendre.leggauss(8)
 _SAMPLES = 8  # curve samples per segment for the curvature and the reported centreline
@@ -378,13 +380,61 @@ class CurveReference:
         self.buf = []
 
 
+def marker_tangents(X: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit 3D tangents (M, 3) at the markers ``X`` (M >= 3, in order) of the spline through them (the
+    parametrisation of :func:`fit_curve`)."""
+    tk = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
+    d = CubicSpline(tk, X, bc_type="not-a-knot")(tk, 1)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _image_scale(J: NDArray[np.float64], X: NDArray[np.float64], D: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Image px per mm along the unit directions ``D`` (M, 3) at ``X`` (M, 3) of one camera's frame (``J``: the
+    lens Jacobians dq/dxy, (M, 2, 2))."""
+    iz = 1.0 / X[:, 2]
+    g = np.stack([iz * D[:, 0] - X[:, 0] * iz ** 2 * D[:, 2], iz * D[:, 1] - X[:, 1] * iz ** 2 * D[:, 2]], axis=1)
+    return np.linalg.norm(np.einsum("kij,kj->ki", J, g), axis=1)
+
+
+def band_corrections(est: Any, X: NDArray[np.float64], len_l: NDArray[np.float64], len_r: NDArray[np.float64],
+                     Jql: NDArray[np.float64], Jqr: NDArray[np.float64]) -> tuple | None:
+    """The band centres' perspective bias along a curved thread: as the straight path's
+    (``StereoStrainEstimator._band_corrections``, ``(q(X - h D) + q(X + h D)) / 2 - q(X)`` through each full lens
+    model) with ``D`` the curve's local tangent at each marker (a band of ~1 mm is straight on any curve the
+    stereo stage measures: radius >= 2 mm). ``h`` is half the 3D band length, the median over markers and views
+    of the tracker's band lengths (px along the image curve) over the local image scale. Returns the
+    normalised-coordinate corrections of both views (M, 2) and the band length (mm), or None without usable
+    lengths."""
+    len_l = np.asarray(len_l, dtype=np.float64)
+    len_r = np.asarray(len_r, dtype=np.float64)
+    M = len(X)
+    if len_l.shape != (M,) or len_r.shape != (M,):
+        return None
+    D = marker_tangents(X)
+    R, t = est._R, est._t
+    Xr, Dr = X @ R.T + t, D @ R.T
+    ell = np.concatenate([len_l / _image_scale(Jql, X, D), len_r / _image_scale(Jqr, Xr, Dr)])
+    ell = ell[np.isfinite(ell) & (ell > 0)]
+    if ell.size == 0:
+        return None
+    h = 0.5 * float(np.median(ell))
+    out = []
+    for lens, P, Dv, J in ((est._lens_l, X, D, Jql), (est._lens_r, Xr, Dr, Jqr)):
+        q = lens.project(np.concatenate([P - h * Dv, P + h * Dv, P]))
+        b = 0.5 * (q[:M] + q[M: 2 * M]) - q[2 * M:]
+        out.append(np.linalg.solve(J, b[..., None])[..., 0])
+    return out[0], out[1], 2.0 * h
+
+
 def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, pairs, X0, obs_left, obs_right,
-                   t_s: float, note: str, corr_reason: str) -> Any:
+                   t_s: float, note: str, corr_reason: str, len_l: NDArray[np.float64] | None = None,
+                   len_r: NDArray[np.float64] | None = None) -> Any:
     """The curved-suture path of :class:`stereo.estimator.StereoStrainEstimator` (its ``update`` calls it when a
     view's tracker reports a curved centreline): markers triangulated one by one (weighted Gauss-Newton with
     each marker's own along/across-thread pixel sigma, rotated to the curve's local tangent; across, not below
-    :data:`CURVE_PERP_FLOOR_PX`), a 3D spline through
-    them (:func:`fit_curve`), the arc-length strain against the curved reference (:class:`CurveReference`, or a
+    :data:`CURVE_PERP_FLOOR_PX`), the band centres' perspective bias removed along the curve's local tangents
+    (:func:`band_corrections`, from the tracker's band lengths ``len_l``, ``len_r`` of the matched markers), a
+    3D spline through them (:func:`fit_curve`), the arc-length strain against the curved reference (:class:`CurveReference`, or a
     straight tare's consecutive-pair lengths, or ``reference_length_mm``), ``slack`` when the thread is not under
     tension. Returns a ``StereoMeasurement``."""
     from mono_core.strain import chi2_limit
@@ -397,16 +447,25 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
     perp = -1.0 if est.perp_sigma_px is None else float(est.perp_sigma_px)
 
     def whiten(J, t, s):
-        out = np.empty((len(s), 2, 2))
-        for k in range(len(s)):
-            out[k] = _k.marker_whitening(J[k: k + 1], np.ascontiguousarray(t[k]), s[k: k + 1], est.sigma_floor_px,
-                                         max(est.perp_floor_px, CURVE_PERP_FLOOR_PX), perp, extra)[0]
-        return out
+        sa = np.hypot(np.maximum(s, max(est.sigma_floor_px, CURVE_ALONG_FLOOR_PX)), extra)
+        sp = np.hypot(perp if perp > 0 else np.maximum(s, max(est.sigma_floor_px, est.perp_floor_px,
+                                                              CURVE_PERP_FLOOR_PX)), extra)
+        return _k.whitening(np.ascontiguousarray(J), np.ascontiguousarray(t), sa, sp)
 
     Sl, Sr = whiten(Jql, tl, sig_l), whiten(Jqr, tr, sig_r)
     sol = est._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=2)
     if sol is None:
         return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
+    band_mm = None
+    if est.band_correction and len_l is not None and len_r is not None and len(sol.X) >= 3:
+        corr = band_corrections(est, sol.X, len_l, len_r, Jql, Jqr)
+        if corr is not None:  # first-order update of the points (the correction is ~0.1 px)
+            xyl, xyr = xyl - corr[0], xyr - corr[1]
+            dX = -(sol.gain @ np.concatenate([corr[0], corr[1]], axis=1)[..., None])[..., 0]
+            sol = est._solve("points", xyl, xyr, Sl, Sr, sol.X + dX, n_iter=0, done=sol)
+            if sol is None:
+                return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
+            band_mm = corr[2]
     X, C = sol.X, sol.cov_X
     residual = est._residual_px(X, xyl, xyr, Jql, Jqr)
     est._prior_pairs = pairs
@@ -421,7 +480,7 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
     angle = math.degrees(math.asin(min(1.0, abs(float(chord_vec[2])) / float(np.linalg.norm(chord_vec)))))
     common = dict(t_s=t_s, angle_deg=angle, markers_mm=X[i0:i1], markers_px_left=ql[i0:i1],
                   markers_px_right=qr[i0:i1], residual_px=residual, method="curve", marker_ids=ids[i0:i1],
-                  chord_mm=float(np.linalg.norm(chord_vec)))
+                  chord_mm=float(np.linalg.norm(chord_vec)), band_length_mm=band_mm)
     fit = fit_curve(X, C)
     if isinstance(fit, str):
         return StereoMeasurement("lost", f"curved suture: {fit}", **common)

@@ -973,9 +973,13 @@ class StereoStrainEstimator:
             X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
         if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
             return StereoMeasurement("mismatch", _BEHIND, t_s)
+        len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
+        len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
         return measure_curved(self, xyl=xyl, xyr=xyr, Jql=Jql_all[il], Jqr=Jqr_all[ir], ql=ql_all[il], qr=qr_all[ir],
                               sig_l=sig_l[il], sig_r=sig_r[ir], ids=ids_l[il], pairs=self._prior_pairs, X0=X0,
-                              obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason)
+                              obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason,
+                              len_l=len_l[il] if len_l.shape == (len(ql_all),) else None,
+                              len_r=len_r[ir] if len_r.shape == (len(qr_all),) else None)
 
     def _geometry(self, fr: _FrameInput, sel) -> _Geometry | str:
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line

@@ -86,6 +86,33 @@ def test_straight_thread_stays_straight():
         np.testing.assert_array_equal(oa.sigma_px, ob.sigma_px)
 
 
+@pytest.mark.parametrize("seed", [7, 3, 11])
+def test_straight_thread_on_random_looks_stays_straight(seed):
+    """Random looks (half size, vessels crossing the thread, highlights, blood): a straight thread never hands over
+    to the curve model. Look 7's right view did (a vessel leaving the thread's end passed the continuation test);
+    looks 3 and 11 were not used to choose the criterion (bench: 12 looks, 2 rigid looks, 30 frames, none)."""
+    from service.synthetic.evaluate import make_scenario
+
+    sc = make_scenario("random", seed=seed, n_frames=4, scale=0.5)
+    for view in ("left", "right"):
+        a, b = SutureTracker(), SutureTracker(TrackerConfig(curve=False))
+        for i in range(4):
+            img = render_view(sc, i, view)
+            oa, ob = a.update(img), b.update(img)
+            assert len(oa.centreline_px) == 0, (seed, view, i)
+            assert oa.status == ob.status
+            np.testing.assert_array_equal(oa.markers_px, ob.markers_px)
+
+
+def test_s_shape_right_view_is_a_curve():
+    """The S's right view, where the straight model finds 3 markers on the middle part (ok) and its quadratic's
+    ends lie 5 px off the thread: the curve beyond is found and the view followed as a curve with all 5 markers
+    (it stayed straight with 3, and the views could not be matched: 57 ``mismatch`` frames)."""
+    sc = preset("curved", shape="s", n_frames=2)
+    obs = SutureTracker().update(render_view(sc, 0, "right"))
+    assert obs.status == "ok" and len(obs.centreline_px) > 50 and len(obs.markers_px) == 5
+
+
 def test_lost_curve_is_reacquired_with_the_same_identities():
     """A frame where the thread jumped away (the image shifted by 300 px) loses the curved track; the next frame
     finds it again around its last curve, with the same identities (epoch unchanged)."""
