@@ -29,7 +29,7 @@ import numpy as np
 from mono_core.tracker import SutureTracker, TrackerConfig
 from service.synthetic import preset, render_frame, write_scenario
 from service.synthetic.curved import curve_truth
-from stereo.estimator import StereoStrainEstimator
+from stereo.estimator import MAX_SIGMA_STRAIN, StereoStrainEstimator
 from stereo.rig import Rig
 
 
@@ -65,7 +65,7 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
     rig = _rig(sc)
     (rows, t_trk, t_st), (rows0, _, _) = run(sc, rig)
     statuses: dict[str, int] = {}
-    err, seg_err, z, chord_err = [], [], [], []
+    err, seg_err, z, chord_err, sig = [], [], [], [], []
     after_tare = 0
     tare_chords = []
     methods: dict[str, int] = {}
@@ -82,6 +82,7 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
         if m.status != "ok":
             continue
         err.append(m.strain - ct.strain)
+        sig.append(m.strain_sigma)
         z.append((m.strain - ct.strain) / m.strain_sigma)
         seg_err.extend(np.asarray(m.segment_strains, dtype=float) - ct.strain)  # uniform: every segment's
         methods[m.method] = methods.get(m.method, 0) + 1
@@ -93,6 +94,8 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
     out = dict(shape=shape, frames=sc.n_frames, statuses=statuses, rmse=rms(err), seg_rmse=rms(seg_err),
                bias=float(np.mean(err)) if err else float("nan"), within2=float(np.mean(np.abs(z) < 2)) if z else 0.0,
                coverage=len(err) / max(after_tare, 1), chord_rmse=rms(chord_err),
+               coverage_prod=float(np.sum(np.asarray(sig) <= MAX_SIGMA_STRAIN)) / max(after_tare, 1),
+               sigma_median=float(np.median(sig)) if sig else float("nan"),
                chord_max=float(np.max(np.abs(chord_err))) if chord_err else float("nan"), straight_only=st0,
                t_trk=t_trk, t_st=t_st)
     print(f"\n== A. curved '{shape}' ({sc.n_frames} frames) ==")
@@ -100,6 +103,8 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
     print(f"  total strain RMSE {100 * out['rmse']:.4f} % (bias {100 * out['bias']:+.4f} %), per-segment RMSE "
           f"{100 * out['seg_rmse']:.4f} %, within 2 sigma {100 * out['within2']:.1f} %, coverage "
           f"{100 * out['coverage']:.1f} % of {after_tare} frames after the tare")
+    print(f"  strain_sigma median {100 * out['sigma_median']:.4f} %; coverage under the production bound "
+          f"(--max-strain-sigma {100 * MAX_SIGMA_STRAIN:g} %): {100 * out['coverage_prod']:.1f} %")
     print(f"  straight chord on the same frames: RMSE {100 * out['chord_rmse']:.4f} %, worst "
           f"{100 * out['chord_max']:.4f} %")
     print(f"  straight-only pipeline (curve=False): {st0}")

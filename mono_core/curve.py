@@ -95,13 +95,13 @@ class ImageCurve:
         t = self.tangent(sigma)
         return np.stack([-t[..., 1], t[..., 0]], axis=-1)
 
-    def resampled(self, step_px: float = _STEP_PX, lo: float = 0.0, hi: float | None = None) -> "ImageCurve":
+    def resampled(self, step_px: float = _STEP_PX, lo: float = 0.0, hi: float | None = None) -> ImageCurve:
         """The same curve with knots every ``step_px`` from ``lo`` to ``hi`` (arc lengths, px)."""
         hi = self.length_px if hi is None else hi
         n = max(2, int(round((hi - lo) / step_px)) + 1)
         return ImageCurve(self.at(np.linspace(lo, hi, n)))
 
-    def reversed(self) -> "ImageCurve":
+    def reversed(self) -> ImageCurve:
         return ImageCurve(self.points_px[::-1].copy())
 
     def project(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -422,7 +422,7 @@ class CurveTracker:
     def acquire(cls, image: NDArray[np.uint8], line_chan: ChannelChoice, chan: ChannelChoice, seed: ImageCurve, *,
                 width_px: float, half_width: int, length_px: float | None, blur_px: float, ncc_min: float,
                 search_px: float, max_spacing_change: float, direction: NDArray[np.float64] | None = None,
-                seed_search_px: float = 4.0) -> tuple["CurveTracker", CurveMarkers] | str:
+                seed_search_px: float = 4.0) -> tuple[CurveTracker, CurveMarkers] | str:
         """Find the whole curved thread from a ``seed`` (a part of it, within ``seed_search_px``): refine, trace
         both ends, refine again; then the markers along it. ``direction`` (2,) orients the curve (marker order)."""
         got = refine_curve(image, line_chan, seed, search_px=seed_search_px, width_px=width_px, min_inlier_frac=0.3)
@@ -489,7 +489,7 @@ class CurveTracker:
 # ----------------------------------------------------------------------------------------------- the hook
 
 
-def _observation(trk: "object", ct: CurveTracker, mk: CurveMarkers) -> "object":
+def _observation(trk: object, ct: CurveTracker, mk: CurveMarkers) -> object:
     """The ``MonoObservation`` of a curved thread: markers on the curve, the centreline's knots."""
     from .tracker import MonoObservation
     q = ct.q_m
@@ -503,7 +503,7 @@ def _observation(trk: "object", ct: CurveTracker, mk: CurveMarkers) -> "object":
                            float(ct.width_px), centreline_px=ct.curve.points_px.copy())
 
 
-def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquired: bool) -> "object":
+def start_curve(trk: object, img: NDArray[np.uint8], obs: object, *, acquired: bool) -> object:
     """After the straight model's frame: hand the thread to a :class:`CurveTracker` when the straight model does
     not fit (``slack``) or, at an acquisition, when the ridge continues curved beyond the straight fit. Returns
     the observation to report (``obs`` itself for a straight thread)."""
@@ -562,7 +562,7 @@ def start_curve(trk: "object", img: NDArray[np.uint8], obs: "object", *, acquire
     return _observation(trk, ct, mk)
 
 
-def _new_track_reason(ct: CurveTracker, obs: "object") -> str | None:
+def _new_track_reason(ct: CurveTracker, obs: object) -> str | None:
     """Why a curve just acquired must not replace the straight model's frame ``obs`` (None: it may). It needs as
     many markers as a straight acquisition, evenly spaced along the arc (a false dip on a vessel the curve
     followed splits a gap), and, where the line measured the frame (``ok``), MORE markers than the line: a curve
@@ -593,7 +593,7 @@ class _Seed:
     half_width: int
 
 
-def _straight_seed(trk: "object", img: NDArray[np.uint8]) -> _Seed | None:
+def _straight_seed(trk: object, img: NDArray[np.uint8]) -> _Seed | None:
     """The straight model's best line of a frame where its acquisition found too few markers: Hough candidates,
     the thread's channel, the refined line (>= 20 % inliers) and the marker channel; None when there is none."""
     from .channel import choose_channel, choose_marker_channel
@@ -629,7 +629,7 @@ def _straight_seed(trk: "object", img: NDArray[np.uint8]) -> _Seed | None:
     return _Seed(fit, chan, mchan, half_width)
 
 
-def track_curve(trk: "object", img: NDArray[np.uint8]) -> "object":
+def track_curve(trk: object, img: NDArray[np.uint8]) -> object:
     """A frame of a curved track. After a loss the thread is searched again around its last curve (same marker
     count: the same identities) for ``_REACQUIRE_FRAMES`` frames, then the tracker acquires afresh."""
     from .tracker import MonoObservation

@@ -45,8 +45,6 @@ MAX_CURVATURE_PER_MM = 0.5
 #: centres smoothed over ~24 px, and at the markers it is off the projected thread by 0.01-0.1 px RMS on the
 #: rendered ``curved`` preset (0.3-0.6 px where a vessel crosses it), against 0.015-0.03 px for a straight line.
 CURVE_PERP_FLOOR_PX = 0.06
-#: Along-thread pixel sigma floor of a marker on a curved thread (px).
-CURVE_ALONG_FLOOR_PX = 0.0
 
 _XG, _WG = np.polynomial.legendre.leggauss(8)
 _SAMPLES = 8  # curve samples per segment for the curvature and the reported centreline
@@ -434,9 +432,9 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
     each marker's own along/across-thread pixel sigma, rotated to the curve's local tangent; across, not below
     :data:`CURVE_PERP_FLOOR_PX`), the band centres' perspective bias removed along the curve's local tangents
     (:func:`band_corrections`, from the tracker's band lengths ``len_l``, ``len_r`` of the matched markers), a
-    3D spline through them (:func:`fit_curve`), the arc-length strain against the curved reference (:class:`CurveReference`, or a
-    straight tare's consecutive-pair lengths, or ``reference_length_mm``), ``slack`` when the thread is not under
-    tension. Returns a ``StereoMeasurement``."""
+    3D spline through them (:func:`fit_curve`), the arc-length strain against the curved reference
+    (:class:`CurveReference`, or a straight tare's consecutive-pair lengths, or ``reference_length_mm``),
+    ``slack`` when the thread is not under tension. Returns a ``StereoMeasurement``."""
     from mono_core.strain import chi2_limit
     from stereo import _kernels as _k
     from stereo.estimator import StereoMeasurement
@@ -446,11 +444,14 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
     extra = math.hypot(est.calibration_sigma_px, est.model_sigma_px)
     perp = -1.0 if est.perp_sigma_px is None else float(est.perp_sigma_px)
 
-    def whiten(J, t, s):
-        sa = np.hypot(np.maximum(s, max(est.sigma_floor_px, CURVE_ALONG_FLOOR_PX)), extra)
+    def sigmas(s):
+        sa = np.hypot(np.maximum(s, est.sigma_floor_px), extra)
         sp = np.hypot(perp if perp > 0 else np.maximum(s, max(est.sigma_floor_px, est.perp_floor_px,
                                                               CURVE_PERP_FLOOR_PX)), extra)
-        return _k.whitening(np.ascontiguousarray(J), np.ascontiguousarray(t), sa, sp)
+        return sa, sp
+
+    def whiten(J, t, s):
+        return _k.whitening(np.ascontiguousarray(J), np.ascontiguousarray(t), *sigmas(s))
 
     Sl, Sr = whiten(Jql, tl, sig_l), whiten(Jqr, tr, sig_r)
     sol = est._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=2)

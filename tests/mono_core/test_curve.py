@@ -44,8 +44,9 @@ def tracked():
 @pytest.mark.parametrize("shape", SHAPES)
 def test_curved_thread_is_tracked(tracked, shape):
     """A curved thread is followed, not slack: every frame ok with all 5 markers, the centreline within 0.05 px of
-    the projected thread (median; 1 px at worst), the markers within 0.3 px along and 0.2 px RMS across (the perspective bias of band centres, 0.04-0.12 px, is
-    the stereo stage's to correct) and with a sigma of a few hundredths of a px."""
+    the projected thread (median; 1 px at worst), the markers within 0.3 px along and 0.2 px RMS across (the
+    perspective bias of band centres, 0.04-0.12 px, is the stereo stage's to correct) and with a sigma of a few
+    hundredths of a px."""
     sc, rows = tracked[shape]
     acr = []
     for i, obs in rows:
