@@ -7,6 +7,8 @@ a few calls per frame instead of ~150 small numpy calls.
 The formulas are those documented in :mod:`stereo.adjust` and :mod:`stereo.estimator` (parametrisation,
 whitening, gain); the public functions there wrap these kernels, so the finite-difference and Monte-Carlo
 tests of ``tests/stereo/test_adjust.py`` exercise this code. Compiled code is cached next to this file.
+:mod:`stereo._reference` holds a plain-numpy reference of every kernel here, compared with it on the inputs of
+rendered frames by ``tests/stereo/test_kernels_reference.py`` (also run without JIT: ``tests/test_kernels_without_jit.py``).
 """
 
 from __future__ import annotations
