@@ -25,12 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import CubicSpline, LSQUnivariateSpline
 
 from .channel import ChannelChoice
 from .line import ridge_centres
 from .markers import dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at, profile_noise, subpixel_fit
 from .profile import Centreline, sample_bilinear
+from .spline import NaturalCubicSpline  # scipy's CubicSpline(bc_type="natural") without importing scipy
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ class ImageCurve:
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
         object.__setattr__(self, "points_px", p)
         object.__setattr__(self, "_s", s)
-        object.__setattr__(self, "_cs", CubicSpline(s, p, bc_type="natural") if len(p) >= 3 else None)
+        object.__setattr__(self, "_cs", NaturalCubicSpline(s, p) if len(p) >= 3 else None)
 
     @property
     def length_px(self) -> float:
@@ -152,6 +152,8 @@ def _robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[n
                    ) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
     """A least-squares cubic B-spline of ``d(s)`` over the ``ok`` samples with MAD rejection; its values at every
     ``s``, or None when too few samples agree."""
+    from scipy.interpolate import LSQUnivariateSpline  # here: a straight thread's start does not import scipy (0.6 s)
+
     ok = ok & np.isfinite(d)
     for _ in range(4):
         if ok.sum() < 8:

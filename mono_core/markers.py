@@ -14,10 +14,10 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import erf
 
 from . import _kernels
 from .errors import InputError
+from .stats import erf
 from .types import SUBPIXEL_METHODS  # noqa: F401 - re-exported: the names live in the light mono_core.types
 
 log = logging.getLogger(__name__)

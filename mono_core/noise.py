@@ -26,9 +26,9 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import special
 
 from . import _kernels
+from .stats import chi2_cdf
 
 _CLIP = 3.5 ** 2
 #: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
@@ -36,7 +36,7 @@ SLOW_LAG = 4
 #: (frame offsets back in time, coefficients) of the two differences
 _PATTERNS = (((0, 1, 2), (1.0, -2.0, 1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG, 3 * SLOW_LAG), (1.0, -3.0, 3.0, -1.0)))
 #: E[min(X, c)] for X ~ chi-square(1): E[X; X < c] + c P(X > c), with x f_1(x) = f_3(x)
-_CLIPPED_MEAN = float(special.chdtr(3, _CLIP) + _CLIP * (1.0 - special.chdtr(1, _CLIP)))
+_CLIPPED_MEAN = chi2_cdf(_CLIP, 3) + _CLIP * (1.0 - chi2_cdf(_CLIP, 1))
 
 
 class ExcessNoise:

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import special  # not scipy.stats: importing it costs seconds at every start
 
 from ._checks import check_positive
 from .errors import InputError
+from .stats import chi2_isf, ndtr  # not scipy.special: importing it costs 0.5-1 s at every start
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def chi2_limit(dof: int, n_sigma: float) -> float:
     for a normal variable (e.g. 3.5 sigma: 4.65e-4)."""
     key = (int(dof), float(n_sigma))
     if key not in _CHI2_CACHE:
-        _CHI2_CACHE[key] = float(special.chdtri(key[0], 2.0 * special.ndtr(-key[1])))
+        _CHI2_CACHE[key] = chi2_isf(2.0 * ndtr(-key[1]), key[0])
     return _CHI2_CACHE[key]
 
 

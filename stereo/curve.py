@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import CubicSpline
 
 __all__ = ["CurveFit", "fit_curve", "arc_strain", "ArcStrain", "MAX_TURN_DEG", "MAX_CURVATURE_PER_MM", "CurveReference",
            "curved_view", "measure_curved"]
@@ -125,6 +124,8 @@ def _check_shape(X: NDArray[np.float64], max_turn_deg: float) -> str | None:
 
 def _arcs_with_knots(X: NDArray[np.float64], tk: NDArray[np.float64]) -> NDArray[np.float64]:
     """Segment arc lengths of the spline through ``X`` with knots ``tk``."""
+    from scipy.interpolate import CubicSpline  # here: a straight thread's start does not import scipy (0.6 s)
+
     cs = CubicSpline(tk, X, bc_type="not-a-knot")
     a, b = tk[:-1], tk[1:]
     half = 0.5 * (b - a)
@@ -189,6 +190,8 @@ def fit_curve(X: NDArray[np.float64], cov_X: NDArray[np.float64], *, max_turn_de
     else:
         raise ValueError(f"cov_X must be ({M}, 3, 3) or ({3 * M}, {3 * M}), got {C.shape}")
     tk = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
+    from scipy.interpolate import CubicSpline  # here: see _arcs_with_knots
+
     basis = CubicSpline(tk, np.eye(M), bc_type="not-a-knot")  # the cardinal basis: B(tau) (M,)
     a, b = tk[:-1], tk[1:]
     half = 0.5 * (b - a)

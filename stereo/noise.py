@@ -21,7 +21,7 @@ import bisect
 import math
 from collections import deque
 
-from scipy import special
+from mono_core.stats import chi2_isf
 
 __all__ = ["ExcessNoise"]
 
@@ -32,7 +32,7 @@ def chi2_median(dof: int) -> float:
     """Median of the chi-square distribution with ``dof`` degrees of freedom."""
     d = int(dof)
     if d not in _MEDIAN:
-        _MEDIAN[d] = float(special.chdtri(d, 0.5))
+        _MEDIAN[d] = chi2_isf(0.5, d)
     return _MEDIAN[d]
 
 

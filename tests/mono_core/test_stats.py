@@ -26,7 +26,8 @@ def test_chi2_isf_matches_scipy(dof):
 @pytest.mark.parametrize("dof", DOFS)
 def test_chi2_cdf_and_sf_match_scipy(dof):
     for x in XS:
-        for mine, ref in ((stats.chi2_cdf(x, dof), special.chdtr(dof, x)), (stats.chi2_sf(x, dof), special.chdtrc(dof, x))):
+        pairs = ((stats.chi2_cdf(x, dof), special.chdtr(dof, x)), (stats.chi2_sf(x, dof), special.chdtrc(dof, x)))
+        for mine, ref in pairs:
             if ref > 1e-300:
                 assert mine == pytest.approx(ref, rel=REL), (dof, x)
     assert stats.chi2_cdf(0.0, dof) == 0.0 and stats.chi2_sf(0.0, dof) == 1.0
