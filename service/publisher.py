@@ -64,17 +64,20 @@ _RIG_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 #: Status events the service emits (others may be added; consumers must ignore unknown ones).
 STATUS_EVENTS = (
-    "started",
     "no_subscriber",
+    "started",
     "tracking_acquired",
     "tracking_lost",
+    "tare_requested",
     "tare_done",
     "frame_error",
     "source_stalled",
+    "source_resumed",
     "source_ended",
     "error",
     "dropped",
     "stopped",
+    "preview_error",
 )
 
 

@@ -330,6 +330,9 @@ class StereoStrainEstimator:
         When the left tracker re-assigns its identities (a new ``epoch``), the new markers are matched to the
         previous ones by their 3D positions (same reference, no re-tare) if the markers were measured at most
         this long before and the match is unambiguous; otherwise ``lost`` until a tare, with the reason.
+    auto_retare : bool
+        On a new left ``epoch`` the tare reference is dropped and a new tare collected from the next frames
+        (``--auto-retare``; status ``tare``), instead of the 3D match above and, failing it, ``lost`` until a tare.
     tare_spacing_tolerance : float or None
         Markers whose tare reference is off the regular spacing by more than this fraction of it are left out
         (a false marker), or the tare is retried; None: no spacing test (irregularly marked sutures).
