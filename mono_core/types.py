@@ -1,4 +1,5 @@
-"""Names shared by every package and the command line: the status vocabulary and the sub-pixel estimators.
+"""Names shared by every package and the command line: the status vocabulary, the typed expected failure
+(:class:`Failure`) and the sub-pixel estimators.
 
 A light module (standard library only): the command line builds its parsers from it without importing numpy,
 numba or the tracker. Where the project's shared types live (``docs/architecture.md``, "Shared types"): this
@@ -8,9 +9,9 @@ module and :mod:`mono_core.errors` (the exceptions), both in ``mono_core`` becau
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from typing import Literal, NamedTuple, get_args
 
-__all__ = ["STATUSES", "SUBPIXEL_METHODS", "Status", "SubpixelMethod"]
+__all__ = ["STATUSES", "SUBPIXEL_METHODS", "Failure", "Status", "SubpixelMethod"]
 
 #: Status of a measurement (a frame's record, an observation, a stereo measurement), with its ``reason``:
 #: ``ok`` (a strain is given), ``tare`` (collecting reference frames), ``lost`` (suture or markers not found, or
@@ -20,6 +21,29 @@ Status = Literal["ok", "tare", "lost", "slack", "one_view", "mismatch", "error"]
 
 #: Every :data:`Status`, for run-time checks (``service.schema`` validates records against the same set).
 STATUSES: frozenset[str] = frozenset(get_args(Status))
+
+
+
+class Failure(NamedTuple):
+    """An expected failure of an internal step, as a value (never an exception): the :data:`Status` it gives the
+    frame and the ``reason``, a sentence naming what was measured against which bound ("correlation 0.41 <
+    0.6"). A step returns ``Result | Failure``; the caller tests ``isinstance(got, Failure)``.
+
+    It replaces the bare ``str`` reasons some steps still return (``docs/architecture.md``, "Shared types", lists
+    them). ``str(failure)`` is the reason, so code that formats a reason reads either. A ``NamedTuple`` rather than
+    a dataclass: this module stays light (the command line imports it; ``dataclasses`` imports ``inspect``).
+    """
+
+    status: Status
+    reason: str
+
+    def __str__(self) -> str:
+        return self.reason
+
+    def prefixed(self, context: str) -> Failure:
+        """The same failure with ``context`` before its reason (``"left view: " + reason``)."""
+        return Failure(self.status, f"{context}{self.reason}")
+
 
 #: Sub-pixel marker estimator of ``mono_core.tracker.TrackerConfig.subpixel`` (``measure --subpixel``).
 SubpixelMethod = Literal["fit", "centroid", "quadratic5"]
