@@ -293,7 +293,7 @@ def run_measure(args: argparse.Namespace) -> int:
     from service.outputs import OutputError, Outputs
     from service.pipeline import check_pipeline_options, pipeline_from_args
     from service.sources import open_source
-    from service.warmup import warm_up
+    from service.warmup import preload, warm_up
 
     if getattr(args, "max_strain_sigma", None) is not None:  # given in %, a fraction from here on
         args.max_strain_sigma = args.max_strain_sigma / 100.0
@@ -315,7 +315,10 @@ def run_measure(args: argparse.Namespace) -> int:
                            reference_length_px=args.reference_length_px,
                            working_distance_mm=args.working_distance_mm, one_point=args.one_point)
     _check_measure_outputs(args)  # before the source is opened: a bad --csv fails fast and destroys nothing
+    # numba and the per-frame modules are imported in a thread while the source opens (its decoder releases the GIL)
+    loading = preload(stereo=args.right is not None or args.sbs is not None)
     with open_source(left=args.left, right=args.right, sbs=args.sbs, fps=args.fps, realtime=args.realtime) as src:
+        loading.join()
         name = (args.sbs or args.left) if args.right is None else f"{args.left} + {args.right}"
         pipe = pipeline_from_args(args, src)   # shared with ``serve``: rig/camera model, size check, options
         if src.live or args.realtime:  # frames come in real time: the kernels ready before the first one

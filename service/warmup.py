@@ -9,12 +9,18 @@ and the stereo estimator on a few frames of a tiny rendered scene, in every imag
 model, so that every signature the real frames need is ready. ``serve`` calls it before its first frame (once its
 Zenoh session is open), ``measure`` for a live source (a camera, or ``--realtime``); a file that ``measure`` reads
 at its own pace loads what its first frame needs on that frame (fewer signatures, no scene to render).
+
+:func:`preload` starts the imports of the per-frame stack in a thread (numba, its CPU target's implementations,
+which also import ``scipy.linalg``, the trackers, the estimator and mrcal: ~1.4 s of a start on the loaded 2-core
+machine), so that they overlap with the opening of the source, whose decoder releases the GIL (the first frame of a
+2560x1024 FFV1 video: ~0.8 s there); ``measure`` joins it before it builds the pipeline.
 """
 
 from __future__ import annotations
 
 import logging
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -23,6 +29,49 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 _DONE = False
+
+
+class Preload:
+    """The thread of :func:`preload`; :meth:`join` waits for it and raises what it raised (an import error is the
+    installation's, a traceback naming the module, as if the import had been made in the caller)."""
+
+    def __init__(self, stereo: bool) -> None:
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(stereo,), name="suture-strain-preload", daemon=True)
+        self._thread.start()
+
+    def _run(self, stereo: bool) -> None:
+        try:
+            t0 = time.perf_counter()
+            from numba.core.compiler_lock import global_compiler_lock
+            from numba.core.registry import cpu_target
+
+            # the implementations numba installs before it loads (or compiles) the first kernel; under its lock,
+            # as numba itself does it, so a kernel called meanwhile waits instead of racing it
+            with global_compiler_lock:
+                cpu_target.target_context.refresh()
+            import mono_core.tracker  # noqa: F401 - imported for the caller
+            import service.pipeline  # noqa: F401
+            if stereo:
+                import stereo.estimator  # noqa: F401
+            log.debug("per-frame modules imported in %.2f s (in the background)", time.perf_counter() - t0)
+        except BaseException as exc:  # noqa: B036 - handed to join(), raised there
+            self._error = exc
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+
+def preload(*, stereo: bool = True) -> Preload:
+    """Import the per-frame stack in a thread (module docstring); call :meth:`Preload.join` before using it.
+
+    The caller must not import those modules itself meanwhile (two threads importing one package graph can see
+    each other's half-initialised modules), only work that releases the GIL (decoding a video, reading a file).
+    """
+    return Preload(stereo)
 
 
 def warm_up(*, stereo: bool = True) -> float:

@@ -46,3 +46,21 @@ def test_after_warm_up_real_frames_need_no_compilation(tmp_path):
         assert m.status == "ok", m.reason
     after = _signatures()
     assert {k: (before[k], after[k]) for k in after if after[k] != before[k]} == {}
+
+
+def test_preload_imports_in_a_thread_and_join_raises_its_error(monkeypatch):
+    """``measure``'s background import of the per-frame stack: join() waits, and an import error is raised there
+    (a broken installation is a traceback naming the module, not a silent fallback)."""
+    import sys
+
+    import pytest
+
+    from service import warmup
+
+    warmup.preload(stereo=True).join()
+    assert "stereo.estimator" in sys.modules and "mono_core.tracker" in sys.modules
+    monkeypatch.setitem(sys.modules, "numba.core.registry", None)  # importing it now raises ImportError
+    p = warmup.preload(stereo=False)
+    with pytest.raises(ImportError, match="numba.core.registry"):
+        p.join()
+    p.join()  # raised once
