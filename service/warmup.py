@@ -9,6 +9,9 @@ and the stereo estimator on a few frames of a tiny rendered scene, in every imag
 model, so that every signature the real frames need is ready. ``serve`` calls it before its first frame (once its
 Zenoh session is open), ``measure`` for a live source (a camera, or ``--realtime``); a file that ``measure`` reads
 at its own pace loads what its first frame needs on that frame (fewer signatures, no scene to render).
+The scene runs once per change of the sources (or numba, Python): :func:`warm_up` then records the signatures in
+a manifest next to this file (``__pycache__``), and later warm-ups load those signatures directly: no scene
+to render, no frames to run.
 
 :func:`preload` starts the imports of the per-frame stack in a thread (numba, its CPU target's implementations,
 which also import ``scipy.linalg``, the trackers, the estimator and mrcal: ~1.4 s of a start on the loaded 2-core
@@ -74,15 +77,40 @@ def preload(*, stereo: bool = True) -> Preload:
     return Preload(stereo)
 
 
-def warm_up(*, stereo: bool = True) -> float:
-    """Run the tracking (and, with ``stereo``, the stereo) code paths once on synthetic frames.
+def warm_up(*, stereo: bool = True, use_manifest: bool = True) -> float:
+    """Make every kernel signature the frames need ready: loaded from numba's cache (or compiled).
 
-    Idempotent (the second call returns at once). Returns the time it took (s). Nothing it computes is kept.
+    With a manifest of the signatures a previous warm-up needed (same sources, numba and Python), each is loaded
+    (or compiled) directly: no scene to render and run. Otherwise (or with ``use_manifest`` false) the tracking
+    (and, with ``stereo``, the stereo) code paths run once on synthetic frames, and the manifest is written.
+    Idempotent (the second call returns at once). Returns the time it took (s). Nothing it computes is kept;
+    :data:`last_method` says which way it went (``"manifest"`` or ``"scene"``).
     """
-    global _DONE
+    global _DONE, last_method
     if _DONE:
         return 0.0
     t0 = time.perf_counter()
+    mode = "stereo" if stereo else "mono"
+    why = _load_manifest(mode) if use_manifest else "not asked to use the manifest"
+    if why is None:
+        last_method = "manifest"
+    else:
+        log.debug("warm-up on a rendered scene: %s", why)
+        # recorded only from a process that had loaded no kernel before: then the manifest holds exactly what the
+        # scene needed (a test process's other signatures would make every later warm-up load them too)
+        clean = not any(d.signatures for _, _, d in _dispatchers())
+        _run_scene(stereo)
+        if clean:
+            _save_manifest(mode)
+        last_method = "scene"
+    _DONE = True
+    dt = time.perf_counter() - t0
+    log.info("kernels ready in %.1f s (%s)", dt, last_method)
+    return dt
+
+
+def _run_scene(stereo: bool) -> None:
+    """The trackers (and the estimator) on a tiny rendered scene in every image layout."""
     from mono_core.tracker import SutureTracker
     from service.synthetic import SyntheticRig, preset, render_frame
 
@@ -122,7 +150,81 @@ def warm_up(*, stereo: bool = True) -> float:
             if est is not None:
                 est.update(ol, orr, k / sc.fps)
         log.debug("warm-up %s: last left status %s", name, ol.status)
-    _DONE = True
-    dt = time.perf_counter() - t0
-    log.info("kernels ready in %.1f s", dt)
-    return dt
+
+
+#: Which way the last :func:`warm_up` went: ``"manifest"``, ``"scene"``, or None (none yet).
+last_method: str | None = None
+
+#: The modules whose compiled kernels the frames call (their dispatchers are recorded in the manifest).
+_KERNEL_PACKAGES = ("mono_core", "stereo")
+_MANIFEST_VERSION = 1
+
+
+def _manifest_path(mode: str) -> Path:
+    return Path(__file__).resolve().parent / "__pycache__" / f"warmup-signatures-{mode}.pkl"
+
+
+def _stamp() -> tuple:
+    """What the recorded signatures depend on: numba, Python and the per-frame sources (path, mtime, size)."""
+    import sys
+
+    import numba
+
+    root = Path(__file__).resolve().parent.parent
+    files = [p for pkg in _KERNEL_PACKAGES for p in sorted((root / pkg).glob("*.py"))]
+    files += [root / "service" / "warmup.py", root / "service" / "pipeline.py"]
+    return (_MANIFEST_VERSION, numba.__version__, sys.version,
+            tuple((str(p.relative_to(root)), p.stat().st_mtime_ns, p.stat().st_size) for p in files))
+
+
+def _dispatchers():
+    """``(module name, name, dispatcher)`` of every compiled kernel of the per-frame packages imported now."""
+    import sys
+
+    from numba.core.dispatcher import Dispatcher
+
+    for mod_name, mod in sorted(sys.modules.items()):
+        if mod is None or mod_name.split(".")[0] not in _KERNEL_PACKAGES:
+            continue
+        for name, obj in sorted(vars(mod).items()):
+            if isinstance(obj, Dispatcher) and getattr(obj, "__module__", mod_name) == mod_name:
+                yield mod_name, name, obj
+
+
+def _save_manifest(mode: str) -> None:
+    """Record the signatures of every kernel now compiled or loaded (after the scene: those frames need)."""
+    import pickle
+
+    entries = [(m, n, sig) for m, n, d in _dispatchers() for sig in d.signatures]
+    path = _manifest_path(mode)
+    try:
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(pickle.dumps({"stamp": _stamp(), "entries": entries}))
+        tmp.replace(path)
+    except OSError as exc:  # a read-only installation: the next warm-up renders the scene again
+        log.debug("warm-up manifest not written (%s): %s", path, exc)
+
+
+def _load_manifest(mode: str) -> str | None:
+    """Load (or compile) every signature of the manifest; None when done, else why it could not be used."""
+    import importlib
+    import pickle
+
+    path = _manifest_path(mode)
+    try:
+        data = pickle.loads(path.read_bytes())  # our own cache directory, like numba's cache files
+        if data.get("stamp") != _stamp():
+            return "the manifest is of other sources, numba or Python"
+        entries = data["entries"]
+    except FileNotFoundError:
+        return "no manifest yet"
+    except Exception as exc:  # an unreadable manifest is a reason to render the scene
+        return f"the manifest cannot be read: {exc}"
+    if not entries:
+        return "the manifest is empty"
+    for mod_name, name, sig in entries:
+        disp = getattr(importlib.import_module(mod_name), name)  # an import error propagates
+        disp.compile(sig)  # from the cache: a load (compiled, and cached, when the cache lacks it)
+    log.debug("warm-up: %d kernel signatures from the manifest", len(entries))
+    return None

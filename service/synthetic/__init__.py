@@ -3,10 +3,10 @@ geometrically exactly, plus chessboard captures through the same cameras. The de
 use it as ground truth. Frames and units: ``docs/conventions.md``."""
 
 from .camera import Camera, SyntheticRig, invert_pose, transform
-from .conditions import CONDITION_NAMES, condition_scenario
 from .chessboard import chessboard_corners_mm, chessboard_poses, render_chessboard, render_chessboard_pair
-from .render import FrameTruth, RenderedFrame, frame_truth, render_frame, render_view
+from .conditions import CONDITION_NAMES, condition_scenario
 from .look import Look
+from .render import FrameTruth, RenderedFrame, frame_truth, render_frame, render_view
 from .scene import PRESET_NAMES, Occluder, Scenario, SutureSpec, preset, trapezoid_profile
 from .writer import write_scenario
 

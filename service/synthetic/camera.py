@@ -164,7 +164,7 @@ class SyntheticRig:
         toe_in_deg: float = 0.0,
         dist: tuple[float, float, float, float, float] = (-0.12, 0.05, 2e-4, -1e-4, 0.0),
         asymmetry: bool = True,
-    ) -> "SyntheticRig":
+    ) -> SyntheticRig:
         """A surgical-stereo-endoscope-like rig: the right camera ``baseline_mm`` to the right (+x of the left
         camera), rotated by ``toe_in_deg`` about y to converge. With ``asymmetry`` the two cameras differ slightly
         (focal, principal point, distortion) as real ones do."""

@@ -274,7 +274,7 @@ def _leave_view(sc: Scenario) -> Scenario:
         c = getattr(sc.rig, view)
         T = np.eye(4) if view == "left" else sc.rig.T_right_left
 
-        def edge(kk: int) -> float:
+        def edge(kk: int, mid=mid, sign=sign, c=c, T=T) -> float:  # this iteration's values, bound
             """The slide (mm) at which marker kk reaches the border of ``view``."""
             def inside(D: float) -> bool:
                 p = sc.material_points_mm(mid, spec.u_markers_mm[kk: kk + 1])[0] + sign * D * e_xy[mid]

@@ -165,7 +165,7 @@ class Look:
 
     # ------------------------------------------------------------------------------------------------ factories
     @classmethod
-    def default(cls) -> "Look":
+    def default(cls) -> Look:
         """The renderer's historical look (pixel-identical images)."""
         return cls()
 
@@ -175,7 +175,7 @@ class Look:
         return self == Look()
 
     @classmethod
-    def random(cls, seed: int) -> "Look":
+    def random(cls, seed: int) -> Look:
         """A look drawn from the families above, reproducibly from ``seed``."""
         rng = np.random.default_rng([int(seed), 0x100C])
         mname, thread, marker, braid_r, stripe_r = _MATERIALS[int(rng.integers(len(_MATERIALS)))]
@@ -224,7 +224,7 @@ class Look:
         """JSON-ready parameters."""
         return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in fields(self)}
 
-    def replace(self, **changes: Any) -> "Look":
+    def replace(self, **changes: Any) -> Look:
         """A copy with some fields changed."""
         return Look(**{**asdict(self), **changes})
 

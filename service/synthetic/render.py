@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import ndtr
 from scipy.spatial import cKDTree
+from scipy.special import ndtr
 
 from mono_core.errors import InputError
 

@@ -151,7 +151,7 @@ class Scenario:
         d = m[-1] - m[0]
         return math.degrees(math.asin(min(1.0, abs(d[2]) / np.linalg.norm(d))))
 
-    def with_(self, **changes: Any) -> "Scenario":
+    def with_(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return replace(self, **changes)
 

@@ -36,7 +36,7 @@ def _json(obj: Any) -> str:
 
 def sse(event: str, data: Any) -> bytes:
     """One server-sent event (``event:`` and a one-line JSON ``data:``)."""
-    return f"event: {event}\ndata: {_json(data)}\n\n".encode("utf-8")
+    return f"event: {event}\ndata: {_json(data)}\n\n".encode()
 
 
 @dataclass
@@ -224,7 +224,8 @@ class Hub:
                 t_s = next((s["t_s"] for s in reversed(st.history) if s.get("frame") == event.get("frame")), None)
                 if t_s is None and st.last is not None:
                     t_s = st.last.get("t_s")
-                tare = {"t_s": t_s, "frame": event.get("frame"), "reference_length_mm": event.get("reference_length_mm")}
+                tare = {"t_s": t_s, "frame": event.get("frame"),
+                        "reference_length_mm": event.get("reference_length_mm")}
                 st.tares.append(tare)
             if event.get("event") == "preview_error":
                 st.preview_error = str(event.get("reason") or "the service cannot encode the preview")
@@ -249,7 +250,8 @@ class Hub:
             self._send_locked("calibration", {"rig_id": rig_id, "calibration": calibration, "error": error,
                                               "new_rig": new})
 
-    def on_preview(self, rig_id: str, jpeg: bytes | None, meta: dict[str, Any] | None, error: str | None = None) -> None:
+    def on_preview(self, rig_id: str, jpeg: bytes | None, meta: dict[str, Any] | None,
+                   error: str | None = None) -> None:
         """A preview JPEG (kept; the page fetches it) and its metadata, or why it is unusable."""
         with self._lock:
             st, new = self._rig_locked(rig_id)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from service.demo import DEMO_LEVELS, demo_scenario, summarise
 from mono_core.errors import InputError
+from service.demo import DEMO_LEVELS, demo_scenario, summarise
 
 ROOT = Path(__file__).resolve().parents[2]
 

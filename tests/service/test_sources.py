@@ -1,6 +1,7 @@
 """Frame sources: videos, image globs, side-by-side and two-stream stereo, and their faults."""
 
 import logging
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -147,8 +148,7 @@ def test_missing_unreadable_empty(tmp_path):
 
 
 def test_truncated_video_keeps_frames_before(tmp_path):
-    path = _write_video(tmp_path / "full.mkv", 20)
-    data = (tmp_path / "full.mkv").read_bytes()
+    data = Path(_write_video(tmp_path / "full.mkv", 20)).read_bytes()
     cut = tmp_path / "cut.mkv"
     cut.write_bytes(data[: len(data) // 2])
     with open_source(left=str(cut)) as src:
@@ -293,7 +293,6 @@ def test_file_sources_decode_ahead_in_a_thread_and_stop_it(tmp_path):
 
 
 def test_reader_thread_exception_is_raised_in_the_caller(tmp_path, monkeypatch):
-    import service.sources as sources
     path = _write_video(tmp_path / "v.avi", 10)
 
     class Boom(RuntimeError):

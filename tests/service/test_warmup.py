@@ -21,8 +21,17 @@ def _signatures() -> dict[str, int]:
     return out
 
 
-def test_after_warm_up_real_frames_need_no_compilation(tmp_path):
+def test_after_warm_up_real_frames_need_no_compilation(tmp_path, monkeypatch):
+    """Through the manifest (what every warm-up after the first does): a fresh process writes it if absent."""
+    import subprocess
+    import sys
+
+    from service import warmup
+
+    subprocess.run([sys.executable, "-c", "from service.warmup import warm_up; warm_up()"], check=True)
+    monkeypatch.setattr(warmup, "_DONE", False)
     warm_up()
+    assert warmup.last_method == "manifest"
     before = _signatures()
     assert before["mono_core._kernels.track_markers_fit"] >= 1 and before["mono_core._kernels.track_line"] >= 1
     assert before["stereo._kernels.line_from_points"] >= 1 and before["stereo._kernels.prior_pairs_gate"] >= 1
@@ -64,3 +73,20 @@ def test_preload_imports_in_a_thread_and_join_raises_its_error(monkeypatch):
     with pytest.raises(ImportError, match="numba.core.registry"):
         p.join()
     p.join()  # raised once
+
+
+def test_a_manifest_of_other_sources_or_none_is_not_used(tmp_path, monkeypatch):
+    from service import warmup
+
+    monkeypatch.setattr(warmup, "_manifest_path", lambda mode: tmp_path / f"m-{mode}.pkl")
+    assert warmup._load_manifest("stereo") == "no manifest yet"
+    (tmp_path / "m-stereo.pkl").write_bytes(b"not a pickle")
+    assert warmup._load_manifest("stereo").startswith("the manifest cannot be read")
+    from mono_core.spline import NaturalCubicSpline
+
+    NaturalCubicSpline([0.0, 1.0, 2.0], [0.0, 1.0, 0.0])  # at least one kernel signature in this process
+    warmup._save_manifest("stereo")  # the signatures of this process
+    assert warmup._load_manifest("stereo") is None
+    stamp = warmup._stamp()
+    monkeypatch.setattr(warmup, "_stamp", lambda: stamp[:-1] + ((("mono_core/x.py", 1, 2),),))  # a source changed
+    assert warmup._load_manifest("stereo") == "the manifest is of other sources, numba or Python"

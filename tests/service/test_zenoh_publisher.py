@@ -281,10 +281,12 @@ def test_publisher_keeps_going_and_reconnects_after_router_restart(endpoint_):
     try:
         with zenoh.open(build_config(connect=[endpoint_])) as s_pub, \
                 zenoh.open(build_config(connect=[endpoint_])) as s_sub:
-            s_sub.declare_subscriber("suture_strain/*/v1/strain", lambda s: got.append(json.loads(s.payload.to_bytes())))
+            s_sub.declare_subscriber("suture_strain/*/v1/strain",
+                                     lambda s: got.append(json.loads(s.payload.to_bytes())))
             pub = StrainPublisher(s_pub, key_prefix_for("rig1"), rig_id="rig1")
             seq = 0
-            assert wait_until(lambda: (pub.publish(record(0), t_capture_ns=time.time_ns()) is not None) and len(got) > 0)
+            assert wait_until(lambda: (pub.publish(record(0), t_capture_ns=time.time_ns()) is not None)
+                              and len(got) > 0)
             router.close()
             t0 = time.monotonic()
             for _ in range(20):  # the frame loop is not blocked by the dead router

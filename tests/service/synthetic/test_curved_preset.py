@@ -56,9 +56,9 @@ def test_bow_straightens_with_load():
         d = p - p[0]
         dev = np.linalg.norm(d - np.outer(d @ c, c), axis=1).max()
         assert dev == pytest.approx(b, rel=0.02)
-    r, l = curve_truth(sc, i_rest), curve_truth(sc, i_load)
-    chord_strain = l.chord_mm / r.chord_mm - 1
-    assert chord_strain - l.strain > 0.001  # > 0.1 % too high
+    rest, load = curve_truth(sc, i_rest), curve_truth(sc, i_load)
+    chord_strain = load.chord_mm / rest.chord_mm - 1
+    assert chord_strain - load.strain > 0.001  # > 0.1 % too high
 
 
 def test_edge_radius():

@@ -8,8 +8,18 @@ import numpy as np
 import pytest
 
 from mono_core.errors import InputError
-from service.synthetic import (SutureSpec, SyntheticRig, chessboard_corners_mm, chessboard_poses, frame_truth,
-                               preset, render_chessboard_pair, render_view, transform, write_scenario)
+from service.synthetic import (
+    SutureSpec,
+    SyntheticRig,
+    chessboard_corners_mm,
+    chessboard_poses,
+    frame_truth,
+    preset,
+    render_chessboard_pair,
+    render_view,
+    transform,
+    write_scenario,
+)
 
 NO_DIST = (0.0, 0.0, 0.0, 0.0, 0.0)
 ENDO_DIST = (-0.12, 0.05, 2e-4, -1e-4, 0.0)

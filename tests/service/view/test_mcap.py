@@ -33,7 +33,7 @@ def read_mcap(path: Path) -> tuple[dict, dict[str, list]]:
         assert summary is not None, "the file has no summary (not closed)"
         schemas = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
         encodings = {ch.topic: ch.message_encoding for ch in summary.channels.values()}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
             out.setdefault(channel.topic, []).append((message.log_time, message.sequence, json.loads(message.data)))
     assert set(encodings.values()) == {"json"}
     return schemas, out

@@ -86,7 +86,8 @@ def _rig_state(page, rig: str) -> dict:
         if (!el) return null;
         const v = el.querySelector('.strain-value');
         const r = window.sutureView.rigs.get(rig);
-        return {last_seq: r && r.last ? r.last.seq : null, status: el.dataset.status, stale: el.dataset.stale, live: el.dataset.live,
+        return {last_seq: r && r.last ? r.last.seq : null, status: el.dataset.status, stale: el.dataset.stale,
+                live: el.dataset.live,
                 seq: v.dataset.seq === '' ? null : Number(v.dataset.seq), text: v.textContent,
                 colour: getComputedStyle(v).color, banner: el.querySelector('.stale-banner').textContent,
                 reply: el.querySelector('.tare-reply').textContent,

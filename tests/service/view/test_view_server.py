@@ -18,8 +18,8 @@ import pytest
 import zenoh
 
 from service.publisher import encode_json
-from service.view import start_view
 from service.view import feed as feed_module
+from service.view import start_view
 from service.zenoh_config import build_config
 
 RIG = "r1"
