@@ -46,3 +46,19 @@ def strain_fraction(text: str) -> float:
     if not (math.isfinite(value) and value > -1.0):
         raise argparse.ArgumentTypeError(f"expected a strain as a fraction > -1 (e.g. -0.05 or 0.30), got {text!r}")
     return value
+
+
+def strain_sigma_percent(text: str) -> float:
+    """A strain sigma given in % strain (finite, > 0), returned as a fraction (``0.05`` -> ``0.0005``)."""
+    return _finite_float(text, allow_zero=False, what="a positive number (% strain)",
+                         what_finite="a positive finite number (% strain)") / 100.0
+
+
+def add_max_strain_sigma_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--max-strain-sigma PCT`` of ``measure`` and ``serve`` (one definition): ``args.max_strain_sigma`` is a
+    fraction, ``None`` when not given (the pipeline's default, :data:`stereo.estimator.MAX_SIGMA_STRAIN`; the help's
+    0.05 % is checked against it in ``tests/service/test_serve_e2e.py``)."""
+    parser.add_argument("--max-strain-sigma", type=strain_sigma_percent, metavar="PCT", default=None,
+                        help="stereo: the largest strain sigma of an 'ok' frame, in %% strain (default 0.05: 4 sigma "
+                             "= 0.2 %%); a less precise frame (blur, defocus, smoke, few markers) is 'lost' with the "
+                             "reason 'strain too uncertain'")

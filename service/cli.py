@@ -32,6 +32,7 @@ from collections.abc import Sequence
 
 from mono_core.errors import InputError, SutureStrainError
 from mono_core.types import SUBPIXEL_METHODS
+from service.argtypes import add_max_strain_sigma_argument
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
@@ -144,10 +145,7 @@ def _add_measure_arguments(p: argparse.ArgumentParser) -> None:
                           "frame whose strain is outside it is 'lost' with the reason, never 'ok'; a given "
                           "--reference-length-mm/-px that disagrees with the measured length by more is refused "
                           "at the first frames (stereo always; mono with a given reference)")
-    ref.add_argument("--max-strain-sigma", type=_positive_float, metavar="PCT", default=None,
-                     help="stereo: the largest strain sigma of an 'ok' frame, in %% strain (default 0.05: 4 sigma = "
-                          "0.2 %%); a less precise frame (blur, defocus, smoke, few markers) is 'lost' with the "
-                          "reason 'strain too uncertain'")
+    add_max_strain_sigma_argument(ref)  # shared with serve (service.argtypes)
     ref.add_argument("--reference-length-px", type=_positive_float, metavar="L",
                      help="mono only: reference visible length between the tracked markers (px); with --rig, px of "
                           "the undistorted image")
@@ -295,8 +293,6 @@ def run_measure(args: argparse.Namespace) -> int:
     from service.sources import open_source
     from service.warmup import warm_up
 
-    if getattr(args, "max_strain_sigma", None) is not None:  # given in %, a fraction from here on
-        args.max_strain_sigma = args.max_strain_sigma / 100.0
     if args.plausible_strain is not None:
         from mono_core.strain import check_strain_window
 

@@ -51,6 +51,7 @@ from typing import Any
 import zenoh
 
 from mono_core.errors import InputError, SutureStrainError
+from service.argtypes import add_max_strain_sigma_argument
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
@@ -126,6 +127,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="number of ok frames averaged for the reference length")
     p.add_argument("--reference-length-mm", type=_positive_float, default=None,
                    help="a known unstrained length between the outermost markers (mm) instead of a tare")
+    add_max_strain_sigma_argument(p)  # as measure's
     p.add_argument("--auto-retare", action="store_true",
                    help="re-take the tare reference automatically when marker identities are re-assigned after a "
                         "loss (default: samples are 'lost' until a tare request on <prefix>/control/tare)")

@@ -421,6 +421,37 @@ def test_serve_refuses_bad_options_with_exit_2(clip_png, tmp_path, args, message
     assert message in log_of(tmp_path, "serve")
 
 
+def test_serve_max_strain_sigma_is_measures_option(clip_png, tmp_path):
+    """``serve --max-strain-sigma PCT`` bounds the ok frames' strain sigma as ``measure``'s does (in %, both runs
+    with the worker process): a bound of 1e-6 % (far below any frame's sigma) turns every frame that would be ok
+    into ``lost`` with the reason, a bound of 5 % lets them be ok; ``measure`` with the same bounds agrees frame by
+    frame."""
+    from stereo.estimator import MAX_SIGMA_STRAIN
+
+    statuses = {}
+    for bound in ("0.000001", "5"):
+        rec, out = tmp_path / f"serve_{bound}.jsonl", tmp_path / f"measure_{bound}.jsonl"
+        with cli(tmp_path, f"serve_{bound}", "serve", *png_args(clip_png), "--rig-id", RIG_ID, "--listen", loopback(),
+                 "--tare-frames", "3", "--max-strain-sigma", bound, "--record", str(rec)) as server:
+            assert finished(server, 120, tmp_path, f"serve_{bound}") == 0, log_of(tmp_path, f"serve_{bound}")
+        with cli(tmp_path, f"measure_{bound}", "measure", *png_args(clip_png), "--tare-frames", "3",
+                 "--max-strain-sigma", bound, "--out", str(out)) as measure:
+            assert finished(measure, 120, tmp_path, f"measure_{bound}") == 0, log_of(tmp_path, f"measure_{bound}")
+        served, measured = read_jsonl(rec), read_jsonl(out)
+        assert len(served) == 24 and [r["status"] for r in served] == [r["status"] for r in measured]
+        statuses[bound] = served
+    tight, loose = statuses["0.000001"], statuses["5"]
+    assert not any(r["status"] == "ok" for r in tight)
+    ok_loose = [i for i, r in enumerate(loose) if r["status"] == "ok"]
+    assert len(ok_loose) >= 10 and all(loose[i]["strain_sigma"] > 1e-8 for i in ok_loose)
+    assert all("strain too uncertain" in tight[i]["reason"] for i in ok_loose)
+    # the help's default is the pipeline's bound
+    help_text = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--help"], cwd=ROOT, env=ENV,
+                               capture_output=True, text=True, check=True).stdout
+    help_text = " ".join(help_text.split())
+    assert "--max-strain-sigma PCT" in help_text and f"default {100 * MAX_SIGMA_STRAIN:g}:" in help_text
+
+
 def test_serve_refuses_to_record_over_its_own_input(clip_png, tmp_path):
     video = tmp_path / "in.jsonl"  # a source named like a record: never overwritten
     video.write_bytes((clip_png["left"] / "000000.png").read_bytes())
