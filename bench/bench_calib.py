@@ -397,10 +397,12 @@ def laparoscope_section(k: int = 3) -> None:
         o2 = _opencv_folds(cl[..., :2], cr[..., :2], obj, k, LAP_SIZE)
         rows.append(("OpenCV solver on our corners", o2["scale_error_rms"], o2["pose_to_pose_spread"],
                      o2["rows_cols_error_rms"], float("nan")))
-        cv_nopre = cross_validate(*_lap_corners_without_presmoothing(images, spec), k=k, imagersize=LAP_SIZE,
-                                  square_mm=LAP_SQUARE, obj_mm=obj, options=opts)["measured"]
-        rows.append(("ours, corners without presmoothing", cv_nopre["scale_error_rms"],
-                     cv_nopre["pose_to_pose_spread"], cv_nopre["rows_cols_error_rms"], float("nan")))
+        for name, kw in (("ours, refined on the frame (not the fields)", dict(interlaced=False)),
+                         ("ours, frame, corners without presmoothing", dict(interlaced=False, presmooth_px=0.0)),
+                         ("ours, fields, corners without presmoothing", dict(interlaced=True, presmooth_px=0.0))):
+            v = cross_validate(*_lap_corners(images, spec, **kw), k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE,
+                               obj_mm=obj, options=opts)["measured"]
+            rows.append((name, v["scale_error_rms"], v["pose_to_pose_spread"], v["rows_cols_error_rms"], float("nan")))
     print(f"{'pipeline':38s}{'scale err RMS':>14s}{'spread':>9s}{'rows/cols':>11s}{'time s':>8s}")
     for name, a_, b_, c_, t_ in rows:
         print(f"{name:38s}{100 * a_:13.2f}%{100 * b_:8.2f}%{100 * c_:10.2f}%{t_:8.1f}")
@@ -423,15 +425,16 @@ def laparoscope_section(k: int = 3) -> None:
         f"{'' if q['in_view'] else ' (leaves the view)'}" for z, q in ru_sq))
 
 
-def _lap_corners_without_presmoothing(images: Path, spec):
+def _lap_corners(images: Path, spec, **detect_kwargs):
+    """Our corners of the laparoscope pairs with other settings of :func:`calib.detect.detect_corners`."""
     from calib.detect import align_pair, detect_corners
 
     cl, cr = [], []
     for a in sorted(images.glob("left-*.png")):
         ia = cv2.imread(str(a), cv2.IMREAD_GRAYSCALE)
         ib = cv2.imread(str(a).replace("left-", "right-"), cv2.IMREAD_GRAYSCALE)
-        da = detect_corners(ia, (spec.cols, spec.rows), presmooth_px=0.0)
-        db = detect_corners(ib, (spec.cols, spec.rows), presmooth_px=0.0)
+        da = detect_corners(ia, (spec.cols, spec.rows), **detect_kwargs)
+        db = detect_corners(ib, (spec.cols, spec.rows), **detect_kwargs)
         gr, _ = align_pair(da.corners_px, db.corners_px, gray_left=ia, gray_right=ib)
         cl.append(np.dstack([da.corners_px, np.ones(gr.shape[:2])]))
         cr.append(np.dstack([gr, np.ones(gr.shape[:2])]))

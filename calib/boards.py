@@ -289,20 +289,22 @@ def markers_of_other_dictionaries(image: NDArray, spec: BoardSpec) -> list[tuple
     return sorted(out, key=lambda t: -t[1])
 
 
-def make_detector(spec: BoardSpec, *, detector: str = DEFAULT_DETECTOR, partial: bool = True):
+def make_detector(spec: BoardSpec, *, detector: str = DEFAULT_DETECTOR, partial: bool = True,
+                  interlaced: bool | None = None):
     """A callable ``(image, fallback=True) -> ViewDetection`` for ``spec``; chessboards: a view the image border
-    cuts gives its part (``identified=False``) when ``partial``."""
+    cuts gives its part (``identified=False``) when ``partial``; refined on the two fields of an interlaced frame
+    when ``interlaced`` (None: when the view looks interlaced, :func:`calib.detect.is_interlaced`)."""
     if spec.kind == "charuco":
         cd = CharucoDetector(spec)
         return lambda image, fallback=True: cd.detect(image)
 
     def chess(image, fallback: bool = True) -> ViewDetection:
-        d = detect_corners(image, (spec.cols, spec.rows), detector=detector, fallback=fallback)
+        d = detect_corners(image, (spec.cols, spec.rows), detector=detector, fallback=fallback, interlaced=interlaced)
         if d.ok:
             return ViewDetection(True, "", with_weights(d.corners_px))
         if not (partial and fallback):  # before the board's size is confirmed, no partial search either
             return ViewDetection(False, d.reason, None)
-        g, why = detect_partial_chessboard(image, (spec.cols, spec.rows))
+        g, why = detect_partial_chessboard(image, (spec.cols, spec.rows), interlaced=interlaced)
         if g is None:
             return ViewDetection(False, f"{d.reason}; {why}", None)
         seen = np.isfinite(g[..., 0])

@@ -48,12 +48,15 @@ class Detection:
         Corner pixels ``(x, y)``, row-major over the board's inner corners. None unless ``ok``.
     subpix_half_window_px : int
         The ``cornerSubPix`` half-window used (0 for the ``sb`` detector).
+    interlaced : bool
+        Whether the corners were refined on the two fields of an interlaced frame (:func:`refine_corners`).
     """
 
     ok: bool
     reason: str
     corners_px: NDArray[np.float64] | None
     subpix_half_window_px: int = 0
+    interlaced: bool = False
 
 
 def to_gray(image: NDArray) -> NDArray[np.uint8]:
@@ -290,11 +293,44 @@ def align_pair(corners_left_px: NDArray, corners_right_px: NDArray, *, gray_left
 #: renders' corner error vs the truth 0.0229 -> 0.0151 px/coord, the 13 real sample pairs' fit 0.190 -> 0.182 px
 DEFAULT_PRESMOOTH_PX = 1.5
 
+#: a view is taken as interlaced when its line-to-line comb (mean |second difference| down the columns) is this
+#: many times the column-to-column one (along the rows). A progressive image has no preferred direction at the
+#: pixel scale: 0.95-1.07 on the renders, 1.04-1.27 on the 26 real sample views (JPEG); an interlaced video frame
+#: alternates between two exposures from line to line: 1.83-3.02 on the 18 laparoscope views (their two fields
+#: 0.1-3.5 px apart: a hand-held board moves between the exposures)
+INTERLACE_COMB_RATIO = 1.5
+
+
+def comb_ratio(gray: NDArray[np.uint8]) -> float:
+    """Line-to-line over column-to-column comb of a grey image: mean ``|g[y] - (g[y-1] + g[y+1]) / 2|`` over mean
+    ``|g[:, x] - (g[:, x-1] + g[:, x+1]) / 2|`` (about 1 for a progressive image, 2-3 for an interlaced frame of a
+    moving scene; NaN for an image smaller than 3x3 or flat)."""
+    g = np.asarray(gray, dtype=np.int16)
+    if g.ndim != 2 or min(g.shape) < 3:
+        return float("nan")
+    rows = np.abs(2 * g[1:-1] - g[:-2] - g[2:]).mean()
+    cols = np.abs(2 * g[:, 1:-1] - g[:, :-2] - g[:, 2:]).mean()
+    return float(rows / cols) if cols > 0 else float("nan")
+
+
+def is_interlaced(gray: NDArray[np.uint8]) -> bool:
+    """Whether a view looks like an interlaced frame (:func:`comb_ratio` above :data:`INTERLACE_COMB_RATIO`)."""
+    r = comb_ratio(gray)
+    return bool(np.isfinite(r) and r > INTERLACE_COMB_RATIO)
+
 
 def refine_corners(gray: NDArray[np.uint8], q_px: NDArray, *, half_window_px: int,
-                   presmooth_px: float | None = None, square_px: float | None = None) -> NDArray[np.float64]:
+                   presmooth_px: float | None = None, square_px: float | None = None,
+                   fields: bool = False) -> NDArray[np.float64]:
     """``cornerSubPix`` of ``(N, 2)`` coarse corners on the image smoothed by a Gaussian (noise suppression before
     the gradient-based saddle fit: a symmetric blur keeps a corner where it is).
+
+    With ``fields`` (an interlaced frame): each field (the even lines, the odd lines: two exposures) is refined
+    on its own, the field smoothed the same way and the same half-window in field pixels (it spans twice the
+    lines of the frame: a window of the frame's lines would hold 3 field lines on a far board's 20 px square);
+    the corner is the mean of the two fields' corners (the board's mid-exposure position, the same in both
+    views of a synchronised rig). Refining on the frame instead fits a saddle to the comb of two boards up to
+    3.5 px apart (the real laparoscope pairs): 3-fold pose-to-pose spread 0.64 % against 0.30 % by the fields.
 
     Parameters
     ----------
@@ -307,6 +343,8 @@ def refine_corners(gray: NDArray[np.uint8], q_px: NDArray, *, half_window_px: in
         Gaussian sigma, px (None: :data:`DEFAULT_PRESMOOTH_PX`); at most 0.1 x ``square_px``.
     square_px : float or None
         The smallest square side seen, px (caps the smoothing); None: no cap.
+    fields : bool
+        Refine on the two fields of an interlaced frame (see above).
 
     Returns
     -------
@@ -315,10 +353,26 @@ def refine_corners(gray: NDArray[np.uint8], q_px: NDArray, *, half_window_px: in
     sigma = DEFAULT_PRESMOOTH_PX if presmooth_px is None else float(presmooth_px)
     if square_px is not None:
         sigma = min(sigma, 0.1 * float(square_px))
-    img = cv2.GaussianBlur(gray, (0, 0), sigma) if sigma > 0.2 else gray
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-    q = np.ascontiguousarray(np.asarray(q_px, dtype=np.float32).reshape(-1, 1, 2))
-    return cv2.cornerSubPix(img, q, (int(half_window_px),) * 2, (-1, -1), criteria).reshape(-1, 2).astype(np.float64)
+    q = np.asarray(q_px, dtype=np.float64).reshape(-1, 2)
+    win = (int(half_window_px),) * 2
+
+    def subpix(img, qq):
+        img = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0.2 else img
+        qq = np.ascontiguousarray(qq.astype(np.float32).reshape(-1, 1, 2))
+        return cv2.cornerSubPix(img, qq, win, (-1, -1), criteria).reshape(-1, 2).astype(np.float64)
+
+    if not fields:
+        return subpix(gray, q)
+    out = []
+    for parity in (0, 1):  # frame line 2k + parity is field line k
+        f = np.ascontiguousarray(gray[parity::2])
+        qf = q.copy()
+        qf[:, 1] = (qf[:, 1] - parity) / 2.0
+        r = subpix(f, qf)
+        r[:, 1] = 2.0 * r[:, 1] + parity
+        out.append(r)
+    return 0.5 * (out[0] + out[1])
 
 
 def detect_corners(
@@ -329,6 +383,7 @@ def detect_corners(
     half_window_px: int | None = None,
     fallback: bool = True,
     presmooth_px: float | None = None,
+    interlaced: bool | None = None,
 ) -> Detection:
     """Find the inner corners of a chessboard in one image.
 
@@ -352,6 +407,8 @@ def detect_corners(
         ``"classic"``: also try ``findChessboardCorners`` when the sector-based search fails.
     presmooth_px : float or None
         Gaussian sigma of the image the corners are refined on (:func:`refine_corners`); None: the default.
+    interlaced : bool or None
+        ``"classic"``: refine on the two fields of an interlaced frame; None: when :func:`is_interlaced`.
 
     Returns
     -------
@@ -387,9 +444,10 @@ def detect_corners(
         return Detection(False, f"board {cols}x{rows} not found ({searched})", None)
     grid = corners.reshape(rows, cols, 2).astype(np.float64)
     w = subpix_half_window(grid) if half_window_px is None else int(half_window_px)
+    fields = is_interlaced(gray) if interlaced is None else bool(interlaced)
     grid = refine_corners(gray, grid.reshape(-1, 2), half_window_px=w, presmooth_px=presmooth_px,
-                          square_px=min_square_px(grid)).reshape(rows, cols, 2)
-    return Detection(True, "", _consistent_orientation(grid, gray), w)
+                          square_px=min_square_px(grid), fields=fields).reshape(rows, cols, 2)
+    return Detection(True, "", _consistent_orientation(grid, gray), w, fields)
 
 
 #: a partial chessboard is used from this many corners along each direction on
@@ -397,8 +455,8 @@ MIN_PARTIAL_SIDE = 3
 MIN_PARTIAL_CORNERS = 12
 
 
-def detect_partial_chessboard(image: NDArray, board: tuple[int, int], *,
-                              presmooth_px: float | None = None) -> tuple[NDArray[np.float64] | None, str]:
+def detect_partial_chessboard(image: NDArray, board: tuple[int, int], *, presmooth_px: float | None = None,
+                              interlaced: bool | None = None) -> tuple[NDArray[np.float64] | None, str]:
     """The part of a chessboard that a view shows when the image border cuts it.
 
     ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` grows the largest grid it can from a 3x3 seed. The
@@ -442,8 +500,9 @@ def detect_partial_chessboard(image: NDArray, board: tuple[int, int], *,
     if not any(out):
         return None, f"a part of {c}x{r} corners that the image border does not cut"
     w_sub = subpix_half_window(g)
+    fields = is_interlaced(gray) if interlaced is None else bool(interlaced)
     g = refine_corners(gray, g.reshape(-1, 2), half_window_px=w_sub, presmooth_px=presmooth_px,
-                       square_px=min_square_px(g)).reshape(r, c, 2)
+                       square_px=min_square_px(g), fields=fields).reshape(r, c, 2)
     # the partial grid must be a lattice seen in perspective: a homography from (j, i) fits it up to the lens's
     # bending (a few px over a partial grid); a wrong corner (the board's outer edge, a neighbour's) is off by more
     jj, ii = np.meshgrid(np.arange(c, dtype=np.float64), np.arange(r, dtype=np.float64))
