@@ -3,8 +3,9 @@
 The board is the ground truth (rigid, 3 mm squares): 3-fold cross-validation measures the scale error and the
 pose-to-pose spread of held-out boards triangulated through a rig solved without them. Measured (docs/
 calibration.md; the corners refined on the two fields of these interlaced frames): 0.55 % RMS and 0.60 %
-(predicted 0.45 % and 0.44 %); OpenCV's pipeline on the same folds 0.92 % and 1.05 %. ~15 s (4 solves of 9 x 280 corners at 1920x1080 and the report): the only real data at an
-endoscope's scale, and the figures the issue asks for.
+(predicted 0.45 % and 0.44 %); OpenCV's pipeline on the same folds 0.92 % and 1.05 %. ~15 s (4 solves of 9 x 280
+corners at 1920x1080 and the report): the only real data at an endoscope's scale, and the figures the issue asks
+for.
 """
 
 import json
