@@ -970,6 +970,35 @@ def excess_solve(d2, A, B, clip, target):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def scale_solve(d2, A, clip, target, f2_min):  # pragma: no cover - compiled
+    """The factor ``f`` (<= 1) with ``mean(min(d2 / (f^2 A), clip)) = target`` (bisection on ``f^2`` within
+    ``[f2_min, 1]``): how much smaller than propagated the jitter is, when :func:`excess_solve` finds no excess
+    (:meth:`mono_core.noise.ExcessNoise.update`)."""
+    n = d2.size
+
+    def stat(f2):
+        acc = 0.0
+        for i in range(n):
+            acc += min(d2[i] / (A[i] * f2), clip)
+        return acc / n - target
+
+    if stat(1.0) >= 0.0:
+        return 1.0
+    if stat(f2_min) <= 0.0:
+        return math.sqrt(f2_min)
+    lo, hi = f2_min, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if stat(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-4 * hi:
+            break
+    return math.sqrt(0.5 * (lo + hi))
+
+
+@njit(cache=True, nogil=True)
 def _median_of(v, mask):  # pragma: no cover - compiled
     n = 0
     for i in range(v.size):
@@ -1203,15 +1232,19 @@ def track_state(s_prev, pred, lengths_prev, depth_ref, sigma_ref, lat_resid, lat
 
 
 @njit(cache=True, nogil=True)
-def excess_from_ring(R, QV, Q, key, t_last, n_frames, window, lag, clip, target, min_samples):  # pragma: no cover
+def excess_from_ring(R, QV, Q, key, t_last, n_frames, window, lag, clip, target, min_samples,
+                     f2_min):  # pragma: no cover - compiled
     """The excess noise estimate of :class:`mono_core.noise.ExcessNoise` from its ring buffers (frame ``t`` in
     row ``t % S``; per identity: lattice residual ``R``, ``(1 - h) sigma^2`` ``QV``, ``1 - h`` ``Q``, NaN when not
     measured; ``key``: the frame's set of identities, -1 when unusable): over the last ``window`` frames, the
     second difference (lag 1) and the third difference (lag ``lag``) of every marker measured in all the frames
     involved, when those frames measured the same set; the larger of the two :func:`excess_solve` estimates
-    (NaN when fewer than ``min_samples`` terms)."""
+    (NaN when fewer than ``min_samples`` terms). Returns ``(excess, scale)``: ``scale`` (<= 1, >= ``sqrt(f2_min)``)
+    is the larger of the two :func:`scale_solve` factors when neither difference shows an excess, else 1 (NaN
+    with the excess)."""
     S, n = R.shape
     best = np.nan
+    best_f = np.nan
     for pat in range(2):
         if pat == 0:
             offs = np.array([0, 1, 2])
@@ -1254,4 +1287,9 @@ def excess_from_ring(R, QV, Q, key, t_last, n_frames, window, lag, clip, target,
             e = excess_solve(d2[:m], A[:m], B[:m], clip, target)
             if not math.isfinite(best) or e > best:
                 best = e
-    return best
+            f = 1.0 if e > 0.0 else scale_solve(d2[:m], A[:m], clip, target, f2_min)
+            if not math.isfinite(best_f) or f > best_f:
+                best_f = f
+    if math.isfinite(best) and best > 0.0:
+        best_f = 1.0
+    return best, best_f

@@ -206,3 +206,24 @@ def excess_solve(d2, A, B, clip: float, target: float) -> float:
         if hi - lo < 1e-4 * hi:
             break
     return math.sqrt(0.5 * (lo + hi))
+
+
+def scale_solve(d2, A, clip: float, target: float, f2_min: float) -> float:
+    """:func:`mono_core._kernels.scale_solve` with array operations."""
+    def stat(f2):
+        return float(np.mean(np.minimum(d2 / (A * f2), clip))) - target
+
+    if stat(1.0) >= 0.0:
+        return 1.0
+    if stat(f2_min) <= 0.0:
+        return math.sqrt(f2_min)
+    lo, hi = f2_min, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if stat(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-4 * hi:
+            break
+    return math.sqrt(0.5 * (lo + hi))

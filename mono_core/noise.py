@@ -15,7 +15,13 @@ slides over them, which a 1-frame difference cancels). The random part of ``d_k`
 the equal-weight fit). The excess ``e`` is the value that makes the clipped mean of ``d^2 / var`` over a sliding
 window equal its expectation for honest sigmas (a robust moment estimator; the clip at 3.5 sigma keeps a jump or
 a passing highlight from inflating it), 0 when the propagated sigmas already explain the jitter; the larger of
-the two estimates is used. No per-look constant: the window's data decide. The orders and the lag were chosen on
+the two estimates is used. When neither difference shows an excess, the jitter may be SMALLER than propagated:
+the profile noise and the fit residual that the propagation uses are spatial (a braid, a specular stripe, ragged
+band ends, the tissue texture seen through the profile's outer lines), and most of what they hold moves with
+the thread - a per-marker constant that the tare removes, not frame-to-frame noise. Then :attr:`ExcessNoise.scale`
+(< 1, the same moment equation solved for a factor of the propagated variances; at least :data:`SCALE_MIN`) is
+the factor the propagated sigmas are multiplied by; the slow part of the error (what the differences remove)
+is left to the consumer's own checks (``stereo.noise``: the chi-squares over a window). No per-look constant: the window's data decide. The orders and the lag were chosen on
 rendered ``oblique`` and ``rigid`` scenes (1280x1024 at 15 frames/s, seed 1) and small ``oblique`` ones under JPEG
 (seeds 33, 45); the tests check other seeds and looks.
 """
@@ -33,6 +39,8 @@ from . import _kernels
 _CLIP = 3.5 ** 2
 #: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
 SLOW_LAG = 4
+#: The smallest factor the data may apply to the propagated sigmas (:attr:`ExcessNoise.scale`)
+SCALE_MIN = 0.2
 #: (frame offsets back in time, coefficients) of the two differences
 _PATTERNS = (((0, 1, 2), (1.0, -2.0, 1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG, 3 * SLOW_LAG), (1.0, -3.0, 3.0, -1.0)))
 #: E[min(X, c)] for X ~ chi-square(1): E[X; X < c] + c P(X > c), with x f_1(x) = f_3(x)
@@ -40,7 +48,8 @@ _CLIPPED_MEAN = float(special.chdtr(3, _CLIP) + _CLIP * (1.0 - special.chdtr(1, 
 
 
 class ExcessNoise:
-    """Sliding-window estimate of the excess per-marker localisation noise (px).
+    """Sliding-window estimate of the excess per-marker localisation noise (px), :attr:`value`, and of the
+    factor (<= 1) of the propagated sigmas when they are larger than the jitter, :attr:`scale` (NaN: not yet).
 
     Parameters
     ----------
@@ -72,6 +81,7 @@ class ExcessNoise:
         self._n = 0  # frames in the rings (consecutive ones: a break restarts the count)
         self._count = 0
         self.value = float("nan")
+        self.scale = float("nan")
 
     def _alloc(self, n: int) -> None:
         self._R = np.full((self._S, n), np.nan)
@@ -113,16 +123,18 @@ class ExcessNoise:
                 self._key[row] = int(np.bitwise_or.reduce(np.left_shift(1, ids)))
         self._count += 1
         if self._count % self.every == 0 or not math.isfinite(self.value):
-            self.value = float(_kernels.excess_from_ring(self._R, self._QV, self._Q, self._key, self._t, self._n,
-                                                         self.window, SLOW_LAG, _CLIP, _CLIPPED_MEAN,
-                                                         self.min_samples))
+            e, f = _kernels.excess_from_ring(self._R, self._QV, self._Q, self._key, self._t, self._n, self.window,
+                                             SLOW_LAG, _CLIP, _CLIPPED_MEAN, self.min_samples, SCALE_MIN ** 2)
+            self.value, self.scale = float(e), float(f)
         return self.value
 
-    def estimate_reference(self) -> float:
-        """:func:`mono_core._kernels.excess_from_ring` on the current rings with array operations (tests)."""
-        from ._reference import excess_solve
+    def estimate_reference(self) -> tuple[float, float]:
+        """:func:`mono_core._kernels.excess_from_ring` on the current rings with array operations (tests):
+        ``(excess, scale)``."""
+        from ._reference import excess_solve, scale_solve
 
         best = float("nan")
+        best_f = float("nan")
         S = self._S
         for offs, coef in _PATTERNS:
             terms = []
@@ -143,4 +155,8 @@ class ExcessNoise:
             if d2.size >= self.min_samples:
                 e = excess_solve(d2, A, B, _CLIP, _CLIPPED_MEAN)
                 best = e if not math.isfinite(best) else max(best, e)
-        return best
+                f = 1.0 if e > 0.0 else scale_solve(d2, A, _CLIP, _CLIPPED_MEAN, SCALE_MIN ** 2)
+                best_f = f if not math.isfinite(best_f) else max(best_f, f)
+        if math.isfinite(best) and best > 0.0:
+            best_f = 1.0
+        return best, best_f

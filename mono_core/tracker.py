@@ -462,6 +462,9 @@ class SutureTracker:
         elif self._epoch_reason:
             reason, self._epoch_reason = self._epoch_reason, ""
         excess = self._noise.update(ids, s_m, sigma)
+        scale = self._noise.scale
+        if math.isfinite(scale) and scale < 1.0:  # the jitter is smaller than propagated (mono_core.noise)
+            sigma = sigma * scale
         if math.isfinite(excess) and excess > 0.0:
             sigma = np.hypot(sigma, excess)
         rej = rejected or {}

@@ -129,11 +129,23 @@ def test_lattice_and_noise_kernels_match_their_references():
         if t == 40:
             en.break_sequence()
         en.update(ids if t % 17 else ids[1:], s if t % 17 else s[1:], np.full(5 if t % 17 else 4, 0.02))
-    from mono_core.noise import _CLIP, _CLIPPED_MEAN, SLOW_LAG
+    from mono_core.noise import _CLIP, _CLIPPED_MEAN, SCALE_MIN, SLOW_LAG
     got = _kernels.excess_from_ring(en._R, en._QV, en._Q, en._key, en._t, en._n, en.window, SLOW_LAG, _CLIP,
-                                    _CLIPPED_MEAN, en.min_samples)
-    assert got > 0.0
+                                    _CLIPPED_MEAN, en.min_samples, SCALE_MIN ** 2)
+    assert got[0] > 0.0 and got[1] == 1.0
     np.testing.assert_allclose(got, en.estimate_reference(), rtol=1e-9)
+    # propagated sigmas 3x the jitter: no excess, a scale of ~1/3, the same both ways
+    en = ExcessNoise(60)
+    for t in range(90):
+        s = (90.0 * ids + 2.0 * t) / (0.04 * ids + 1.0) + rng.normal(0, 0.01, 5)
+        en.update(ids, s, np.full(5, 0.03))
+    got = _kernels.excess_from_ring(en._R, en._QV, en._Q, en._key, en._t, en._n, en.window, SLOW_LAG, _CLIP,
+                                    _CLIPPED_MEAN, en.min_samples, SCALE_MIN ** 2)
+    assert got[0] == 0.0 and 0.25 < got[1] < 0.45
+    np.testing.assert_allclose(got, en.estimate_reference(), rtol=1e-9)
+    np.testing.assert_allclose(_kernels.scale_solve(d2 := rng.chisquare(1, 200) * 0.0002, np.full(200, 0.001),
+                                                    12.25, 0.99, 0.04),
+                               _reference.scale_solve(d2, np.full(200, 0.001), 12.25, 0.99, 0.04), rtol=1e-12)
     d2 = rng.chisquare(1, 200) * 0.002
     A, B = np.full(200, 0.001), np.full(200, 1.0)
     np.testing.assert_allclose(_kernels.excess_solve(d2, A, B, 12.25, 0.99),

@@ -76,3 +76,40 @@ def test_clean_look_gets_little_excess(make_scene):
     z, excess = _z_scores(sc, frames, lambda im: im, TrackerConfig())
     assert 0.7 < np.sqrt(np.mean(z ** 2)) < 1.3
     assert np.nanmax(excess) < 0.02  # px; the clean look's sigma_px is ~0.011 px
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [5, 8])
+def test_sigma_follows_the_jitter_on_random_looks(seed):
+    """Random looks (braid, stripe, ragged ends): the propagated sigma is up to 4x the markers' jitter (their
+    spatial texture moves with the thread); the data's scale (mono_core.noise.ExcessNoise.scale) brings it to
+    the jitter. The scale's floor and the estimator were checked on looks 0-2 and the conditions
+    (bench/bench_mono_precision.py); these are other looks. The per-marker constant (what the tare removes) is
+    taken out of the errors first."""
+    from service.synthetic.evaluate import make_scenario
+    from service.synthetic.render import render_view
+
+    sc = make_scenario("random", seed=seed, n_frames=70)
+    errs, sig, sig0 = [], [], []
+    trk, trk0 = SutureTracker(), SutureTracker(TrackerConfig(noise_window=0))
+    h = sc.spec.marker_length_mm / 2
+    for i in range(sc.n_frames):
+        img = render_view(sc, i, "left")
+        obs, obs0 = trk.update(img), trk0.update(img)
+        assert obs.ok and obs0.ok and obs.marker_ids.size >= 4, (i, obs.reason)
+        ids = obs.marker_ids if i == 0 else ids
+        assert np.array_equal(obs.marker_ids, ids) and np.array_equal(obs0.marker_ids, ids)
+        if i < 20:  # the window fills
+            continue
+        qa = sc.rig.project(sc.material_points_mm(i, sc.spec.u_markers_mm - h))[0]
+        qb = sc.rig.project(sc.material_points_mm(i, sc.spec.u_markers_mm + h))[0]
+        e = (obs.markers_px - 0.5 * (qa + qb)[ids]) @ obs.direction_px
+        errs.append(e - e.mean())  # a common shift along the thread is no length
+        sig.append(obs.sigma_px)
+        sig0.append(obs0.sigma_px)
+    e = np.asarray(errs)
+    e -= e.mean(axis=0)  # the tare
+    s, s0 = np.asarray(sig), np.asarray(sig0)
+    assert np.median(s) < 0.8 * np.median(s0)  # the propagated sigma was too large
+    rms = float(np.sqrt(np.mean((e / s) ** 2)))
+    assert 0.6 < rms < 1.6, rms
