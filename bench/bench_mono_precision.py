@@ -182,7 +182,8 @@ def main() -> int:
         for v in ("left", "right"):
             d = r[v]
             print(f"{name:12s} {v:5s} {d['measured']:5.0%} {d['const']:6.3f} {d['drift']:6.3f} {d['jitter']:6.3f} "
-                  f"{d['sigma']:6.3f} {d['jitter'] / d['sigma']:7.2f} {d['excess']:6.3f} {d['scale']:6.3f} {d['scale_slow']:6.3f} "
+                  f"{d['sigma']:6.3f} {d['jitter'] / d['sigma']:7.2f} {d['excess']:6.3f} "
+                  f"{d['scale']:6.3f} {d['scale_slow']:6.3f} "
                   f"{d['scale_fast']:6.3f}  {np.array2string(d['per_marker_const'], precision=2)} "
                   f"{d['statuses']} {d['reasons']}")
         print(f"{'':12s} {r['look']}; tracking {r['track_ms']:.1f} ms/view", flush=True)

@@ -21,7 +21,8 @@ band ends, the tissue texture seen through the profile's outer lines), and most 
 the thread - a per-marker constant that the tare removes, not frame-to-frame noise. Then :attr:`ExcessNoise.scale`
 (< 1, the same moment equation solved for a factor of the propagated variances; at least :data:`SCALE_MIN`) is
 the factor the propagated sigmas are multiplied by; the slow part of the error (what the differences remove)
-is left to the consumer's own checks (``stereo.noise``: the chi-squares over a window). No per-look constant: the window's data decide. The orders and the lag were chosen on
+is left to the consumer's own checks (``stereo.noise``: the chi-squares over a window).
+No per-look constant: the window's data decide. The orders and the lag were chosen on
 rendered ``oblique`` and ``rigid`` scenes (1280x1024 at 15 frames/s, seed 1) and small ``oblique`` ones under JPEG
 (seeds 33, 45); the tests check other seeds and looks.
 """

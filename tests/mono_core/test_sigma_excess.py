@@ -90,14 +90,15 @@ def test_sigma_follows_the_jitter_on_random_looks(seed):
     from service.synthetic.render import render_view
 
     sc = make_scenario("random", seed=seed, n_frames=70)
-    errs, sig, sig0 = [], [], []
+    errs, sig, sig0, ids = [], [], [], None
     trk, trk0 = SutureTracker(), SutureTracker(TrackerConfig(noise_window=0))
     h = sc.spec.marker_length_mm / 2
     for i in range(sc.n_frames):
         img = render_view(sc, i, "left")
         obs, obs0 = trk.update(img), trk0.update(img)
         assert obs.ok and obs0.ok and obs.marker_ids.size >= 4, (i, obs.reason)
-        ids = obs.marker_ids if i == 0 else ids
+        if i == 0:
+            ids = obs.marker_ids
         assert np.array_equal(obs.marker_ids, ids) and np.array_equal(obs0.marker_ids, ids)
         if i < 20:  # the window fills
             continue
