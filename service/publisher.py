@@ -236,6 +236,8 @@ class StrainPublisher:
         self._dropped = 0
         self._in_flight = 0
         self._latest: bytes | None = None
+        #: ``(t_publish_ns, t_returned_ns)`` of the last strain put (wall clock): the put call's duration.
+        self.last_put_ns: tuple[int, int] = (0, 0)
 
         k = self.key_prefix
         self._pub_strain = zext.declare_advanced_publisher(
@@ -316,7 +318,8 @@ class StrainPublisher:
             sample["t_capture_ns"] = int(t_capture_ns)
             line = encode_json(sample)
             self._seq += 1
-            payload = b"".join((line[:-1], b',"t_publish_ns":', str(time.time_ns()).encode(), b"}"))
+            t_publish_ns = time.time_ns()
+            payload = b"".join((line[:-1], b',"t_publish_ns":', str(t_publish_ns).encode(), b"}"))
             try:
                 self._pub_strain.put(payload)
             except Exception as exc:  # a failed put must not stop the frame loop
@@ -325,6 +328,7 @@ class StrainPublisher:
             else:
                 self._published += 1
                 self._latest = payload
+            self.last_put_ns = (t_publish_ns, time.time_ns())
         return seq, line
 
     def status(self, event: str, **fields: Any) -> None:

@@ -36,10 +36,8 @@ import argparse
 import json
 import logging
 import math
-import os
 import queue
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -58,7 +56,7 @@ from service.argtypes import positive_int as _positive_int
 from service.live_outputs import ServeExtras, add_live_output_arguments
 from service.outputs import JsonlWriter, check_output_paths
 from service.publisher import DEFAULT_HISTORY_SAMPLES, StrainPublisher, key_prefix_for
-from service.sources import put_until_stopped
+from service.sources import DECODER_NICE, DECODER_PRIORITIES, lower_thread_priority, put_until_stopped
 from service.warmup import warm_up
 from service.zenoh_config import DEFAULT_LISTEN, _get, add_zenoh_arguments, config_from_args, seconds_or_forever
 
@@ -141,6 +139,13 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="decode and measure in the serve process itself (default: in a worker process of its own "
                         "session, so that the samples' hand-off to Zenoh does not wait for the CPU the measurement "
                         "used; see docs/zenoh.md). --preview-hz implies it (the previews need the images)")
+    p.add_argument("--decoder-priority", choices=DECODER_PRIORITIES, default="idle",
+                   help="CPU priority of the thread that decodes the frames (Linux): idle (default: SCHED_IDLE, so "
+                        "that Zenoh's I/O threads and the subscribers' preempt it at once; its CPU share against "
+                        "other programs is unchanged, see docs/zenoh.md), nice (+5) or normal")
+    p.add_argument("--latency-trace", metavar="FILE.json",
+                   help="diagnostics: write the wall-clock times (ns) of each sample's hand-offs (worker sent, pipe "
+                        "read, frame loop, stamp, put returned) here at the end (bench/bench_latency.py reads it)")
     add_live_output_arguments(p)
 
 
@@ -201,20 +206,8 @@ class _TareBridge:
 _END = object()
 #: Seconds the reader waits for the frame loop to publish the previous frame before reading the next one.
 _GATE_TIMEOUT_S = 0.05
-#: Nice increment of the reader (decoder) thread, Linux only: a woken frame loop or Zenoh I/O thread runs before
-#: the next frame's decode (a per-thread nice is relative to the process's other threads; 0: unchanged).
-READER_NICE = 5
-
-
-def _lower_reader_priority() -> None:
-    """Make the calling thread (the reader: decoding) yield to the frame loop and Zenoh's threads (Linux)."""
-    if READER_NICE <= 0 or not sys.platform.startswith("linux"):
-        return
-    tid = threading.get_native_id()
-    try:  # on Linux, PRIO_PROCESS with a thread id sets that thread's nice value only
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + READER_NICE)
-    except OSError as exc:  # e.g. not permitted in a container: latency suffers, nothing else
-        log.debug("could not lower the reader thread's priority: %s", exc)
+#: Nice increment of the in-process reader (decoder) thread with ``decoder_priority="nice"`` (Linux).
+READER_NICE = DECODER_NICE
 
 
 def _gated(frames: Iterable[Any], gate: threading.Event | None, stop: threading.Event) -> Iterable[Any]:
@@ -236,14 +229,16 @@ def _gated(frames: Iterable[Any], gate: threading.Event | None, stop: threading.
 
 
 def _reader(frames: Iterable[Any], out: queue.Queue, stop: threading.Event, live: bool,
-            gate: threading.Event | None = None) -> None:
+            gate: threading.Event | None = None, priority: str = "nice") -> None:
     """Feed frames into ``out`` (drop the oldest when ``live`` and full); ``_END`` at the end.
 
     With ``gate``, the next frame is read (decoded) only once the frame loop set it, after publishing the
     previous one (see the module docstring), or after :data:`_GATE_TIMEOUT_S`; the thread runs at a lower
-    priority (:data:`READER_NICE`).
+    priority (``priority``: :func:`service.sources.lower_thread_priority`).
     """
-    _lower_reader_priority()
+    why_not = lower_thread_priority(priority)
+    if why_not:
+        log.debug("could not lower the reader thread's priority (%s): %s", priority, why_not)
     try:
         for frame in _gated(frames, gate, stop):
             while not stop.is_set():
@@ -278,6 +273,8 @@ def serve_frames(
     started_info: Mapping[str, Any] | None = None,
     wait_subscriber_s: float | None = None,
     on_record: Callable[[Any, dict[str, Any], int], None] | None = None,
+    latency_trace: list[dict[str, int]] | None = None,
+    decoder_priority: str = "nice",
 ) -> ServeSummary:
     """Process frames, record and publish each record, publish status events.
 
@@ -309,6 +306,15 @@ def serve_frames(
     on_record : callable, optional
         ``on_record(frame, record_dict, seq)`` after each sample is handed to the publisher (previews,
         MCAP: :meth:`service.live_outputs.ServeExtras.on_record`); must return at once and never raise.
+    latency_trace : list, optional
+        Gets one dict per published sample with the wall-clock times (ns) of each hand-off: ``seq``,
+        ``t_capture_ns``, ``t_sent_ns`` (the worker sent the record; 0 in-process), ``t_received_ns`` (read from
+        the worker's pipe; 0 in-process), ``t_loop_ns`` (the frame loop got the frame), ``t_publish_ns`` (the
+        stamp, just before the put) and ``t_put_returned_ns`` (``serve --latency-trace``, ``bench_latency.py``).
+
+    decoder_priority : str
+        CPU priority of the reader thread that pulls (decodes) the frames: ``idle``, ``nice`` (+5) or ``normal``
+        (:func:`service.sources.lower_thread_priority`).
 
     Returns
     -------
@@ -321,8 +327,8 @@ def serve_frames(
     reader_stop = threading.Event()
     gate = threading.Event()  # set after each published frame: the reader decodes the next one then
     gate.set()
-    reader = threading.Thread(target=_reader, args=(frames, inbox, reader_stop, live, gate), name="frame-reader",
-                              daemon=True)
+    reader = threading.Thread(target=_reader, args=(frames, inbox, reader_stop, live, gate, decoder_priority),
+                              name="frame-reader", daemon=True)
 
     n = n_ok = n_err = 0
     was_ok: bool | None = None
@@ -368,6 +374,7 @@ def serve_frames(
                 gate.set()
                 continue
             frame = item
+            t_loop_ns = time.time_ns()
             last_frame_t = time.monotonic()
             if stalled:
                 stalled = False
@@ -406,6 +413,12 @@ def serve_frames(
             ref_seen = ref if ref is not None else ref_seen
             seq, line = publisher.publish_line(data, t_capture_ns=int(frame.t_capture_ns))
             gate.set()  # published: the reader may decode the next frame now
+            if latency_trace is not None:
+                t_publish_ns, t_put_returned_ns = publisher.last_put_ns
+                latency_trace.append({
+                    "seq": seq, "t_capture_ns": int(frame.t_capture_ns), "t_sent_ns": getattr(frame, "t_sent_ns", 0),
+                    "t_received_ns": getattr(frame, "t_received_ns", 0), "t_loop_ns": t_loop_ns,
+                    "t_publish_ns": t_publish_ns, "t_put_returned_ns": t_put_returned_ns})
             if on_record is not None:
                 on_record(frame, data, seq)
             if recorder is not None:
@@ -650,9 +663,11 @@ def run_serve(args: argparse.Namespace) -> int:
         source.close()
         frames = pipeline = MeasurementProcess(
             {"left": args.left, "right": args.right, "sbs": args.sbs, "camera": args.camera,
-             "camera_right": args.camera_right, "realtime": args.realtime, "fps": args.fps},
+             "camera_right": args.camera_right, "realtime": args.realtime, "fps": args.fps,
+             "decoder_priority": args.decoder_priority},
             {k: v for k, v in vars(args).items() if not callable(v)}, args.rig,  # what pipeline_from_args reads
             stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps))
+    trace: list[dict[str, int]] | None = [] if getattr(args, "latency_trace", None) else None
     try:
         with frames:
             summary = run_service(
@@ -666,12 +681,17 @@ def run_serve(args: argparse.Namespace) -> int:
                 wait_subscriber_s=args.wait_timeout_s if args.wait_subscriber else None,
                 source_end_reason=lambda: frames.end_reason,
                 started_info={"source": describe, "key_prefix": key_prefix,
-                              "measurement": "in-process" if in_process else "worker-process"})
+                              "measurement": "in-process" if in_process else "worker-process"},
+                latency_trace=trace,
+                # in-process the reader thread decodes; with the worker it only relays records (no CPU to yield)
+                decoder_priority=args.decoder_priority if in_process else "normal")
     except KeyboardInterrupt:
         log.warning("interrupted twice: exiting")
         return EXIT_INTERRUPTED
     finally:
         restore()
+        if trace is not None:
+            Path(args.latency_trace).write_text(json.dumps(trace), encoding="utf-8")
     log.info("%s: %d frames (%d ok, %d error), %d published, %d dropped%s", summary.end, summary.frames,
              summary.frames_ok, summary.frames_error, summary.published, summary.dropped,
              f"; {summary.end_reason}" if summary.end_reason else "")

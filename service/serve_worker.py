@@ -27,6 +27,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -54,6 +55,8 @@ class RemoteFrame:
     error: str | None
     record: dict[str, Any] | None
     failure: tuple[str, str] | None  # (exception type name, message) when the pipeline raised
+    t_sent_ns: int = 0  # wall clock: the worker sent the record (its measurement done)
+    t_received_ns: int = 0  # wall clock: the service read it from the pipe
     left: Any = None
     right: Any = None
 
@@ -138,7 +141,7 @@ def _measure(conn: Any, source: Any, pipeline: Any) -> None:  # pragma: no cover
             except Exception as exc:  # noqa: BLE001 - the service records the frame as an error
                 failure = (type(exc).__name__, str(exc))
         conn.send(("frame", int(frame.index), float(frame.t_s), int(frame.t_capture_ns), frame.error, record,
-                   failure))
+                   failure, time.time_ns()))
 
 
 # ------------------------------------------------------------------------------------------ service side
@@ -184,7 +187,9 @@ class MeasurementProcess:
         try:
             while True:
                 msg = self._conn.recv()
-                if msg[0] == "tare":
+                if msg[0] == "frame":
+                    msg = (*msg, time.time_ns())
+                elif msg[0] == "tare":
                     self._tare_replies.put(msg)
                     continue
                 self._inbox.put(msg)
@@ -201,8 +206,6 @@ class MeasurementProcess:
         InputError
             The worker could not open the source or build the pipeline (its message), or did not get ready.
         """
-        import time
-
         deadline = time.monotonic() + timeout_s
         while not self._conn.poll(0.1):
             if stop is not None and stop.is_set():
@@ -226,8 +229,8 @@ class MeasurementProcess:
         while True:
             msg = self._inbox.get()
             if msg[0] == "frame":
-                _, index, t_s, t_ns, error, record, failure = msg
-                yield RemoteFrame(index, t_s, t_ns, error, record, failure)
+                _, index, t_s, t_ns, error, record, failure, t_sent, t_received = msg
+                yield RemoteFrame(index, t_s, t_ns, error, record, failure, t_sent, t_received)
             elif msg[0] == "failed":
                 raise _remote_exception(msg[1], msg[2])
             elif msg[0] == "end":

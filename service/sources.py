@@ -37,7 +37,8 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError, SourceError
 
-__all__ = ["DEFAULT_FPS", "Frame", "Source", "open_source", "parse_src", "put_until_stopped"]
+__all__ = ["DECODER_PRIORITIES", "DEFAULT_FPS", "Frame", "Source", "lower_thread_priority", "open_source", "parse_src",
+           "put_until_stopped"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,41 @@ CAMERA_MAX_FAILURES = 30
 VIDEO_RETRIES = 2
 #: Frames a file source decodes ahead in its reader thread (0: decode in the caller's thread).
 PREFETCH_FRAMES = 2
+#: CPU priorities of a decoding thread (:func:`lower_thread_priority`, ``serve --decoder-priority``).
+DECODER_PRIORITIES = ("idle", "nice", "normal")
+#: Nice increment of the ``nice`` decoder priority.
+DECODER_NICE = 5
+
+
+def lower_thread_priority(priority: str) -> str | None:
+    """Lower the CPU priority of the calling thread (a decoder), so that a woken thread of any process runs first.
+
+    ``idle``: Linux ``SCHED_IDLE`` for this thread only: any woken ordinary thread (Zenoh's I/O threads, another
+    process's subscriber) preempts it at once; its share against other sessions is that of its scheduling group
+    (Linux autogroup or cgroup: ``serve``'s worker has a session of its own), so it is not starved by them.
+    ``nice``: nice +:data:`DECODER_NICE` (relative to the threads of its own scheduling group only).
+    ``normal``: unchanged.
+
+    Returns
+    -------
+    str or None
+        ``None`` when done (or ``normal``); otherwise why not (not Linux, not permitted).
+    """
+    if priority not in DECODER_PRIORITIES:
+        raise InputError(f"decoder priority: expected one of {', '.join(DECODER_PRIORITIES)}, got {priority!r}")
+    if priority == "normal":
+        return None
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_IDLE"):
+        return "thread scheduling policies are Linux-only"
+    tid = threading.get_native_id()  # on Linux these calls with a thread id change that thread only
+    try:
+        if priority == "idle":
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        else:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + DECODER_NICE)
+    except OSError as exc:  # e.g. not permitted in a container: latency suffers, nothing else
+        return f"{type(exc).__name__}: {exc}"
+    return None
 
 
 @dataclass(frozen=True)
@@ -306,9 +342,10 @@ class Source:
     """
 
     def __init__(self, streams: list[_Stream], *, sbs: bool, realtime: bool,
-                 prefetch: int = PREFETCH_FRAMES) -> None:
+                 prefetch: int = PREFETCH_FRAMES, decoder_priority: str = "normal") -> None:
         self._streams = streams
         self._prefetch = max(0, int(prefetch))
+        self._decoder_priority = decoder_priority
         self._reader: tuple[threading.Thread, threading.Event, queue.Queue] | None = None
         self._sbs = sbs
         self.realtime = realtime
@@ -358,6 +395,9 @@ class Source:
     def _reader_loop(self, stop: threading.Event, q: queue.Queue) -> None:
         """Reader thread (file sources): decode ahead into the bounded queue ``q``; OpenCV releases the GIL
         while decoding, so the next frame is decoded on the other core while the caller measures this one."""
+        why_not = lower_thread_priority(self._decoder_priority)
+        if why_not:
+            log.info("decoder thread left at its priority (%s requested): %s", self._decoder_priority, why_not)
         try:
             while not stop.is_set():
                 items = self._read_all()
@@ -458,7 +498,7 @@ class Source:
 
 def open_source(*, left: str | int | None = None, right: str | int | None = None, sbs: str | int | None = None,
                 camera: int | None = None, camera_right: int | None = None, realtime: bool = False,
-                fps: float | None = None, prefetch: int = PREFETCH_FRAMES) -> Source:
+                fps: float | None = None, prefetch: int = PREFETCH_FRAMES, decoder_priority: str = "normal") -> Source:
     """Open a mono or stereo frame source.
 
     Parameters
@@ -478,6 +518,8 @@ def open_source(*, left: str | int | None = None, right: str | int | None = None
     prefetch : int
         Frames a file source decodes ahead in a reader thread (0: in the caller's thread, e.g. when the
         caller runs its own reader thread). Cameras never buffer.
+    decoder_priority : str
+        CPU priority of that reader thread, one of :data:`DECODER_PRIORITIES` (:func:`lower_thread_priority`).
 
     Returns
     -------
@@ -535,6 +577,6 @@ def open_source(*, left: str | int | None = None, right: str | int | None = None
         for s in streams:
             s.close()
         raise
-    src = Source(streams, sbs=sbs is not None, realtime=realtime, prefetch=prefetch)
+    src = Source(streams, sbs=sbs is not None, realtime=realtime, prefetch=prefetch, decoder_priority=decoder_priority)
     log.info("opened %s", src.describe())
     return src

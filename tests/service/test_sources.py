@@ -1,6 +1,8 @@
 """Frame sources: videos, image globs, side-by-side and two-stream stereo, and their faults."""
 
 import logging
+import os
+import threading
 
 import cv2
 import numpy as np
@@ -316,3 +318,30 @@ def test_reader_thread_exception_is_raised_in_the_caller(tmp_path, monkeypatch):
                 got.append(f.index)
     assert got == [0, 1, 2]
     assert not _reader_threads()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="thread scheduling policies are Linux-only")
+def test_the_decode_ahead_thread_runs_at_the_requested_priority(tmp_path):
+    """``decoder_priority="idle"`` (what ``serve``'s worker uses): the decode-ahead thread, and only it, runs at
+    SCHED_IDLE; ``nice``: +5; ``normal``: unchanged; the frames are the same in every case."""
+    from service.sources import DECODER_NICE, lower_thread_priority
+
+    path = _write_video(tmp_path / "v.avi", 12)
+    caller = threading.get_native_id()
+    policy0, nice0 = os.sched_getscheduler(caller), os.getpriority(os.PRIO_PROCESS, caller)
+    seen = {}
+    for priority in ("idle", "nice", "normal"):
+        with open_source(left=path, decoder_priority=priority) as src:
+            frames = []
+            for f in src:
+                frames.append(_bright_column(f.left))
+                if f.index == 2:  # the reader thread is alive (decoding ahead)
+                    seen[priority] = [(os.sched_getscheduler(t.native_id), os.getpriority(os.PRIO_PROCESS, t.native_id))
+                                      for t in _reader_threads()]
+        assert frames == list(range(12))
+    assert seen["idle"] == [(os.SCHED_IDLE, nice0)]
+    assert seen["nice"] == [(policy0, nice0 + DECODER_NICE)]
+    assert seen["normal"] == [(policy0, nice0)]
+    assert (os.sched_getscheduler(caller), os.getpriority(os.PRIO_PROCESS, caller)) == (policy0, nice0)
+    with pytest.raises(InputError, match="decoder priority"):
+        lower_thread_priority("realtime")
