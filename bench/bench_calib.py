@@ -389,6 +389,14 @@ def laparoscope_section(k: int = 3) -> None:
     t_ours = time.perf_counter() - t1
     m, pr = cv_ours["measured"], cv_ours["predicted"]
     rows = [("ours", m["scale_error_rms"], m["pose_to_pose_spread"], m["rows_cols_error_rms"], t_ours)]
+    from dataclasses import replace
+
+    t1 = time.perf_counter()
+    cv_sh = cross_validate(cl, cr, k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, obj_mm=obj,
+                           options=replace(opts, pixel_shear=True))
+    ms, ps = cv_sh["measured"], cv_sh["predicted"]
+    shear_row = ("ours + right pixel shear (opt-in)", ms["scale_error_rms"], ms["pose_to_pose_spread"],
+                 ms["rows_cols_error_rms"], time.perf_counter() - t1)
     if cvl:
         t1 = time.perf_counter()
         o = _opencv_folds(np.array(cvl), np.array(cvr), obj, k, LAP_SIZE)
@@ -403,10 +411,14 @@ def laparoscope_section(k: int = 3) -> None:
             v = cross_validate(*_lap_corners(images, spec, **kw), k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE,
                                obj_mm=obj, options=opts)["measured"]
             rows.append((name, v["scale_error_rms"], v["pose_to_pose_spread"], v["rows_cols_error_rms"], float("nan")))
-    print(f"{'pipeline':38s}{'scale err RMS':>14s}{'spread':>9s}{'rows/cols':>11s}{'time s':>8s}")
-    for name, a_, b_, c_, t_ in rows:
-        print(f"{name:38s}{100 * a_:13.2f}%{100 * b_:8.2f}%{100 * c_:10.2f}%{t_:8.1f}")
-    print(f"{'ours, predicted':38s}{100 * pr['scale_error_rms']:13.2f}%{100 * pr['pose_to_pose_spread']:8.2f}%")
+    print(f"{'pipeline':46s}{'scale err RMS':>14s}{'spread':>9s}{'rows/cols':>11s}{'time s':>8s}")
+    for name, a_, b_, c_, t_ in rows + [shear_row]:
+        print(f"{name:46s}{100 * a_:13.2f}%{100 * b_:8.2f}%{100 * c_:10.2f}%{t_:8.1f}")
+    print(f"{'ours, predicted':46s}{100 * pr['scale_error_rms']:13.2f}%{100 * pr['pose_to_pose_spread']:8.2f}%")
+    print(f"{'ours + pixel shear, predicted':46s}{100 * ps['scale_error_rms']:13.2f}%"
+          f"{100 * ps['pose_to_pose_spread']:8.2f}%")
+    print("pixel shear per fold (k, chi2 drop): " + ", ".join(
+        f"({f['pixel_shear_right']:+.5f})" for f in cv_sh["folds"]))
     print("ours per held-out board (index, depth mm, scale error %, predicted 1-sigma %): "
           + ", ".join(f"({h['index']}, {h['depth_mm']:.0f}, {100 * h['scale_error']:+.2f}, "
                       f"{100 * h['predicted_scale_error_1sigma']:.2f})" for h in cv_ours["held_out"]))
@@ -414,10 +426,14 @@ def laparoscope_section(k: int = 3) -> None:
     r2 = m["pose_to_pose_spread"] / pr["pose_to_pose_spread"]
     print(f"measured / predicted: scale error {r1:.2f}, spread {r2:.2f} (goal within 0.5..2: "
           f"{'met' if 0.5 <= r1 <= 2 and 0.5 <= r2 <= 2 else 'NOT met'})")
+    r1s = ms["scale_error_rms"] / ps["scale_error_rms"]
+    r2s = ms["pose_to_pose_spread"] / ps["pose_to_pose_spread"]
+    print(f"measured / predicted with the pixel shear: scale error {r1s:.2f}, spread {r2s:.2f}")
     if cvl:
-        ratio = m["pose_to_pose_spread"] / rows[1][2]
-        print(f"spread ours / OpenCV pipeline: {ratio:.2f} (goal <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'}); "
-              f"scale error ours / OpenCV: {m['scale_error_rms'] / rows[1][1]:.2f}")
+        for label, mm in (("ours", m), ("ours + pixel shear", ms)):
+            ratio = mm["pose_to_pose_spread"] / rows[1][2]
+            print(f"spread {label} / OpenCV pipeline: {ratio:.2f} (goal <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'}); "
+                  f"scale error / OpenCV: {mm['scale_error_rms'] / rows[1][1]:.2f}")
     ru_sq = _lap_strain_quality(cl, cr, opts)
     print(f"strain quality of the 9-pair rig (40 mm span, 1-sigma): " + ", ".join(
         f"at {z:g} mm abs {100 * q['abs_length_error_1sigma']:.3f} % / "

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from mono_core.errors import CalibrationError, InputError
 
 from .quality import gradient, rig_uncertainty, triangulate
-from .solve import SolveOptions, calibrate_stereo, view_present
+from .solve import SolveOptions, apply_pixel_shear, calibrate_stereo, view_present
 
 logger = logging.getLogger(__name__)
 
@@ -109,10 +109,13 @@ def evaluate_held_out(sol, corners_left: NDArray, corners_right: NDArray, obj_mm
     """
     rng = rng or np.random.default_rng(0)
     ru = rig_uncertainty(sol.optimization_inputs)
+    height_px = int(sol.optimization_inputs["imagersizes"][1][1])
     held, grads, noise_var = [], [], []
     for k, i in enumerate(indices):
         mask = (corners_left[k][..., 2] > 0) & (corners_right[k][..., 2] > 0)
-        ql, qr = corners_left[k][mask][:, :2], corners_right[k][mask][:, :2]
+        # the right pixels through the rig's pixel shear (0 unless the solve kept one: calib.solve)
+        ql = corners_left[k][mask][:, :2]
+        qr = apply_pixel_shear(corners_right[k][mask][:, :2], getattr(sol, "pixel_shear_right", 0.0), height_px)
         ref = obj_mm[mask]
 
         def scale_of(theta, ql=ql, qr=qr, ref=ref):
@@ -179,7 +182,8 @@ def cross_validate(corners_left: NDArray, corners_right: NDArray, *, k: int, ima
         per_fold.append({"fold": f, "held_out": test.tolist(), "n_train": int(train.size),
                          "rms_per_point_px": float(np.sqrt(np.mean(np.concatenate(
                              [np.sum(st.residuals_px ** 2, axis=1) for st in sol.stats])))),
-                         "baseline_mm": sol.baseline_mm, "fx_left_px": float(sol.left.intrinsics()[1][0])})
+                         "baseline_mm": sol.baseline_mm, "fx_left_px": float(sol.left.intrinsics()[1][0]),
+                         "pixel_shear_right": float(getattr(sol, "pixel_shear_right", 0.0))})
         logger.info("cross-validation fold %d/%d: held out %s, scales %s", f + 1, k, test.tolist(),
                     [round(x.scale - 1.0, 5) for x in h])
     s = np.array([x.scale for x in held])

@@ -58,6 +58,13 @@ class SolveOptions:
     model_test_alpha : float
         False-alarm probability of the likelihood-ratio tests that decide whether the board warp and
         (with ``lensmodel="auto"``) the rational lens terms are kept.
+    view_weights : bool
+        Weight each view's corners by its own noise (:func:`_reweight_views`).
+    pixel_shear : bool
+        Also test a shear of the right camera's pixels relative to the left's, ``x' = x + k (y - (H - 1) / 2)``
+        (:func:`_fit_pixel_shear`; kept when significant, ``model_test_alpha``). No mrcal lens model has a
+        skew term: a kept shear is applied to the right pixels before ``right.cameramodel``
+        (:attr:`StereoSolution.pixel_shear_right`, :func:`apply_pixel_shear`).
     """
 
     lensmodel: str = DEFAULT_LENSMODEL
@@ -66,6 +73,7 @@ class SolveOptions:
     board_warp: bool = True
     model_test_alpha: float = 1e-3
     view_weights: bool = False
+    pixel_shear: bool = False
 
 
 @dataclass(frozen=True)
@@ -123,6 +131,50 @@ class StereoSolution:
     board_warp: NDArray[np.float64] | None
     stage_rms_px: dict = field(default_factory=dict)
     model_tests: dict = field(default_factory=dict)
+    pixel_shear_right: float = 0.0
+
+
+def apply_pixel_shear(q_px: NDArray, k: float, height_px: int) -> NDArray[np.float64]:
+    """``x' = x + k (y - (H - 1) / 2)`` on ``(..., 2+)`` pixels (extra columns, e.g. weights, kept)."""
+    q = np.array(q_px, dtype=np.float64, copy=True)
+    if k:
+        q[..., 0] += k * (q[..., 1] - (height_px - 1) / 2.0)
+    return q
+
+
+def _fit_pixel_shear(oi: dict, s: dict, *, right_views: NDArray, height_px: int, alpha: float):
+    """The shear ``k`` of the right views' pixels that minimises the fit (``oi`` re-optimised from its solution
+    for k = -h, 0, +h, the parabola's minimum, then there), and its likelihood-ratio test (1 parameter).
+
+    Why: the real laparoscope pairs triangulate their boards sheared in depth along the image's vertical (a
+    horizontal disparity error of ~0.002 px per px of height, which no rigid rig or radial lens term gives);
+    a relative pixel shear of the views (video line timing) fits them (chi2 drop ~170 at 1 dof).
+    Returns ``(oi, s, k, test)``: the problem with the shear applied (or ``oi``, ``s`` unchanged, k = 0).
+    """
+    obs0 = oi["observations_board"]
+
+    def solve(k):
+        o = _copy_problem(oi)
+        o["do_apply_outlier_rejection"] = False
+        sel = right_views
+        o["observations_board"][sel, ..., :2] = apply_pixel_shear(obs0[sel, ..., :2], k, height_px)
+        # corners not seen keep their (-1, -1, -1)
+        o["observations_board"][obs0[..., 2] <= 0] = obs0[obs0[..., 2] <= 0]
+        st = mrcal.optimize(**o)
+        return o, st, float(np.sum(np.asarray(mrcal.measurements_board(o, x=st["x"])) ** 2))
+
+    h = 2e-3
+    ks = np.array([-h, 0.0, h])
+    runs = [solve(k) for k in ks]
+    ssr = np.array([r[2] for r in runs])
+    a, b, _ = np.polyfit(ks, ssr, 2)
+    k = float(np.clip(-b / (2 * a), -3 * h, 3 * h)) if a > 0 else float(ks[np.argmin(ssr)])
+    o1, s1, _ = solve(k)
+    test = _lr_test(runs[1][0], runs[1][1], o1, s1, n_extra=1, alpha=alpha)
+    test["shear"] = k
+    if not test["kept"]:
+        return oi, s, 0.0, test
+    return o1, s1, k, test
 
 
 #: fewest corners for a view to be an observation of the solve (a pose needs a plane; mrcal's seed solvePnP)
@@ -383,8 +435,14 @@ def calibrate_stereo(
             s = mrcal.optimize(**oi)
         if options.view_weights:
             for _ in range(2):
-                view_weights = _reweight_views(oi)
+                _reweight_views(oi)
                 s = mrcal.optimize(**oi)
+        shear = 0.0
+        if options.pixel_shear:
+            right_views = indices_frame_camera[:, 1] == 1
+            oi, s, shear, tests["pixel_shear"] = _fit_pixel_shear(oi, s, right_views=right_views, height_px=h,
+                                                                  alpha=options.model_test_alpha)
+            logger.info("pixel shear of the right views: %s", tests["pixel_shear"])
         stage_rms["final"] = float(s["rms_reproj_error__pixels"])
     except InputError:
         raise
@@ -434,6 +492,7 @@ def calibrate_stereo(
         board_warp=warp,
         stage_rms_px=stage_rms,
         model_tests=tests,
+        pixel_shear_right=shear,
     )
 
 
