@@ -417,7 +417,7 @@ def laparoscope_section(k: int = 3) -> None:
     print(f"{'ours, predicted':46s}{100 * pr['scale_error_rms']:13.2f}%{100 * pr['pose_to_pose_spread']:8.2f}%")
     print(f"{'ours + pixel shear, predicted':46s}{100 * ps['scale_error_rms']:13.2f}%"
           f"{100 * ps['pose_to_pose_spread']:8.2f}%")
-    print("pixel shear per fold (k, chi2 drop): " + ", ".join(
+    print("pixel shear per fold (k, px per px): " + ", ".join(
         f"({f['pixel_shear_right']:+.5f})" for f in cv_sh["folds"]))
     print("ours per held-out board (index, depth mm, scale error %, predicted 1-sigma %): "
           + ", ".join(f"({h['index']}, {h['depth_mm']:.0f}, {100 * h['scale_error']:+.2f}, "
