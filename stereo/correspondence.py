@@ -32,7 +32,9 @@ class Correspondence:
     Attributes
     ----------
     status : str
-        ``"ok"`` or ``"mismatch"``.
+        ``"ok"``, ``"mismatch"``, or ``"lost"``: the previous frame's pairing still holds for this frame's
+        identities but fewer than ``min_pairs`` markers are seen in both views (a marker hidden in each view,
+        not a contradiction between them).
     reason : str
         Human-readable explanation (empty when nothing to say).
     idx_left, idx_right : (M,) int64
@@ -109,6 +111,26 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
                           points_mm=X)
 
 
+def _too_few_common(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, n_sigma, floor_px, min_pairs,
+                    prior_pairs, ids_left, ids_right) -> Correspondence | None:
+    """A ``lost`` correspondence when the previous frame's pairing holds for this frame's identities (epipolar gate,
+    in order) but pairs fewer than ``min_pairs`` markers; else None."""
+    E, f_px = rig_constants(rig)[:2]
+    il, ir, monotone, gate_ok, d_px = _k.prior_pairs_gate(
+        np.ascontiguousarray(ids_left, dtype=np.int64), np.ascontiguousarray(ids_right, dtype=np.int64),
+        np.ascontiguousarray(prior_pairs[:, 0]), np.ascontiguousarray(prior_pairs[:, 1]), E, f_px,
+        np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
+        np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
+        float(n_sigma), float(floor_px))
+    if len(il) >= min_pairs or not (monotone and gate_ok):
+        return None
+    common = [int(ids_left[i]) for i in il]
+    return Correspondence("lost", f"{len(il)} marker(s) seen in both views (left ids {[int(k) for k in ids_left]}, "
+                          f"right ids {[int(k) for k in ids_right]}, in both {common}; need {min_pairs})",
+                          il.astype(np.int64), ir.astype(np.int64), False, d_px, _others(len(xy_left), il),
+                          _others(len(xy_right), ir))
+
+
 def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float64],
                   sigma_left_px: NDArray[np.float64], sigma_right_px: NDArray[np.float64], *,
                   n_sigma: float = 4.0, floor_px: float = 1.0, min_pairs: int = 2,
@@ -166,6 +188,15 @@ def match_markers(rig, xy_left: NDArray[np.float64], xy_right: NDArray[np.float6
             full = match_markers(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
                                  floor_px=floor_px, min_pairs=min_pairs, max_depth_mm=max_depth_mm)
             return full if full.status == "ok" and len(full.idx_left) > len(fast.idx_left) else fast
+        few = _too_few_common(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
+                              floor_px=floor_px, min_pairs=min_pairs, prior_pairs=prior_pairs, ids_left=ids_left,
+                              ids_right=ids_right)
+        if few is not None:
+            # the identities still pair consistently, only too few markers are in both views: the search would
+            # pair other (shifted) markers, which the epipolar gate refutes; say what is seen instead
+            full = match_markers(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma=n_sigma,
+                                 floor_px=floor_px, min_pairs=min_pairs, max_depth_mm=max_depth_mm)
+            return full if full.status == "ok" else few
     # all pairs at once: epipolar distance and depth
     d_px = epipolar_distance_px(rig, xy_left[:, None, :], xy_right[None, :, :])
     thr = floor_px + n_sigma * np.hypot(np.asarray(sigma_left_px)[:, None], np.asarray(sigma_right_px)[None, :])

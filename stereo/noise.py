@@ -10,6 +10,13 @@ multiplied (robustly: the median of ``chi2 / median(chi2_dof)``, so a minority o
 move it), blended with the prior ``k^2 = 1`` worth ``prior_dof`` degrees of freedom. ``strain_sigma`` is
 multiplied by ``k``, and the uniformity gate tests ``chi2 / k^2``.
 
+The scale narrows as well as widens (``k`` within :data:`SCALE_BOUNDS`, 0.3-10): a tracker whose ``sigma_px``
+over-states its noise (defocus: 0.14 px reported, the residuals say ~0.5 of that) would otherwise give a sigma
+about twice too wide (100 % of the errors within 2 sigma) and lose precise frames to the ok-sigma bound. The
+lower bound only keeps a run of nearly exact frames (a static scene) from claiming more than 3x the modelled
+precision; it was chosen on the seed-0 full-size conditions (the estimated ``k`` was 0.5-0.9 there) and is
+checked on other seeds and sizes (``tests/stereo/test_conditions.py``, ``tests/stereo/test_uncertainty.py``).
+
 A frame's own chi-square also says something about that frame (blur, a glint): :meth:`ExcessNoise.frame_scale2`
 combines the window's scale with it, ``max(k^2, (nu k^2 + chi2) / (nu + dof))``, so a frame whose residuals are
 large (but which passes the gate) gets a wider sigma, never a narrower one.
@@ -23,7 +30,10 @@ from collections import deque
 
 from scipy import special
 
-__all__ = ["ExcessNoise"]
+__all__ = ["ExcessNoise", "SCALE_BOUNDS"]
+
+#: the limits of ``k`` (not ``k^2``): the data may narrow the modelled sigma by up to 3x, widen it by up to 10x
+SCALE_BOUNDS = (0.3, 10.0)
 
 _MEDIAN: dict[int, float] = {}
 
@@ -48,13 +58,13 @@ class ExcessNoise:
     frame_dof : float
         ``nu`` of :meth:`frame_scale2`: the weight of the window's scale against one frame's own chi-square.
     bounds : (float, float)
-        Limits of ``k`` (not ``k^2``).
+        Limits of ``k`` (not ``k^2``); default :data:`SCALE_BOUNDS`.
     fixed : bool
         ``k = 1`` always (the prior model alone; no estimate from the data).
     """
 
     def __init__(self, *, window: int = 60, prior_dof: float = 12.0, frame_dof: float = 10.0,
-                 bounds: tuple[float, float] = (1.0, 10.0), fixed: bool = False) -> None:
+                 bounds: tuple[float, float] = SCALE_BOUNDS, fixed: bool = False) -> None:
         self.window = int(window)
         self.prior_dof = float(prior_dof)
         self.frame_dof = float(frame_dof)
