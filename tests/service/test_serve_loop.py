@@ -181,23 +181,38 @@ def test_signal_stops_serve_subprocess_cleanly(tmp_path, sig):
 
 
 def test_wait_subscriber_late_listener_gets_every_sample():
+    """``--wait-subscriber`` holds the first frame until a listener that joins later matches; it then gets every
+    sample from seq 0.
+
+    Synchronisation (the test used to fail under CPU load, seq 0-1 missing or ``waited_for_subscriber_s`` 0): the
+    frames come at 30 frames/s, as from a camera or ``--realtime`` (a burst of 40 puts in a few ms overflows the
+    16-batch transmission queue when Zenoh's I/O thread waits for a CPU, and congestion control DROP drops samples:
+    dropped first samples cannot be recovered, the first sample an advanced subscriber gets starts its sequence;
+    docs/zenoh.md); the kernel warm-up is skipped (a fake pipeline; a first warm-up in the process outlasted the
+    listener's head start under load, so it had subscribed before the wait began); the listener joins 0.5 s after
+    the service's liveliness token is up, i.e. while the service is waiting.
+    """
     ep = f"tcp/127.0.0.1:{free_port()}"
     samples, status = [], []
 
     def late_listener():
-        time.sleep(0.5)  # joins after the service is up
         with StrainClient("rig1", [ep], connect_timeout_s=10) as c:
+            deadline = time.monotonic() + 10
+            while "rig1" not in c.alive_rigs(timeout_s=0.5) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.5)  # joins after the service is up and waiting
             c.subscribe(status.append, topic="status")
             c.subscribe(samples.append)
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 15
             while not any(s["event"] == "stopped" for s in status) and time.monotonic() < deadline:
                 time.sleep(0.02)
 
     th = threading.Thread(target=late_listener)
     th.start()
-    summary = run_service(frames([10] * 40), FakePipeline(), conf=build_config(listen=[ep]),
-                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", wait_subscriber_s=10.0)
-    th.join(15)
+    summary = run_service(frames([10] * 40, sleep_s=1 / 30), FakePipeline(), conf=build_config(listen=[ep]),
+                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", wait_subscriber_s=10.0,
+                          warm_up_kernels=False)
+    th.join(20)
     assert summary.published == 40
     assert [s["seq"] for s in samples] == list(range(40))
     events = [s["event"] for s in status]
