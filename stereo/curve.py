@@ -384,6 +384,8 @@ class CurveReference:
 def marker_tangents(X: NDArray[np.float64]) -> NDArray[np.float64]:
     """Unit 3D tangents (M, 3) at the markers ``X`` (M >= 3, in order) of the spline through them (the
     parametrisation of :func:`fit_curve`)."""
+    from scipy.interpolate import CubicSpline  # here: see _arcs_with_knots
+
     tk = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
     d = CubicSpline(tk, X, bc_type="not-a-knot")(tk, 1)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
