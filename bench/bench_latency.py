@@ -4,10 +4,9 @@ What runs (separate processes, loopback, scouting off):
 
 - ``serve``: ``suture-strain serve --realtime --wait-subscriber`` on a rendered 1280x1024-per-eye stereo clip
   (the ``oblique`` preset, side-by-side MJPG, its true rig): the real source, decoder, trackers, stereo stage and
-  publisher, at the clip's frame rate (``--fps``, default 30); the measurement in its worker process, its decoder
-  thread at ``SCHED_IDLE`` (the defaults).
-- ``serve-decoder-normal``: the same with ``--decoder-priority normal`` (the decoder at the normal priority, as
-  before): the A/B of the decoder's priority.
+  publisher, at the clip's frame rate (``--fps``, default 30); the measurement in its worker process (default).
+- ``serve-decoder-idle``: the same with ``--decoder-priority idle`` (the worker's decoder thread at ``SCHED_IDLE``):
+  the A/B of the decoder's priority (latency and frames/s).
 - ``serve-in-process``: the same with ``--measure-in-process`` (decode and measurement in the serve process,
   as before the worker).
 - ``minimal``: a minimal zenoh-python publisher (``declare_publisher`` + ``put`` of a JSON of the same size,
@@ -292,7 +291,7 @@ def main() -> int:
 
     import tempfile
 
-    serves = [("serve", (), {}), ("serve-decoder-normal", ("--decoder-priority", "normal"), {}),
+    serves = [("serve", (), {}), ("serve-decoder-idle", ("--decoder-priority", "idle"), {}),
               ("serve-in-process", ("--measure-in-process",), {})] + [_variant(v) for v in a.variant]
     wanted = set(a.only or ["minimal", *(v[0] for v in serves)])
     clip = _clip(Path(a.work), a.frames, a.fps)

@@ -139,10 +139,11 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="decode and measure in the serve process itself (default: in a worker process of its own "
                         "session, so that the samples' hand-off to Zenoh does not wait for the CPU the measurement "
                         "used; see docs/zenoh.md). --preview-hz implies it (the previews need the images)")
-    p.add_argument("--decoder-priority", choices=DECODER_PRIORITIES, default="idle",
-                   help="CPU priority of the thread that decodes the frames (Linux): idle (default: SCHED_IDLE, so "
-                        "that Zenoh's I/O threads and the subscribers' preempt it at once; its CPU share against "
-                        "other programs is unchanged, see docs/zenoh.md), nice (+5) or normal")
+    p.add_argument("--decoder-priority", choices=DECODER_PRIORITIES, default=None,
+                   help="CPU priority of the thread that decodes the frames (Linux): idle (SCHED_IDLE: Zenoh's I/O "
+                        "threads and the subscribers' preempt it at once, but under CPU load it delivered 20-25 "
+                        "instead of 30 frames/s, see docs/zenoh.md), nice (+5) or normal; default: normal in the "
+                        "worker process, nice with --measure-in-process")
     p.add_argument("--latency-trace", metavar="FILE.json",
                    help="diagnostics: write the wall-clock times (ns) of each sample's hand-offs (worker sent, pipe "
                         "read, frame loop, stamp, put returned) here at the end (bench/bench_latency.py reads it)")
@@ -664,7 +665,7 @@ def run_serve(args: argparse.Namespace) -> int:
         frames = pipeline = MeasurementProcess(
             {"left": args.left, "right": args.right, "sbs": args.sbs, "camera": args.camera,
              "camera_right": args.camera_right, "realtime": args.realtime, "fps": args.fps,
-             "decoder_priority": args.decoder_priority},
+             "decoder_priority": args.decoder_priority or "normal"},
             {k: v for k, v in vars(args).items() if not callable(v)}, args.rig,  # what pipeline_from_args reads
             stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps))
     trace: list[dict[str, int]] | None = [] if getattr(args, "latency_trace", None) else None
@@ -684,7 +685,7 @@ def run_serve(args: argparse.Namespace) -> int:
                               "measurement": "in-process" if in_process else "worker-process"},
                 latency_trace=trace,
                 # in-process the reader thread decodes; with the worker it only relays records (no CPU to yield)
-                decoder_priority=args.decoder_priority if in_process else "normal")
+                decoder_priority=(args.decoder_priority or "nice") if in_process else "normal")
     except KeyboardInterrupt:
         log.warning("interrupted twice: exiting")
         return EXIT_INTERRUPTED
