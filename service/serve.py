@@ -146,7 +146,8 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                         "worker process, nice with --measure-in-process")
     p.add_argument("--latency-trace", metavar="FILE.json",
                    help="diagnostics: write the wall-clock times (ns) of each sample's hand-offs (worker sent, pipe "
-                        "read, frame loop, stamp, put returned) here at the end (bench/bench_latency.py reads it)")
+                        "read, frame loop, stamp, put returned) here at the end (kept in memory until then, ~0.5 kB "
+                        "per frame: for bench runs; bench/bench_latency.py reads it)")
     add_live_output_arguments(p)
 
 

@@ -221,6 +221,22 @@ def test_wait_subscriber_late_listener_gets_every_sample():
     assert status[-1]["published_samples"] == 40  # 'stopped' comes after the last sample and counts it
 
 
+def test_latency_trace_has_every_hand_off_of_every_sample_in_order():
+    """``serve --latency-trace`` (``bench_latency.py`` reads it): one entry per published sample with the hand-off
+    times in causal order; in-process there is no worker, so its two stamps are 0."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    trace: list[dict] = []
+    t0 = time.time_ns()
+    summary = run_service(frames([10] * 6), FakePipeline(), conf=build_config(listen=[ep]),
+                          key_prefix=key_prefix_for("rig1"), rig_id="rig1", warm_up_kernels=False,
+                          latency_trace=trace)
+    assert summary.published == 6 and [t["seq"] for t in trace] == list(range(6))
+    for t in trace:
+        assert t["t_sent_ns"] == t["t_received_ns"] == 0
+        stamps = [t0, t["t_capture_ns"], t["t_loop_ns"], t["t_publish_ns"], t["t_put_returned_ns"], time.time_ns()]
+        assert stamps == sorted(stamps)
+
+
 def test_wait_subscriber_times_out_with_a_status_event():
     ep = f"tcp/127.0.0.1:{free_port()}"
     status = []
