@@ -40,8 +40,13 @@ from . import _kernels
 _CLIP = 3.5 ** 2
 #: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
 SLOW_LAG = 4
-#: The smallest factor the data may apply to the propagated sigmas (:attr:`ExcessNoise.scale`)
-SCALE_MIN = 0.2
+#: The smallest factor the data may apply to the propagated sigmas (:attr:`ExcessNoise.scale`). The jitter is a
+#: lower bound of the error that matters: the differences remove its slow part (perspective- and shape-dependent
+#: bias, clutter the thread slides over), which the tare does not. Chosen on random looks 0-2 and defocus, motion
+#: blur, JPEG 20 (``bench/bench_mono_precision.py``, 1280x1024): (slow + fast error) / propagated sigma 0.26-0.8,
+#: 0.51 under defocus; a floor of 0.2 left 3 % of defocused frames beyond 4 sigma. Checked on looks 5 and 8
+#: (``tests/mono_core/test_sigma_excess.py``) and the conditions at half size (``tests/stereo/test_conditions.py``).
+SCALE_MIN = 0.5
 #: (frame offsets back in time, coefficients) of the two differences
 _PATTERNS = (((0, 1, 2), (1.0, -2.0, 1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG, 3 * SLOW_LAG), (1.0, -3.0, 3.0, -1.0)))
 #: E[min(X, c)] for X ~ chi-square(1): E[X; X < c] + c P(X > c), with x f_1(x) = f_3(x)

@@ -140,8 +140,11 @@ def test_lattice_and_noise_kernels_match_their_references():
         s = (90.0 * ids + 2.0 * t) / (0.04 * ids + 1.0) + rng.normal(0, 0.01, 5)
         en.update(ids, s, np.full(5, 0.03))
     got = _kernels.excess_from_ring(en._R, en._QV, en._Q, en._key, en._t, en._n, en.window, SLOW_LAG, _CLIP,
-                                    _CLIPPED_MEAN, en.min_samples, SCALE_MIN ** 2)
+                                    _CLIPPED_MEAN, en.min_samples, 0.04)
     assert got[0] == 0.0 and 0.25 < got[1] < 0.45
+    got = _kernels.excess_from_ring(en._R, en._QV, en._Q, en._key, en._t, en._n, en.window, SLOW_LAG, _CLIP,
+                                    _CLIPPED_MEAN, en.min_samples, SCALE_MIN ** 2)
+    assert got[0] == 0.0 and got[1] == SCALE_MIN  # the floor
     np.testing.assert_allclose(got, en.estimate_reference(), rtol=1e-9)
     np.testing.assert_allclose(_kernels.scale_solve(d2 := rng.chisquare(1, 200) * 0.0002, np.full(200, 0.001),
                                                     12.25, 0.99, 0.04),
