@@ -202,10 +202,10 @@ def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool, 
     for p in (serve, sub, *[q for pair in extra for q in pair]):
         p.wait(timeout=n / fps + 180)
     log.close()
-    if serve.returncode != 0:
-        print(f"# {name}: serve exited with {serve.returncode}:\n{(tmp / 'serve.log').read_text()[-3000:]}",
-              file=sys.stderr)
     results = [_result(name, tmp / "serve.json", n, load, tmp / "trace.json")]
+    if serve.returncode != 0 or not results[0]["received"]:  # say why instead of an empty line
+        print(f"# {name}: serve exited with {serve.returncode}, its subscriber got {results[0]['received']} "
+              f"samples; serve's log:\n{(tmp / 'serve.log').read_text()[-3000:]}", file=sys.stderr)
     results[0]["pids"] = {"serve": serve.pid, "subscriber": sub.pid}
     keep = os.environ.get("BENCH_KEEP")  # diagnostics: keep the trace and the subscriber's rows
     if keep:

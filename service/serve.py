@@ -142,8 +142,8 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--decoder-priority", choices=DECODER_PRIORITIES, default=None,
                    help="CPU priority of the thread that decodes the frames (Linux): idle (SCHED_IDLE: Zenoh's I/O "
                         "threads and the subscribers' preempt it at once, but under CPU load it delivered 20-25 "
-                        "instead of 30 frames/s, see docs/zenoh.md), nice (+5) or normal; default: normal in the "
-                        "worker process, nice with --measure-in-process")
+                        "instead of 30 frames/s in one of two runs, see docs/zenoh.md), nice (+5) or normal; "
+                        "default: normal in the worker process, nice with --measure-in-process")
     p.add_argument("--latency-trace", metavar="FILE.json",
                    help="diagnostics: write the wall-clock times (ns) of each sample's hand-offs (worker sent, pipe "
                         "read, frame loop, stamp, put returned) here at the end (kept in memory until then, ~0.5 kB "
@@ -313,7 +313,6 @@ def serve_frames(
         ``t_capture_ns``, ``t_sent_ns`` (the worker sent the record; 0 in-process), ``t_received_ns`` (read from
         the worker's pipe; 0 in-process), ``t_loop_ns`` (the frame loop got the frame), ``t_publish_ns`` (the
         stamp, just before the put) and ``t_put_returned_ns`` (``serve --latency-trace``, ``bench_latency.py``).
-
     decoder_priority : str
         CPU priority of the reader thread that pulls (decodes) the frames: ``idle``, ``nice`` (+5) or ``normal``
         (:func:`service.sources.lower_thread_priority`).
@@ -685,7 +684,8 @@ def run_serve(args: argparse.Namespace) -> int:
                 started_info={"source": describe, "key_prefix": key_prefix,
                               "measurement": "in-process" if in_process else "worker-process"},
                 latency_trace=trace,
-                # in-process the reader thread decodes; with the worker it only relays records (no CPU to yield)
+                # in-process the reader thread decodes; with the worker it only relays the records (no CPU to
+                # yield: normal, as in the figures of docs/zenoh.md; nice +5 before: relay p99 0.1-8 vs 2.4-4.5 ms)
                 decoder_priority=(args.decoder_priority or "nice") if in_process else "normal")
     except KeyboardInterrupt:
         log.warning("interrupted twice: exiting")

@@ -60,8 +60,8 @@ def lower_thread_priority(priority: str) -> str | None:
     """Lower the CPU priority of the calling thread (a decoder), so that a woken thread of any process runs first.
 
     ``idle``: Linux ``SCHED_IDLE`` for this thread only: any woken ordinary thread (Zenoh's I/O threads, another
-    process's subscriber) preempts it at once; under CPU load it gets less CPU (measured in ``serve``'s worker at a
-    load average of 13-16: 20-25 instead of 30 frames/s decoded; ``docs/zenoh.md``).
+    process's subscriber) preempts it at once; under CPU load it may get less CPU (measured in ``serve``'s worker at
+    a load average of 13-16: 20-25 instead of 30 frames/s in one run, no difference in another; ``docs/zenoh.md``).
     ``nice``: nice +:data:`DECODER_NICE` (relative to the threads of its own scheduling group only).
     ``normal``: unchanged.
 
