@@ -10,12 +10,12 @@ multiplied (robustly: the median of ``chi2 / median(chi2_dof)``, so a minority o
 move it), blended with the prior ``k^2 = 1`` worth ``prior_dof`` degrees of freedom. ``strain_sigma`` is
 multiplied by ``k``, and the uniformity gate tests ``chi2 / k^2``.
 
-The scale narrows as well as widens (``k`` within :data:`SCALE_BOUNDS`, 0.3-10): a tracker whose ``sigma_px``
-over-states its noise (defocus: 0.14 px reported, the residuals say ~0.5 of that) would otherwise give a sigma
-about twice too wide (100 % of the errors within 2 sigma) and lose precise frames to the ok-sigma bound. The
-lower bound only keeps a run of nearly exact frames (a static scene) from claiming more than 3x the modelled
-precision; it was chosen on the seed-0 full-size conditions (the estimated ``k`` was 0.5-0.9 there) and is
-checked on other seeds and sizes (``tests/stereo/test_conditions.py``, ``tests/stereo/test_uncertainty.py``).
+The scale only widens (``k`` within :data:`SCALE_BOUNDS`, 1-10). Letting the data narrow it too (``k`` down to
+0.3) was measured (docs/conditions.md, 2026-12-22): with the trackers' ``sigma_px`` of that day it helped where
+they over-stated their noise (defocus coverage 15 -> 42 %, glare, smoke and leave_view from 100 % to 98 % within 2
+sigma), but once the trackers scale their own ``sigma_px`` down from the markers' jitter (``mono_core.noise``) it
+only made the sigma too narrow where errors are common to the markers and slow (defocus: 12 % of the ok frames
+beyond 4 sigma instead of 3 %; motion blur 2 % instead of 0), which no chi-square shows.
 
 A frame's own chi-square also says something about that frame (blur, a glint): :meth:`ExcessNoise.frame_scale2`
 combines the window's scale with it, ``max(k^2, (nu k^2 + chi2) / (nu + dof))``, so a frame whose residuals are
@@ -32,8 +32,9 @@ from scipy import special
 
 __all__ = ["ExcessNoise", "SCALE_BOUNDS"]
 
-#: the limits of ``k`` (not ``k^2``): the data may narrow the modelled sigma by up to 3x, widen it by up to 10x
-SCALE_BOUNDS = (0.3, 10.0)
+#: the limits of ``k`` (not ``k^2``): the data widen the modelled sigma by up to 10x, never narrow it (module
+#: docstring)
+SCALE_BOUNDS = (1.0, 10.0)
 
 _MEDIAN: dict[int, float] = {}
 
