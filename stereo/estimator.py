@@ -330,6 +330,9 @@ class StereoStrainEstimator:
         When the left tracker re-assigns its identities (a new ``epoch``), the new markers are matched to the
         previous ones by their 3D positions (same reference, no re-tare) if the markers were measured at most
         this long before and the match is unambiguous; otherwise ``lost`` until a tare, with the reason.
+    auto_retare : bool
+        On a new left ``epoch`` the tare reference is dropped and a new tare collected from the next frames
+        (``--auto-retare``; status ``tare``), instead of the 3D match above and, failing it, ``lost`` until a tare.
     tare_spacing_tolerance : float or None
         Markers whose tare reference is off the regular spacing by more than this fraction of it are left out
         (a false marker), or the tare is retried; None: no spacing test (irregularly marked sutures).
@@ -975,9 +978,13 @@ class StereoStrainEstimator:
             X0 = mrcal.triangulate_lindstrom(v0, v1, Rt01=self._Rt01)
         if not (np.isfinite(X0).all() and (X0[:, 2] > 0).all()):
             return StereoMeasurement("mismatch", _BEHIND, t_s)
+        len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
+        len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
         return measure_curved(self, xyl=xyl, xyr=xyr, Jql=Jql_all[il], Jqr=Jqr_all[ir], ql=ql_all[il], qr=qr_all[ir],
                               sig_l=sig_l[il], sig_r=sig_r[ir], ids=ids_l[il], pairs=self._prior_pairs, X0=X0,
-                              obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason)
+                              obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason,
+                              len_l=len_l[il] if len_l.shape == (len(ql_all),) else None,
+                              len_r=len_r[ir] if len_r.shape == (len(qr_all),) else None)
 
     def _geometry(self, fr: _FrameInput, sel) -> _Geometry | str:
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line
