@@ -3,7 +3,8 @@
 Each command runs in a fresh process (``runs`` times, interleaved, so a change of the machine's load hits every
 line alike); the figures are the median and the minimum of the wall-clock time from the spawn. Baselines measured
 in the same run, on the same interpreter: ``python -c pass`` (the interpreter alone), ``import numpy`` and the
-heavy stack ``measure`` needs (``numpy, cv2, mrcal, numba, scipy.special``). The machine is shared: compare a
+heavy stack ``measure`` needed (``numpy, cv2, mrcal, numba, scipy.special``) and needs now (``numpy, cv2, mrcal,
+numba`` and numba's CPU target, which imports ``scipy.linalg``). The machine is shared: compare a
 command with the baselines of the same run, not with another run's figures.
 
 ``measure``: the time from the spawn to the first JSONL record on ``--out /dev/stdout`` (a tare record of frame 0:
@@ -97,6 +98,11 @@ def main() -> int:
             ("python -c 'import numpy'", [py, "-c", "import numpy"], "exit", None),
             ("python -c 'import numpy, cv2, mrcal, numba, scipy.special'",
              [py, "-c", "import numpy, cv2, mrcal, numba, scipy.special"], "exit", None),
+            # what measure needs since issue 15's second pass: no scipy.special, but numba's CPU target (its
+            # implementations, which import scipy.linalg for the BLAS check) before it loads a kernel
+            ("python -c 'import numpy, cv2, mrcal, numba' + numba's CPU target",
+             [py, "-c", "import numpy, cv2, mrcal, numba; from numba.core.registry import cpu_target; "
+                        "cpu_target.target_context.refresh()"], "exit", None),
         ]
         installs = [("", exe)] + ([(" [compare]", [args.compare])] if args.compare else [])
         out = ["--out", "/dev/stdout", "--max-frames", "2"]
