@@ -19,9 +19,10 @@ the two estimates is used. When neither difference shows an excess, the jitter m
 the profile noise and the fit residual that the propagation uses are spatial (a braid, a specular stripe, ragged
 band ends, the tissue texture seen through the profile's outer lines), and most of what they hold moves with
 the thread - a per-marker constant that the tare removes, not frame-to-frame noise. Then :attr:`ExcessNoise.scale`
-(< 1, the same moment equation solved for a factor of the propagated variances; at least :data:`SCALE_MIN`) is
-the factor the propagated sigmas are multiplied by; the slow part of the error (what the differences remove)
-is left to the consumer's own checks (``stereo.noise``: the chi-squares over a window).
+(< 1, the same moment equation solved for a factor of the propagated variances; at least ``scale_min``) is the
+factor the propagated sigmas may be multiplied by (``TrackerConfig.noise_scale_min``; off by default, see
+:data:`SCALE_MIN`); the slow part of the error (what the differences remove) would be left to the consumer's own
+checks (``stereo.noise``: the chi-squares over a window).
 No per-look constant: the window's data decide. The orders and the lag were chosen on
 rendered ``oblique`` and ``rigid`` scenes (1280x1024 at 15 frames/s, seed 1) and small ``oblique`` ones under JPEG
 (seeds 33, 45); the tests check other seeds and looks.
@@ -40,12 +41,14 @@ from . import _kernels
 _CLIP = 3.5 ** 2
 #: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
 SLOW_LAG = 4
-#: The smallest factor the data may apply to the propagated sigmas (:attr:`ExcessNoise.scale`). The jitter is a
-#: lower bound of the error that matters: the differences remove its slow part (perspective- and shape-dependent
-#: bias, clutter the thread slides over), which the tare does not. Chosen on random looks 0-2 and defocus, motion
-#: blur, JPEG 20 (``bench/bench_mono_precision.py``, 1280x1024): (slow + fast error) / propagated sigma 0.26-0.8,
-#: 0.51 under defocus; a floor of 0.2 left 3 % of defocused frames beyond 4 sigma. Checked on looks 5 and 8
-#: (``tests/mono_core/test_sigma_excess.py``) and the conditions at half size (``tests/stereo/test_conditions.py``).
+#: A floor for the factor the data may apply to the propagated sigmas (:attr:`ExcessNoise.scale`), when it is
+#: enabled (``TrackerConfig.noise_scale_min`` < 1; off by default). The jitter is a lower bound of the error that
+#: matters: the differences remove its slow part (perspective- and shape-dependent bias, clutter the thread
+#: slides over), which the tare does not. On random looks 0-2 and defocus, motion blur, JPEG 20
+#: (``bench/bench_mono_precision.py``, 1280x1024) (slow + fast error) / propagated sigma is 0.26-0.8, 0.51 under
+#: defocus; a floor of 0.2 left 3 % of defocused frames beyond 4 sigma. The window's one factor is also wrong
+#: for blur that comes in bursts (``motion_blur``: the propagated sigma is inflated in the bursts only, the factor
+#: shrinks the frames between them too: 79 % within 2 sigma at half size with 0.5), hence off by default.
 SCALE_MIN = 0.5
 #: (frame offsets back in time, coefficients) of the two differences
 _PATTERNS = (((0, 1, 2), (1.0, -2.0, 1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG, 3 * SLOW_LAG), (1.0, -3.0, 3.0, -1.0)))
@@ -61,6 +64,8 @@ class ExcessNoise:
     ----------
     window : int
         Frames in the window.
+    scale_min : float
+        The floor of :attr:`scale` (1: never below 1, the propagated sigmas are never shrunk).
     min_samples : int
         Fewest residual differences before an estimate is given.
     every : int
@@ -73,8 +78,10 @@ class ExcessNoise:
     (:func:`mono_core._kernels.excess_from_ring`; numpy reference :meth:`estimate_reference`).
     """
 
-    def __init__(self, window: int = 60, *, min_samples: int = 24, every: int = 5) -> None:
+    def __init__(self, window: int = 60, *, min_samples: int = 24, every: int = 5,
+                 scale_min: float = SCALE_MIN) -> None:
         self.window = int(window)
+        self.scale_min = float(min(max(scale_min, 0.05), 1.0))
         self.min_samples = int(min_samples)
         self.every = max(1, int(every))
         self.reset()
@@ -130,7 +137,7 @@ class ExcessNoise:
         self._count += 1
         if self._count % self.every == 0 or not math.isfinite(self.value):
             e, f = _kernels.excess_from_ring(self._R, self._QV, self._Q, self._key, self._t, self._n, self.window,
-                                             SLOW_LAG, _CLIP, _CLIPPED_MEAN, self.min_samples, SCALE_MIN ** 2)
+                                             SLOW_LAG, _CLIP, _CLIPPED_MEAN, self.min_samples, self.scale_min ** 2)
             self.value, self.scale = float(e), float(f)
         return self.value
 
@@ -161,7 +168,7 @@ class ExcessNoise:
             if d2.size >= self.min_samples:
                 e = excess_solve(d2, A, B, _CLIP, _CLIPPED_MEAN)
                 best = e if not math.isfinite(best) else max(best, e)
-                f = 1.0 if e > 0.0 else scale_solve(d2, A, _CLIP, _CLIPPED_MEAN, SCALE_MIN ** 2)
+                f = 1.0 if e > 0.0 else scale_solve(d2, A, _CLIP, _CLIPPED_MEAN, self.scale_min ** 2)
                 best_f = f if not math.isfinite(best_f) else max(best_f, f)
         if math.isfinite(best) and best > 0.0:
             best_f = 1.0

@@ -126,6 +126,10 @@ class TrackerConfig:
         Frames of the sliding window over which the excess localisation noise (what the dip fit's noise
         propagation misses: clutter, blur, compression) is estimated from the markers' frame-to-frame jitter
         about their lattice; 0 disables it.
+    noise_scale_min : float
+        The smallest factor (<= 1) by which the data (the same jitter) may shrink the propagated sigmas when the
+        jitter is smaller (random looks: the spatial texture in the profile noise and the fit residual moves with
+        the thread); 1 (default) disables it - see :data:`mono_core.noise.SCALE_MIN` for why.
     cross_sections : int
         Tracking: cross-sections of the thread (over the marker span, those on markers dropped) that refit the
         centreline each frame. The across-suture precision of the line (what fixes the 3D line in stereo)
@@ -155,6 +159,7 @@ class TrackerConfig:
     gate_length_change: float = 0.25
     gate_sigma_ratio: float = 3.0
     noise_window: int = 60
+    noise_scale_min: float = 1.0
     curve: bool = True
 
     def __post_init__(self) -> None:
@@ -198,6 +203,9 @@ class TrackerConfig:
         check_positive(self.gate_sigma_ratio, name="TrackerConfig.gate_sigma_ratio", minimum=1.0)
         check_positive(self.noise_window, name="TrackerConfig.noise_window", integer=True, minimum=0,
                        inclusive=True)
+        check_positive(self.noise_scale_min, name="TrackerConfig.noise_scale_min", minimum=0.05, inclusive=True)
+        if self.noise_scale_min > 1.0:
+            raise InputError(f"TrackerConfig.noise_scale_min must be <= 1, got {self.noise_scale_min!r}")
 
 
 _NAN3 = np.full(3, np.nan)
@@ -221,7 +229,9 @@ class MonoObservation:
         a gap is a marker not measured in this frame, see ``rejected_ids``).
     sigma_px : (N,) float64
         1-sigma along-line localisation uncertainty of each marker, px: the dip fit's noise propagation with
-        the larger of the profile noise and the marker's own fit residual. Random error only: the image centre
+        the larger of the profile noise and the marker's own fit residual, times the data's factor when the
+        markers' jitter is smaller than that (down to ``noise_scale_min``, off by default), with the
+        data's excess in quadrature when it is larger (``excess_sigma_px``). Random error only: the image centre
         of a marker band differs from the projection of its 3D centre by a systematic ~0.01-0.02 px (lens
         distortion) and up to ~0.05-0.09 px (perspective, suture 15-45 deg out of the image plane).
     line_px : (3,) float64
@@ -356,7 +366,7 @@ class SutureTracker:
         self._recount: tuple[int, int] = (0, 0)  # (count seen, consecutive acquisitions with it)
         self._frame_no = 0
         self._recount_frame = -1  # the frame that last advanced the recount (one step per frame)
-        self._noise = ExcessNoise(self.config.noise_window)
+        self._noise = ExcessNoise(self.config.noise_window, scale_min=self.config.noise_scale_min)
         self._curve = None  # a curved thread's mono_core.curve.CurveTracker
 
     # ------------------------------------------------------------------------------------------ public

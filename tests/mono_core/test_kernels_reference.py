@@ -135,7 +135,7 @@ def test_lattice_and_noise_kernels_match_their_references():
     assert got[0] > 0.0 and got[1] == 1.0
     np.testing.assert_allclose(got, en.estimate_reference(), rtol=1e-9)
     # propagated sigmas 3x the jitter: no excess, a scale of ~1/3, the same both ways
-    en = ExcessNoise(60)
+    en = ExcessNoise(60, scale_min=SCALE_MIN)
     for t in range(90):
         s = (90.0 * ids + 2.0 * t) / (0.04 * ids + 1.0) + rng.normal(0, 0.01, 5)
         en.update(ids, s, np.full(5, 0.03))

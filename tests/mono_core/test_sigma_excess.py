@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mono_core.noise import ExcessNoise
+from mono_core.noise import SCALE_MIN, ExcessNoise
 from mono_core.tracker import SutureTracker, TrackerConfig
 from service.synthetic import render_frame
 
@@ -91,7 +91,7 @@ def test_sigma_follows_the_jitter_on_random_looks(seed):
 
     sc = make_scenario("random", seed=seed, n_frames=70)
     errs, sig, sig0, ids = [], [], [], None
-    trk, trk0 = SutureTracker(), SutureTracker(TrackerConfig(noise_window=0))
+    trk, trk0 = SutureTracker(TrackerConfig(noise_scale_min=SCALE_MIN)), SutureTracker(TrackerConfig(noise_window=0))
     h = sc.spec.marker_length_mm / 2
     for i in range(sc.n_frames):
         img = render_view(sc, i, "left")
