@@ -79,10 +79,10 @@ in quadrature, ``model_sigma_px`` (a prior per-marker model error, 0.008 px) and
 service sets the calibration report's projection uncertainty, ``Rig.projection_sigma_px``). That model is then
 scaled from the data (:mod:`stereo.noise`): the chi-squares of the uniform-strain fit and of the adjustment over a
 sliding window of recent frames (``noise_window``, median-based, the prior ``k = 1`` worth 12 dof, seeded by the
-tare frames) give scales ``k`` (1-10, ``stereo.noise.SCALE_BOUNDS``) of the modelled covariance;
+tare frames) give scales ``k`` (0.5-10, ``stereo.noise.SCALE_BOUNDS``) of the modelled covariance;
 ``strain_sigma`` takes the larger of the two, the uniformity one widened by the frame's own chi-square (a blurred
 frame), and the gates test ``chi2 / k^2``: a look the tracker was not tuned on widens the sigma instead of failing
-the gates. ``noise_scale`` reports the factor. The tare reference's own noise (a mean of N frames) is included.
+the gates, a tracker that over-states its noise (defocus) narrows it. ``noise_scale`` reports the factor. The tare reference's own noise (a mean of N frames) is included.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
@@ -294,7 +294,7 @@ class StereoStrainEstimator:
     model_sigma_px : float
         Prior per-marker model error, isotropic, added in quadrature (px): what the tracker's random ``sigma_px``
         does not hold (the band-centre correction's residual, clutter biases); the data-driven scale
-        (``adaptive_noise``) widens the whole model where the residuals say it is too small, never narrows it.
+        (``adaptive_noise``) scales the whole model where the residuals say it is too small or too large.
     epipolar_n_sigma, epipolar_floor_px : float
         Correspondence gate: ``floor + n_sigma * hypot(sigma_left, sigma_right)`` px.
     min_line_sin : float

@@ -10,12 +10,15 @@ multiplied (robustly: the median of ``chi2 / median(chi2_dof)``, so a minority o
 move it), blended with the prior ``k^2 = 1`` worth ``prior_dof`` degrees of freedom. ``strain_sigma`` is
 multiplied by ``k``, and the uniformity gate tests ``chi2 / k^2``.
 
-The scale only widens (``k`` within :data:`SCALE_BOUNDS`, 1-10). Letting the data narrow it too (``k`` down to
-0.3) was measured (docs/conditions.md, 2026-12-22): with the trackers' ``sigma_px`` of that day it helped where
-they over-stated their noise (defocus coverage 15 -> 42 %, glare, smoke and leave_view from 100 % to 98 % within 2
-sigma), but once the trackers scale their own ``sigma_px`` down from the markers' jitter (``mono_core.noise``) it
-only made the sigma too narrow where errors are common to the markers and slow (defocus: 12 % of the ok frames
-beyond 4 sigma instead of 3 %; motion blur 2 % instead of 0), which no chi-square shows.
+The scale narrows as well as widens, ``k`` within :data:`SCALE_BOUNDS` (0.5-10): where the trackers over-state
+their noise (defocus) a scale held at >= 1 gave a sigma too wide (100 % of the errors within 2 sigma) and lost
+precise frames to the ok-sigma bound. Measured on replayed full-size tracker observations (docs/conditions.md,
+2026-12-22; defocus, seed 0, 90 frames): k >= 1: 46 % covered, 100 % within 2 sigma; k >= 0.5: 59 %, 96 %;
+k >= 0.3: 61 %, 94 %. The bound is not lower because errors common to the markers and slow (a blur that grows,
+one marker lost) are invisible to the chi-squares: with an earlier tracker whose ``sigma_px`` was scaled down
+without limit, k >= 0.3 put 12 % of the defocus frames beyond 4 sigma. Chosen on defocus seed 0 at full size;
+checked on the other conditions and seed 7 at half size (``tests/stereo/test_conditions.py``) and on a
+synthetic over-stated noise (``tests/stereo/test_uncertainty.py``).
 
 A frame's own chi-square also says something about that frame (blur, a glint): :meth:`ExcessNoise.frame_scale2`
 combines the window's scale with it, ``max(k^2, (nu k^2 + chi2) / (nu + dof))``, so a frame whose residuals are
@@ -32,9 +35,9 @@ from mono_core.stats import chi2_isf
 
 __all__ = ["ExcessNoise", "SCALE_BOUNDS"]
 
-#: the limits of ``k`` (not ``k^2``): the data widen the modelled sigma by up to 10x, never narrow it (module
+#: the limits of ``k`` (not ``k^2``): the data narrow the modelled sigma by up to 2x, widen it by up to 10x (module
 #: docstring)
-SCALE_BOUNDS = (1.0, 10.0)
+SCALE_BOUNDS = (0.5, 10.0)
 
 _MEDIAN: dict[int, float] = {}
 

@@ -109,11 +109,14 @@ def test_uncertainty_coverage_monte_carlo(h, rig, synth_rig):
 
 def test_points_versus_line_constraint(h, rig, synth_rig):
     """Which 3D solver is more accurate, and by how much: each method's error matches its predicted sigma,
-    and the per-frame choice (auto) is at least as good as the better one."""
+    and the per-frame choice (auto) is at least as good as the better one. The modelled covariance is the truth
+    here (adaptive_noise off): the solvers' propagated precisions are compared under the same model, not under
+    each one's data-driven scale (0.9-1.0 here, from its own residuals)."""
     rms, pred = {}, {}
     for method in ("points", "line", "auto"):
         rng = np.random.default_rng(4)
-        est = StereoStrainEstimator(rig, reference_length_mm=40.0, method=method, perp_sigma_px=0.02)
+        est = StereoStrainEstimator(rig, reference_length_mm=40.0, method=method, perp_sigma_px=0.02,
+                                    adaptive_noise=False)
         e, s = [], []
         for i in range(150):
             P = h.suture_points(angle_deg=35.0, depth_mm=60.0, azimuth_deg=80.0)

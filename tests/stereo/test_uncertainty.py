@@ -79,6 +79,27 @@ def test_honest_noise_keeps_the_sigma(h, rig, synth_rig):
     assert 0.90 - 0.04 <= cover <= 0.995, cover
 
 
+@pytest.mark.parametrize("seed", [34, 35])
+def test_overstated_noise_narrows_the_sigma(h, rig, synth_rig, seed):
+    """The tracker says 0.02 px, the markers really move 0.012 px along and 0.02 px across the suture (a blurred
+    image whose profile noise the tracker over-states): the data-driven scale narrows the sigma (k ~ 0.6, above
+    the 0.5 bound) and 90-98 % of the errors are within 2 sigma; the fixed model's sigma is too wide (all of them
+    within 2 sigma). The bound was chosen on rendered defocus (stereo/noise.py), checked here on another noise."""
+    n = 300
+    est, rows, e, sg = _run(h, rig, synth_rig, seed=seed, n=n, told=0.02, along=0.012, across=0.02)
+    n_ok = len(e)
+    assert n_ok >= 0.97 * len(rows), {m.status for m, _ in rows}
+    assert 0.5 <= est.noise.scale < 0.85, est.noise.scale
+    cover = float(np.mean(np.abs(e) < 2 * sg))
+    tol = 3 * math.sqrt(0.95 * 0.05 / n_ok)
+    assert 0.90 - tol <= cover <= 0.98 + tol, cover
+    assert float(np.mean(np.abs(e) > 4 * sg)) <= 0.005 + 3 * math.sqrt(0.005 / n_ok)
+    _, _, e0, sg0 = _run(h, rig, synth_rig, seed=seed, n=n, told=0.02, along=0.012, across=0.02,
+                         adaptive_noise=False)
+    assert float(np.mean(np.abs(e0) < 2 * sg0)) > cover
+    assert float(np.median(sg0)) > 1.2 * float(np.median(sg))
+
+
 def test_excess_noise_window_is_robust():
     """The window's scale: k^2 from chi-squares of known scale, a fifth of them wild (inconsistent frames)."""
     rng = np.random.default_rng(5)
