@@ -1120,7 +1120,7 @@ class StereoStrainEstimator:
         if self.segment_gate_n_sigma is None or g.adj_dof < 1:
             self.noise_adj.add(g.adj_chi2, g.adj_dof)
             return g, None
-        k2 = self.noise_adj.scale2
+        k2 = self.noise_adj.gate_scale2
         lim = self._gate_limit(g.adj_dof)
         if g.adj_chi2 / k2 <= lim:
             self.noise_adj.add(g.adj_chi2, g.adj_dof)
@@ -1201,7 +1201,7 @@ class StereoStrainEstimator:
         beta, cov_beta, e, chi2 = self._fit(sol, known, ra)
         chi2 /= inflate
         dof = len(known) - 2
-        k2 = self.noise.scale2
+        k2 = self.noise.gate_scale2  # the gates: never tighter than the modelled noise
         if dof >= 1 and self.segment_gate_n_sigma is not None and chi2 / k2 > self._gate_limit(dof):
             if dropped is None and len(known) >= 4:
                 got = self._drop_one(fr, g, known, ra, inflate, k2)
@@ -1222,7 +1222,7 @@ class StereoStrainEstimator:
                 "view?"] + reasons), **common)
         if dof >= 1:
             self.noise.add(chi2, dof)  # the accepted fit's (a dropped marker's frame: without it)
-        kf2 = max(self.noise.frame_scale2(chi2, dof) if dof >= 1 else k2, self.noise_adj.scale2)
+        kf2 = max(self.noise.frame_scale2(chi2, dof) if dof >= 1 else self.noise.scale2, self.noise_adj.scale2)
         common["noise_scale"] = math.sqrt(kf2)
         if self.strain_estimator == "chord":
             strain = length / L0 - 1.0

@@ -121,6 +121,14 @@ class ExcessNoise:
         """``k``, the factor on sigmas."""
         return math.sqrt(self.scale2)
 
+    @property
+    def gate_scale2(self) -> float:
+        """``k^2`` for the consistency gates: :attr:`scale2`, never below 1. The data may narrow the sigma (a
+        tracker that over-states its noise), but a gate never rejects what the modelled noise accepts: residuals
+        have heavier tails than a chi-square (band-centre and clutter biases), and a gate narrowed below the model
+        dropped good markers on the default look (``test_measure_stereo_sbs_against_truth``, 2026-12-22)."""
+        return max(self.scale2, 1.0)
+
     def frame_scale2(self, chi2: float, dof: int) -> float:
         """``k^2`` for one frame: the window's, widened by the frame's own chi-square (never narrowed)."""
         k2 = self.scale2
