@@ -79,7 +79,7 @@ in quadrature, ``model_sigma_px`` (a prior per-marker model error, 0.008 px) and
 service sets the calibration report's projection uncertainty, ``Rig.projection_sigma_px``). That model is then
 scaled from the data (:mod:`stereo.noise`): the chi-squares of the uniform-strain fit and of the adjustment over a
 sliding window of recent frames (``noise_window``, median-based, the prior ``k = 1`` worth 12 dof, seeded by the
-tare frames) give scales ``k`` (0.3-10, ``stereo.noise.SCALE_BOUNDS``) of the modelled covariance;
+tare frames) give scales ``k`` (0.5-10, ``stereo.noise.SCALE_BOUNDS``) of the modelled covariance;
 ``strain_sigma`` takes the larger of the two, the uniformity one widened by the frame's own chi-square (a blurred
 frame), and the gates test ``chi2 / k^2``: a look the tracker was not tuned on widens the sigma instead of failing
 the gates, a tracker that over-states its noise (defocus) narrows it. ``noise_scale`` reports the factor. The tare reference's own noise (a mean of N frames) is included.
@@ -1120,7 +1120,7 @@ class StereoStrainEstimator:
         if self.segment_gate_n_sigma is None or g.adj_dof < 1:
             self.noise_adj.add(g.adj_chi2, g.adj_dof)
             return g, None
-        k2 = self.noise_adj.scale2
+        k2 = self.noise_adj.gate_scale2
         lim = self._gate_limit(g.adj_dof)
         if g.adj_chi2 / k2 <= lim:
             self.noise_adj.add(g.adj_chi2, g.adj_dof)
@@ -1201,7 +1201,7 @@ class StereoStrainEstimator:
         beta, cov_beta, e, chi2 = self._fit(sol, known, ra)
         chi2 /= inflate
         dof = len(known) - 2
-        k2 = self.noise.scale2
+        k2 = self.noise.gate_scale2  # the gates: never tighter than the modelled noise
         if dof >= 1 and self.segment_gate_n_sigma is not None and chi2 / k2 > self._gate_limit(dof):
             if dropped is None and len(known) >= 4:
                 got = self._drop_one(fr, g, known, ra, inflate, k2)
@@ -1222,7 +1222,7 @@ class StereoStrainEstimator:
                 "view?"] + reasons), **common)
         if dof >= 1:
             self.noise.add(chi2, dof)  # the accepted fit's (a dropped marker's frame: without it)
-        kf2 = max(self.noise.frame_scale2(chi2, dof) if dof >= 1 else k2, self.noise_adj.scale2)
+        kf2 = max(self.noise.frame_scale2(chi2, dof) if dof >= 1 else self.noise.scale2, self.noise_adj.scale2)
         common["noise_scale"] = math.sqrt(kf2)
         if self.strain_estimator == "chord":
             strain = length / L0 - 1.0

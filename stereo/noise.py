@@ -10,12 +10,15 @@ multiplied (robustly: the median of ``chi2 / median(chi2_dof)``, so a minority o
 move it), blended with the prior ``k^2 = 1`` worth ``prior_dof`` degrees of freedom. ``strain_sigma`` is
 multiplied by ``k``, and the uniformity gate tests ``chi2 / k^2``.
 
-The scale narrows as well as widens (``k`` within :data:`SCALE_BOUNDS`, 0.3-10): a tracker whose ``sigma_px``
-over-states its noise (defocus: 0.14 px reported, the residuals say ~0.5 of that) would otherwise give a sigma
-about twice too wide (100 % of the errors within 2 sigma) and lose precise frames to the ok-sigma bound. The
-lower bound only keeps a run of nearly exact frames (a static scene) from claiming more than 3x the modelled
-precision; it was chosen on the seed-0 full-size conditions (the estimated ``k`` was 0.5-0.9 there) and is
-checked on other seeds and sizes (``tests/stereo/test_conditions.py``, ``tests/stereo/test_uncertainty.py``).
+The scale narrows as well as widens, ``k`` within :data:`SCALE_BOUNDS` (0.5-10): where the trackers over-state
+their noise (defocus) a scale held at >= 1 gave a sigma too wide (100 % of the errors within 2 sigma) and lost
+precise frames to the ok-sigma bound. Measured on replayed full-size tracker observations (docs/conditions.md,
+2026-12-22; defocus, seed 0, 90 frames): k >= 1: 46 % covered, 100 % within 2 sigma; k >= 0.5: 59 %, 96 %;
+k >= 0.3: 61 %, 94 %. The bound is not lower because errors common to the markers and slow (a blur that grows,
+one marker lost) are invisible to the chi-squares: with an earlier tracker whose ``sigma_px`` was scaled down
+without limit, k >= 0.3 put 12 % of the defocus frames beyond 4 sigma. Chosen on defocus seed 0 at full size;
+checked on the other conditions and seed 7 at half size (``tests/stereo/test_conditions.py``) and on a
+synthetic over-stated noise (``tests/stereo/test_uncertainty.py``).
 
 A frame's own chi-square also says something about that frame (blur, a glint): :meth:`ExcessNoise.frame_scale2`
 combines the window's scale with it, ``max(k^2, (nu k^2 + chi2) / (nu + dof))``, so a frame whose residuals are
@@ -32,8 +35,9 @@ from mono_core.stats import chi2_isf
 
 __all__ = ["ExcessNoise", "SCALE_BOUNDS"]
 
-#: the limits of ``k`` (not ``k^2``): the data may narrow the modelled sigma by up to 3x, widen it by up to 10x
-SCALE_BOUNDS = (0.3, 10.0)
+#: the limits of ``k`` (not ``k^2``): the data narrow the modelled sigma by up to 2x, widen it by up to 10x (module
+#: docstring)
+SCALE_BOUNDS = (0.5, 10.0)
 
 _MEDIAN: dict[int, float] = {}
 
@@ -116,6 +120,14 @@ class ExcessNoise:
     def scale(self) -> float:
         """``k``, the factor on sigmas."""
         return math.sqrt(self.scale2)
+
+    @property
+    def gate_scale2(self) -> float:
+        """``k^2`` for the consistency gates: :attr:`scale2`, never below 1. The data may narrow the sigma (a
+        tracker that over-states its noise), but a gate never rejects what the modelled noise accepts: residuals
+        have heavier tails than a chi-square (band-centre and clutter biases), and a gate narrowed below the model
+        dropped good markers on the default look (``test_measure_stereo_sbs_against_truth``, 2026-12-22)."""
+        return max(self.scale2, 1.0)
 
     def frame_scale2(self, chi2: float, dof: int) -> float:
         """``k^2`` for one frame: the window's, widened by the frame's own chi-square (never narrowed)."""
