@@ -175,7 +175,8 @@ def _observe(sc, frame, rng, sigma_along=0.02, sigma_across=0.06):
         c = sc.rig.project(dense)[k]
         t = _tangents(c, q)
         n = np.stack([-t[:, 1], t[:, 0]], axis=1)
-        qn = q + t * (sigma_along * rng.standard_normal(5))[:, None] + n * (sigma_across * rng.standard_normal(5))[:, None]
+        qn = (q + t * (sigma_along * rng.standard_normal(5))[:, None]
+              + n * (sigma_across * rng.standard_normal(5))[:, None])
         out.append(CurvedObs(qn, np.full(5, sigma_along), c))
     return out
 
@@ -184,8 +185,8 @@ def _observe(sc, frame, rng, sigma_along=0.02, sigma_across=0.06):
 def test_estimator_curved_strain(rig, shape):
     """Through the estimator, with the curve tracker's noise (0.02 px along, 0.06 px across the thread): the
     arc-length strain follows the material strain (RMSE within the propagated sigma: markers triangulated one by
-    one, 0.06-0.12 % measured), 2-sigma coverage 85-99.5 %, length_mm is the arc (within 4 sigma), chord_mm the chord; the
-    straight-chord strain on the same frames is worse (bow, S)."""
+    one, 0.06-0.12 % measured), 2-sigma coverage 85-99.5 %, length_mm is the arc (within 4 sigma), chord_mm the
+    chord; the straight-chord strain on the same frames is worse (bow, S)."""
     rng = np.random.default_rng(5)
     sc = preset("curved", shape=shape)
     est = StereoStrainEstimator(rig, tare_frames=10)
