@@ -82,7 +82,9 @@ sliding window of recent frames (``noise_window``, median-based, the prior ``k =
 tare frames) give scales ``k`` (0.5-10, ``stereo.noise.SCALE_BOUNDS``) of the modelled covariance;
 ``strain_sigma`` takes the larger of the two, the uniformity one widened by the frame's own chi-square (a blurred
 frame), and the gates test ``chi2 / k^2``: a look the tracker was not tuned on widens the sigma instead of failing
-the gates, a tracker that over-states its noise (defocus) narrows it. ``noise_scale`` reports the factor. The tare reference's own noise (a mean of N frames) is included.
+the gates, a tracker that over-states its noise (defocus) narrows it (the sigma only: the gates test against at
+least the prior model, so a narrowed scale drops no marker a k = 1 would keep). ``noise_scale`` reports the
+factor. The tare reference's own noise (a mean of N frames) is included.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
@@ -1120,7 +1122,7 @@ class StereoStrainEstimator:
         if self.segment_gate_n_sigma is None or g.adj_dof < 1:
             self.noise_adj.add(g.adj_chi2, g.adj_dof)
             return g, None
-        k2 = self.noise_adj.scale2
+        k2 = max(self.noise_adj.scale2, 1.0)  # a narrowed model (k < 1) narrows the sigma, never the gate
         lim = self._gate_limit(g.adj_dof)
         if g.adj_chi2 / k2 <= lim:
             self.noise_adj.add(g.adj_chi2, g.adj_dof)
@@ -1201,7 +1203,7 @@ class StereoStrainEstimator:
         beta, cov_beta, e, chi2 = self._fit(sol, known, ra)
         chi2 /= inflate
         dof = len(known) - 2
-        k2 = self.noise.scale2
+        k2 = max(self.noise.scale2, 1.0)  # a narrowed model (k < 1) narrows the sigma, never the gate
         if dof >= 1 and self.segment_gate_n_sigma is not None and chi2 / k2 > self._gate_limit(dof):
             if dropped is None and len(known) >= 4:
                 got = self._drop_one(fr, g, known, ra, inflate, k2)
