@@ -82,7 +82,9 @@ sliding window of recent frames (``noise_window``, median-based, the prior ``k =
 tare frames) give scales ``k`` (0.5-10, ``stereo.noise.SCALE_BOUNDS``) of the modelled covariance;
 ``strain_sigma`` takes the larger of the two, the uniformity one widened by the frame's own chi-square (a blurred
 frame), and the gates test ``chi2 / k^2``: a look the tracker was not tuned on widens the sigma instead of failing
-the gates, a tracker that over-states its noise (defocus) narrows it. ``noise_scale`` reports the factor. The tare reference's own noise (a mean of N frames) is included.
+the gates, a tracker that over-states its noise (defocus) narrows it (the sigma only: the gates test against at
+least the prior model, so a narrowed scale drops no marker a k = 1 would keep). ``noise_scale`` reports the
+factor. The tare reference's own noise (a mean of N frames) is included.
 
 Frames, units and names: ``docs/conventions.md``. Strain is a fraction.
 """
