@@ -34,7 +34,7 @@ COVERAGE = {"random": 0.97, "motion_blur": 0.90, "defocus": 0.90, "smoke": 0.90,
 #: of up to 182 of 699 frames): the trackers' precision there gives a larger sigma, so those frames are lost
 #: ("strain too uncertain"); measured in docs/conditions.md. Checked last, as an expected failure that says so.
 COVERAGE_SHORT = {
-    "random": "random look 7 at half size: the right view hands over to the curve model and loses the thread",
+    "random": "random look 7 at half size: its strain sigma > the 0.05 % bound (scaled to half size) in most frames",
     "motion_blur": "blurred frames' strain sigma > the 0.05 % bound (scaled to half size)",
     "defocus": "defocused frames' strain sigma > the 0.05 % bound (scaled to half size)",
     "compress": "MJPEG quality 20: strain sigma > the 0.05 % bound (scaled to half size)",
