@@ -77,7 +77,7 @@ def preload(*, stereo: bool = True) -> Preload:
     return Preload(stereo)
 
 
-def warm_up(*, stereo: bool = True, use_manifest: bool = True) -> float:
+def warm_up(*, stereo: bool = True, use_manifest: bool = False) -> float:
     """Make every kernel signature the frames need ready: loaded from numba's cache (or compiled).
 
     With a manifest of the signatures a previous warm-up needed (same sources, numba and Python), each is loaded
@@ -85,6 +85,12 @@ def warm_up(*, stereo: bool = True, use_manifest: bool = True) -> float:
     (and, with ``stereo``, the stereo) code paths run once on synthetic frames, and the manifest is written.
     Idempotent (the second call returns at once). Returns the time it took (s). Nothing it computes is kept;
     :data:`last_method` says which way it went (``"manifest"`` or ``"scene"``).
+
+    The manifest is opt-in (``use_manifest=True``), not the default: a manifest recorded in one test process on
+    main (2026-12-22) lacked 30 of the signatures a later ``serve --preview-hz`` needed (``refine_fast``,
+    ``strip_samples``, ``dip_fit``, ...), so they compiled on live frames and the browser view's publish -> shown
+    p95 went from 50 to 136-195 ms (``test_view_browser``). Until a manifest is checked complete, every warm-up runs
+    the scene.
     """
     global _DONE, last_method
     if _DONE:

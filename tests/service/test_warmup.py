@@ -22,15 +22,16 @@ def _signatures() -> dict[str, int]:
 
 
 def test_after_warm_up_real_frames_need_no_compilation(tmp_path, monkeypatch):
-    """Through the manifest (what every warm-up after the first does): a fresh process writes it if absent."""
+    """Through the manifest (opt-in, ``use_manifest=True``): a fresh process writes it if absent."""
     import subprocess
     import sys
 
     from service import warmup
 
-    subprocess.run([sys.executable, "-c", "from service.warmup import warm_up; warm_up()"], check=True)
+    subprocess.run([sys.executable, "-c", "from service.warmup import warm_up; warm_up(use_manifest=True)"],
+                   check=True)
     monkeypatch.setattr(warmup, "_DONE", False)
-    warm_up()
+    warm_up(use_manifest=True)
     assert warmup.last_method == "manifest"
     before = _signatures()
     assert before["mono_core._kernels.track_markers_fit"] >= 1 and before["mono_core._kernels.track_line"] >= 1
