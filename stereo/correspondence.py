@@ -73,6 +73,19 @@ def _empty_int() -> NDArray[np.int64]:
     return np.zeros(0, dtype=np.int64)
 
 
+def _prior_gate(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma, floor_px, prior_pairs, ids_left,
+                ids_right):
+    """The compiled gate of the previous frame's pairing on this frame's identities
+    (:func:`stereo._kernels.prior_pairs_gate`): ``(idx_left, idx_right, monotone, gate_ok, d_px)``."""
+    E, f_px = rig_constants(rig)[:2]
+    return _k.prior_pairs_gate(
+        np.ascontiguousarray(ids_left, dtype=np.int64), np.ascontiguousarray(ids_right, dtype=np.int64),
+        np.ascontiguousarray(prior_pairs[:, 0]), np.ascontiguousarray(prior_pairs[:, 1]), E, f_px,
+        np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
+        np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
+        float(n_sigma), float(floor_px))
+
+
 def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, n_sigma, floor_px, min_pairs,
                       max_depth_mm, prior_pairs, ids_left, ids_right) -> Correspondence | None:
     """The previous frame's pairing applied to this frame's identities, when every pair still holds (epipolar
@@ -83,13 +96,8 @@ def _prior_hypothesis(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, 
     entirely), at a fraction of the cost.
     """
     nl, nr = len(xy_left), len(xy_right)
-    E, f_px = rig_constants(rig)[:2]
-    il_a, ir_a, monotone, gate_ok, d_px = _k.prior_pairs_gate(
-        np.ascontiguousarray(ids_left, dtype=np.int64), np.ascontiguousarray(ids_right, dtype=np.int64),
-        np.ascontiguousarray(prior_pairs[:, 0]), np.ascontiguousarray(prior_pairs[:, 1]), E, f_px,
-        np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
-        np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
-        float(n_sigma), float(floor_px))
+    il_a, ir_a, monotone, gate_ok, d_px = _prior_gate(rig, xy_left, xy_right, sigma_left_px, sigma_right_px,
+                                                      n_sigma, floor_px, prior_pairs, ids_left, ids_right)
     if len(il_a) < min_pairs or not monotone or not gate_ok:
         return None
     xl, xr = xy_left[il_a], xy_right[ir_a]
@@ -115,13 +123,8 @@ def _too_few_common(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, *, n_
                     prior_pairs, ids_left, ids_right) -> Correspondence | None:
     """A ``lost`` correspondence when the previous frame's pairing holds for this frame's identities (epipolar gate,
     in order) but pairs fewer than ``min_pairs`` markers; else None."""
-    E, f_px = rig_constants(rig)[:2]
-    il, ir, monotone, gate_ok, d_px = _k.prior_pairs_gate(
-        np.ascontiguousarray(ids_left, dtype=np.int64), np.ascontiguousarray(ids_right, dtype=np.int64),
-        np.ascontiguousarray(prior_pairs[:, 0]), np.ascontiguousarray(prior_pairs[:, 1]), E, f_px,
-        np.ascontiguousarray(xy_left, dtype=np.float64), np.ascontiguousarray(xy_right, dtype=np.float64),
-        np.ascontiguousarray(sigma_left_px, dtype=np.float64), np.ascontiguousarray(sigma_right_px, dtype=np.float64),
-        float(n_sigma), float(floor_px))
+    il, ir, monotone, gate_ok, d_px = _prior_gate(rig, xy_left, xy_right, sigma_left_px, sigma_right_px, n_sigma,
+                                                  floor_px, prior_pairs, ids_left, ids_right)
     if len(il) >= min_pairs or not (monotone and gate_ok):
         return None
     common = [int(ids_left[i]) for i in il]
