@@ -596,6 +596,44 @@ def profile_mean(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert):  # pra
 
 
 @njit(cache=True, nogil=True)
+def profile_weighted(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, wt, invert):  # pragma: no cover - compiled
+    """Weighted mean over the rows ``t`` (weights ``wt``) of :func:`strip_samples`, (M,); NaN where a line
+    leaves the image. With unit weights the same operations (and values) as :func:`profile_mean`."""
+    strip = strip_samples(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert)
+    K, M = strip.shape
+    ws = 0.0
+    for k in range(K):
+        ws += wt[k]
+    out = np.empty(M)
+    for j in range(M):
+        acc = 0.0
+        for k in range(K):
+            acc += wt[k] * strip[k, j]
+        out[j] = acc / ws
+    return out
+
+
+@njit(cache=True, nogil=True)
+def profile_lines(width_px, fixed, margin_px):  # pragma: no cover - compiled
+    """Cross offsets (px) and weights of the multi-line profile (:func:`mono_core.profile.profile_lines`):
+    ``fixed`` >= 0: the lines ``-fixed..fixed`` at weight 1; else each line ``k`` (1 px apart) at weight
+    ``clip(width / 2 - |k| - margin_px, 0, 1)`` (it fades in as it gets ``margin_px`` inside the thread edges
+    and counts fully from ``margin_px + 1``); the centre line alone at weight 1 when no other line has weight
+    (a thread narrower than ``2 (margin_px + 1)`` px, or an unknown width)."""
+    if fixed >= 0:
+        return np.arange(-fixed, fixed + 1).astype(np.float64), np.ones(2 * fixed + 1)
+    half = 0.5 * width_px
+    if not math.isfinite(half) or half - margin_px <= 1.0:
+        return np.zeros(1), np.ones(1)
+    kmax = int(math.ceil(half - margin_px)) - 1  # the outermost line of weight > 0
+    t = np.arange(-kmax, kmax + 1).astype(np.float64)
+    w = np.empty(t.size)
+    for i in range(t.size):
+        w[i] = min(max(half - abs(t[i]) - margin_px, 0.0), 1.0)
+    return t, w
+
+
+@njit(cache=True, nogil=True)
 def dip_templates(lengths, size, sg):  # pragma: no cover - compiled
     """:func:`mono_core.markers.dip_templates`: ``1 - (erf((x + L/2) / sg) - erf((x - L/2) / sg)) / 2`` on
     ``x = -size//2 .. size//2``, one row per length."""
@@ -729,12 +767,13 @@ def track_line(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, pred, L, n_cs, search_p
 
 
 @njit(cache=True, nogil=True)
-def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L, search_px, half_width, tmpl,
+def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L, search_px, t, wt, tmpl,
                       len_prev, blur):  # pragma: no cover - compiled
     """The marker half of a tracking step with the ``fit`` estimator, as
-    :meth:`mono_core.tracker.SutureTracker._measure_markers` computes it: the multi-line profile along the
-    refitted line over ``[s0, s1]`` (integer samples; trimmed to its finite run), then :func:`track_markers`
-    with each marker's template ``tmpl`` (n, T) (:func:`marker_templates`).
+    :meth:`mono_core.tracker.SutureTracker._measure_markers` computes it: the multi-line profile (lines at
+    cross offsets ``t``, weights ``wt``: :func:`profile_lines`) along the refitted line over ``[s0, s1]``
+    (integer samples; trimmed to its finite run), then :func:`track_markers` with each marker's template
+    ``tmpl`` (n, T) (:func:`marker_templates`).
 
     Returns ``(code, s_m, sigma, ncc_peak, depth, lengths)``; ``code`` 0 = measured,
     5 = the profile leaves the image, 6 = a marker is predicted outside the profile, 7 = no profile noise.
@@ -743,8 +782,7 @@ def track_markers_fit(img, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L,
     tmpl_size = tmpl.shape[1]
     e1 = np.empty(0)
     s = np.arange(math.floor(s0), math.ceil(s1) + 1.0)
-    t = np.arange(-half_width, half_width + 1).astype(np.float64)
-    prof = profile_mean(img, ch, ox, oy, ux, uy, q0, q1, q2, s, t, inv)
+    prof = profile_weighted(img, ch, ox, oy, ux, uy, q0, q1, q2, s, t, wt, inv)
     n_good, first, last = 0, -1, -1
     for j in range(prof.size):
         if math.isfinite(prof[j]):

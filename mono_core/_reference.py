@@ -187,6 +187,33 @@ def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, l
     return code, val, val2
 
 
+def profile_lines(width_px: float, fixed: int, margin_px: float):
+    """:func:`mono_core._kernels.profile_lines` with array operations."""
+    if fixed >= 0:
+        return np.arange(-fixed, fixed + 1, dtype=np.float64), np.ones(2 * fixed + 1)
+    half = 0.5 * width_px
+    if not np.isfinite(half) or half - margin_px <= 1.0:
+        return np.zeros(1), np.ones(1)
+    kmax = int(np.ceil(half - margin_px)) - 1
+    t = np.arange(-kmax, kmax + 1, dtype=np.float64)
+    return t, np.clip(half - np.abs(t) - margin_px, 0.0, 1.0)
+
+
+def profile_weighted(image, channel: int, line: Centreline, s, t, w, invert: bool):
+    """:func:`mono_core._kernels.profile_weighted`: the weighted mean over the lines at cross offsets ``t`` of
+    :func:`mono_core.profile.sample_bilinear` samples (NaN where a line leaves the image)."""
+    s = np.asarray(s, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    d = line.offset(s)[None, :] + t[:, None]
+    u, n = line.direction, line.normal
+    v = sample_bilinear(image, channel, line.origin_px[0] + s[None, :] * u[0] + d * n[0],
+                        line.origin_px[1] + s[None, :] * u[1] + d * n[1])
+    if invert:
+        v = 255.0 - v
+    w = np.asarray(w, dtype=np.float64)
+    return (w[:, None] * v).sum(axis=0) / w.sum()
+
+
 def excess_solve(d2, A, B, clip: float, target: float) -> float:
     """:func:`mono_core._kernels.excess_solve` with array operations."""
     def stat(e2):

@@ -17,7 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ._kernels import profile_mean, strip_samples
+from ._kernels import profile_lines as _profile_lines
+from ._kernels import profile_mean, profile_weighted, strip_samples
+from .errors import InputError
+
+EDGE_MARGIN_PX = 1.6
+"""Distance inside the thread edges (its FWHM) at which a profile line starts to count (2 x the 0.8 px optics
+blur of the default look); it counts fully 1 px further in (:func:`profile_lines`)."""
 
 
 @dataclass(frozen=True)
@@ -219,3 +225,39 @@ def line_profile(image: NDArray[np.uint8], channel: int, line: Centreline, s: ND
     if image.dtype == np.uint8 and s.ndim == 1:
         return profile_mean(*kernel_line_args(image, channel, line), np.ascontiguousarray(s), t, bool(invert))
     return sample_strip(image, channel, line, s, t, invert=invert).sum(axis=0) / t.size  # = mean(axis=0)
+
+
+def profile_lines(width_px: float, *, half_width: int | None = None,
+                  margin_px: float = EDGE_MARGIN_PX) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Cross offsets (px) and weights of the multi-line profile of a thread ``width_px`` wide (its FWHM).
+
+    ``half_width`` given: the ``2 N + 1`` lines ``-N..N`` at weight 1 (the paper's profile). Else each line
+    ``k`` (1 px apart) weighs ``clip(width / 2 - |k| - margin_px, 0, 1)``: it starts to count ``margin_px``
+    inside the edges and counts fully from 1 px further in. Lines near the edges carry tissue blurred in (a
+    few % at 1.5 px from the edge under a 1.4 px optics blur); the tissue is static while the thread slides
+    over it, so it moves the marker centres slowly (a drift the tare does not remove). The fade also makes the
+    profile a continuous function of the width (a hard line count jumps as the width crosses a threshold).
+    The centre line alone when no other line weighs anything (a thin or unknown thread).
+
+    Returns
+    -------
+    t, w : (K,) float64
+        Offsets (symmetric, ``-kmax..kmax``) and weights (all > 0, at most 1).
+    """
+    if half_width is not None and int(half_width) < 0:
+        raise InputError(f"half_width must be >= 0, got {half_width!r}")
+    return _profile_lines(float(width_px), -1 if half_width is None else int(half_width), float(margin_px))
+
+
+def weighted_profile(image: NDArray[np.uint8], channel: int, line: Centreline, s: NDArray[np.float64],
+                     t: NDArray[np.float64], w: NDArray[np.float64], *, invert: bool = False) -> NDArray[np.float64]:
+    """Multi-line profile with weighted lines (:func:`profile_lines`): ``sum_k w_k line_k / sum_k w_k``, (M,)
+    float64; NaN where any line leaves the image. With unit weights the same values as :func:`line_profile`."""
+    s = np.ascontiguousarray(s, dtype=np.float64)
+    t = np.ascontiguousarray(t, dtype=np.float64)
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    if t.shape != w.shape or t.ndim != 1 or not t.size or not w.sum() > 0:
+        raise InputError("t and w must be 1-D of the same size with a positive sum of weights")
+    if image.dtype == np.uint8 and s.ndim == 1:
+        return profile_weighted(*kernel_line_args(image, channel, line), s, t, w, bool(invert))
+    return (w[:, None] * sample_strip(image, channel, line, s, t, invert=invert)).sum(axis=0) / w.sum()

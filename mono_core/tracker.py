@@ -24,7 +24,7 @@ from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .noise import ExcessNoise
-from .profile import Centreline, kernel_line_args, line_profile, s_range_in_image
+from .profile import Centreline, kernel_line_args, profile_lines, s_range_in_image, weighted_profile
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +74,11 @@ class TrackerConfig:
     Attributes
     ----------
     profile_half_width : int or None
-        ``N``: the profile averages ``2 N + 1`` lines 1 px apart across the thread. None: the lines that stay
-        1.6 px inside the measured thread edges, ``floor(width / 2 - 1.6)`` (at least 0), following the width
-        while tracking (it changes with the depth; with 0.2 px hysteresis).
+        ``N``: the profile averages ``2 N + 1`` lines 1 px apart across the thread. None: lines 1 px apart
+        weighted by their distance inside the measured thread edges (:func:`mono_core.profile.profile_lines`:
+        a line starts to count 1.6 px inside and counts fully from 2.6 px), following the width while tracking
+        (it changes with the depth); the glare count and the view margin use ``floor(width / 2 - 1.6)`` lines
+        (with 0.2 px hysteresis).
     marker_length_px : float or None
         Marker length along the thread; None: measured at acquisition from the profile's dark runs.
     template_blur_px : float
@@ -442,6 +444,16 @@ class SutureTracker:
         fixed = -1 if self.config.profile_half_width is None else int(self.config.profile_half_width)
         return int(_kernels.profile_half_width(float(width_px), -1 if current is None else int(current), fixed))
 
+    def _lines(self, half_width: int, width_px: float | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Cross offsets and weights of the marker profile's lines: with a configured ``profile_half_width``
+        or without a width, the ``2 N + 1`` lines ``-N..N`` (``N = half_width``) at weight 1; else each line fades
+        in with its distance inside the thread edges (:func:`mono_core.profile.profile_lines`): the lines next
+        to the edges carry the tissue blurred in, which moves the marker centres slowly as the thread slides
+        over it (docs/conditions.md, "The slow drift")."""
+        if self.config.profile_half_width is not None or width_px is None or not math.isfinite(width_px):
+            return profile_lines(0.0, half_width=int(half_width))
+        return profile_lines(float(width_px))
+
     def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
         """Enough markers for an ``ok`` frame: the configured ``marker_indices``, else ``min_track_markers``."""
         mi = self.config.marker_indices
@@ -488,12 +500,14 @@ class SutureTracker:
                          s0: float, s1: float, half_width: int, length_px: float,
                          template: NDArray[np.float64], predicted: NDArray[np.float64] | None,
                          window: float, marker_lengths: NDArray[np.float64] | None = None,
-                         ) -> tuple[NDArray[np.float64], ...] | str:
+                         width_px: float | None = None) -> tuple[NDArray[np.float64], ...] | str:
         """Profile along ``line`` over [s0, s1], NCC, peaks (near ``predicted`` if given), sub-pixel.
 
+        The profile's lines: those of :meth:`_lines` (``width_px`` the thread's width).
         Returns (s_markers, sigma, ncc_peak, depth, marker_lengths) or a reason.
         """
         method = self.config.subpixel
+        t_lines, w_lines = self._lines(half_width, width_px)
         if predicted is not None and method == "fit" and marker_lengths is not None:
             # tracking with the fit estimator, compiled (the same steps as below): the profile, the correlation
             # in each marker's search window with its own (perspective-foreshortened) template, the dip fit,
@@ -502,14 +516,14 @@ class SutureTracker:
             ml = np.ascontiguousarray(marker_lengths, dtype=np.float64)
             code, s_m, sigma, rp, depth, lengths = _kernels.track_markers_fit(
                 img3, ch, bool(chan.invert), ox, oy, ux, uy, q0, q1, q2, float(s0), float(s1), predicted,
-                float(length_px), float(window), int(half_width), self._templates(ml, template.size), ml,
+                float(length_px), float(window), t_lines, w_lines, self._templates(ml, template.size), ml,
                 float(self.config.template_blur_px))
             if code:
                 return {5: "suture profile leaves the image", 6: "a marker is predicted outside the profile",
                         7: "cannot estimate the profile noise (too little thread between the markers)"}[code]
             return s_m, sigma, rp, depth, lengths
         s = np.arange(np.floor(s0), np.ceil(s1) + 1.0)
-        prof = line_profile(img, chan.index, line, s, half_width=half_width, invert=chan.invert)
+        prof = weighted_profile(img, chan.index, line, s, t_lines, w_lines, invert=chan.invert)
         if not np.isfinite(prof).all():
             good = np.isfinite(prof)
             if good.sum() < template.size + 8:
@@ -673,7 +687,8 @@ class SutureTracker:
         chan = choose_marker_channel(img, fit.line, s, half_width=half_width)
         if chan is None:
             return "suture profile leaves the image"
-        prof = line_profile(img, chan.index, fit.line, s, half_width=half_width, invert=chan.invert)
+        t_lines, w_lines = self._lines(half_width, width)
+        prof = weighted_profile(img, chan.index, fit.line, s, t_lines, w_lines, invert=chan.invert)
         if cfg.marker_length_px is not None:
             length = float(cfg.marker_length_px)
         else:
@@ -684,7 +699,7 @@ class SutureTracker:
             length = float(np.median(lens))
         template = dip_template(length, blur_sigma_px=cfg.template_blur_px)
         res = self._measure_markers(img, chan, fit.line, fit.s_lo, fit.s_hi, half_width, length, template,
-                                    None, 0.0)
+                                    None, 0.0, width_px=width)
         if isinstance(res, str):
             return res
         s_m, sigma, rp, depth, mlen = res
@@ -880,7 +895,7 @@ class SutureTracker:
         fit = LineFit(Centreline(line.origin_px, line.direction, quad), trk.fit.s_lo, trk.fit.s_hi, float(width),
                       float(height), float(straight), float(sag), float(frac))
         res = self._measure_markers(img, trk.chan, fit.line, pred_iv[0] - L - W - 8, pred_iv[-1] + L + W + 8,
-                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv])
+                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv], width_px=fit.width_px)
         if isinstance(res, str):
             return self._lost(f"tracking: {res}")
         s_m, sigma, rp, depth, mlen = res
