@@ -6,9 +6,17 @@ the tracker's own centre on the same line with variants of the profile sampling 
 each variant's along-thread errors as ``bench_mono_precision`` does (const / drift / jitter, px). For the
 tracker's own errors it also regresses the slow part (const removed) on the candidate causes: the sub-pixel phase
 of the marker in the image (pixel locking), the thread's image angle and out-of-plane angle, the line's offset
-across the thread from the true band centre.
+across the thread from the true band centre. A row ``name@flat`` (or ``name@key=value;...``) re-renders the
+scenario with its look changed (``flat``: a uniform tissue), to find which part of a look causes an error.
+Variants (``--variants``): ``tracker`` (the tracker's own profile, re-fitted), ``bilinear`` / ``cubic`` /
+``lanczos`` / ``spline`` / ``super:<interp>`` (sampling), ``hw<N>`` (N lines), ``fit:<opts>`` (dip-fit options:
+``ramp``, ``dramp``, ``fblur``, ``wide<px>``), ``wl*`` (lines weighted by their residual about the central
+lines), ``clut<k>`` / ``cside<d>`` (tissue lines beside the thread regressed out), ``tw<w>`` / ``core`` /
+``fade<A|B>`` (fixed taper, denser core, lines faded in with their distance inside the edges). See
+docs/conditions.md, "The slow drift".
 
-Usage: ``./dev run python bench/diag_mono_drift.py --cache /tmp/prec_cache --only random0,defocus``
+Usage: ``./dev run python bench/diag_mono_drift.py --cache /tmp/prec_cache --only random0,defocus``;
+``--pixel-locking``: the synthetic pixel-locking check alone.
 """
 
 from __future__ import annotations
@@ -340,6 +348,42 @@ def collect(name, scale, frames, cache, variants):
     return dict(E=E, S=S, X=X, ACR=ACR, ANG=ANG, TILT=TILT, HW=HW, LEN=LEN, look=sc.look)
 
 
+def pixel_locking(quantize: bool = True) -> None:
+    """Synthetic, noise-free: an analytic blurred thread with one band (the renderer's closed form), its profile
+    sampled as the tracker samples it (bilinear, lines -1..1) and the dip fit, over 10 sub-pixel phases of the
+    band's position; prints the bias's mean and peak-to-peak (px) per blur and angle."""
+    from scipy.special import ndtr
+
+    from mono_core.markers import subpixel_fit
+    from mono_core.profile import Centreline, line_profile
+
+    L = 22.3
+    for sig in (0.7, 1.0, 1.4):
+        for ang_deg in (0, 10, 30, 45):
+            ang = math.radians(ang_deg)
+            u = np.array([math.cos(ang), math.sin(ang)])
+            n = np.array([-u[1], u[0]])
+            errs = []
+            for ph in np.linspace(0, 1, 11)[:-1]:
+                cx, cy = 60 + ph * u[0], 40 + ph * u[1]
+                yy, xx = np.mgrid[0:80, 0:120].astype(float)
+                a = (xx - cx) * u[0] + (yy - cy) * u[1]
+                d = (xx - cx) * n[0] + (yy - cy) * n[1]
+                sg = math.sqrt(sig ** 2 + 1 / 12)
+                img = 60 + (ndtr((d + 3.5) / sg) - ndtr((d - 3.5) / sg)) * (
+                    200 - 150 * (ndtr((a + L / 2) / sg) - ndtr((a - L / 2) / sg)))
+                if quantize:
+                    img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+                line = Centreline(np.array([60.0, 40.0]), u, np.zeros(3))
+                s = np.arange(-35, 36, dtype=float)
+                prof = line_profile(img, 0, line, s, half_width=1)
+                c, *_ = subpixel_fit(prof, np.array([35.0 + ph]), length_px=L, blur_px=1.0, iterations=5)
+                errs.append(c[0] + s[0] - ph)
+            errs = np.array(errs)
+            print(f"blur {sig} px, {ang_deg:2d} deg, {'8-bit' if quantize else 'float'}: bias mean "
+                  f"{errs.mean():+.4f}, peak to peak {np.ptp(errs):.4f} px")
+
+
 def regress(e, feats):
     """R^2 of the slow error ``e`` (T, N) (per-marker const removed, frame mean removed) on features
     (T, N, F); returns (r2, rms before, rms after)."""
@@ -359,8 +403,13 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--cache", default="/tmp/prec_cache")
     ap.add_argument("--variants", default="tracker,bilinear,cubic,lanczos,spline,super:bilinear,super:cubic")
+    ap.add_argument("--pixel-locking", action="store_true", help="only the synthetic pixel-locking check")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    if args.pixel_locking:
+        pixel_locking(True)
+        pixel_locking(False)
+        return 0
     variants = [v for v in args.variants.split(",") if v]
     for name in args.only.split(","):
         r = collect(name, args.scale, args.frames, args.cache, variants)
