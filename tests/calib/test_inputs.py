@@ -170,10 +170,12 @@ def test_wrong_board_fails_fast_naming_the_board_seen(tmp_path, caplog):
         a, b, _, _ = render_chessboard_pair(rig, T, board=(9, 6), square_mm=2.0, noise_grey=2.0, rng=rng)
         cv2.imwrite(str(d / f"left{i}.png"), a)
         cv2.imwrite(str(d / f"right{i}.png"), b)
-    t0 = time.perf_counter()
+    # CPU time of this process (the CLI runs in it), not wall time: on a loaded machine (load 14 on 2 cores)
+    # the wall time was 14 s for ~5 s of work; the claim is about the work done
+    t0 = time.process_time()
     msg = _run(tmp_path, caplog, "--left", str(d / "left*.png"), "--right", str(d / "right*.png"),
                "--board", "10x7", "--square-mm", "2", expect=EXIT_INPUT)
-    elapsed_s = time.perf_counter() - t0
+    elapsed_s = time.process_time() - t0
     assert "board size mismatch" in msg and "none of the 2 pairs" in msg and "9x6 inner corners" in msg
     assert "left0.png" in msg
-    assert elapsed_s < 10.0, elapsed_s  # was > 30 s for these 2 pairs
+    assert elapsed_s < 10.0, elapsed_s  # was > 30 s (wall, quiet machine) for these 2 pairs

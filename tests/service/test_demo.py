@@ -28,7 +28,7 @@ def test_demo_reduced_run_summary_is_honest(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "service.cli", "demo", "--out", str(out), "--frames", str(frames), "--fps", "20",
          "--boards", "6", "--summary-json", str(summary_path)],
-        capture_output=True, text=True, timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        capture_output=True, text=True, timeout=600, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     s = json.loads(summary_path.read_text())
     assert s["published"] == s["received"] == frames

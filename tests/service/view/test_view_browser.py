@@ -174,9 +174,19 @@ def test_the_view_in_a_browser_against_two_running_services(scene, kit, tmp_path
                                                                            optimize=True)
 
             # 5. the lost frames (150-155, blank): the status colour changes
-            assert kit.wait_until(lambda: _rig_state(page, "or1")["status"] == "lost", 30), _rig_state(page, "or1")
-            s = _rig_state(page, "or1")
-            assert s["colour"] == LOST_RGB and s["text"] == "LOST"
+            # (checked on the snapshot that shows `lost`: the blank frames last 0.5 s, and on a loaded machine a
+            # second read can already show the next ok frame)
+            lost_seen: list[dict] = []
+
+            def lost_shown():
+                st = _rig_state(page, "or1")
+                if st["status"] == "lost":
+                    lost_seen.append(st)
+                return bool(lost_seen)
+
+            assert kit.wait_until(lost_shown, 30), _rig_state(page, "or1")
+            s = lost_seen[0]
+            assert s["colour"] == LOST_RGB and s["text"] == "LOST", s
 
             # 6. latency: sample published -> the frame that paints it
             lat = page.evaluate("window.sutureView.latencies.filter((l) => l.rig === 'or1').map((l) => l.ms)")
