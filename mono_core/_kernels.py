@@ -1033,6 +1033,13 @@ def _relative(v, ref, acc):  # pragma: no cover - compiled
     return out
 
 
+#: The gate's jump test (code 8) tolerates this fraction of the markers' common miss of the prediction on top
+#: of ``max_change`` of a gap: when the thread accelerates along its line, the near markers of an oblique thread
+#: move more in the image than the far ones (leave_view, 90 frames: a miss of 23 px spread by +-21 % over the
+#: markers, the depth ratio of the thread's ends); a marker on a wrong dip is off by more than that
+MISS_SPREAD = 0.25
+
+
 @njit(cache=True, nogil=True)
 def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, len_ref, sigma_ref, lat_resid,
                  s_all, ncc_min, depth_min, lim_d, lim_l, lim_s, max_change, c_prior):  # pragma: no cover
@@ -1115,7 +1122,7 @@ def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, l
     if n_acc >= 3:
         med = _median_of(disp, acc)
         for j in range(m):
-            if acc[j] and abs(disp[j] - med) > max_change * local[j]:
+            if acc[j] and abs(disp[j] - med) > max_change * local[j] + MISS_SPREAD * abs(med):
                 code[j], val[j], acc[j] = 8, disp[j] - med, False
     elif n_acc == 2:
         j0, j1 = -1, -1

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from ._kernels import MISS_SPREAD
 from .profile import Centreline, sample_bilinear
 
 
@@ -165,7 +166,7 @@ def gate_markers(s_m, sigma, rp, depth, mlen, sat, pred, ids, seen, depth_ref, l
     disp = s_m - pred
     if acc.sum() >= 3:
         med = float(np.median(disp[acc]))
-        c8 = acc & (np.abs(disp - med) > max_change * local)
+        c8 = acc & (np.abs(disp - med) > max_change * local + MISS_SPREAD * abs(med))
         code[c8], val[c8] = 8, (disp - med)[c8]
     elif acc.sum() == 2:
         j0, j1 = np.flatnonzero(acc)

@@ -50,6 +50,13 @@ SLOW_LAG = 4
 #: for blur that comes in bursts (``motion_blur``: the propagated sigma is inflated in the bursts only, the factor
 #: shrinks the frames between them too: 79 % within 2 sigma at half size with 0.5), hence off by default.
 SCALE_MIN = 0.5
+#: A frame whose markers moved more than this along the thread since the last frame (px) is left out of the
+#: differences: the systematic residual pattern about the lattice (lens distortion, up to ~1.5 px over a
+#: 1000 px thread) belongs to the image position, and the second difference of a pattern ``r(s)`` swept at
+#: ``v`` px per frame is ``~ r'' v^2`` (~6e-6 / px x v^2: 0.06 px at 100 px per frame, 6e-4 px at 10), which
+#: is not noise. ``leave_view`` (90 frames: slides of up to 120 px per frame) gave an excess of 0.06 px for the
+#: 60 frames after a slide with it, when the markers' errors were 0.01-0.02 px; the presets move 1-3 px per frame.
+MAX_STEP_PX = 10.0
 #: (frame offsets back in time, coefficients) of the two differences
 _PATTERNS = (((0, 1, 2), (1.0, -2.0, 1.0)), ((0, SLOW_LAG, 2 * SLOW_LAG, 3 * SLOW_LAG), (1.0, -3.0, 3.0, -1.0)))
 #: E[min(X, c)] for X ~ chi-square(1): E[X; X < c] + c P(X > c), with x f_1(x) = f_3(x)
@@ -108,9 +115,11 @@ class ExcessNoise:
         self._n = 0
         self._key[self._t % self._S] = -1
 
-    def update(self, ids: NDArray[np.int64], s: NDArray[np.float64], sigma: NDArray[np.float64]) -> float:
-        """Add one frame's measured markers (identities, abscissae px, propagated sigmas px); return the
-        current estimate (NaN until ``min_samples`` differences are in)."""
+    def update(self, ids: NDArray[np.int64], s: NDArray[np.float64], sigma: NDArray[np.float64],
+               step_px: float = 0.0) -> float:
+        """Add one frame's measured markers (identities, abscissae px, propagated sigmas px) and how far they
+        moved along the thread since the last frame (px; beyond :data:`MAX_STEP_PX` the frame's residuals are
+        not used); return the current estimate (NaN until ``min_samples`` differences are in)."""
         if self.window <= 0:
             return float("nan")
         ids = np.asarray(ids, dtype=np.int64)
@@ -124,7 +133,7 @@ class ExcessNoise:
         self._R[row] = np.nan
         self._QV[row] = np.nan
         self._Q[row] = np.nan
-        if 4 <= ids.size and int(ids[-1]) < 63:
+        if 4 <= ids.size and int(ids[-1]) < 63 and not abs(step_px) > MAX_STEP_PX:
             # equal weights: a fit whose weights changed between the frames would move the (systematic, ~0.1 px)
             # residual pattern by more than the noise
             ok, r, q = _kernels.lattice_residuals(np.ascontiguousarray(ids, dtype=np.float64),

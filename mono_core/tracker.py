@@ -24,7 +24,7 @@ from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .noise import ExcessNoise
-from .profile import Centreline, kernel_line_args, line_profile, s_range_in_image
+from .profile import Centreline, kernel_line_args, line_profile, s_range_in_image, sample_strip
 
 log = logging.getLogger(__name__)
 
@@ -471,7 +471,8 @@ class SutureTracker:
             status, reason = "slack", f"suture not straight: sag {fit.sag_px:.1f} px > {self.config.slack_sag_px} px"
         elif self._epoch_reason:
             reason, self._epoch_reason = self._epoch_reason, ""
-        excess = self._noise.update(ids, s_m, sigma)
+        step = float(np.median(np.abs(trk.velocity[ids]))) if ids.size else 0.0  # 0 after an acquisition
+        excess = self._noise.update(ids, s_m, sigma, step)
         scale = self._noise.scale
         if math.isfinite(scale) and scale < 1.0:  # the jitter is smaller than propagated (mono_core.noise)
             sigma = sigma * scale
@@ -843,11 +844,7 @@ class SutureTracker:
             return self._lost("tracking: predicted markers out of order")
         # markers whose search window (and fit window) leaves the image are out of view
         h, w = img.shape[:2]
-        (ox, oy), (ux, uy), (q0, q1, q2) = (trk.fit.line.origin_px.tolist(), trk.fit.line.direction.tolist(),
-                                            trk.fit.line.quad.tolist())
-        in_view = _kernels.markers_in_view(ox, oy, ux, uy, q0, q1, q2, pred, trk.lengths, float(L), float(W),
-                                           trk.half_width + 2.0, w, h)
-        rejected = {} if in_view.all() else {int(k): "out of view" for k in trk.ids[~in_view]}
+        in_view = self._in_view(trk, trk.fit.line, pred, trk.half_width, w, h)
         if in_view.sum() < 2:
             return self._lost(f"tracking: {int(in_view.sum())} marker(s) left in the view")
         iv = np.flatnonzero(in_view)
@@ -879,14 +876,48 @@ class SutureTracker:
         line = trk.fit.line
         fit = LineFit(Centreline(line.origin_px, line.direction, quad), trk.fit.s_lo, trk.fit.s_hi, float(width),
                       float(height), float(straight), float(sag), float(frac))
-        res = self._measure_markers(img, trk.chan, fit.line, pred_iv[0] - L - W - 8, pred_iv[-1] + L + W + 8,
-                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv])
-        if isinstance(res, str):
-            return self._lost(f"tracking: {res}")
-        s_m, sigma, rp, depth, mlen = res
-        acc, why = self._gate(img, trk, fit.line, iv, pred_iv, half_width, s_m, sigma, rp, depth, mlen)
-        for j in np.flatnonzero(~acc):
-            rejected[int(trk.ids[iv[j]])] = why[j]
+        step = self._measure_step(img, trk, fit.line, pred, in_view, half_width)
+        n_acc = 0 if isinstance(step, str) else int(step[3].sum())
+        moved = 0.0  # how far pred was moved from the constant-velocity prediction
+        if n_acc < max(cfg.min_track_markers, (iv.size + 1) // 2):
+            # most markers are not where the constant-velocity prediction puts them: the suture slid along its
+            # line by more than the search window (a fast slide, an acceleration); look for the one common
+            # shift that puts the markers' lattice on the dips of the whole visible thread (or say why not)
+            shift = self._shift_search(img, trk, fit.line, pred, half_width)
+            if isinstance(shift, str):
+                log.debug("tracking: %s", shift)
+                if isinstance(step, str) or n_acc < cfg.min_track_markers:
+                    return self._lost(f"tracking: {shift}")
+            elif shift != 0.0:
+                codes = self._last_codes
+                pred2 = pred + shift
+                in_view2 = self._in_view(trk, fit.line, pred2, half_width, w, h)
+                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, shift)
+                         if in_view2.sum() >= 2 else "fewer than 2 markers in the view")
+                if not isinstance(step2, str) and int(step2[3].sum()) > n_acc:
+                    log.debug("tracking: the markers slid %+.1f px beyond the prediction", shift)
+                    pred, step, moved = pred2, step2, shift
+                else:
+                    self._last_codes = codes  # the gate codes of the step kept
+        if not isinstance(step, str) and int(step[3].sum()) >= 2:
+            # the prediction missed by more than a few px (an acceleration): the dip fits started from the
+            # correlation peaks, some px from the dips, and two iterations do not converge from there (errors
+            # and sigmas of tenths of a px); measure again from the prediction moved by the markers' median miss
+            iv1, acc1 = step[0], step[3]
+            miss = float(np.median(step[2][0][acc1] - pred[iv1[acc1]]))
+            if abs(miss) > 2.0:
+                codes = self._last_codes
+                pred2 = pred + miss
+                in_view2 = self._in_view(trk, fit.line, pred2, half_width, w, h)
+                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, moved + miss)
+                         if in_view2.sum() >= 2 else "fewer than 2 markers in the view")
+                if not isinstance(step2, str) and int(step2[3].sum()) >= int(acc1.sum()):
+                    pred, step = pred2, step2
+                else:
+                    self._last_codes = codes
+        if isinstance(step, str):
+            return self._lost(f"tracking: {step}")
+        iv, rejected, (s_m, sigma, rp, depth, mlen), acc = step
         ids_acc = trk.ids[iv[acc]]
         good, req = self._required(ids_acc)
         if not good:
@@ -916,6 +947,154 @@ class SutureTracker:
                              lengths, seen, depth_ref, sigma_ref, lat_resid, lat_c, strikes)
         return self._observation(self._track, s_acc, ids_acc, sig_acc, mlen[acc], rejected)
 
+    def _in_view(self, trk: _Track, line: Centreline, pred: NDArray[np.float64], half_width: int, w: int,
+                 h: int) -> NDArray[np.bool_]:
+        """Which markers predicted at ``pred`` have their search and fit window inside the image
+        (:func:`mono_core._kernels.markers_in_view`): the others are out of view."""
+        (ox, oy), (ux, uy), (q0, q1, q2) = line.origin_px.tolist(), line.direction.tolist(), line.quad.tolist()
+        return _kernels.markers_in_view(ox, oy, ux, uy, q0, q1, q2, np.ascontiguousarray(pred, dtype=np.float64),
+                                        trk.lengths, float(trk.length_px), float(self.config.search_px),
+                                        half_width + 2.0, w, h)
+
+    def _measure_step(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, pred: NDArray[np.float64],
+                      in_view: NDArray[np.bool_], half_width: int, shift: float = 0.0) -> tuple | str:
+        """Measure and gate the markers in view at their predicted abscissae ``pred`` (all identities), which
+        the caller moved by ``shift`` from the constant-velocity prediction (the gate's jump test tolerates a
+        part of the markers' common miss of that prediction):
+        ``(iv, rejected, (s_m, sigma, ncc_peak, depth, lengths), accepted)`` or a reason."""
+        L, W = trk.length_px, self.config.search_px
+        rejected = {} if in_view.all() else {int(k): "out of view" for k in trk.ids[~in_view]}
+        iv = np.flatnonzero(in_view)
+        pred_iv = pred[iv]
+        res = self._measure_markers(img, trk.chan, line, pred_iv[0] - L - W - 8, pred_iv[-1] + L + W + 8,
+                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv])
+        if isinstance(res, str):
+            return res
+        acc, why = self._gate(img, trk, line, iv, pred_iv - shift, half_width, *res)
+        for j in np.flatnonzero(~acc):
+            rejected[int(trk.ids[iv[j]])] = why[j]
+        return iv, rejected, res, acc
+
+    def _shift_search(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, pred: NDArray[np.float64],
+                      half_width: int) -> float | str:
+        """The common shift along the line (px) that puts the track's markers, predicted at ``pred``, on the
+        marker dips of the whole visible thread; 0.0 when the prediction itself is the best; a reason when the
+        shift is ambiguous or no dips are found.
+
+        Every dip of the profile along the line inside the image (correlation >= ``ncc_min`` with a template of
+        the shortest, median or longest band) proposes the shifts that put one of the markers on it; each
+        shift is scored by the markers it puts on a dip (within ``search_px`` or 15 % of a gap, after refining
+        the shift to their median offset), minus the markers it puts in view on no dip (a marker where the
+        thread is seen without one, or beyond the thread's end), minus the dips in view left without a marker.
+        A shift by one marker gap explains the dips as well as the right one only when no end of the marker
+        row is in view (a periodic row); then the smaller shift wins if it is smaller by 0.3 gap, else the
+        identities are ambiguous and the frame is lost saying so."""
+        cfg = self.config
+        h, w = img.shape[:2]
+        lo, hi = s_range_in_image(line.origin_px, line.direction, w, h, margin_px=half_width + 3.0)
+        if not (np.isfinite(lo) and hi - lo > 4 * trk.length_px):
+            return "the line leaves the image"
+        s = np.arange(math.ceil(lo), math.floor(hi) + 1.0)
+        prof = line_profile(img, trk.chan.index, line, s, half_width=half_width, invert=trk.chan.invert)
+        good = np.isfinite(prof)
+        if good.sum() < 4 * trk.length_px:
+            return "too little of the thread in the view to search for the markers"
+        ii = np.flatnonzero(good)
+        s, prof = s[ii[0]: ii[-1] + 1], np.where(good, prof, np.nanmedian(prof))[ii[0]: ii[-1] + 1]
+        best = np.full(prof.size, -np.inf)
+        for length in sorted({float(np.min(trk.lengths)), float(np.median(trk.lengths)),
+                              float(np.max(trk.lengths))}):
+            tm = dip_template(max(length, 1.0), blur_sigma_px=cfg.template_blur_px)
+            r = ncc(prof, tm)
+            if r.size:
+                idx = np.arange(r.size) + tm.size // 2
+                best[idx] = np.maximum(best[idx], r)
+        peaks = local_maxima(np.where(np.isfinite(best), best, -1.0), min_value=cfg.ncc_min,
+                             min_separation=max(3, int(1.5 * np.min(trk.lengths))))
+        if peaks.size < 2:
+            return f"{peaks.size} marker dip(s) along the visible thread"
+        # only dips on the thread: beyond its end (or where it is hidden) the tissue's texture has dips too
+        on = self._on_thread(img, trk, line, s)
+        peaks = peaks[on[peaks]]
+        if peaks.size < 2:
+            return f"{peaks.size} marker dip(s) along the visible thread"
+        c = s[peaks]
+        c_in = self._in_view(trk, line, c, half_width, w, h)  # dips where a marker would be in view
+        gaps = np.abs(np.gradient(pred)) if pred.size > 1 else np.full(1, np.inf)
+        tol = np.maximum(cfg.search_px, 0.15 * gaps)
+        reach = 1.5 * float(np.max(gaps)) + cfg.search_px
+
+        def score(d: float) -> tuple[int, float, int]:
+            for _ in range(2):
+                q = pred + d
+                dist = np.abs(q[:, None] - c[None, :])
+                j = np.argmin(dist, axis=1)
+                hit = dist[np.arange(q.size), j] <= tol
+                if not hit.any():
+                    break
+                d = d + float(np.median(c[j[hit]] - q[hit]))
+            q = pred + d
+            dist = np.abs(q[:, None] - c[None, :])
+            j = np.argmin(dist, axis=1)
+            inside = self._in_view(trk, line, q, half_width, w, h)
+            k_s = np.clip(np.rint(q - s[0]).astype(np.intp), 0, s.size - 1)
+            inside &= on[k_s] & (q >= s[0]) & (q <= s[-1])  # a marker beyond the thread's end is not seen
+            hit = inside & (dist[np.arange(q.size), j] <= tol)
+            used = np.zeros(c.size, dtype=bool)
+            used[j[hit]] = True
+            n_hit = int(np.unique(j[hit]).size)
+            return n_hit - int((inside & ~hit).sum()) - int((c_in & ~used).sum()), d, n_hit
+
+        hyps: list[tuple[int, float, int]] = []
+        for d0 in [0.0] + sorted({float(v) for v in (c[None, :] - pred[:, None]).ravel() if abs(v) <= reach}):
+            sc, d, n_hit = score(d0)
+            if n_hit < 2:
+                continue
+            same = [k for k, hh in enumerate(hyps) if abs(hh[1] - d) < 0.5 * float(np.min(gaps))]
+            if same:
+                if (sc, -abs(d)) > (hyps[same[0]][0], -abs(hyps[same[0]][1])):
+                    hyps[same[0]] = (sc, d, n_hit)
+                continue
+            hyps.append((sc, d, n_hit))
+        if not hyps:
+            return "no shift of the markers along the line puts two of them on dips"
+        hyps.sort(key=lambda hh: (-hh[0], abs(hh[1])))
+        log.debug("shift search: dips at %s; (score, shift, markers on dips) %s", np.round(c, 1), hyps[:4])
+        sc, d, _ = hyps[0]
+        if len(hyps) > 1 and hyps[1][0] == sc and abs(hyps[1][1]) - abs(d) < 0.3 * float(np.median(gaps)):
+            return (f"marker identities ambiguous: the markers slid {d:+.0f} or {hyps[1][1]:+.0f} px beyond the "
+                    f"prediction along the line, and both explain the dips seen")
+        return 0.0 if abs(d) <= cfg.search_px else d
+
+    def _on_thread(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, s: NDArray[np.float64],
+                   ) -> NDArray[np.bool_]:
+        """Which samples ``s`` along ``line`` are on the thread: its ridge (centre minus both sides, in the line
+        channel) at least 40 % of the track's ridge height, over a running median of 5 samples, with the gaps
+        of a marker band closed (a dark band may undo the ridge there), in runs of at least 3 band lengths."""
+        width = trk.fit.width_px if np.isfinite(trk.fit.width_px) else 4.0
+        side = 0.5 * width + 3.0
+        t = np.array([-side - 1.0, -side, -1.0, 0.0, 1.0, side, side + 1.0])
+        st = sample_strip(img, trk.line_chan.index, line, s, t, invert=trk.line_chan.invert)
+        ridge = st[2:5].mean(axis=0) - 0.5 * (st[:2].mean(axis=0) + st[5:].mean(axis=0))
+        ridge = np.where(np.isfinite(ridge), ridge, -np.inf)
+        if ridge.size >= 5:
+            pad = np.pad(ridge, 2, mode="edge")
+            ridge = np.median(np.lib.stride_tricks.sliding_window_view(pad, 5), axis=1)
+        height = trk.fit.height if np.isfinite(trk.fit.height) and trk.fit.height > 0 else float(np.nanmax(ridge))
+        on = ridge >= 0.4 * height
+        close = int(math.ceil(2.0 * float(np.max(trk.lengths)) + 4.0))
+        idx = np.flatnonzero(on)
+        if idx.size:
+            for a, b in zip(idx[:-1], idx[1:]):
+                if 1 < b - a <= close:
+                    on[a:b] = True
+        # drop short runs (a light streak of tissue)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a < 3.0 * trk.length_px:
+                on[a:b] = False
+        return on
+
     def _gate(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, iv: NDArray[np.intp],
               pred: NDArray[np.float64], half_width: int, s_m: NDArray[np.float64], sigma: NDArray[np.float64],
               rp: NDArray[np.float64], depth: NDArray[np.float64], mlen: NDArray[np.float64],
@@ -927,8 +1106,9 @@ class SutureTracker:
         (depth, band length, fit residual sigma, each relative to its running value and divided by the frame's
         median ratio, so that an exposure step or a blurred frame passes whole); clipped pixels at it (glare:
         more than twice the frame's median count, so an over-exposed white thread passes whole); a jump
-        against the other markers' motion (more than ``max_spacing_change`` of a gap); or, for a marker coming
-        back, a position off the lattice of the others. Compiled (:func:`mono_core._kernels.gate_markers`,
+        against the other markers' motion (more than ``max_spacing_change`` of a gap plus a quarter of their
+        common miss of the prediction, ``_kernels.MISS_SPREAD``); or, for a marker coming back, a position off
+        the lattice of the others. Compiled (:func:`mono_core._kernels.gate_markers`,
         :func:`mono_core._kernels.saturated_counts`; numpy references in :mod:`mono_core._reference`)."""
         cfg = self.config
         img3, ch, ox, oy, ux, uy, q0, q1, q2 = kernel_line_args(img, trk.chan.index, line)
