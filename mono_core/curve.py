@@ -26,11 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _curve_kernels as _ck
 from .channel import ChannelChoice
 from .line import ridge_centres
 from .markers import dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at, profile_noise, subpixel_fit
 from .profile import Centreline, sample_bilinear
-from .spline import NaturalCubicSpline  # scipy's CubicSpline(bc_type="natural") without importing scipy
+from .spline import second_derivatives  # the natural spline's (compiled), as NaturalCubicSpline
 
 log = logging.getLogger(__name__)
 
@@ -48,47 +49,43 @@ _GAP_RATIO = 1.4        # a new curved track: consecutive marker gaps within thi
 @dataclass(frozen=True, eq=False)
 class ImageCurve:
     """A smooth image curve through ``points_px`` (K, 2), knots in order along the suture, parametrised by arc
-    length ``sigma`` (px, 0 at the first knot)."""
+    length ``sigma`` (px, 0 at the first knot): a natural cubic spline of the knot polyline's arc length
+    (K >= 3; a line through the two ends otherwise). Evaluated by the compiled kernels of
+    :mod:`mono_core._curve_kernels` (array-code reference: :class:`mono_core._curve_reference.ImageCurveReference`)."""
 
     points_px: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        p = np.asarray(self.points_px, dtype=np.float64)
-        d = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        keep = np.concatenate([[True], d > 1e-6])
-        p = p[keep]
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        p, s = _ck.curve_knots(np.ascontiguousarray(self.points_px, dtype=np.float64))
         object.__setattr__(self, "points_px", p)
         object.__setattr__(self, "_s", s)
-        object.__setattr__(self, "_cs", NaturalCubicSpline(s, p) if len(p) >= 3 else None)
+        object.__setattr__(self, "_m", second_derivatives(s, p) if len(p) >= 3 else None)
 
     @property
     def length_px(self) -> float:
         return float(self._s[-1])
 
+    def _eval(self, sigma: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        sigma = np.asarray(sigma, dtype=np.float64)
+        P, T = _ck.curve_eval(self._s, self.points_px, self._m, np.ascontiguousarray(sigma.ravel()))
+        return P.reshape(sigma.shape + (2,)), T.reshape(sigma.shape + (2,))
+
     def at(self, sigma: NDArray[np.float64]) -> NDArray[np.float64]:
         """Points (..., 2) at arc lengths ``sigma`` (px; extrapolated linearly beyond the ends)."""
         sigma = np.asarray(sigma, dtype=np.float64)
-        if self._cs is None:
+        if self._m is None:
             p0, p1 = self.points_px[0], self.points_px[-1]
             u = (p1 - p0) / max(self.length_px, 1e-9)
             return p0 + sigma[..., None] * u
-        L = self.length_px
-        inside = np.clip(sigma, 0.0, L)
-        out = self._cs(inside)
-        beyond = sigma - inside
-        if np.any(beyond):
-            out = out + beyond[..., None] * self.tangent(inside)
-        return out
+        return self._eval(sigma)[0]
 
     def tangent(self, sigma: NDArray[np.float64]) -> NDArray[np.float64]:
         """Unit tangents (..., 2) at ``sigma`` (in the knot order)."""
-        sigma = np.clip(np.asarray(sigma, dtype=np.float64), 0.0, self.length_px)
-        if self._cs is None:
+        sigma = np.asarray(sigma, dtype=np.float64)
+        if self._m is None:
             u = self.points_px[-1] - self.points_px[0]
             return np.broadcast_to(u / np.linalg.norm(u), sigma.shape + (2,)).copy()
-        d = self._cs(sigma, 1)
-        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+        return self._eval(sigma)[1]
 
     def normal(self, sigma: NDArray[np.float64]) -> NDArray[np.float64]:
         """Left unit normals ``(-t_y, t_x)`` (..., 2) at ``sigma``."""
@@ -106,7 +103,9 @@ class ImageCurve:
 
     def project(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
         """Arc lengths (M,) of the points of the curve nearest to ``q`` (M, 2) (a few Newton steps)."""
-        q = np.asarray(q, dtype=np.float64)
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        if self._m is not None:
+            return _ck.curve_project(self._s, self.points_px, self._m, q)
         mid = 0.5 * (self.points_px[1:] + self.points_px[:-1])
         j = np.argmin(((q[:, None, :] - mid[None]) ** 2).sum(axis=2), axis=1)
         s = 0.5 * (self._s[j] + self._s[j + 1])
@@ -121,16 +120,26 @@ class ImageCurve:
         return float(np.degrees(np.abs(np.diff(a)).sum()))
 
 
+def _kernel_image(image: NDArray[np.uint8], channel: int) -> tuple[NDArray[np.uint8], int]:
+    """The image as (H, W, C) for the compiled kernels (a view; a grey image gets C = 1) and the channel."""
+    return (image[:, :, None], 0) if image.ndim == 2 else (image, int(channel))
+
+
 def curve_strip(image: NDArray[np.uint8], channel: int, invert: bool, curve: ImageCurve,
                 sigma: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
     """Samples ``(K, M)`` at arc lengths ``sigma`` (M,) and offsets ``t`` (K,) along the local normals;
     ``255 - v`` when ``invert``; NaN outside the image."""
-    p = curve.at(sigma)
-    n = curve.normal(sigma)
-    x = p[None, :, 0] + t[:, None] * n[None, :, 0]
-    y = p[None, :, 1] + t[:, None] * n[None, :, 1]
-    v = sample_bilinear(image, channel, x, y)
-    return 255.0 - v if invert else v
+    sigma = np.ascontiguousarray(sigma, dtype=np.float64)
+    t = np.ascontiguousarray(t, dtype=np.float64)
+    if curve._m is None or image.dtype != np.uint8:
+        p = curve.at(sigma)
+        n = curve.normal(sigma)
+        x = p[None, :, 0] + t[:, None] * n[None, :, 0]
+        y = p[None, :, 1] + t[:, None] * n[None, :, 1]
+        v = sample_bilinear(image, channel, x, y)
+        return 255.0 - v if invert else v
+    img, ch = _kernel_image(image, channel)
+    return _ck.curve_strip(img, ch, bool(invert), curve._s, curve.points_px, curve._m, sigma, t)
 
 
 def curve_profile(image: NDArray[np.uint8], channel: int, invert: bool, curve: ImageCurve,
@@ -138,7 +147,11 @@ def curve_profile(image: NDArray[np.uint8], channel: int, invert: bool, curve: I
     """The multi-line profile along the curve: the mean of ``2 N + 1`` lines at offsets ``-N..N`` px along the
     local normal, at arc lengths ``sigma`` (M,); NaN where a line leaves the image."""
     t = np.arange(-half_width, half_width + 1, dtype=np.float64)
-    return curve_strip(image, channel, invert, curve, sigma, t).mean(axis=0)
+    if curve._m is None or image.dtype != np.uint8:
+        return curve_strip(image, channel, invert, curve, sigma, t).mean(axis=0)
+    img, ch = _kernel_image(image, channel)
+    return _ck.curve_profile(img, ch, bool(invert), curve._s, curve.points_px, curve._m,
+                             np.ascontiguousarray(sigma, dtype=np.float64), t)
 
 
 def _ridges(image, chan: ChannelChoice, curve: ImageCurve, sigma, search_px: float, width_px: float):
@@ -213,41 +226,14 @@ def trace(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, w
     tangent, find the ridge across it, accept it when at least half ``height`` (the thread's ridge height),
     stop after ``misses`` consecutive misses, a sharp turn, or at the image border. The ends are where the last
     accepted ridge was."""
-    h, w = image.shape[:2]
-    pts = list(curve.resampled().points_px)
-    for end in (1, 0):
-        if end == 0:
-            pts = pts[::-1]
-        tang = pts[-1] - pts[-4] if len(pts) >= 4 else pts[-1] - pts[0]
-        tang = tang / np.linalg.norm(tang)
-        miss = 0
-        last_ok = len(pts)
-        for _ in range(max_steps):
-            pred = pts[-1] + _STEP_PX * tang
-            if not (margin_px <= pred[0] <= w - 1 - margin_px and margin_px <= pred[1] <= h - 1 - margin_px):
-                break
-            seg = ImageCurve(np.array([pred - tang, pred + tang]))
-            centre, hgt = _ridges(image, chan, seg, np.array([1.0]), search_px, width_px)
-            if np.isfinite(centre[0]) and hgt[0] > 0.5 * height:
-                nrm = np.array([-tang[1], tang[0]])
-                p = pred + centre[0] * nrm
-                new_t = p - pts[-3] if len(pts) >= 3 else p - pts[-1]
-                new_t = new_t / np.linalg.norm(new_t)
-                if math.acos(max(-1.0, min(1.0, float(new_t @ tang)))) > 2 * _MAX_TURN_PER_STEP:
-                    break
-                pts.append(p)
-                tang = new_t
-                miss = 0
-                last_ok = len(pts)
-            else:
-                miss += 1
-                if miss > misses:
-                    break
-                pts.append(pred)
-        pts = pts[:last_ok]
-        if end == 0:
-            pts = pts[::-1]
-    return ImageCurve(np.array(pts))
+    hw = max(1.5, 0.5 * width_px + 1.5)
+    R = int(math.ceil(search_px + hw + 5))  # the cross-section of _ridges
+    img, ch = _kernel_image(image, chan.index)
+    args = (_STEP_PX, float(hw), R, float(search_px), float(height), int(max_steps), int(misses), float(margin_px),
+            _MAX_TURN_PER_STEP)
+    pts = _ck.trace_end(img, ch, bool(chan.invert), curve.resampled().points_px, *args)
+    pts = _ck.trace_end(img, ch, bool(chan.invert), np.ascontiguousarray(pts[::-1]), *args)
+    return ImageCurve(np.ascontiguousarray(pts[::-1]))
 
 
 def continues_curved(image: NDArray[np.uint8], chan: ChannelChoice, line: Centreline, s_lo: float, s_hi: float,

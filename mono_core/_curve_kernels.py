@@ -1,0 +1,227 @@
+"""Compiled (numba) inner loops of a curved thread's tracking (:mod:`mono_core.curve`, issue 11).
+
+Each kernel computes what the array code of :mod:`mono_core._curve_reference` computes (same formulas; the
+plain-numpy reference is what the tracker ran before, and ``tests/mono_core/test_curve_kernels.py`` compares the
+two on rendered curved frames): the centreline's natural cubic spline of arc length evaluated point by point
+(:func:`curve_eval`), the cross-sections along its local normals sampled in one loop (:func:`curve_strip`,
+:func:`curve_profile`), the nearest-point projection (:func:`curve_project`) and the ridge tracing beyond a
+curve's end (:func:`trace_end`). At ~2 us per numpy call on arrays of a few hundred elements the call overhead,
+not the arithmetic, was the cost of a curved frame (~50 ms per view, ~20 spline evaluations and ~30 small
+curves built per frame).
+
+Spline layout (as :class:`mono_core.spline.NaturalCubicSpline`): knots ``x`` (K,) strictly increasing (the arc
+length of the knot polyline, px), values ``y`` (K, 2) (image points, px), second derivatives ``m`` (K, 2)
+(:func:`mono_core.spline.second_derivatives`), K >= 3. Beyond the ends a point continues along the end tangent
+(linear extrapolation, :meth:`mono_core.curve.ImageCurve.at`); tangents are those at the clipped arc length.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._kernels import ridge_centres
+
+
+@njit(cache=True, nogil=True)
+def _point_tangent(x, y, m, v):  # pragma: no cover - compiled
+    """Point (px, py) with linear extrapolation beyond the ends and unit tangent (tx, ty) at arc length ``v``."""
+    n = x.size
+    L = x[n - 1]
+    c = min(max(v, 0.0), L)
+    i = np.searchsorted(x, c, side="right") - 1
+    if i < 0:
+        i = 0
+    elif i > n - 2:
+        i = n - 2
+    h = x[i + 1] - x[i]
+    t = c - x[i]
+    m0x, m0y, m1x, m1y = m[i, 0], m[i, 1], m[i + 1, 0], m[i + 1, 1]
+    bx = (y[i + 1, 0] - y[i, 0]) / h - h * (2.0 * m0x + m1x) / 6.0
+    by = (y[i + 1, 1] - y[i, 1]) / h - h * (2.0 * m0y + m1y) / 6.0
+    dx3 = (m1x - m0x) / h
+    dy3 = (m1y - m0y) / h
+    px = y[i, 0] + t * (bx + t * (0.5 * m0x + t * dx3 / 6.0))
+    py = y[i, 1] + t * (by + t * (0.5 * m0y + t * dy3 / 6.0))
+    gx = bx + t * (m0x + 0.5 * t * dx3)
+    gy = by + t * (m0y + 0.5 * t * dy3)
+    g = math.sqrt(gx * gx + gy * gy)
+    tx, ty = gx / g, gy / g
+    beyond = v - c
+    if beyond != 0.0:
+        px += beyond * tx
+        py += beyond * ty
+    return px, py, tx, ty
+
+
+@njit(cache=True, nogil=True)
+def curve_eval(x, y, m, sigma):  # pragma: no cover - compiled
+    """Points (M, 2) and unit tangents (M, 2) of the spline at arc lengths ``sigma`` (M,) (module docstring)."""
+    M = sigma.size
+    P = np.empty((M, 2))
+    T = np.empty((M, 2))
+    for j in range(M):
+        px, py, tx, ty = _point_tangent(x, y, m, sigma[j])
+        P[j, 0], P[j, 1], T[j, 0], T[j, 1] = px, py, tx, ty
+    return P, T
+
+
+@njit(cache=True, nogil=True)
+def _sample(img, channel, x, y, w, h):  # pragma: no cover - compiled
+    """Bilinear sample as :func:`mono_core.profile.sample_bilinear` (NaN outside ``[0, W-1] x [0, H-1]``)."""
+    if not (x >= 0.0 and y >= 0.0 and x <= w - 1 and y <= h - 1):
+        return np.nan
+    x = min(x, w - 1.000001)
+    y = min(y, h - 1.000001)
+    x0 = int(x)
+    y0 = int(y)
+    fx = x - x0
+    fy = y - y0
+    v00 = float(img[y0, x0, channel])
+    v10 = float(img[y0 + 1, x0, channel])
+    top = v00 + fx * (float(img[y0, x0 + 1, channel]) - v00)
+    bot = v10 + fx * (float(img[y0 + 1, x0 + 1, channel]) - v10)
+    return top + fy * (bot - top)
+
+
+@njit(cache=True, nogil=True)
+def curve_strip(img, channel, invert, x, y, m, sigma, t):  # pragma: no cover - compiled
+    """Samples (K, M) of ``img`` (H, W, C) uint8 at arc lengths ``sigma`` (M,) and offsets ``t`` (K,) along the
+    local left normals ``(-t_y, t_x)``; ``255 - v`` when ``invert``; NaN outside the image."""
+    h, w = img.shape[0], img.shape[1]
+    K, M = t.size, sigma.size
+    out = np.empty((K, M))
+    for j in range(M):
+        px, py, tx, ty = _point_tangent(x, y, m, sigma[j])
+        nx, ny = -ty, tx
+        for k in range(K):
+            v = _sample(img, channel, px + t[k] * nx, py + t[k] * ny, w, h)
+            out[k, j] = 255.0 - v if invert else v
+    return out
+
+
+@njit(cache=True, nogil=True)
+def curve_profile(img, channel, invert, x, y, m, sigma, t):  # pragma: no cover - compiled
+    """The mean over the rows of :func:`curve_strip` (M,): NaN where a line leaves the image."""
+    strip = curve_strip(img, channel, invert, x, y, m, sigma, t)
+    K, M = strip.shape
+    out = np.empty(M)
+    for j in range(M):
+        acc = 0.0
+        for k in range(K):
+            acc += strip[k, j]
+        out[j] = acc / K
+    return out
+
+
+@njit(cache=True, nogil=True)
+def curve_project(x, y, m, q):  # pragma: no cover - compiled
+    """Arc lengths (N,) of the curve points nearest to ``q`` (N, 2): the nearest knot-segment midpoint, then three
+    Newton steps ``s += (q - p(s)) . t(s)``."""
+    N = q.shape[0]
+    K = x.size
+    out = np.empty(N)
+    for a in range(N):
+        best = np.inf
+        jb = 0
+        for j in range(K - 1):
+            dx = q[a, 0] - 0.5 * (y[j + 1, 0] + y[j, 0])
+            dy = q[a, 1] - 0.5 * (y[j + 1, 1] + y[j, 1])
+            d = dx * dx + dy * dy
+            if d < best:
+                best = d
+                jb = j
+        s = 0.5 * (x[jb] + x[jb + 1])
+        for _ in range(3):
+            px, py, tx, ty = _point_tangent(x, y, m, s)
+            s = s + ((q[a, 0] - px) * tx + (q[a, 1] - py) * ty)
+        out[a] = s
+    return out
+
+
+@njit(cache=True, nogil=True)
+def trace_end(img, channel, invert, pts, step_px, half_window, R, search_px, height, max_steps, misses, margin_px,
+              max_turn):  # pragma: no cover - compiled
+    """Extend the knot polyline ``pts`` (n, 2) beyond its LAST knot along the thread's ridge
+    (:func:`mono_core.curve.trace`, one end): predict ``step_px`` along the end tangent, a cross-section of
+    ``2 R + 1`` samples across it, the ridge centre (:func:`mono_core._kernels.ridge_centres`, within
+    ``search_px``); accepted when its height exceeds ``0.5 height`` and the tangent turns by at most
+    ``2 max_turn`` (rad); a miss appends the prediction; stop after ``misses`` misses in a row, a sharp turn, or
+    within ``margin_px`` of the border. Returns the knots up to the last accepted one ((n', 2))."""
+    h, w = img.shape[0], img.shape[1]
+    n0 = pts.shape[0]
+    buf = np.empty((n0 + max_steps, 2))
+    buf[:n0] = pts
+    n = n0
+    if n >= 4:
+        tx, ty = buf[n - 1, 0] - buf[n - 4, 0], buf[n - 1, 1] - buf[n - 4, 1]
+    else:
+        tx, ty = buf[n - 1, 0] - buf[0, 0], buf[n - 1, 1] - buf[0, 1]
+    g = math.sqrt(tx * tx + ty * ty)
+    tx, ty = tx / g, ty / g
+    miss = 0
+    last_ok = n
+    K = 2 * R + 1
+    strip = np.empty((K, 1))
+    empty = np.empty(1)
+    for _ in range(max_steps):
+        prx = buf[n - 1, 0] + step_px * tx
+        pry = buf[n - 1, 1] + step_px * ty
+        if not (margin_px <= prx <= w - 1 - margin_px and margin_px <= pry <= h - 1 - margin_px):
+            break
+        nx, ny = -ty, tx
+        for k in range(K):
+            off = float(k - R)
+            v = _sample(img, channel, prx + off * nx, pry + off * ny, w, h)
+            strip[k, 0] = 255.0 - v if invert else v
+        c, hgt = ridge_centres(strip, float(-R), half_window, empty, False, 3, 3)
+        centre = c[0]
+        if np.isfinite(centre) and abs(centre) <= search_px and hgt[0] > 0.5 * height:
+            px = prx + centre * nx
+            py = pry + centre * ny
+            if n >= 3:
+                ux, uy = px - buf[n - 3, 0], py - buf[n - 3, 1]
+            else:
+                ux, uy = px - buf[n - 1, 0], py - buf[n - 1, 1]
+            g = math.sqrt(ux * ux + uy * uy)
+            ux, uy = ux / g, uy / g
+            if math.acos(max(-1.0, min(1.0, ux * tx + uy * ty))) > 2.0 * max_turn:
+                break
+            buf[n, 0], buf[n, 1] = px, py
+            n += 1
+            tx, ty = ux, uy
+            miss = 0
+            last_ok = n
+        else:
+            miss += 1
+            if miss > misses:
+                break
+            buf[n, 0], buf[n, 1] = prx, pry
+            n += 1
+    return buf[:last_ok].copy()
+
+
+@njit(cache=True, nogil=True)
+def curve_knots(points):  # pragma: no cover - compiled
+    """The knots of :class:`mono_core.curve.ImageCurve`: ``points`` (K, 2) without a point within 1e-6 px of its
+    predecessor in the input, and their arc lengths (the polyline's cumulative length, px)."""
+    K = points.shape[0]
+    keep = np.empty(K, dtype=np.bool_)
+    keep[0] = True
+    for i in range(1, K):
+        dx = points[i, 0] - points[i - 1, 0]
+        dy = points[i, 1] - points[i - 1, 1]
+        keep[i] = math.sqrt(dx * dx + dy * dy) > 1e-6
+    p = points[keep]
+    n = p.shape[0]
+    s = np.empty(n)
+    s[0] = 0.0
+    acc = 0.0
+    for i in range(1, n):
+        dx = p[i, 0] - p[i - 1, 0]
+        dy = p[i, 1] - p[i - 1, 1]
+        acc += math.sqrt(dx * dx + dy * dy)
+        s[i] = acc
+    return p, s
