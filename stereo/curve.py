@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from stereo import _curve_kernels as _ck
+
 __all__ = ["CurveFit", "fit_curve", "arc_strain", "ArcStrain", "MAX_TURN_DEG", "MAX_CURVATURE_PER_MM", "CurveReference",
            "curved_view", "measure_curved"]
 
@@ -122,34 +124,31 @@ def _check_shape(X: NDArray[np.float64], max_turn_deg: float) -> str | None:
     return None
 
 
+class _Spline:
+    """The not-a-knot cubic spline through ``Y`` (M, D) with knots ``tk`` (M,), M >= 3 (compiled:
+    :mod:`stereo._curve_kernels`; scipy's ``CubicSpline(tk, Y, bc_type="not-a-knot")``, the reference)."""
+
+    def __init__(self, tk: NDArray[np.float64], Y: NDArray[np.float64]) -> None:
+        self.tk, self.Y = np.ascontiguousarray(tk, dtype=np.float64), np.ascontiguousarray(Y, dtype=np.float64)
+        self.m = _ck.second_derivatives(self.tk, self.Y)
+
+    def __call__(self, x: NDArray[np.float64], nu: int = 0) -> NDArray[np.float64]:
+        x = np.asarray(x, dtype=np.float64)
+        out = _ck.evaluate(self.tk, self.Y, self.m, np.ascontiguousarray(x.ravel()), int(nu))
+        return out.reshape(x.shape + self.Y.shape[1:])
+
+
 def _arcs_with_knots(X: NDArray[np.float64], tk: NDArray[np.float64]) -> NDArray[np.float64]:
     """Segment arc lengths of the spline through ``X`` with knots ``tk``."""
-    from scipy.interpolate import CubicSpline  # here: a straight thread's start does not import scipy (0.6 s)
-
-    cs = CubicSpline(tk, X, bc_type="not-a-knot")
-    a, b = tk[:-1], tk[1:]
-    half = 0.5 * (b - a)
-    nodes = (0.5 * (a + b))[:, None] + half[:, None] * _XG[None, :]
-    return (np.linalg.norm(cs(nodes, 1), axis=2) * _WG).sum(axis=1) * half
+    return _ck.segment_arcs(np.ascontiguousarray(tk, dtype=np.float64), np.ascontiguousarray(X, dtype=np.float64),
+                            _XG, _WG)
 
 
-def _knot_jacobian(X: NDArray[np.float64], tk: NDArray[np.float64], seg: NDArray[np.float64]) -> NDArray[np.float64]:
+def _knot_jacobian(X: NDArray[np.float64], tk: NDArray[np.float64]) -> NDArray[np.float64]:
     """The part of ``d seg / d X`` that goes through the chord-length knots ``tk`` (chain rule: central
     differences in the M - 1 chord lengths, times their analytic derivatives)."""
-    M = len(X)
-    d = np.diff(X, axis=0)
-    c = np.linalg.norm(d, axis=1)
-    u = d / c[:, None]
-    out = np.zeros((M - 1, M, 3))
-    for j in range(M - 1):  # chord j moves knots j+1.. by dc
-        h = 1e-5 * c[j]
-        tp, tm = tk.copy(), tk.copy()
-        tp[j + 1:] += h
-        tm[j + 1:] -= h
-        dseg_dc = (_arcs_with_knots(X, tp) - _arcs_with_knots(X, tm)) / (2 * h)  # (M-1,)
-        out[:, j + 1, :] += dseg_dc[:, None] * u[j][None, :]
-        out[:, j, :] -= dseg_dc[:, None] * u[j][None, :]
-    return out
+    return _ck.knot_jacobian(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(tk, dtype=np.float64),
+                             _XG, _WG)
 
 
 def fit_curve(X: NDArray[np.float64], cov_X: NDArray[np.float64], *, max_turn_deg: float = MAX_TURN_DEG,
@@ -190,9 +189,7 @@ def fit_curve(X: NDArray[np.float64], cov_X: NDArray[np.float64], *, max_turn_de
     else:
         raise ValueError(f"cov_X must be ({M}, 3, 3) or ({3 * M}, {3 * M}), got {C.shape}")
     tk = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
-    from scipy.interpolate import CubicSpline  # here: see _arcs_with_knots
-
-    basis = CubicSpline(tk, np.eye(M), bc_type="not-a-knot")  # the cardinal basis: B(tau) (M,)
+    basis = _Spline(tk, np.eye(M))  # the cardinal basis: B(tau) (M,)
     a, b = tk[:-1], tk[1:]
     half = 0.5 * (b - a)
     nodes = (0.5 * (a + b))[:, None] + half[:, None] * _XG[None, :]     # (M-1, 8)
@@ -204,7 +201,7 @@ def fit_curve(X: NDArray[np.float64], cov_X: NDArray[np.float64], *, max_turn_de
     # d seg_i / d X_k: with the parametrisation held fixed, sum_q w_q half_i dB_qk t_q; the knots' own
     # dependence on the markers (a few % of it where the thread bends) by central differences of the knots
     J = np.einsum("iq,iqk,iqc->ikc", _WG[None, :] * half[:, None], dB, tang)   # (M-1, M, 3)
-    J += _knot_jacobian(X, tk, seg)
+    J += _knot_jacobian(X, tk)
     Jf = J.reshape(M - 1, 3 * M)
     cov_seg = Jf @ Cfull @ Jf.T
     # curvature on a grid of samples
@@ -384,10 +381,8 @@ class CurveReference:
 def marker_tangents(X: NDArray[np.float64]) -> NDArray[np.float64]:
     """Unit 3D tangents (M, 3) at the markers ``X`` (M >= 3, in order) of the spline through them (the
     parametrisation of :func:`fit_curve`)."""
-    from scipy.interpolate import CubicSpline  # here: see _arcs_with_knots
-
     tk = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
-    d = CubicSpline(tk, X, bc_type="not-a-knot")(tk, 1)
+    d = _Spline(tk, X)(tk, 1)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
