@@ -1,6 +1,7 @@
-"""Plain-numpy references of the compiled kernels added for issue 10 (:mod:`mono_core._kernels`): the same
-formulas written with array operations, for the tests that compare the two on rendered frames
-(``tests/mono_core/test_kernels_reference.py``). Not used on the per-frame path.
+"""Plain-numpy references of the compiled kernels added for issue 10 (:mod:`mono_core._kernels`) and of the
+least-squares spline of :mod:`mono_core.spline`: the same formulas written with array operations, for the tests that
+compare the two on rendered frames (``tests/mono_core/test_kernels_reference.py``) and on ridge offsets
+(``tests/mono_core/test_spline.py``). Not used on the per-frame path.
 """
 
 from __future__ import annotations
@@ -227,3 +228,60 @@ def scale_solve(d2, A, clip: float, target: float, f2_min: float) -> float:
         if hi - lo < 1e-4 * hi:
             break
     return math.sqrt(0.5 * (lo + hi))
+
+
+def lsq_spline_fit(x, y, t, k: int):
+    """:func:`mono_core.spline.lsq_spline_fit`: ``(ok, c)``, the knot check as a plain loop and the least-squares
+    coefficients by a QR factorisation of the dense B-spline design matrix (not FITPACK's banded rotations)."""
+    x, y, t = (np.asarray(v, dtype=np.float64) for v in (x, y, t))
+    if not _fpchec(x, t, k):
+        return False, np.empty(0)
+    basis, cols = _bspline_basis(t, k, x)
+    design = np.zeros((x.size, t.size - k - 1))
+    np.put_along_axis(design, cols, basis, axis=1)
+    q, r = np.linalg.qr(design)
+    return True, np.linalg.solve(r, q.T @ y)
+
+
+def spline_values(t, c, k: int, xq):
+    """:func:`mono_core.spline.spline_values`: the B-spline basis on each point's knot interval, dotted with the
+    coefficients."""
+    basis, cols = _bspline_basis(np.asarray(t, dtype=np.float64), k, np.asarray(xq, dtype=np.float64))
+    return (basis * np.asarray(c)[cols]).sum(axis=1)
+
+
+def _fpchec(x, t, k: int) -> bool:
+    """FITPACK's ``fpchec``: conditions 1-4 on arrays, the Schoenberg-Whitney scan (5) as a search per B-spline."""
+    m, n = x.size, t.size
+    nk1 = n - k - 1
+    if nk1 < k + 1 or nk1 > m:
+        return False
+    if np.any(np.diff(t[:k + 1]) < 0) or np.any(np.diff(t[nk1:]) < 0) or np.any(np.diff(t[k:nk1 + 1]) <= 0):
+        return False
+    if x[0] < t[k] or x[-1] > t[nk1] or x[0] >= t[k + 1] or x[-1] <= t[nk1 - 1]:
+        return False
+    i = 0  # B-spline j needs a datum of its own, after the previous one's, strictly inside (t[j], t[j+k+1])
+    for j in range(1, nk1 - 1):
+        i = max(i + 1, int(np.searchsorted(x, t[j], side="right")))
+        if i >= m - 1 or x[i] >= t[j + k + 1]:
+            return False
+    return True
+
+
+def _bspline_basis(t, k: int, x):
+    """The ``k + 1`` B-splines not zero at each ``x`` (M,) on its knot interval (the first or last one beyond the
+    ends) by the Cox-de Boor recursion on arrays, and their columns: both (M, k + 1)."""
+    n = t.size
+    ll = np.clip(np.searchsorted(t, x, side="right") - 1, k, n - k - 2)
+    h = np.zeros((x.size, k + 1))
+    h[:, 0] = 1.0
+    for j in range(1, k + 1):
+        hh = h[:, :j].copy()
+        h[:, 0] = 0.0
+        for i in range(1, j + 1):
+            li, lj = t[ll + i], t[ll + i - j]
+            same = li == lj
+            f = np.where(same, 0.0, hh[:, i - 1] / np.where(same, 1.0, li - lj))
+            h[:, i - 1] += f * (li - x)
+            h[:, i] = f * (x - lj)
+    return h, ll[:, None] + np.arange(-k, 1)

@@ -30,7 +30,7 @@ from .channel import ChannelChoice
 from .line import ridge_centres
 from .markers import dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at, profile_noise, subpixel_fit
 from .profile import Centreline, sample_bilinear
-from .spline import NaturalCubicSpline  # scipy's CubicSpline(bc_type="natural") without importing scipy
+from .spline import LsqCubicSpline, NaturalCubicSpline  # scipy.interpolate's splines without importing scipy
 
 log = logging.getLogger(__name__)
 
@@ -155,8 +155,6 @@ def _robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[n
                    ) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
     """A least-squares cubic B-spline of ``d(s)`` over the ``ok`` samples with MAD rejection; its values at every
     ``s``, or None when too few samples agree."""
-    from scipy.interpolate import LSQUnivariateSpline  # here: a straight thread's start does not import scipy (0.6 s)
-
     ok = ok & np.isfinite(d)
     for _ in range(4):
         if ok.sum() < 8:
@@ -165,10 +163,10 @@ def _robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[n
         n_int = max(1, int((ss[-1] - ss[0]) / knot_px))
         knots = np.linspace(ss[0], ss[-1], n_int + 1)[1:-1]
         try:
-            spl = LSQUnivariateSpline(ss, dd, knots, k=3)
+            spl = LsqCubicSpline(ss, dd, knots)
         except ValueError:  # knots without data between them (a long gap): fewer knots
             try:
-                spl = LSQUnivariateSpline(ss, dd, knots[::2], k=3)
+                spl = LsqCubicSpline(ss, dd, knots[::2])
             except ValueError:
                 return None, ok
         res = d - spl(s)

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ("tests/mono_core/test_kernels_reference.py", "tests/stereo/test_kernels_reference.py")
+MODULES = ("tests/mono_core/test_kernels_reference.py", "tests/stereo/test_kernels_reference.py",
+           "tests/mono_core/test_spline.py")
 
 
 @pytest.mark.slow
