@@ -96,7 +96,13 @@ def solve_ours(cl, cr, square_mm, lensmodel):
     sig = np.concatenate([ps.intrinsics[0], ps.intrinsics[1], [ps.baseline_mm, ps.rotation_deg]])
     return dict(i=intr, R=sol.T_right_left[:3, :3], t=sol.T_right_left[:3, 3], time=dt, sigma=sig, sol=sol,
                 rms=sol.stats[0].rms_per_point_px, sigma_px=ps.sigma_px, model=sol.left.intrinsics()[0][10:],
-                warp=bool(sol.model_tests.get("board_warp", {}).get("kept")))
+                warp=bool(sol.model_tests.get("board_warp", {}).get("kept")), shear=_shear_of(sol))
+
+
+def _shear_of(sol) -> tuple[bool, float, float]:
+    """(kept, fitted k, z) of the right pixel shear test (calib.solve; true shear 0 on every render)."""
+    t = sol.model_tests.get("pixel_shear") or {}
+    return bool(t.get("kept")), float(t.get("shear", 0.0)), float(t.get("z", 0.0))
 
 
 def solve_cv(cl, cr, square_mm):
@@ -223,7 +229,7 @@ def synthetic_section(a) -> None:
     E = {k: [] for k in ("a_ours", "a_cv", "b_cv", "c_ours", "c_cv")}
     S = {k: [] for k in ("a", "c")}
     T = {k: [] for k in ("a_ours", "a_cv", "b_cv")}
-    det_err, det_err_cv, rms_fit, sig_px, proj = [], [], [], [], []
+    det_err, det_err_cv, rms_fit, sig_px, proj, shears = [], [], [], [], [], []
     for s in range(a.seeds):
         seed = a.first_seed + s
         left, right, ql, qr, poses = render_set(rig, seed, a.pairs, a.noise, a.square_mm, a.cache)
@@ -268,8 +274,16 @@ def synthetic_section(a) -> None:
                     + projection_check(ot["sol"], rig, poses[used], a.working_distance_mm))
         print(f"seed {seed}: {len(used)}/{len(left)} pairs (ours), {len(cv_l)} (OpenCV sample); "
               f"RMS/point ours {o['rms']:.4f}, CV same corners {c['rms']:.4f}, CV sample {cs['rms']:.4f} px; "
-              f"ours chose {o['model']}{' + warp' if o['warp'] else ''} ({ot['model']}{' + warp' if ot['warp'] else ''} on exact)")
+              f"ours chose {o['model']}{' + warp' if o['warp'] else ''} ({ot['model']}{' + warp' if ot['warp'] else ''} on exact); "
+              f"pixel shear z {o['shear'][2]:+.2f}{' KEPT' if o['shear'][0] else ''} "
+              f"({ot['shear'][2]:+.2f}{' KEPT' if ot['shear'][0] else ''} on exact)")
+        shears.append((o["shear"], ot["shear"]))
 
+    for j, name in ((0, "detected"), (1, "exact + noise")):
+        z = np.array([x[j][2] for x in shears])
+        print(f"right pixel shear (true 0), {name}: kept on {sum(x[j][0] for x in shears)} of {len(shears)} sets; "
+              f"|z| max {np.max(np.abs(z)):.2f}, RMS {np.sqrt(np.mean(z ** 2)):.2f}; |k| max "
+              f"{max(abs(x[j][1]) for x in shears):.6f} px/px")
     de, dc = np.array(det_err).reshape(-1, 2), np.array(det_err_cv).reshape(-1, 2)
     print("\n== detectors vs the exact corner projections (all seeds, both cameras), px")
     for name, d in (("ours (window sized to the squares)", de), ("OpenCV sample (winSize 11)", dc)):
@@ -383,20 +397,19 @@ def laparoscope_section(k: int = 3) -> None:
             cr.append(cache[n.replace("left", "right")])
         print(f"images not found (../shared/data): our corners from {LAP_CORNERS}; OpenCV's pipeline skipped")
     cl, cr = np.array(cl), np.array(cr)
-    opts = SolveOptions(focal_estimate_px=0.7 * LAP_SIZE[0])
-    t1 = time.perf_counter()
-    cv_ours = cross_validate(cl, cr, k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, obj_mm=obj, options=opts)
-    t_ours = time.perf_counter() - t1
-    m, pr = cv_ours["measured"], cv_ours["predicted"]
-    rows = [("ours", m["scale_error_rms"], m["pose_to_pose_spread"], m["rows_cols_error_rms"], t_ours)]
     from dataclasses import replace
 
-    t1 = time.perf_counter()
-    cv_sh = cross_validate(cl, cr, k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, obj_mm=obj,
-                           options=replace(opts, pixel_shear=True))
-    ms, ps = cv_sh["measured"], cv_sh["predicted"]
-    shear_row = ("ours + right pixel shear (opt-in)", ms["scale_error_rms"], ms["pose_to_pose_spread"],
-                 ms["rows_cols_error_rms"], time.perf_counter() - t1)
+    opts = SolveOptions(focal_estimate_px=0.7 * LAP_SIZE[0])  # the default: pixel_shear="auto"
+    rows, preds = [], {}
+    for label, o_ in (("ours (default: right pixel shear auto)", opts),
+                      ("ours, pixel shear off (the former default)", replace(opts, pixel_shear="off"))):
+        t1 = time.perf_counter()
+        cv_ = cross_validate(cl, cr, k=k, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, obj_mm=obj, options=o_)
+        m_ = cv_["measured"]
+        rows.append((label, m_["scale_error_rms"], m_["pose_to_pose_spread"], m_["rows_cols_error_rms"],
+                     time.perf_counter() - t1))
+        preds[label] = cv_
+    cv_ours, cv_off = preds[rows[0][0]], preds[rows[1][0]]
     if cvl:
         t1 = time.perf_counter()
         o = _opencv_folds(np.array(cvl), np.array(cvr), obj, k, LAP_SIZE)
@@ -412,30 +425,33 @@ def laparoscope_section(k: int = 3) -> None:
                                obj_mm=obj, options=opts)["measured"]
             rows.append((name, v["scale_error_rms"], v["pose_to_pose_spread"], v["rows_cols_error_rms"], float("nan")))
     print(f"{'pipeline':46s}{'scale err RMS':>14s}{'spread':>9s}{'rows/cols':>11s}{'time s':>8s}")
-    for name, a_, b_, c_, t_ in rows + [shear_row]:
+    for name, a_, b_, c_, t_ in rows:
         print(f"{name:46s}{100 * a_:13.2f}%{100 * b_:8.2f}%{100 * c_:10.2f}%{t_:8.1f}")
-    print(f"{'ours, predicted':46s}{100 * pr['scale_error_rms']:13.2f}%{100 * pr['pose_to_pose_spread']:8.2f}%")
-    print(f"{'ours + pixel shear, predicted':46s}{100 * ps['scale_error_rms']:13.2f}%"
-          f"{100 * ps['pose_to_pose_spread']:8.2f}%")
-    print("pixel shear per fold (k, px per px): " + ", ".join(
-        f"({f['pixel_shear_right']:+.5f})" for f in cv_sh["folds"]))
+    for label, cv_ in ((rows[0][0], cv_ours), (rows[1][0], cv_off)):
+        pr_ = cv_["predicted"]
+        print(f"{label + ', predicted':46s}{100 * pr_['scale_error_rms']:13.2f}%{100 * pr_['pose_to_pose_spread']:8.2f}%")
+    print("right pixel shear per fold (k px/px, kept by the rule): " + ", ".join(
+        f"({f['pixel_shear_right']:+.5f})" for f in cv_ours["folds"]))
     print("ours per held-out board (index, depth mm, scale error %, predicted 1-sigma %): "
           + ", ".join(f"({h['index']}, {h['depth_mm']:.0f}, {100 * h['scale_error']:+.2f}, "
                       f"{100 * h['predicted_scale_error_1sigma']:.2f})" for h in cv_ours["held_out"]))
-    r1 = m["scale_error_rms"] / pr["scale_error_rms"]
-    r2 = m["pose_to_pose_spread"] / pr["pose_to_pose_spread"]
-    print(f"measured / predicted: scale error {r1:.2f}, spread {r2:.2f} (goal within 0.5..2: "
-          f"{'met' if 0.5 <= r1 <= 2 and 0.5 <= r2 <= 2 else 'NOT met'})")
-    r1s = ms["scale_error_rms"] / ps["scale_error_rms"]
-    r2s = ms["pose_to_pose_spread"] / ps["pose_to_pose_spread"]
-    print(f"measured / predicted with the pixel shear: scale error {r1s:.2f}, spread {r2s:.2f}")
+    for label, cv_ in ((rows[0][0], cv_ours), (rows[1][0], cv_off)):
+        m_, pr_ = cv_["measured"], cv_["predicted"]
+        r1 = m_["scale_error_rms"] / pr_["scale_error_rms"]
+        r2 = m_["pose_to_pose_spread"] / pr_["pose_to_pose_spread"]
+        print(f"measured / predicted, {label}: scale error {r1:.2f}, spread {r2:.2f} (goal within 0.5..2: "
+              f"{'met' if 0.5 <= r1 <= 2 and 0.5 <= r2 <= 2 else 'NOT met'})")
     if cvl:
-        for label, mm in (("ours", m), ("ours + pixel shear", ms)):
-            ratio = mm["pose_to_pose_spread"] / rows[1][2]
+        for label, mm in ((rows[0][0], cv_ours["measured"]), (rows[1][0], cv_off["measured"])):
+            ratio = mm["pose_to_pose_spread"] / rows[2][2]
             print(f"spread {label} / OpenCV pipeline: {ratio:.2f} (goal <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'}); "
-                  f"scale error / OpenCV: {mm['scale_error_rms'] / rows[1][1]:.2f}")
-    ru_sq = _lap_strain_quality(cl, cr, opts)
-    print(f"strain quality of the 9-pair rig (40 mm span, 1-sigma): " + ", ".join(
+                  f"scale error / OpenCV: {mm['scale_error_rms'] / rows[2][1]:.2f}")
+    sol9, ru_sq = _lap_strain_quality(cl, cr, opts)
+    t9 = sol9.model_tests["pixel_shear"]
+    print(f"9-pair rig: right pixel shear fitted {t9['shear']:+.5f} px/px, sigma {t9['sigma']:.5f}, robust "
+          f"{t9['sigma_robust']:.5f} (z {t9['z']:.1f}): {'kept' if t9['kept'] else 'not kept'}; fit "
+          f"{np.sqrt(np.mean(np.concatenate([np.sum(st.residuals_px ** 2, 1) for st in sol9.stats]))):.3f} px/point")
+    print("strain quality of the 9-pair rig (40 mm span, 1-sigma): " + ", ".join(
         f"at {z:g} mm abs {100 * q['abs_length_error_1sigma']:.3f} % / "
         f"rigid {100 * q['rigid_false_strain_1sigma']:.3f} %"
         f"{'' if q['in_view'] else ' (leaves the view)'}" for z, q in ru_sq))
@@ -458,11 +474,11 @@ def _lap_corners(images: Path, spec, **detect_kwargs):
 
 
 def _lap_strain_quality(cl, cr, opts):
-    from calib.quality import rig_uncertainty, strain_quality
+    from calib.quality import of_solution, strain_quality
 
     sol = calibrate_stereo(cl, cr, imagersize=LAP_SIZE, square_mm=LAP_SQUARE, options=opts)
-    ru = rig_uncertainty(sol.optimization_inputs)
-    return [(z, strain_quality(ru, distance_mm=z, span_mm=40.0)) for z in (60.0, 100.0, 150.0)]
+    ru = of_solution(sol)
+    return sol, [(z, strain_quality(ru, distance_mm=z, span_mm=40.0)) for z in (60.0, 100.0, 150.0)]
 
 
 # ------------------------------------------------------------------------------------------- real samples
@@ -480,11 +496,28 @@ def real_samples_section() -> None:
         da, db = det(ia), det(ib)
         cl.append(da.grid)
         cr.append(align_pair(da.grid, db.grid, gray_left=ia, gray_right=ib)[0])
-    sol = calibrate_stereo(np.array(cl), np.array(cr), imagersize=(640, 480), square_mm=1.0,
-                           options=SolveOptions(focal_estimate_px=450.0))
+    from dataclasses import replace
+
+    from calib.boards import BoardSpec as _BS
+    from calib.crossval import cross_validate
+
+    cl, cr = np.array(cl), np.array(cr)
+    opts = SolveOptions(focal_estimate_px=450.0)
+    sol = calibrate_stereo(cl, cr, imagersize=(640, 480), square_mm=1.0, options=opts)
     print(f"\n== OpenCV's 13 real sample pairs: RMS/point left {sol.stats[0].rms_per_point_px:.3f}, right "
           f"{sol.stats[1].rms_per_point_px:.3f} px (before this work 0.190 / 0.192; OpenCV's best 0.216); left f "
           f"{sol.left.intrinsics()[1][0]:.2f} px (published 532.8); baseline {sol.baseline_mm:.3f} squares")
+    t = sol.model_tests["pixel_shear"]
+    print(f"right pixel shear: fitted {t['shear']:+.5f} px/px, sigma {t['sigma']:.5f}, robust {t['sigma_robust']:.5f} "
+          f"(z {t['z']:.1f}, chi2 drop {t['chi2_drop']:.1f}): {'kept' if t['kept'] else 'not kept'}")
+    obj = _BS("chessboard", 9, 6, 1.0).object_points_mm()
+    for label, o_ in (("pixel shear auto (default)", opts), ("pixel shear off", replace(opts, pixel_shear="off"))):
+        r = cross_validate(cl, cr, k=3, imagersize=(640, 480), square_mm=1.0, obj_mm=obj, options=o_)
+        m, p = r["measured"], r["predicted"]
+        print(f"3-fold, {label}: scale error {100 * m['scale_error_rms']:.3f} % (predicted "
+              f"{100 * p['scale_error_rms']:.3f} %), spread {100 * m['pose_to_pose_spread']:.3f} % (predicted "
+              f"{100 * p['pose_to_pose_spread']:.3f} %); k per fold "
+              + ", ".join(f"{f['pixel_shear_right']:+.5f}" for f in r["folds"]))
 
 
 # ------------------------------------------------------------------------------------------- board types
@@ -492,10 +525,9 @@ def _true_errors(sol, rig, distance_mm: float = 60.0, span_mm: float = 40.0) -> 
     """The actual errors behind ``strain_quality``'s two figures: the spans of its definition (8 orientations at
     ``distance_mm`` between the axes, 12 rigid motions each; ``calib.quality``) projected through the TRUE rig and
     triangulated through the solved one. Returns (RMS relative length error, RMS false strain)."""
-    from calib.quality import (IN_PLANE_DEG, TILT_DEG, rig_centre_ray, rig_uncertainty, rigid_motions,
-                               span_endpoints, triangulate)
+    from calib.quality import IN_PLANE_DEG, TILT_DEG, of_solution, rig_centre_ray, rigid_motions, span_endpoints, triangulate
 
-    ru = rig_uncertainty(sol.optimization_inputs)
+    ru = of_solution(sol)
     c = rig_centre_ray(ru, distance_mm)
     e_abs, e_rig = [], []
     for tilt in (0.0, TILT_DEG):
@@ -517,7 +549,7 @@ def boards_section(n_seeds: int, noise: float, n_pairs: int = 12) -> None:
     labelled from another corner, as OpenCV's detector may."""
     from calib.boards import make_detector, parse_board
     from calib.cli import Captures, _assemble
-    from calib.quality import rig_uncertainty, strain_quality
+    from calib.quality import of_solution, strain_quality
     from service.synthetic.charuco import render_charuco_pair
 
     rig = make_rig(2.0)
@@ -530,7 +562,7 @@ def boards_section(n_seeds: int, noise: float, n_pairs: int = 12) -> None:
           "(calib.quality's definition), actual (true pixels through the solved rig) and predicted (1-sigma); "
           "RMS over the sets")
     print(f"{'board':42s}{'pairs':>6s}{'1-view':>7s}{'RMS px':>8s}{'fx err':>7s}{'base mm':>8s}{'rot deg':>8s}"
-          f"{'abs':>8s}{'pred':>8s}{'rigid':>8s}{'pred':>8s}")
+          f"{'abs':>8s}{'pred':>8s}{'rigid':>8s}{'pred':>8s}  right pixel shear (true 0)")
     for name, text, partial in kinds:
         spec = parse_board(text, square_mm=3.0, marker_mm=2.2 if text.startswith("charuco") else None)
         det = make_detector(spec)
@@ -554,17 +586,18 @@ def boards_section(n_seeds: int, noise: float, n_pairs: int = 12) -> None:
                 _assemble(spec, i, f"l{i}", f"r{i}", det(a), det(b), caps, gray_left=a, gray_right=b)
             sol = calibrate_stereo(np.array(caps.cl), np.array(caps.cr), imagersize=(W, H), square_mm=3.0,
                                    options=SolveOptions(focal_estimate_px=450.0))
-            q = strain_quality(rig_uncertainty(sol.optimization_inputs), distance_mm=60.0, span_mm=40.0)
+            q = strain_quality(of_solution(sol), distance_mm=60.0, span_mm=40.0)
             e = errors(dict(i=[sol.left.intrinsics()[1][:4], sol.right.intrinsics()[1][:4]],
                             R=sol.T_right_left[:3, :3], t=sol.T_right_left[:3, 3]), rig)
             t_abs, t_rig = _true_errors(sol, rig)
             res.append((sum(r.views == "both" for r in caps.used), sum(r.views != "both" for r in caps.used),
                         sol.stats[0].rms_per_point_px, e[0], e[8], e[9], t_abs, q["abs_length_error_1sigma"],
-                        t_rig, q["rigid_false_strain_1sigma"]))
+                        t_rig, q["rigid_false_strain_1sigma"], *_shear_of(sol)))
         r = np.array(res)
         rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
         print(f"{name:42s}{r[:, 0].mean():6.1f}{r[:, 1].mean():7.1f}{r[:, 2].mean():8.3f}{rms(r[:, 3]):7.3f}"
-              f"{rms(r[:, 4]):8.4f}{rms(r[:, 5]):8.4f}" + "".join(f"{100 * rms(r[:, k]):7.4f}%" for k in (6, 7, 8, 9)))
+              f"{rms(r[:, 4]):8.4f}{rms(r[:, 5]):8.4f}" + "".join(f"{100 * rms(r[:, k]):7.4f}%" for k in (6, 7, 8, 9))
+              + f"  shear kept {int(r[:, 10].sum())}/{len(r)}, |z| max {np.max(np.abs(r[:, 12])):.2f}")
     # the former rule on square boards: right views labelled from another corner -> 18-20 px RMS before
     q_l, q_r = [], []
     rng = np.random.default_rng(77)

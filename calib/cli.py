@@ -97,6 +97,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="chessboard corner detector (default %(default)s: measured better on the real samples)")
     b.add_argument("--no-outlier-rejection", action="store_true", help="keep every corner")
     b.add_argument("--no-board-warp", action="store_true", help="assume a perfectly flat board")
+    b.add_argument("--pixel-shear", choices=("auto", "on", "off"), default="auto",
+                   help="a shear of the right camera's pixels (x += k (y - (H-1)/2)), written to calibration.json and "
+                        "applied by measure/serve: auto (default) fits it and keeps it when |k| > 3 sigma (the "
+                        "larger of the plain and the capture-robust one); on: always kept; off: none (see "
+                        "docs/calibration.md)")
     q = parser.add_argument_group("quality in strain units")
     q.add_argument("--working-distance-mm", type=_positive, default=60.0,
                    help="distance of the suture from the cameras for the quality figures (default %(default)s mm)")
@@ -384,7 +389,8 @@ def _check_depths(sol, spec: BoardSpec, caps: Captures, args) -> None:
     med = float(np.median(z))
     lo, hi = float(np.percentile(z, 2)), float(np.percentile(z, 98))
     if (hi - lo) < MIN_DEPTH_RANGE * med:
-        per = ", ".join(f"#{r.index} {np.mean(zz):.0f} mm" for r, zz in zip(caps.used, z))
+        per = ", ".join(f"#{r.index} {r.left if r.views != 'right' else r.right} {np.mean(zz):.0f} mm"
+                        for r, zz in zip(caps.used, z))
         src = args.left or args.sbs or args.left_video or args.corners_cache
         raise CalibrationError(
             f"every board of the capture set {src!r} is at one depth: their corners span {lo:.1f}-{hi:.1f} mm from "
@@ -406,6 +412,12 @@ def _summary_lines(d: dict, out: str) -> list[str]:
              f"rejected), {d['lensmodel'][10:]}{' + board warp' if d['board_warp_mm'] else ''}: RMS "
              f"{d['rms_per_point_px']:.3f} px/point, baseline {d['baseline_mm']:.3f} mm, "
              f"rotation {d['rotation_deg']:.3f} deg"]
+    ps = d.get("pixel_shear_right") or {}
+    if ps.get("tested"):
+        z = f"{abs(ps['z']):.1f} sigma, keep above {ps['z_keep']:g}"
+        lines.append(f"{PROG}: right-camera pixel shear "
+                     + (f"k = {ps['k']:+.5f} px/px ({z}{', forced' if ps['forced'] else ''}): applied by measure/serve "
+                        "from calibration.json" if ps["kept"] else f"not kept (fitted {ps['fitted_k']:+.5f} px/px, {z})"))
     q = d.get("strain_quality")
     if q:
         lines.append(f"{PROG}: strain precision of this rig ({q['span_mm']:g} mm span at "
@@ -457,7 +469,8 @@ def _run_calibrate(args) -> int:
         )
     size = caps.size
     focal = args.focal_estimate_px or 0.7 * size[0]
-    opts = SolveOptions(lensmodel=args.lensmodel, focal_estimate_px=focal, outlier_rejection=not args.no_outlier_rejection, board_warp=not args.no_board_warp)
+    opts = SolveOptions(lensmodel=args.lensmodel, focal_estimate_px=focal, outlier_rejection=not args.no_outlier_rejection, board_warp=not args.no_board_warp,
+                        pixel_shear=args.pixel_shear)
     cl, cr = np.array(caps.cl), np.array(caps.cr)
     sol = calibrate_stereo(cl, cr, imagersize=size, square_mm=spec.square_mm, options=opts)
     info = RunInfo(source=caps.source, board=(spec.cols, spec.rows), square_mm=spec.square_mm, detector=args.detector,
@@ -496,7 +509,12 @@ def _run_calibrate(args) -> int:
     def writer(tmp: Path) -> None:
         note = f"suture-strain calibrate: {n_both} pairs, RMS {d['rms_per_point_px']:.3f} px/point"
         sol.left.write(str(tmp / "left.cameramodel"), note=note)
-        sol.right.write(str(tmp / "right.cameramodel"), note=note)
+        shear_note = ""
+        if sol.pixel_shear_right:
+            shear_note = (f"; NOT this model alone: the observed right pixels first go through x' = x + "
+                          f"{sol.pixel_shear_right:.6g} (y - {d['pixel_shear_right']['y0_px']:g}) "
+                          "(calibration.json pixel_shear_right)")
+        sol.right.write(str(tmp / "right.cameramodel"), note=note + shear_note)
         write_json(tmp / "calibration.json", d)
         write_report_png(tmp / "report.png", sol, calibration=d)
         dets: dict[str, np.ndarray | None] = {}

@@ -28,8 +28,8 @@ from numpy.typing import NDArray
 
 from mono_core.errors import CalibrationError, InputError
 
-from .quality import gradient, rig_uncertainty, triangulate
-from .solve import SolveOptions, apply_pixel_shear, calibrate_stereo, view_present
+from .quality import gradient, of_solution, triangulate
+from .solve import SolveOptions, calibrate_stereo, view_present
 
 logger = logging.getLogger(__name__)
 
@@ -108,14 +108,14 @@ def evaluate_held_out(sol, corners_left: NDArray, corners_right: NDArray, obj_mm
         Predicted covariance of the held-out scales (calibration + corner noise).
     """
     rng = rng or np.random.default_rng(0)
-    ru = rig_uncertainty(sol.optimization_inputs)
-    height_px = int(sol.optimization_inputs["imagersizes"][1][1])
+    # the rig as measure uses it: a kept right pixel shear is applied to the observed right pixels in
+    # triangulate(), and its uncertainty is in ru's covariance
+    ru = of_solution(sol)
     held, grads, noise_var = [], [], []
     for k, i in enumerate(indices):
         mask = (corners_left[k][..., 2] > 0) & (corners_right[k][..., 2] > 0)
-        # the right pixels through the rig's pixel shear (0 unless the solve kept one: calib.solve)
         ql = corners_left[k][mask][:, :2]
-        qr = apply_pixel_shear(corners_right[k][mask][:, :2], getattr(sol, "pixel_shear_right", 0.0), height_px)
+        qr = corners_right[k][mask][:, :2]
         ref = obj_mm[mask]
 
         def scale_of(theta, ql=ql, qr=qr, ref=ref):

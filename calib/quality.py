@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 
-from .solve import corner_noise_px
+from .solve import apply_pixel_shear, augmented_covariance, corner_noise_px
 
 logger = logging.getLogger(__name__)
 
@@ -47,13 +47,17 @@ class RigUncertainty:
     Attributes
     ----------
     lensmodel : str
-    theta : (2 n + 6,) float64
-        Left intrinsics (n), right intrinsics (n), ``rt_right_left`` (6: Rodrigues rad, mm).
-    cov : (2 n + 6, 2 n + 6) float64
+    theta : (2 n + 6 [+ 1],) float64
+        Left intrinsics (n), right intrinsics (n), ``rt_right_left`` (6: Rodrigues rad, mm) and, with
+        ``pixel_shear``, the right pixel shear ``k`` (px per px, :func:`calib.solve.apply_pixel_shear`).
+    cov : (len(theta), len(theta)) float64
         Their covariance (real units), from the calibration's corner noise.
     imagersize : (W, H)
     sigma_px : float
         The corner noise used, px per coordinate.
+    pixel_shear : bool
+        Whether the rig has a right pixel shear (the last entry of ``theta``): the right camera's observed pixels
+        go through it before its lens model, as ``stereo.rig`` does for ``measure``.
     """
 
     lensmodel: str
@@ -61,14 +65,19 @@ class RigUncertainty:
     cov: NDArray[np.float64]
     imagersize: tuple[int, int]
     sigma_px: float
+    pixel_shear: bool = False
 
     @property
     def n_intrinsics(self) -> int:
-        return (len(self.theta) - 6) // 2
+        return (len(self.theta) - 6 - int(self.pixel_shear)) // 2
 
     def unpack(self, theta: NDArray) -> tuple[NDArray, NDArray, NDArray]:
         n = self.n_intrinsics
-        return theta[:n], theta[n:2 * n], theta[2 * n:]
+        return theta[:n], theta[n:2 * n], theta[2 * n:2 * n + 6]
+
+    def shear(self, theta: NDArray) -> float:
+        """The right pixel shear of ``theta`` (0 for a rig without one)."""
+        return float(theta[-1]) if self.pixel_shear else 0.0
 
 
 def _optimised_mask(oi: dict, icam: int) -> NDArray[np.bool_]:
@@ -82,9 +91,14 @@ def _optimised_mask(oi: dict, icam: int) -> NDArray[np.bool_]:
     return m
 
 
-def rig_uncertainty(optimization_inputs: dict) -> RigUncertainty:
+def rig_uncertainty(optimization_inputs: dict, *, pixel_shear_right: float = 0.0) -> RigUncertainty:
     """The rig's triangulation parameters and their covariance from a solved mrcal problem (2 cameras, the left
     one the reference, stationary cameras).
+
+    ``pixel_shear_right``: the shear the solve kept (:attr:`calib.solve.StereoSolution.pixel_shear_right`, already
+    applied to the problem's right observations); non-zero, it is one more parameter (the covariance of the
+    problem with its column, :func:`calib.solve.augmented_covariance`), so the figures carry its uncertainty and
+    see the right pixels as ``measure`` does. :func:`of_solution` passes it.
 
     Raises
     ------
@@ -94,12 +108,21 @@ def rig_uncertainty(optimization_inputs: dict) -> RigUncertainty:
     oi = optimization_inputs
     if oi["intrinsics"].shape[0] != 2 or oi["rt_cam_ref"].shape[0] != 1:
         raise InputError("rig_uncertainty: expected a 2-camera problem with camera 0 the reference")
-    _, _, J, _ = mrcal.optimizer_callback(**oi)
-    Jd = J.toarray()
-    sigma = corner_noise_px(oi)
-    scale = np.ones(Jd.shape[1])
+    has_shear = bool(pixel_shear_right)
+    k_unit = 1e-3
+    if has_shear:
+        cov_packed, _, Ja, sigma = augmented_covariance(oi, int(oi["imagersizes"][1][1]), k_unit=k_unit)
+        n_state = Ja.shape[1] - 1
+    else:
+        _, _, J, _ = mrcal.optimizer_callback(**oi)
+        Jd = J.toarray()
+        sigma = corner_noise_px(oi)
+        cov_packed = np.linalg.pinv(Jd.T @ Jd) * sigma ** 2
+        n_state = Jd.shape[1]
+    scale = np.ones(n_state)
     mrcal.unpack_state(scale, **oi)  # real = packed * scale
-    cov_packed = np.linalg.pinv(Jd.T @ Jd) * sigma ** 2
+    if has_shear:
+        scale = np.append(scale, k_unit)
     n = oi["intrinsics"].shape[1]
     idx: list[int] = []
     for icam in (0, 1):
@@ -110,30 +133,44 @@ def rig_uncertainty(optimization_inputs: dict) -> RigUncertainty:
         idx += full.tolist()
     e0 = mrcal.state_index_extrinsics(0, **oi)
     idx += list(range(e0, e0 + 6))
+    if has_shear:
+        idx.append(n_state)
     idx_arr = np.array(idx)
     have = idx_arr >= 0
     cov = np.zeros((len(idx), len(idx)))
     sub = idx_arr[have]
     cov[np.ix_(have, have)] = cov_packed[np.ix_(sub, sub)] * np.outer(scale[sub], scale[sub])
-    theta = np.concatenate([oi["intrinsics"][0], oi["intrinsics"][1], oi["rt_cam_ref"][0]]).astype(np.float64)
+    theta = np.concatenate([oi["intrinsics"][0], oi["intrinsics"][1], oi["rt_cam_ref"][0],
+                            [float(pixel_shear_right)] if has_shear else []]).astype(np.float64)
     w, h = (int(v) for v in oi["imagersizes"][0])
-    return RigUncertainty(lensmodel=oi["lensmodel"], theta=theta, cov=cov, imagersize=(w, h), sigma_px=sigma)
+    return RigUncertainty(lensmodel=oi["lensmodel"], theta=theta, cov=cov, imagersize=(w, h), sigma_px=sigma,
+                          pixel_shear=has_shear)
+
+
+def of_solution(sol) -> RigUncertainty:
+    """:func:`rig_uncertainty` of a :class:`calib.solve.StereoSolution` (its kept pixel shear included)."""
+    return rig_uncertainty(sol.optimization_inputs, pixel_shear_right=float(getattr(sol, "pixel_shear_right", 0.0)))
 
 
 def project_rig(ru: RigUncertainty, p_left_mm: NDArray, theta: NDArray | None = None) -> tuple[NDArray, NDArray]:
-    """Pixels of left-camera points in both views through the rig ``theta`` (default: the nominal one)."""
-    il, ir, rt = ru.unpack(ru.theta if theta is None else theta)
+    """Pixels of left-camera points in both views through the rig ``theta`` (default: the nominal one); the right
+    ones as observed (the rig's pixel shear undone: ``measure`` applies it to what it sees)."""
+    th = ru.theta if theta is None else theta
+    il, ir, rt = ru.unpack(th)
     ql = mrcal.project(np.asarray(p_left_mm, dtype=np.float64), ru.lensmodel, il)
     qr = mrcal.project(mrcal.transform_point_rt(rt, np.asarray(p_left_mm, dtype=np.float64)), ru.lensmodel, ir)
-    return ql, qr
+    return ql, apply_pixel_shear(qr, -ru.shear(th), ru.imagersize[1])
 
 
 def triangulate(ru: RigUncertainty, q_left_px: NDArray, q_right_px: NDArray, theta: NDArray | None = None) -> NDArray:
-    """Left-camera points (mm) of pixel pairs through the rig ``theta`` (mrcal's Lee-Civera mid2; NaN where the
-    rays do not meet in front)."""
-    il, ir, rt = ru.unpack(ru.theta if theta is None else theta)
+    """Left-camera points (mm) of pixel pairs (as observed) through the rig ``theta`` (mrcal's Lee-Civera mid2; NaN
+    where the rays do not meet in front). The right pixels go through the rig's pixel shear first, as in
+    ``measure``."""
+    th = ru.theta if theta is None else theta
+    il, ir, rt = ru.unpack(th)
+    qr = apply_pixel_shear(np.asarray(q_right_px, dtype=np.float64), ru.shear(th), ru.imagersize[1])
     vl = mrcal.unproject(np.ascontiguousarray(q_left_px, dtype=np.float64), ru.lensmodel, il)
-    vr = mrcal.unproject(np.ascontiguousarray(q_right_px, dtype=np.float64), ru.lensmodel, ir)
+    vr = mrcal.unproject(np.ascontiguousarray(qr), ru.lensmodel, ir)
     Rt_left_right = mrcal.invert_Rt(mrcal.Rt_from_rt(rt))
     p = mrcal.triangulate_leecivera_mid2(vl, vr, Rt01=Rt_left_right, v_are_local=True)
     return np.where(np.all(p == 0, axis=-1, keepdims=True), np.nan, p)

@@ -84,6 +84,28 @@ def _cam_dict(model, st, unc) -> dict:
     }
 
 
+PIXEL_SHEAR_MEANING = (
+    "the right camera's observed pixels go through x' = x + k (y - y0_px), y' = y, BEFORE right.cameramodel's lens "
+    "model (an mrcal .cameramodel cannot hold a shear); projecting, the inverse x = x' - k (y' - y0_px). Left pixels "
+    "unchanged. stereo.rig (measure, serve) applies it; a tool reading right.cameramodel alone must too. k = 0: "
+    "none. Kept when |fitted k| > z_keep x sigma_used = max(sigma, sigma_robust: capture-clustered), docs/calibration.md")
+
+
+def pixel_shear_dict(sol: StereoSolution) -> dict:
+    """``calibration.json`` ``pixel_shear_right``: the shear of the right pixels that the rig applies (``k``, 0 when
+    none was kept) and the test that decided it (``PIXEL_SHEAR_MEANING``)."""
+    t = sol.model_tests.get("pixel_shear")
+    h = int(sol.right.imagersize()[1])
+    d = {"k": float(sol.pixel_shear_right), "y0_px": (h - 1) / 2.0, "meaning": PIXEL_SHEAR_MEANING}
+    if t is None:
+        d.update({"tested": False})
+    else:
+        d.update({"tested": True, "kept": bool(t["kept"]), "fitted_k": float(t["shear"]),
+                  "sigma": float(t["sigma"]), "sigma_robust": float(t["sigma_robust"]),
+                  "sigma_used": float(t["sigma_used"]), "z": float(t["z"]), "z_keep": float(t["z_keep"]), "forced": bool(t["forced"])})
+    return d
+
+
 def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
     """Everything ``calibration.json`` holds, for a solved calibration."""
     unc = {}
@@ -94,9 +116,9 @@ def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
             logger.warning("projection uncertainty of %s not computed: %s", name, e)
             unc[name] = None
     try:
-        from .quality import rig_uncertainty, strain_quality
+        from .quality import of_solution, strain_quality
 
-        quality = strain_quality(rig_uncertainty(sol.optimization_inputs), distance_mm=info.working_distance_mm,
+        quality = strain_quality(of_solution(sol), distance_mm=info.working_distance_mm,
                                  span_mm=info.span_mm)
     except Exception as e:  # reported, not invented; the CLI refuses such a rig
         logger.warning("strain quality not computed: %s", e)
@@ -138,8 +160,9 @@ def calibration_dict(sol: StereoSolution, info: RunInfo) -> dict:
             "total": sol.stats[0].n_outliers + sol.stats[1].n_outliers,
         },
         "board_warp_mm": None if sol.board_warp is None else [float(v) for v in sol.board_warp],
+        "pixel_shear_right": pixel_shear_dict(sol),
         "model_tests": sol.model_tests,
-        "model_tests_meaning": "likelihood-ratio tests of the optional terms (board warp; with --lensmodel auto the OPENCV8 rational terms): kept when chi2_drop > threshold (chi^2 quantile, n_extra_params dof)",
+        "model_tests_meaning": "likelihood-ratio tests of the optional terms (board warp; with --lensmodel auto the OPENCV8 rational terms): kept when chi2_drop > threshold (chi^2 quantile, n_extra_params dof); pixel_shear: kept by its own rule (see pixel_shear_right), chi2_drop reported only",
         "working_distance_mm": info.working_distance_mm,
         "projection_uncertainty_meaning": "mrcal.projection_uncertainty, worst-direction 1-sigma px, points at z = working_distance_mm behind the image centre and corners (5 % inset)",
         "depth_sigma_mm": depth_sigma_mm(
@@ -181,6 +204,7 @@ def imported_dict(left, right, *, source_files: list[str], working_distance_mm: 
         "cameras": {"left": _cam_dict(left, None, None), "right": _cam_dict(right, None, None)},
         "pairs": None,
         "outliers": None,
+        "pixel_shear_right": None,
         "board_warp_mm": None,
         "model_tests": None,
         "working_distance_mm": working_distance_mm,
@@ -266,7 +290,7 @@ def write_report_png(path: Path, sol: StereoSolution, *, grid: tuple[int, int] =
 
 def _quality_panels(fig, axes, sol: StereoSolution, d: dict) -> None:
     """Rows 3-4 of the report (see :func:`write_report_png`)."""
-    from .quality import quality_maps, rig_uncertainty
+    from .quality import of_solution, quality_maps
 
     q = d["strain_quality"]
     wd, span = q["working_distance_mm"], q["span_mm"]
@@ -275,7 +299,7 @@ def _quality_panels(fig, axes, sol: StereoSolution, d: dict) -> None:
     if cv:
         zs = [x["depth_mm"] for x in cv["held_out"]]
         depths = np.linspace(min(0.5 * wd, 0.9 * min(zs)), max(2.0 * wd, 1.1 * max(zs)), 12)
-    maps = quality_maps(rig_uncertainty(sol.optimization_inputs), distance_mm=wd, span_mm=span, depths_mm=depths)
+    maps = quality_maps(of_solution(sol), distance_mm=wd, span_mm=span, depths_mm=depths)
     w, h = sol.left.imagersize()
     xs, ys = maps["fov_x_px"], maps["fov_y_px"]
     dx, dy = (xs[1] - xs[0]) / 2, (ys[1] - ys[0]) / 2

@@ -36,6 +36,7 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_LENSMODEL = "auto"
 AUTO_LENSMODELS = ("LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8")
+PIXEL_SHEAR_MODES = ("auto", "on", "off")
 # models that are well posed without mrcal's regularisation (no rational / splined terms)
 _UNREGULARISED_OK = frozenset({"LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5"})
 
@@ -60,11 +61,13 @@ class SolveOptions:
         (with ``lensmodel="auto"``) the rational lens terms are kept.
     view_weights : bool
         Weight each view's corners by its own noise (:func:`_reweight_views`).
-    pixel_shear : bool
-        Also test a shear of the right camera's pixels relative to the left's, ``x' = x + k (y - (H - 1) / 2)``
-        (:func:`_fit_pixel_shear`; kept when significant, ``model_test_alpha``). No mrcal lens model has a
-        skew term: a kept shear is applied to the right pixels before ``right.cameramodel``
-        (:attr:`StereoSolution.pixel_shear_right`, :func:`apply_pixel_shear`).
+    pixel_shear : str
+        A shear of the right camera's pixels relative to the left's, ``x' = x + k (y - (H - 1) / 2)``
+        (:func:`_fit_pixel_shear`): ``"auto"`` (default) fits it and keeps it when ``|k|`` exceeds
+        :data:`SHEAR_Z` times its capture-robust 1-sigma; ``"on"`` keeps the fitted one always; ``"off"`` does
+        not fit it (k = 0). No mrcal lens model has a skew term: a kept shear is applied to the observed right
+        pixels before ``right.cameramodel`` (:attr:`StereoSolution.pixel_shear_right`, :func:`apply_pixel_shear`);
+        ``calibration.json`` ``pixel_shear_right`` holds it and ``stereo.rig`` applies it.
     """
 
     lensmodel: str = DEFAULT_LENSMODEL
@@ -73,7 +76,7 @@ class SolveOptions:
     board_warp: bool = True
     model_test_alpha: float = 1e-3
     view_weights: bool = False
-    pixel_shear: bool = False
+    pixel_shear: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -118,7 +121,11 @@ class StereoSolution:
         mrcal's per-coordinate RMS after each stage.
     model_tests : dict
         The likelihood-ratio tests of the optional model terms: ``{"board_warp": {...}, "lensmodel":
-        {...}}`` (when run), each with ``chi2_drop``, ``threshold``, ``n_extra_params``, ``kept``.
+        {...}, "pixel_shear": {...}}`` (when run), each with ``chi2_drop``, ``threshold``, ``n_extra_params``,
+        ``kept`` (the pixel shear's also ``shear``, ``sigma``, ``sigma_robust``, ``sigma_used``, ``z``: its rule).
+    pixel_shear_right : float
+        The kept shear ``k`` of the right camera's pixels (0: none): the observed right pixels go through
+        :func:`apply_pixel_shear` (``height_px`` = the image height) before ``right``'s lens model.
     """
 
     left: object
@@ -142,16 +149,92 @@ def apply_pixel_shear(q_px: NDArray, k: float, height_px: int) -> NDArray[np.flo
     return q
 
 
-def _fit_pixel_shear(oi: dict, s: dict, *, right_views: NDArray, height_px: int, alpha: float):
-    """The shear ``k`` of the right views' pixels that minimises the fit (``oi`` re-optimised from its solution
-    for k = -h, 0, +h, the parabola's minimum, then there), and its likelihood-ratio test (1 parameter).
+#: the shear of the right pixels is kept when its estimate exceeds this many of its 1-sigma (the larger of the
+#: independent-noise and the capture-robust one)
+#: (:func:`pixel_shear_sigmas`); docs/calibration.md "Right-camera pixel shear"
+SHEAR_Z = 3.0
+#: the fitted shear is clipped to this (px per px; a real laparoscope: 0.0022)
+MAX_FIT_SHEAR = 0.02
+
+
+def pixel_shear_column(oi: dict, height_px: int) -> NDArray[np.float64]:
+    """``d measurement / d k`` of the board measurements (mrcal's order, ``(Nobs, rows, cols, 2)`` raveled) for a
+    shear ``k`` applied to the right camera's observed pixels (:func:`apply_pixel_shear`).
+
+    mrcal's measurement is ``weight (q_projected - q_observed)``; the shear moves ``q_observed.x`` by
+    ``k (y - (H - 1) / 2)`` on the right views (camera 1), nothing on the left or on outliers (weight <= 0).
+    """
+    obs = oi["observations_board"]
+    right = np.asarray(oi["indices_frame_camintrinsics_camextrinsics"])[:, 1] == 1
+    w = obs[..., 2]
+    col = np.zeros(obs.shape[:-1] + (2,))
+    col[..., 0] = np.where(w > 0, -w * (obs[..., 1] - (height_px - 1) / 2.0), 0.0)
+    col[~right] = 0.0
+    return col.ravel()
+
+
+def augmented_covariance(oi: dict, height_px: int, *, k_unit: float = 1e-3):
+    """The state covariance ``sigma^2 (J^T J)^-1`` of ``oi`` with the right pixel shear ``k`` as one more
+    parameter (its column :func:`pixel_shear_column`; the shear already applied to ``oi``'s observations).
+
+    Returns ``(cov_packed, x, J_aug, sigma)``: ``(P + 1, P + 1)`` covariance of mrcal's packed state and ``k``
+    (in units of ``k_unit``: the last row/column), the measurements, the augmented Jacobian (dense) and the
+    corner noise (:func:`corner_noise_px`, one more parameter).
+    """
+    _, x, J, _ = mrcal.optimizer_callback(**oi)
+    Jd = J.toarray()
+    nb = oi["observations_board"][..., :2].size
+    col = np.zeros(Jd.shape[0])
+    col[:nb] = pixel_shear_column(oi, height_px) * k_unit
+    Ja = np.column_stack([Jd, col])
+    sigma = _noise_px(oi, n_extra=1)
+    return np.linalg.pinv(Ja.T @ Ja) * sigma ** 2, np.asarray(x), Ja, sigma
+
+
+def pixel_shear_sigmas(oi: dict, height_px: int) -> tuple[float, float]:
+    """The 1-sigma of the right pixel shear fitted in ``oi`` (at its optimum): ``(sigma, sigma_robust)``.
+
+    ``sigma`` from ``sigma^2 (J^T J)^-1`` (independent corner noise, as the rest of the uncertainty);
+    ``sigma_robust`` the capture-clustered sandwich ``A^-1 (sum_c g_c g_c^T) A^-1 n / (n - 1)`` with ``A = J^T J``
+    and ``g_c = J_c^T r_c`` over capture ``c``'s measurements (both views): it holds when the residuals are
+    correlated within a capture (a lens or board misfit gives structured residuals that make a 1-parameter
+    term look significant on the independent-noise sigma; OpenCV's real sample pairs: 8.2 sigmas plain, 2.9 robust).
+    """
+    k_unit = 1e-3
+    _, x, Ja, _ = augmented_covariance(oi, height_px, k_unit=k_unit)
+    nb = oi["observations_board"][..., :2].size
+    A_inv = np.linalg.pinv(Ja.T @ Ja)
+    r = x[:nb]  # outliers: 0 (mrcal)
+    sigma2 = _noise_px(oi, n_extra=1) ** 2
+    per_obs = oi["observations_board"][0, ..., :2].size
+    frames = np.repeat(np.asarray(oi["indices_frame_camintrinsics_camextrinsics"])[:, 0], per_obs)
+    B = np.zeros_like(A_inv)
+    caps = np.unique(frames)
+    for f in caps:
+        rows = np.flatnonzero(frames == f)
+        g = Ja[rows].T @ r[rows]
+        B += np.outer(g, g)
+    n = len(caps)
+    C = A_inv @ B @ A_inv * (n / max(n - 1, 1))
+    return (float(np.sqrt(A_inv[-1, -1] * sigma2)) * k_unit, float(np.sqrt(max(C[-1, -1], 0.0))) * k_unit)
+
+
+def _fit_pixel_shear(oi: dict, s: dict, *, right_views: NDArray, height_px: int, alpha: float,
+                     z_keep: float = SHEAR_Z, force: bool = False):
+    """The shear ``k`` of the right views' pixels that minimises the fit (Gauss-Newton on ``k``, ``oi`` re-optimised
+    at each step), and the test whether to keep it.
 
     Why: the real laparoscope pairs triangulate their boards sheared in depth along the image's vertical (a
     horizontal disparity error of ~0.002 px per px of height, which no rigid rig or radial lens term gives);
-    a relative pixel shear of the views (video line timing) fits them (chi2 drop ~170 at 1 dof).
+    a relative pixel shear of the views (video line timing) fits them.
+    Kept when ``|k| > z_keep * max(sigma, sigma_robust)`` (:func:`pixel_shear_sigmas`: the robust one holds when
+    the residuals are correlated within a capture; the larger of the two, as the sandwich is noisy with few
+    captures), or always with ``force``; the likelihood-ratio figure (``chi2_drop``, ``threshold`` at ``alpha``,
+    1 parameter) is reported beside it but does not decide (structured residuals inflate it).
     Returns ``(oi, s, k, test)``: the problem with the shear applied (or ``oi``, ``s`` unchanged, k = 0).
     """
     obs0 = oi["observations_board"]
+    k_unit = 1e-3
 
     def solve(k):
         o = _copy_problem(oi)
@@ -161,18 +244,29 @@ def _fit_pixel_shear(oi: dict, s: dict, *, right_views: NDArray, height_px: int,
         # corners not seen keep their (-1, -1, -1)
         o["observations_board"][obs0[..., 2] <= 0] = obs0[obs0[..., 2] <= 0]
         st = mrcal.optimize(**o)
-        return o, st, float(np.sum(np.asarray(mrcal.measurements_board(o, x=st["x"])) ** 2))
+        return o, st
 
-    h = 2e-3
-    ks = np.array([-h, 0.0, h])
-    runs = [solve(k) for k in ks]
-    ssr = np.array([r[2] for r in runs])
-    a, b, _ = np.polyfit(ks, ssr, 2)
-    k = float(np.clip(-b / (2 * a), -3 * h, 3 * h)) if a > 0 else float(ks[np.argmin(ssr)])
-    o1, s1, _ = solve(k)
-    test = _lr_test(runs[1][0], runs[1][1], o1, s1, n_extra=1, alpha=alpha)
-    test["shear"] = k
-    if not test["kept"]:
+    # Gauss-Newton on k with every other parameter free: the step of the problem with the shear's column, from
+    # the solution at k = 0, then once more from there (the measurements are linear in k; the second step only
+    # follows the rest of the model). Exact where the solver's own stopping would bias a parabola through SSRs.
+    o0, s0 = solve(0.0)
+    o1, s1, k = o0, s0, 0.0
+    for _ in range(2):
+        _, x, Ja, _ = augmented_covariance(o1, height_px, k_unit=k_unit)
+        step = -np.linalg.lstsq(Ja, x, rcond=None)[0]  # every measurement (regularisation too, when on)
+        k = float(np.clip(k + step[-1] * k_unit, -MAX_FIT_SHEAR, MAX_FIT_SHEAR))
+        o1, s1 = solve(k)
+    test = _lr_test(o0, s0, o1, s1, n_extra=1, alpha=alpha)
+    sig, sig_rob = pixel_shear_sigmas(o1, height_px)
+    # the sandwich is itself noisy with few captures and can fall far below the independent-noise sigma (a
+    # rendered set of 6 stereo captures: 0.3x, z 9 for a true 0): it may only widen the sigma, never narrow it
+    sig_used = max(sig, sig_rob)
+    z = k / sig_used if sig_used > 0 else 0.0
+    kept = bool(force or abs(z) > z_keep)
+    test.update({"shear": k, "sigma": sig, "sigma_robust": sig_rob, "sigma_used": sig_used, "z": z,
+                 "z_keep": float(z_keep), "forced": bool(force), "kept": kept,
+                 "rule": f"kept when |shear| > {z_keep:g} x max(sigma, sigma_robust (capture-clustered))"})
+    if not kept:
         return oi, s, 0.0, test
     return o1, s1, k, test
 
@@ -316,6 +410,8 @@ def calibrate_stereo(
     w, h = int(imagersize[0]), int(imagersize[1])
     if w <= 0 or h <= 0:
         raise InputError(f"imagersize: must be positive, got {imagersize!r}")
+    if options.pixel_shear not in PIXEL_SHEAR_MODES:
+        raise InputError(f"pixel_shear: must be one of {PIXEL_SHEAR_MODES}, got {options.pixel_shear!r}")
 
     n_pairs, rows, cols, _ = cl.shape
     present = np.stack([view_present(cl), view_present(cr)], axis=1)
@@ -438,10 +534,11 @@ def calibrate_stereo(
                 _reweight_views(oi)
                 s = mrcal.optimize(**oi)
         shear = 0.0
-        if options.pixel_shear:
+        if options.pixel_shear != "off":
             right_views = indices_frame_camera[:, 1] == 1
             oi, s, shear, tests["pixel_shear"] = _fit_pixel_shear(oi, s, right_views=right_views, height_px=h,
-                                                                  alpha=options.model_test_alpha)
+                                                                  alpha=options.model_test_alpha,
+                                                                  force=options.pixel_shear == "on")
             logger.info("pixel shear of the right views: %s", tests["pixel_shear"])
         stage_rms["final"] = float(s["rms_reproj_error__pixels"])
     except InputError:
@@ -496,6 +593,12 @@ def calibrate_stereo(
     )
 
 
+def _noise_px(oi: dict, *, n_extra: int = 0) -> float:
+    r = np.asarray(mrcal.measurements_board(oi)).ravel()
+    dof = max(r.size - int(mrcal.num_states(**oi)) - int(n_extra), 1)
+    return float(np.sqrt(np.sum(r**2) / dof))
+
+
 def corner_noise_px(optimization_inputs: dict) -> float:
     """The corner noise (1-sigma per coordinate, px) inferred from the fit residuals.
 
@@ -503,10 +606,7 @@ def corner_noise_px(optimization_inputs: dict) -> float:
     the ``P`` fitted parameters (mrcal's own default divides by ``N``; the correction is ~2 % for 14
     boards). Used as ``observed_pixel_uncertainty`` of every uncertainty figure here.
     """
-    oi = optimization_inputs
-    r = np.asarray(mrcal.measurements_board(oi)).ravel()
-    dof = max(r.size - int(mrcal.num_states(**oi)), 1)
-    return float(np.sqrt(np.sum(r**2) / dof))
+    return _noise_px(optimization_inputs)
 
 
 def projection_uncertainty_px(

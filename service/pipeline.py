@@ -331,6 +331,9 @@ class Pipeline:
                          "false strain after a tare and a rigid motion %.3f %%", sq["span_mm"],
                          sq["working_distance_mm"], 100 * sq["abs_length_error_1sigma"],
                          100 * sq["rigid_false_strain_1sigma"])
+            if rig.pixel_shear_right:  # calibration.json pixel_shear_right (stereo.rig; applied by stereo.lens)
+                log.info("the rig's right camera shears its pixels: k = %+.5f px/px about row %g (calibration.json "
+                         "pixel_shear_right), applied to the right view", rig.pixel_shear_right, rig.pixel_shear_y0_px)
             if cal_sigma is None:
                 log.warning("the rig has no calibration report (calibration.json with projection uncertainty): "
                             "strain_sigma leaves the calibration error out")

@@ -380,7 +380,7 @@ class StereoStrainEstimator:
         self._R = np.ascontiguousarray(rig.T_right_left[:3, :3])
         self._t = np.ascontiguousarray(rig.T_right_left[:3, 3])
         self._c_right = np.ascontiguousarray(rig.T_left_right[:3, 3])  # right camera centre, left frame
-        self._lens_l, self._lens_r = Lens.of(rig.left), Lens.of(rig.right)
+        self._lens_l, self._lens_r = Lens.of(rig.left), Lens.right_of(rig)  # the rig's right pixel shear
         self._Rt01 = np.concatenate([rig.T_left_right[:3, :3], rig.T_left_right[None, :3, 3]], axis=0)
         self.tare_frames = max(int(tare_frames), 1)
         self.reference_length_mm = None if reference_length_mm is None else float(reference_length_mm)

@@ -32,7 +32,9 @@ from stereo import _kernels as _k
 
 __all__ = [
     "unproject_xy",
+    "unproject_right_xy",
     "project",
+    "project_right",
     "information_matrices",
     "epipolar_distance_px",
     "triangulate_points",
@@ -65,6 +67,24 @@ def project(model: Any, p: NDArray[np.float64]) -> tuple[NDArray[np.float64], ND
     q, dq_dp, _ = mrcal.project(np.ascontiguousarray(p, dtype=np.float64), *model.intrinsics(),
                                 get_gradients=True)
     return q, dq_dp
+
+
+def project_right(rig: Any, p_right: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`project` through the rig's right camera, as that camera observes: the rig's pixel shear undone
+    (``Rig.pixel_shear_right``; ``q_px (..., 2)`` and ``dq/dp (..., 2, 3)`` of the observed pixels)."""
+    q, J = project(rig.right, p_right)
+    k = float(getattr(rig, "pixel_shear_right", 0.0))
+    if k:
+        q = q.copy()
+        J = J.copy()
+        q[..., 0] -= k * (q[..., 1] - rig.pixel_shear_y0_px)
+        J[..., 0, :] -= k * J[..., 1, :]
+    return q, J
+
+
+def unproject_right_xy(rig: Any, q_right_px: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`unproject_xy` of the rig's right camera's observed pixels (its pixel shear applied first)."""
+    return unproject_xy(rig.right, rig.right_model_px(q_right_px) if hasattr(rig, "right_model_px") else q_right_px)
 
 
 def information_matrices(direction_px: NDArray[np.float64], sigma_along_px: NDArray[np.float64],
@@ -147,7 +167,7 @@ def _gn_points(rig: Any, X: NDArray[np.float64], q_left: NDArray[np.float64], q_
     t_rl = rig.T_right_left[:3, 3]
     for _ in range(n_iter):
         ql, Jl = project(rig.left, X)
-        qr, Jr = project(rig.right, X @ R_rl.T + t_rl)
+        qr, Jr = project_right(rig, X @ R_rl.T + t_rl)
         Jr = Jr @ R_rl
         rl = ql - q_left
         rr = qr - q_right
@@ -170,7 +190,7 @@ def triangulate_points(rig: Any, q_left: NDArray[np.float64], q_right: NDArray[n
     q_left, q_right : (..., N, 2) float64
         Corresponding observations (px).
     xy_left, xy_right : (..., N, 2) float64
-        The same, undistorted to normalised coordinates (``unproject_xy``; a first-order update
+        The same, undistorted to normalised coordinates (``unproject_xy``, ``unproject_right_xy``; a first-order update
         is fine: they only seed the optimisation).
     info_left, info_right : (..., N, 2, 2) float64
         Inverse covariances of the observations (``information_matrices``).
@@ -293,7 +313,7 @@ def triangulate_on_line(rig: Any, q_left: NDArray[np.float64], q_right: NDArray[
     for _ in range(n_iter):
         X = Pe + s[..., None] * De
         ql, Jl = project(rig.left, X)
-        qr, Jr = project(rig.right, X @ R_rl.T + t_rl)
+        qr, Jr = project_right(rig, X @ R_rl.T + t_rl)
         jl = (Jl @ De[..., :, None])  # (..., N, 2, 1)
         jr = (Jr @ Dr[..., :, None])
         rl = (ql - q_left)[..., None]

@@ -9,6 +9,12 @@ Both paths are checked against mrcal in ``tests/stereo/test_lens.py`` (undistort
 
 Frames, units and names: ``docs/conventions.md``. ``xy`` are normalised (undistorted, pinhole, unit focal
 length) coordinates ``(x/z, y/z)`` in the camera's frame; ``q_px`` pixels.
+
+A pixel shear (``Lens.of(model, shear_px_per_px=k, shear_y0_px=y0)``, the right camera of a rig with
+``calibration.json`` ``pixel_shear_right``: :class:`stereo.rig.Rig`): the camera's observed pixel ``(x, y)`` is
+``(x + k (y - y0), y)`` in the lens model's pixels. ``undistort`` takes observed pixels and ``project`` returns
+them, the Jacobian ``dq/dxy`` is the observed pixels'. The compiled kernels hold it in the coefficients (16, 17);
+mrcal's path (``Lens.reference``, also the tests' reference of the kernels) applies it around mrcal's functions.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ OPENCV_MODELS = {"LENSMODEL_PINHOLE": 0, "LENSMODEL_OPENCV4": 4, "LENSMODEL_OPEN
 @njit(cache=True, nogil=True)
 def _distort(c, x, y):  # pragma: no cover - compiled
     """OpenCV distortion of normalised ``(x, y)``; ``c`` = fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6,
-    s1, s2, s3, s4 (missing coefficients 0). Returns ``(q_x, q_y, dqx/dx, dqx/dy, dqy/dx, dqy/dy)``."""
+    s1, s2, s3, s4 (missing coefficients 0), then the pixel shear k, y0 (observed x = x - k (y - y0)).
+    Returns ``(q_x, q_y, dqx/dx, dqx/dy, dqy/dx, dqy/dy)`` of the observed pixel."""
     k1, k2, p1, p2, k3, k4, k5, k6 = c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11]
     s1, s2, s3, s4 = c[12], c[13], c[14], c[15]
     r2 = x * x + y * y
@@ -54,7 +61,11 @@ def _distort(c, x, y):  # pragma: no cover - compiled
     dyd_dx = y * da * 2.0 * x + p1 * 2.0 * x + 2.0 * p2 * y + ds_y * 2.0 * x
     dyd_dy = a + y * da * 2.0 * y + p1 * 6.0 * y + 2.0 * p2 * x + ds_y * 2.0 * y
     fx, fy = c[0], c[1]
-    return (fx * xd + c[2], fy * yd + c[3], fx * dxd_dx, fx * dxd_dy, fy * dyd_dx, fy * dyd_dy)
+    qx, qy = fx * xd + c[2], fy * yd + c[3]
+    a, b, cc, d = fx * dxd_dx, fx * dxd_dy, fy * dyd_dx, fy * dyd_dy
+    k = c[16]
+    # the lens model's pixel -> the observed one: x_obs = x - k (y - y0) (k = 0: no shear)
+    return (qx - k * (qy - c[17]), qy, a - k * cc, b - k * d, cc, d)
 
 
 @njit(cache=True, nogil=True)
@@ -105,37 +116,66 @@ class Lens:
     Attributes
     ----------
     model : mrcal.cameramodel
-    coeffs : (16,) float64 or None
-        fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 for the compiled OpenCV-family path;
-        None: mrcal's functions.
+    coeffs : (18,) float64 or None
+        fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4, shear k, shear y0 for the compiled
+        OpenCV-family path; None: mrcal's functions.
+    shear_px_per_px, shear_y0_px : float
+        The pixel shear (module docstring; 0: none).
     """
 
     model: Any
     coeffs: NDArray[np.float64] | None
+    shear_px_per_px: float = 0.0
+    shear_y0_px: float = 0.0
 
     @classmethod
-    def of(cls, model: Any) -> "Lens":
+    def of(cls, model: Any, *, shear_px_per_px: float = 0.0, shear_y0_px: float | None = None) -> "Lens":
+        """The compiled path for OpenCV-family models, mrcal's otherwise; ``shear_y0_px`` defaults to the image's
+        centre row ``(H - 1) / 2``."""
+        k = float(shear_px_per_px)
+        y0 = (float(model.imagersize()[1]) - 1.0) / 2.0 if shear_y0_px is None else float(shear_y0_px)
         name, intr = model.intrinsics()
         n = OPENCV_MODELS.get(name)
         if n is None:
-            return cls(model, None)
+            return cls(model, None, k, y0)
         intr = np.asarray(intr, dtype=np.float64)
-        c = np.zeros(16)
+        c = np.zeros(18)
         c[: 4 + n] = intr[: 4 + n]
-        return cls(model, c)
+        c[16], c[17] = k, y0
+        return cls(model, c, k, y0)
+
+    @classmethod
+    def right_of(cls, rig: Any) -> "Lens":
+        """The right camera's lens of a :class:`stereo.rig.Rig`, its pixel shear included."""
+        return cls.of(rig.right, shear_px_per_px=rig.pixel_shear_right, shear_y0_px=rig.pixel_shear_y0_px)
+
+    def reference(self) -> "Lens":
+        """The same lens on mrcal's path (the plain reference of the compiled kernels)."""
+        return Lens(self.model, None, self.shear_px_per_px, self.shear_y0_px)
 
     def undistort(self, q_px: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Normalised coordinates (N, 2) of pixels ``q_px`` (N, 2) and the lens Jacobian ``dq/dxy`` (N, 2, 2)."""
         q = np.ascontiguousarray(q_px, dtype=np.float64)
         if self.coeffs is not None:
             return undistort(self.coeffs, q)
+        k = self.shear_px_per_px
+        if k:  # observed -> the lens model's pixels
+            q = q.copy()
+            q[..., 0] += k * (q[..., 1] - self.shear_y0_px)
         xy = geo.unproject_xy(self.model, q)
         _, dq_dp = geo.project(self.model, np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1))
-        return xy, dq_dp[..., :2]
+        J = dq_dp[..., :2]
+        if k:  # d q_obs = [[1, -k], [0, 1]] d q_model
+            J = J.copy()
+            J[..., 0, :] -= k * J[..., 1, :]
+        return xy, J
 
     def project(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
         """Pixels (N, 2) of points ``p`` (N, 3) in this camera's frame (z > 0)."""
         p = np.ascontiguousarray(p, dtype=np.float64)
         if self.coeffs is not None:
             return project(self.coeffs, p)
-        return mrcal.project(p, *self.model.intrinsics())
+        q = mrcal.project(p, *self.model.intrinsics())
+        if self.shear_px_per_px:
+            q[..., 0] -= self.shear_px_per_px * (q[..., 1] - self.shear_y0_px)
+        return q

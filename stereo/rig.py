@@ -27,8 +27,30 @@ LEFT_FILE = "left.cameramodel"
 RIGHT_FILE = "right.cameramodel"
 CALIBRATION_FILE = "calibration.json"
 
+#: largest |k| of a right pixel shear a rig may hold (px per px; 0.0022 measured on a real laparoscope)
+MAX_PIXEL_SHEAR = 0.05
+
 #: tolerance on the left model's extrinsics: rotation (rad) and translation (mm) from identity
 _IDENTITY_TOL = 1e-9
+
+
+def _pixel_shear_of(calibration: dict | None, where: str, *, height_px: int) -> tuple[float, float]:
+    """``(k, y0_px)`` of ``calibration.json`` ``pixel_shear_right`` (written by ``calib``); ``(0, (H - 1) / 2)``
+    when the field is absent or null (rigs written before it, imported or synthetic rigs)."""
+    y0_default = (int(height_px) - 1) / 2.0
+    ps = None if calibration is None else calibration.get("pixel_shear_right")
+    if ps is None:
+        return 0.0, y0_default
+    try:
+        k = float(ps["k"])
+        y0 = float(ps.get("y0_px", y0_default))
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise InputError(f"{where}: pixel_shear_right must be an object with a number 'k' (and 'y0_px'), "
+                         f"got {ps!r}") from exc
+    if not (np.isfinite(k) and abs(k) <= MAX_PIXEL_SHEAR and np.isfinite(y0)):
+        raise InputError(f"{where}: pixel_shear_right k = {k!r} px/px (y0_px {y0!r}) is not a shear a rig can hold "
+                         f"(finite, |k| <= {MAX_PIXEL_SHEAR:g})")
+    return k, y0
 
 
 def _Rt_to_T(Rt: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -59,6 +81,13 @@ class Rig:
         The contents of ``calibration.json`` when present (free-form report from ``calib``).
     source : str or None
         Directory the rig was loaded from (for messages), or None.
+    pixel_shear_right : float
+        ``k`` of the right camera's pixel shear (``calibration.json`` ``pixel_shear_right``; 0: none): the observed
+        right pixels ``(x, y)`` are ``(x + k (y - y0), y)`` in ``right``'s lens model, ``y0`` =
+        :attr:`pixel_shear_y0_px` (:meth:`right_model_px`, :meth:`right_observed_px`; ``stereo.lens.Lens.of``
+        and ``stereo.geometry`` apply it). mrcal's ``.cameramodel`` cannot hold a shear, hence the JSON field.
+    pixel_shear_y0_px : float
+        The row about which the shear turns (the image centre row ``(H - 1) / 2`` as ``calib`` writes it).
     """
 
     left: Any
@@ -68,6 +97,8 @@ class Rig:
     baseline_mm: float
     calibration: dict | None = None
     source: str | None = None
+    pixel_shear_right: float = 0.0
+    pixel_shear_y0_px: float = 0.0
     T_right_left: NDArray[np.float64] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -80,6 +111,12 @@ class Rig:
         Ti = np.eye(4)
         Ti[:3, :3] = R.T
         Ti[:3, 3] = -R.T @ T[:3, 3]
+        k, y0 = float(self.pixel_shear_right), float(self.pixel_shear_y0_px)
+        if not (np.isfinite(k) and abs(k) <= MAX_PIXEL_SHEAR and np.isfinite(y0)):
+            raise InputError(f"pixel_shear_right: k must be finite with |k| <= {MAX_PIXEL_SHEAR:g} px/px and y0 "
+                             f"finite, got k={k!r}, y0_px={y0!r}")
+        object.__setattr__(self, "pixel_shear_right", k)
+        object.__setattr__(self, "pixel_shear_y0_px", y0)
         T.setflags(write=False)
         Ti.setflags(write=False)
         object.__setattr__(self, "T_left_right", T)
@@ -110,8 +147,10 @@ class Rig:
         baseline_mm = float(np.linalg.norm(T_left_right[:3, 3]))
         if not baseline_mm > 0.0:
             raise InputError(f"{RIGHT_FILE}{where}: zero baseline (right camera at the left camera centre)")
+        k, y0 = _pixel_shear_of(calibration, f"{CALIBRATION_FILE}{where}", height_px=size_l[1])
         return cls(left=left, right=right, imagersize=(size_l[0], size_l[1]), T_left_right=T_left_right,
-                   baseline_mm=baseline_mm, calibration=calibration, source=source)
+                   baseline_mm=baseline_mm, calibration=calibration, source=source, pixel_shear_right=k,
+                   pixel_shear_y0_px=y0)
 
     @classmethod
     def load(cls, dirpath: str | Path) -> "Rig":
@@ -149,9 +188,25 @@ class Rig:
             if not isinstance(calibration, dict):
                 raise InputError(f"rig: {str(cpath)!r} must hold a JSON object, got {type(calibration).__name__}")
         rig = cls.from_models(models[0], models[1], calibration=calibration, source=str(d))
-        log.info("loaded rig %s: %dx%d px, baseline %.3f mm, lens %s", d, *rig.imagersize, rig.baseline_mm,
-                 rig.left.intrinsics()[0])
+        log.info("loaded rig %s: %dx%d px, baseline %.3f mm, lens %s%s", d, *rig.imagersize, rig.baseline_mm,
+                 rig.left.intrinsics()[0], f", right pixel shear k = {rig.pixel_shear_right:+.5f} px/px about row "
+                 f"{rig.pixel_shear_y0_px:g}" if rig.pixel_shear_right else "")
         return rig
+
+    # ------------------------------------------------------------------ the right pixel shear
+    def right_model_px(self, q_px: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Observed right pixels ``(..., 2)`` -> the pixels of ``right``'s lens model (the shear applied)."""
+        q = np.array(q_px, dtype=np.float64, copy=True)
+        if self.pixel_shear_right:
+            q[..., 0] += self.pixel_shear_right * (q[..., 1] - self.pixel_shear_y0_px)
+        return q
+
+    def right_observed_px(self, q_model_px: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The inverse of :meth:`right_model_px` (a projection through ``right`` -> the pixel the camera sees)."""
+        q = np.array(q_model_px, dtype=np.float64, copy=True)
+        if self.pixel_shear_right:
+            q[..., 0] -= self.pixel_shear_right * (q[..., 1] - self.pixel_shear_y0_px)
+        return q
 
     # ------------------------------------------------------------------ checks
     def check_image_size(self, width_px: int, height_px: int, *, source: str) -> None:

@@ -154,13 +154,16 @@ def test_false_strain_gate_exits_3_with_guidance(tmp_path, caplog):
 
 
 def test_boards_all_at_one_depth_are_refused(tmp_path, caplog):
-    """Fronto-parallel boards all at 60 mm: focal length and distance are confounded; refused, naming the set."""
+    """Fronto-parallel boards all at 60 mm: focal length and distance are confounded; refused, naming the set and
+    each capture (index, file, depth)."""
     cl, cr = _corners(_rig(), 6, n=8, max_tilt_deg=0.0, distance_range=(1.0, 1.0))
     with caplog.at_level(logging.ERROR, logger="calib"):
         rc = main(_cache(tmp_path, cl, cr) + ["--out", str(tmp_path / "rig")])
     assert rc == EXIT_GATE
     assert "every board of the capture set 'cam/left*' is at one depth" in caplog.text
-    assert "need >= 15 %" in caplog.text and "#7 " in caplog.text and "nearer and farther" in caplog.text
+    assert "need >= 15 %" in caplog.text and "nearer and farther" in caplog.text
+    # each capture by index and file, with its solved depth (not the true 60 mm: the scale is what is confounded)
+    assert all(f"#{i} cam/left{i:02d}.png " in caplog.text for i in range(8)), caplog.text
 
 
 def test_cli_reports_quality_and_cross_validation_and_measure_states_it(tmp_path, capsys, caplog):
