@@ -5,7 +5,13 @@ What runs (separate processes, loopback, scouting off):
 - ``serve``: ``suture-strain serve --realtime --wait-subscriber`` on a rendered 1280x1024-per-eye stereo clip
   (the ``oblique`` preset, side-by-side MJPG, its true rig): the real source, decoder, trackers, stereo stage and
   publisher, at the clip's frame rate (``--fps``, default 30); the measurement in its worker process (default).
-- ``serve-decoder-idle``: the same with ``--decoder-priority idle`` (the worker's decoder thread at ``SCHED_IDLE``):
+  By default (2 or more CPUs) the worker's threads run on all CPUs but the lowest-numbered one and ``serve``'s own
+  threads (the frame loop, Zenoh's I/O threads) on that one (``--compute-cpus auto --service-cpus auto``).
+- ``serve-all-cpus``: the same with ``--compute-cpus all --service-cpus all`` (every thread on every CPU, as
+  before): the A/B of the CPU split.
+- ``serve-compute-idle``: the default CPU split with every worker thread at ``SCHED_IDLE``
+  (``--compute-priority idle``).
+- ``serve-decoder-idle``: ``--decoder-priority idle`` (the worker's decoder thread at ``SCHED_IDLE``):
   the A/B of the decoder's priority (latency and frames/s).
 - ``serve-in-process``: the same with ``--measure-in-process`` (decode and measurement in the serve process,
   as before the worker).
@@ -199,9 +205,18 @@ def run_serve(tmp: Path, clip: dict, n: int, fps: float, *, with_minimal: bool, 
             time.sleep(0.2)
         time.sleep(1.0)
         extra = [run_minimal(tmp, int(0.6 * n), fps, "minimal_serve")]
+    timed_out = []
     for p in (serve, sub, *[q for pair in extra for q in pair]):
-        p.wait(timeout=n / fps + 180)
+        try:
+            p.wait(timeout=n / fps + 180)
+        except subprocess.TimeoutExpired:  # a scenario that hangs is reported, the others still run
+            timed_out.append(p.pid)
+            p.kill()
+            p.wait()
     log.close()
+    if timed_out:
+        print(f"# {name}: processes {timed_out} did not end within {n / fps + 180:g} s and were killed",
+              file=sys.stderr)
     results = [_result(name, tmp / "serve.json", n, load, tmp / "trace.json")]
     if serve.returncode != 0 or not results[0]["received"]:  # say why instead of an empty line
         print(f"# {name}: serve exited with {serve.returncode}, its subscriber got {results[0]['received']} "
@@ -291,7 +306,9 @@ def main() -> int:
 
     import tempfile
 
-    serves = [("serve", (), {}), ("serve-decoder-idle", ("--decoder-priority", "idle"), {}),
+    serves = [("serve", (), {}), ("serve-all-cpus", ("--compute-cpus", "all", "--service-cpus", "all"), {}),
+              ("serve-compute-idle", ("--compute-priority", "idle"), {}),
+              ("serve-decoder-idle", ("--decoder-priority", "idle"), {}),
               ("serve-in-process", ("--measure-in-process",), {})] + [_variant(v) for v in a.variant]
     wanted = set(a.only or ["minimal", *(v[0] for v in serves)])
     clip = _clip(Path(a.work), a.frames, a.fps)

@@ -53,6 +53,8 @@ from service.argtypes import add_max_strain_sigma_argument
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
+from service.compute_sched import (COMPUTE_NICE, COMPUTE_PRIORITIES, ComputeSched, apply_to_process, format_cpu_list,
+                                   resolve_cpus)
 from service.live_outputs import ServeExtras, add_live_output_arguments
 from service.outputs import JsonlWriter, check_output_paths
 from service.publisher import DEFAULT_HISTORY_SAMPLES, StrainPublisher, key_prefix_for
@@ -75,6 +77,12 @@ DEFAULT_HISTORY_S = 10.0
 #: Exit code of a run stopped by SIGINT / SIGTERM (everything measured so far is recorded).
 EXIT_INTERRUPTED = 130
 _DROPPED_REPORT_PERIOD_S = 1.0
+#: ``serve --compute-priority`` / ``--compute-cpus`` (the measurement worker's threads) and ``--service-cpus``
+#: (the serve process's own threads) defaults: on 2 or more CPUs the worker on all but the lowest-numbered one,
+#: the service on that one (publish -> receive p99 0.45-1.45 vs 1.8-4.5 ms at load 13-17, docs/zenoh.md).
+DEFAULT_COMPUTE_PRIORITY = "normal"
+DEFAULT_COMPUTE_CPUS = "auto"
+DEFAULT_SERVICE_CPUS = "auto"
 
 
 @dataclass(frozen=True)
@@ -144,6 +152,18 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                         "threads and the subscribers' preempt it at once, but under CPU load it delivered 20-25 "
                         "instead of 30 frames/s in one of two runs, see docs/zenoh.md), nice (+5) or normal; "
                         "default: normal in the worker process, nice with --measure-in-process")
+    p.add_argument("--compute-priority", choices=COMPUTE_PRIORITIES, default=None,
+                   help="CPU priority of every thread of the measurement worker (decoder, measurement, library "
+                        f"thread pools; Linux): normal, nice (+{COMPUTE_NICE}), batch (SCHED_BATCH) or idle "
+                        f"(SCHED_IDLE); default {DEFAULT_COMPUTE_PRIORITY} (see docs/zenoh.md)")
+    p.add_argument("--compute-cpus", metavar="LIST", default=None,
+                   help="CPUs the measurement worker's threads may run on: a list such as 1, 1-3 or 0,2-3, 'auto' "
+                        "(with 2 or more CPUs all but the lowest-numbered one) or 'all'; default "
+                        f"{DEFAULT_COMPUTE_CPUS} (see docs/zenoh.md)")
+    p.add_argument("--service-cpus", metavar="LIST", default=None,
+                   help="CPUs the serve process's own threads (the frame loop that puts the samples, Zenoh's I/O "
+                        "threads) may run on: a list, 'auto' (the CPUs the worker does not use; all when it uses "
+                        f"them all) or 'all'; default {DEFAULT_SERVICE_CPUS} (see docs/zenoh.md)")
     p.add_argument("--latency-trace", metavar="FILE.json",
                    help="diagnostics: write the wall-clock times (ns) of each sample's hand-offs (worker sent, pipe "
                         "read, frame loop, stamp, put returned) here at the end (kept in memory until then, ~0.5 kB "
@@ -616,6 +636,32 @@ def load_calibration_summary(rigdir: str | Path) -> dict[str, Any] | None:
     return data
 
 
+def _compute_sched(args: argparse.Namespace, in_process: bool
+                   ) -> tuple[ComputeSched | None, frozenset[int] | None]:
+    """The measurement worker's :class:`service.compute_sched.ComputeSched` and the service's own CPUs.
+
+    Returns ``(None, None)`` in-process (nothing changed).
+
+    Raises
+    ------
+    InputError
+        An invalid ``--compute-cpus`` / ``--service-cpus``, or one of the three options given with an in-process
+        measurement (``--measure-in-process``, ``--preview-hz``): there the frame loop that puts the samples is
+        itself a compute thread.
+    """
+    given = {opt: getattr(args, attr, None) for opt, attr in (("--compute-priority", "compute_priority"),
+                                                              ("--compute-cpus", "compute_cpus"),
+                                                              ("--service-cpus", "service_cpus"))}
+    if in_process:
+        if any(v is not None for v in given.values()):
+            raise InputError(f"{' / '.join(k for k, v in given.items() if v is not None)}: only with the measurement "
+                             "worker, not with --measure-in-process or --preview-hz (use --decoder-priority there)")
+        return None, None
+    compute_cpus, service_cpus = resolve_cpus(given["--compute-cpus"] or DEFAULT_COMPUTE_CPUS,
+                                              given["--service-cpus"] or DEFAULT_SERVICE_CPUS)
+    return ComputeSched(given["--compute-priority"] or DEFAULT_COMPUTE_PRIORITY, compute_cpus), service_cpus
+
+
 def run_serve(args: argparse.Namespace) -> int:
     """Run ``suture-strain serve`` from parsed arguments.
 
@@ -637,6 +683,8 @@ def run_serve(args: argparse.Namespace) -> int:
     # nothing is opened (or truncated) before the session is up; a bad path is refused before anything starts
     check_output_paths([("--record", "jsonl", args.record), ("--mcap", "mcap", getattr(args, "mcap", None))],
                        inputs=(args.left, args.right, args.sbs))
+    in_process = bool(getattr(args, "measure_in_process", False) or getattr(args, "preview_hz", None))
+    compute, service_cpus = _compute_sched(args, in_process)  # before anything is opened
     rig = Rig.load(args.rig)
     calibration = load_calibration_summary(args.rig) or {}
     calibration.setdefault("rig_id", args.rig_id)
@@ -653,9 +701,15 @@ def run_serve(args: argparse.Namespace) -> int:
     stop = threading.Event()
     restore = install_signal_handlers(stop)
     history_samples = math.ceil(args.history_s * float(source.fps)) if args.history_s > 0 else 0
-    in_process = bool(getattr(args, "measure_in_process", False) or getattr(args, "preview_hz", None))
+    if service_cpus is not None:  # before the worker and the Zenoh session start: their threads inherit it
+        problems = apply_to_process(ComputeSched(cpus=service_cpus))
+        if problems:
+            log.warning("service threads: could not restrict them to CPUs %s: %s", format_cpu_list(service_cpus),
+                        "; ".join(problems))
     log.info("serving %s as %s (history %d samples; measuring %s)", source.describe(), key_prefix,
-             history_samples, "in this process" if in_process else "in a worker process")
+             history_samples, "in this process" if in_process else
+             f"in a worker process, {compute.describe()}; the service on "
+             f"{'all CPUs' if service_cpus is None else 'CPUs ' + format_cpu_list(service_cpus)}")
     describe = source.describe()
     frames: Any = source
     if not in_process:  # the worker opens the source itself (a camera cannot be opened twice)
@@ -667,7 +721,7 @@ def run_serve(args: argparse.Namespace) -> int:
              "camera_right": args.camera_right, "realtime": args.realtime, "fps": args.fps,
              "decoder_priority": args.decoder_priority or "normal"},
             {k: v for k, v in vars(args).items() if not callable(v)}, args.rig,  # what pipeline_from_args reads
-            stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps))
+            stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps), compute=compute)
     trace: list[dict[str, int]] | None = [] if getattr(args, "latency_trace", None) else None
     try:
         with frames:

@@ -34,6 +34,7 @@ from types import SimpleNamespace
 from typing import Any
 
 from mono_core.errors import InputError, SutureStrainError
+from service.compute_sched import ComputeSched, apply_to_process
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +69,8 @@ def _remote_exception(type_name: str, message: str) -> Exception:
 
 # ------------------------------------------------------------------------------------------ worker side
 def _worker_main(conn: Any, source_kwargs: Mapping[str, Any], pipeline_args: Mapping[str, Any], rig_dir: str,
-                 log_level: int) -> None:  # pragma: no cover - runs in the worker process (tested end to end)
+                 log_level: int, compute: ComputeSched | None = None
+                 ) -> None:  # pragma: no cover - runs in the worker process (tested end to end)
     try:
         os.setsid()  # a session, hence a scheduling group (Linux autogroup), of its own
     except OSError:
@@ -85,6 +87,13 @@ def _worker_main(conn: Any, source_kwargs: Mapping[str, Any], pipeline_args: Map
     handler.setFormatter(logging.Formatter("%(name)s: %(levelname)s: %(message)s"))
     logging.getLogger().addHandler(handler)
     logging.getLogger().setLevel(log_level)
+    compute = compute or ComputeSched()
+    # before the source's decoder thread and any library thread pool start: they inherit it
+    problems = apply_to_process(compute)
+    if problems:
+        log.warning("compute threads: could not apply %s to %s", compute.describe(), "; ".join(problems))
+    else:
+        log.info("compute threads: %s", compute.describe())
     try:
         from service.pipeline import pipeline_from_args
         from service.sources import open_source
@@ -159,10 +168,13 @@ class MeasurementProcess:
         The rig directory (``--rig``).
     stereo, live, fps : bool, bool, float
         Of the source (as the caller's copy reported them).
+    compute : ComputeSched, optional
+        The CPU priority and CPUs of every thread of the worker (``serve --compute-priority/--compute-cpus``,
+        :mod:`service.compute_sched`), set when it starts (its later threads inherit them); default unchanged.
     """
 
     def __init__(self, source_kwargs: Mapping[str, Any], pipeline_args: Mapping[str, Any], rig_dir: str, *,
-                 stereo: bool, live: bool, fps: float) -> None:
+                 stereo: bool, live: bool, fps: float, compute: ComputeSched | None = None) -> None:
         self.stereo, self.live, self.fps = bool(stereo), bool(live), float(fps)
         self.end_reason: str | None = None
         ctx = mp.get_context("spawn")
@@ -170,7 +182,7 @@ class MeasurementProcess:
         self._tare_replies: queue.Queue = queue.Queue()
         self._proc = ctx.Process(target=_worker_main, name="suture-strain-measure", daemon=True,
                                  args=(child, dict(source_kwargs), dict(pipeline_args), str(rig_dir),
-                                       logging.getLogger().getEffectiveLevel()))
+                                       logging.getLogger().getEffectiveLevel(), compute or ComputeSched()))
         self._proc.start()
         child.close()
         self._closed = False

@@ -84,3 +84,31 @@ def test_a_source_the_worker_cannot_open_is_a_clear_error(tmp_path, clip):
             worker.wait_ready(timeout_s=120)
     finally:
         worker.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE") or not hasattr(os, "sched_setaffinity"),
+                    reason="thread scheduling policies and affinity are Linux-only")
+def test_every_worker_thread_gets_the_compute_priority_and_cpus_asked(clip):
+    """``serve --compute-priority/--compute-cpus``: every thread of the worker (its measuring thread, the source's
+    decode-ahead thread, any library pool) runs at that priority on those CPUs; the service's own are unchanged.
+    (One worker start: the other priorities go through the same call, ``test_compute_sched.py``.)"""
+    from service.compute_sched import ComputeSched, available_cpus, thread_sched
+
+    cpus = frozenset({max(available_cpus())})
+    me = thread_sched(0)
+    paced = {**_source_kwargs(clip), "realtime": True}  # 30 frames/s: the threads are alive while we look
+    worker = MeasurementProcess(paced, {"rig": str(clip["rig"]), "reference_length_mm": 40.0}, str(clip["rig"]),
+                                stereo=True, live=False, fps=30.0, compute=ComputeSched("idle", cpus))
+    try:
+        worker.wait_ready(timeout_s=240)
+        it = iter(worker)
+        next(it)  # the worker is iterating its source: its decode-ahead thread runs
+        pid = worker._proc.pid  # noqa: SLF001
+        got = {int(t): thread_sched(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+        rest = list(it)
+    finally:
+        worker.close()
+    assert len(got) >= 2  # the measuring thread and the decoder at least
+    assert all(s["cpus"] == cpus and s["policy"] == "idle" for s in got.values()), got
+    assert [f.index for f in rest] == list(range(1, 12))  # and it measured every frame
+    assert thread_sched(0) == me
