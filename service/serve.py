@@ -11,6 +11,10 @@ and measured in a worker process of its own session (:mod:`service.serve_worker`
 each frame's record through a pipe and only stamps, puts, records and reports. A process that spends 8-13 ms
 of CPU per frame before its put has used up its scheduler slice and its scheduling group's share just then,
 and the put and Zenoh's I/O threads wait for other tasks (p99 5-35 ms measured; a few ms with the worker).
+On 2 or more CPUs the worker runs on all CPUs but the lowest-numbered one and this process (the frame loop,
+Zenoh's I/O threads) on that one (``--compute-cpus``, ``--service-cpus``, ``--compute-priority``;
+:mod:`service.compute_sched`): a Zenoh thread woken by the put then never waits behind the decoding or the
+measurement.
 In-process (``--measure-in-process``, ``--preview-hz``, or :func:`serve_frames` called directly), the reader
 decodes the next frame only once the current one is published (or after 50 ms at most), at nice +5.
 
