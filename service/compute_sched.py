@@ -114,18 +114,27 @@ def parse_cpu_list(text: str, *, available: frozenset[int] | None = None, option
 
 
 def resolve_cpus(compute_text: str, service_text: str, *, available: frozenset[int] | None = None
-                 ) -> tuple[frozenset[int], frozenset[int] | None]:
+                 ) -> tuple[frozenset[int] | None, frozenset[int] | None]:
     """The CPUs of the measurement worker and of the service's own threads (``--compute-cpus``, ``--service-cpus``).
 
-    The worker's are always a concrete set (``all``: every available CPU), since it would otherwise inherit the
+    The worker's are a concrete set (``all``: every available CPU), since it would otherwise inherit the
     service's. The service's ``auto``: the available CPUs the worker does not use (``None``, unchanged, when it
-    uses them all).
+    uses them all). Without CPU affinity (not Linux) ``auto`` and ``all`` change nothing (``None, None``).
 
     Returns
     -------
-    (frozenset of int, frozenset of int or None)
+    (frozenset of int or None, frozenset of int or None)
         The worker's CPUs, the service's (``None``: unchanged).
+
+    Raises
+    ------
+    InputError
+        An invalid list (:func:`parse_cpu_list`), or a list where CPU affinity is not supported.
     """
+    if available is None and not hasattr(os, "sched_setaffinity"):
+        if {compute_text.strip(), service_text.strip()} <= {"auto", "all"}:
+            return None, None
+        raise InputError("--compute-cpus / --service-cpus: CPU lists need CPU affinity (Linux); use auto or all")
     avail = available_cpus() if available is None else frozenset(available)
     compute = parse_cpu_list(compute_text, available=avail) or avail
     rest = avail - compute

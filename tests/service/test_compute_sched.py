@@ -79,6 +79,14 @@ def test_an_invalid_service_cpu_list_names_its_option():
         resolve_cpus("x", "auto", available=frozenset({0, 1}))
 
 
+def test_without_cpu_affinity_the_defaults_change_nothing_and_a_list_is_refused(monkeypatch):
+    monkeypatch.delattr(os, "sched_setaffinity", raising=False)  # as on macOS / Windows
+    assert resolve_cpus("auto", "auto") == (None, None)
+    assert resolve_cpus("all", "auto") == (None, None)
+    with pytest.raises(InputError, match="CPU lists need CPU affinity"):
+        resolve_cpus("1", "auto")
+
+
 def test_format_cpu_list_round_trips():
     for cpus in ({0}, {0, 1, 2, 5}, {1, 3, 4, 5, 9}):
         assert parse_cpu_list(format_cpu_list(cpus), available=frozenset(range(10))) == frozenset(cpus)
