@@ -26,6 +26,7 @@ import pytest
 import zenoh
 
 from service.client import StrainClient
+from service.compute_sched import available_cpus
 from service.publisher import key_prefix_for
 from service.schema import SCHEMA, STATUSES, StrainRecord
 from service.serve import run_service
@@ -242,6 +243,46 @@ def test_a_subscriber_that_leaves_and_comes_back_after_a_router_restart(clip300,
 
 
 # ------------------------------------------------------------------------------------------ 4
+def _threads(pid: int) -> dict[int, tuple[str, frozenset[int]]]:
+    """``{tid: (comm, CPUs)}`` of a running process."""
+    out = {}
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(t)] = (Path(f"/proc/{pid}/task/{t}/comm").read_text().strip(),
+                           frozenset(os.sched_getaffinity(int(t))))
+        except (OSError, ProcessLookupError):  # a thread that just ended
+            pass
+    return out
+
+
+def assert_cpu_split(pid: int) -> None:
+    """``serve``'s default on 2+ CPUs: every thread of its process (the frame loop, Zenoh's ``tx-*``/``rx-*``)
+    on the lowest-numbered CPU, every thread of its measurement worker on the others."""
+    cpus = sorted(available_cpus())
+    own = _threads(pid)
+    assert any(comm.startswith(("tx-", "rx-")) for comm, _ in own.values()), own  # Zenoh's I/O threads
+    assert {c for _, c in own.values()} == {frozenset(cpus[:1])}, own
+    children = [int(d) for d in os.listdir("/proc") if d.isdigit() and _ppid(int(d)) == pid
+                and b"spawn_main" in _cmdline(int(d))]  # not multiprocessing's resource tracker
+    assert len(children) == 1, children  # the worker
+    worker = _threads(children[0])
+    assert len(worker) >= 2 and {c for _, c in worker.values()} == {frozenset(cpus[1:])}, worker
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def _ppid(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def test_sigint_stops_a_real_serve_cleanly(clip300, tmp_path):
     ep, rec = loopback(), tmp_path / "rec.jsonl"
     status, samples = [], []
@@ -252,6 +293,8 @@ def test_sigint_stops_a_real_serve_cleanly(clip300, tmp_path):
             c.subscribe(status.append, topic="status")
             c.subscribe(samples.append)
             assert wait_until(lambda: n_lines(rec) >= 20, 30), log_of(tmp_path, "serve")
+            if len(available_cpus()) >= 2 and hasattr(os, "sched_getaffinity"):  # the default CPU split
+                assert_cpu_split(server.pid)
             tare = c.tare(timeout_s=5)  # the real pipeline re-zeros on the frame-loop thread
             t_signal = time.monotonic()
             server.send_signal(signal.SIGINT)
