@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _kernels
-from .stats import chi2_cdf
+from .stats import chi2_cdf, chi2_isf
 
 _CLIP = 3.5 ** 2
 #: The lag of the slow (third) difference (frames): errors correlated over a few frames are seen
@@ -182,3 +182,122 @@ class ExcessNoise:
         if math.isfinite(best) and best > 0.0:
             best_f = 1.0
         return best, best_f
+
+
+#: Inflated frames pooled by :class:`BurstScale` (a burst's blur rises and falls over 15-45 frames)
+FRAMES = 10
+#: A frame's median sigma above this times the track's sharp level is inflated (:class:`BurstScale`)
+INFLATED = 1.5
+#: The sharp level is the running minimum of the frames' median sigma, drifting up by this per frame (so that
+#: a track that moves deeper, its markers smaller, follows)
+FLOOR_DRIFT = 0.02
+#: The last sharp frames whose residuals give each marker's pattern (a line in time through them), and the
+#: fewest of them
+SHARP_FRAMES = 20
+SHARP_MIN = 8
+#: :class:`BurstScale`'s factor is the upper bound of the sigma scale at this one-sided confidence (the
+#: ``1 - BOUND_LEVEL`` lower quantile of the chi-square divides the pooled statistic)
+BOUND_LEVEL = 0.8
+#: Fewest pooled degrees of freedom before :class:`BurstScale` narrows (3 frames of 5 markers): with 2 the
+#: bound fell below half the true scale in 5 % of the bursts' first frames (synthetic lattices)
+MIN_DOF = 6
+#: The smallest factor :class:`BurstScale` applies
+BURST_SCALE_MIN = 0.2
+
+
+class BurstScale:
+    """A frame's factor (<= 1) on its propagated sigmas when they are inflated above the track's sharp level
+    (a burst of motion blur) more than the markers' scatter about their lattice says.
+
+    Under linear motion blur the dip fit's residual (a dip model that does not match a smeared band) inflates
+    ``sigma_px`` 3-10x in most bursts while the markers' errors grow much less (``motion_blur`` seed 0, 1280x1024:
+    bursts 2-5, sigma 0.10-0.17 px, errors 0.02-0.04 px), but not in every burst (burst 1: sigma 0.09, errors
+    0.09 px); the residual's part odd about the centre (what could bias a symmetric fit) is no guide either
+    (it gave 2-8x too small a sigma in the bursts). What does tell is the markers' consistency in the frame:
+    the residuals ``r_k`` of the (equal-weight) lattice fit minus each marker's residual pattern in the sharp
+    frames (learned while the frame's median sigma is within :data:`INFLATED` of the track's sharp level:
+    lens distortion, band centre bias; the tare is taken then too). Over the last :data:`FRAMES` inflated
+    frames ``T = sum d^2 / sigma^2`` has ``dof = sum (1 - h)`` degrees of freedom for honest sigmas; the factor
+    is the one-sided 80 % upper bound of the sigma scale, ``sqrt(T / chi2_isf(0.8, dof))``
+    (:data:`BOUND_LEVEL`; 1 until :data:`MIN_DOF` are pooled), within
+    [:data:`BURST_SCALE_MIN`, 1], and never below the sharp level over the frame's median sigma. It is 1 in a
+    frame that is not inflated (defocus or a look whose sigma is always high is the track's level: unchanged).
+
+    Errors common to the markers (a shift, a scale along the thread) are absorbed by the lattice and not seen
+    here; they are what the stereo stage's window chi-squares and its tare handle.
+    """
+
+    def __init__(self, frames: int = FRAMES, *, scale_min: float = BURST_SCALE_MIN) -> None:
+        self.frames = int(frames)
+        self.scale_min = float(scale_min)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the residual pattern and the sharp level (a new track)."""
+        self._ref = np.full((SHARP_FRAMES, 0), np.nan)  # (SHARP_FRAMES, ids): the sharp frames' residuals
+        self._ref_t = np.full(SHARP_FRAMES, np.nan)  # their frame numbers
+        self._t = 0
+        self._floor = float("nan")
+        self._hist: list[tuple[float, float]] = []
+
+    def break_sequence(self) -> None:
+        """A lost frame: the pooled inflated frames must be consecutive."""
+        self._hist.clear()
+
+    def _pattern(self, ids: NDArray[np.int64]) -> NDArray[np.float64]:
+        """Each marker's sharp residual pattern extrapolated to this frame: a straight line in time through
+        its sharp frames' residuals (the pattern drifts with the thread's pose: ~0.01 px per frame), NaN with
+        fewer than :data:`SHARP_MIN` of them."""
+        out = np.full(ids.size, np.nan)
+        for j, k in enumerate(ids.tolist()):
+            r = self._ref[:, k]
+            m = np.isfinite(r) & np.isfinite(self._ref_t)
+            if m.sum() < SHARP_MIN:
+                continue
+            t = self._ref_t[m] - self._t
+            A = np.stack([np.ones_like(t), t], axis=1)
+            coef, *_ = np.linalg.lstsq(A, r[m], rcond=None)
+            out[j] = coef[0]
+        return out
+
+    def factor(self, ids: NDArray[np.int64], s: NDArray[np.float64], sigma: NDArray[np.float64]) -> float:
+        """The factor for one frame's measured markers (identities, abscissae px, propagated sigmas px)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        sigma = np.asarray(sigma, dtype=np.float64)
+        if ids.size < 4 or not np.all(np.isfinite(sigma) & (sigma > 0)):
+            self._hist.clear()
+            return 1.0
+        self._t += 1
+        if int(ids[-1]) >= self._ref.shape[1]:
+            grown = np.full((SHARP_FRAMES, int(ids[-1]) + 1), np.nan)
+            grown[:, : self._ref.shape[1]] = self._ref
+            self._ref = grown
+        ok, r, q = _kernels.lattice_residuals(np.ascontiguousarray(ids, dtype=np.float64),
+                                              np.ascontiguousarray(s, dtype=np.float64))
+        if not ok:
+            self._hist.clear()
+            return 1.0
+        med = float(np.median(sigma))
+        self._floor = med if not math.isfinite(self._floor) else min(med, self._floor * (1.0 + FLOOR_DRIFT))
+        if med <= INFLATED * self._floor:  # a sharp frame: learn each marker's residual pattern
+            row = self._t % SHARP_FRAMES
+            self._ref[row] = np.nan
+            self._ref[row, ids] = r
+            self._ref_t[row] = self._t
+            self._hist.clear()
+            return 1.0
+        ref = self._pattern(ids)
+        have = np.isfinite(ref)
+        dof = float(np.sum(q[have]))
+        if have.sum() < 4 or dof <= 0.5:
+            return 1.0
+        T = float(np.sum(((r - ref)[have] / sigma[have]) ** 2))
+        self._hist.append((T, dof))
+        del self._hist[:-self.frames]
+        T_all = sum(t for t, _ in self._hist)
+        dof_all = sum(d for _, d in self._hist)
+        if dof_all < MIN_DOF:  # too few pooled residuals for a bound: not narrowed yet
+            return 1.0
+        f = math.sqrt(T_all / chi2_isf(BOUND_LEVEL, dof_all))
+        return float(min(1.0, max(f, self.scale_min, self._floor / med)))
+

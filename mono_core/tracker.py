@@ -23,7 +23,7 @@ from .line import LineFit, hough_candidates, refine_line, image_extent
 from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
-from .noise import ExcessNoise
+from .noise import BurstScale, ExcessNoise
 from .profile import Centreline, kernel_line_args, line_profile, s_range_in_image, sample_strip
 
 log = logging.getLogger(__name__)
@@ -134,6 +134,9 @@ class TrackerConfig:
         Tracking: cross-sections of the thread (over the marker span, those on markers dropped) that refit the
         centreline each frame. The across-suture precision of the line (what fixes the 3D line in stereo)
         improves as 1/sqrt of their number; the cost grows linearly.
+    burst_scale : bool
+        Narrow the propagated sigmas of a frame whose sigmas are inflated above the track's sharp level (motion
+        blur) to what the markers' scatter about their lattice allows (:class:`mono_core.noise.BurstScale`).
     curve : bool
         Follow a thread that is not straight as a curve (:mod:`mono_core.curve`: when the straight model is
         ``slack``, or the ridge continues curved beyond its ends at an acquisition); False: the straight model
@@ -160,11 +163,14 @@ class TrackerConfig:
     gate_sigma_ratio: float = 3.0
     noise_window: int = 60
     noise_scale_min: float = 1.0
+    burst_scale: bool = True
     curve: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.curve, bool):
             raise InputError(f"TrackerConfig.curve must be True or False, got {self.curve!r}")
+        if not isinstance(self.burst_scale, bool):
+            raise InputError(f"TrackerConfig.burst_scale must be True or False, got {self.burst_scale!r}")
         check_positive(self.profile_half_width, name="TrackerConfig.profile_half_width", allow_none=True,
                        integer=True, inclusive=True)
         check_positive(self.marker_length_px, name="TrackerConfig.marker_length_px", allow_none=True,
@@ -367,6 +373,7 @@ class SutureTracker:
         self._frame_no = 0
         self._recount_frame = -1  # the frame that last advanced the recount (one step per frame)
         self._noise = ExcessNoise(self.config.noise_window, scale_min=self.config.noise_scale_min)
+        self._burst = BurstScale()
         self._curve = None  # a curved thread's mono_core.curve.CurveTracker
 
     # ------------------------------------------------------------------------------------------ public
@@ -399,6 +406,7 @@ class SutureTracker:
             bad = _uniform_frame(img)
             if bad:  # nothing to see in this frame: the curve stays
                 self._noise.break_sequence()
+                self._burst.break_sequence()
                 return self._lost(bad)
             return _curve.track_curve(self, img)
         if self._track is not None:
@@ -409,11 +417,13 @@ class SutureTracker:
             bad = _uniform_frame(img)
             if bad:  # nothing to see in this frame: the track stays, at rest
                 self._noise.break_sequence()
+                self._burst.break_sequence()
                 self._track.velocity = np.zeros_like(self._track.velocity)
                 return self._lost(bad)
             self._last = self._track
             self._track = None
             self._noise.break_sequence()
+            self._burst.break_sequence()
             return obs
         bad = _uniform_frame(img)
         if bad:
@@ -476,6 +486,8 @@ class SutureTracker:
         scale = self._noise.scale
         if math.isfinite(scale) and scale < 1.0:  # the jitter is smaller than propagated (mono_core.noise)
             sigma = sigma * scale
+        if self.config.burst_scale:  # sigmas inflated in this frame (blur) beyond the markers' scatter
+            sigma = sigma * self._burst.factor(ids, s_m, sigma)
         if math.isfinite(excess) and excess > 0.0:
             sigma = np.hypot(sigma, excess)
         rej = rejected or {}
@@ -745,6 +757,7 @@ class SutureTracker:
             self._epoch += 1
             self._epoch_reason = why_new
             self._noise.reset()
+            self._burst.reset()
             offset = 0
         n_exp = self._n_expected
         ids = rel + offset
