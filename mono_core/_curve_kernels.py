@@ -225,3 +225,189 @@ def curve_knots(points):  # pragma: no cover - compiled
         acc += math.sqrt(dx * dx + dy * dy)
         s[i] = acc
     return p, s
+
+
+# ----------------------------------------------------------------------------------------- robust smoothing
+# A least-squares cubic B-spline of the ridge offsets with fixed interior knots, as FITPACK's (scipy's
+# LSQUnivariateSpline, the reference): the same knot vector (end knots repeated k + 1 times at the first and last
+# sample), the same admissibility check (fpchec: Schoenberg-Whitney), the least-squares coefficients (normal
+# equations of the banded design matrix instead of FITPACK's Givens rotations: the same solution to rounding,
+# the matrix is well conditioned for knots >= 2 samples apart) and the same evaluation (extrapolated beyond the
+# end knots by the end pieces, splev's ext=0).
+
+
+@njit(cache=True, nogil=True)
+def _fpchec(x, t, k):  # pragma: no cover - compiled
+    """FITPACK's fpchec: True when the knots ``t`` (n,) of degree ``k`` admit a least-squares spline of ``x`` (m,)."""
+    m = x.size
+    n = t.size
+    k1 = k + 1
+    nk1 = n - k1
+    if nk1 < k1 or nk1 > m:
+        return False
+    j = n - 1
+    for i in range(k):
+        if t[i] > t[i + 1] or t[j] < t[j - 1]:
+            return False
+        j -= 1
+    for i in range(k1, nk1 + 1):  # 1-based k2..nk2
+        if t[i] <= t[i - 1]:
+            return False
+    if x[0] < t[k1 - 1] or x[m - 1] > t[nk1]:
+        return False
+    if x[0] >= t[k1] or x[m - 1] <= t[nk1 - 1]:
+        return False
+    i = 0  # 1-based 1
+    ll = k1 + 1  # 1-based l = k2
+    for jj in range(2, nk1):  # 1-based j = 2..nk1 - 1
+        tj = t[jj - 1]
+        ll += 1
+        tl = t[ll - 1]
+        while True:
+            i += 1
+            if i >= m - 1:  # 1-based i >= m
+                return False
+            if x[i] > tj:
+                break
+        if x[i] >= tl:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _bspl(t, k, x, l0, N):  # pragma: no cover - compiled
+    """The k + 1 nonzero B-splines B_{l0-k..l0} at ``x`` (Cox-de Boor), into ``N``."""
+    left = np.empty(k + 1)
+    right = np.empty(k + 1)
+    N[0] = 1.0
+    for j in range(1, k + 1):
+        left[j] = x - t[l0 + 1 - j]
+        right[j] = t[l0 + j] - x
+        saved = 0.0
+        for r in range(j):
+            temp = N[r] / (right[r + 1] + left[j - r])
+            N[r] = saved + right[r + 1] * temp
+            saved = left[j - r] * temp
+        N[j] = saved
+
+
+@njit(cache=True, nogil=True)
+def _interval(t, k, x):  # pragma: no cover - compiled
+    l0 = np.searchsorted(t, x, side="right") - 1
+    return min(max(l0, k), t.size - k - 2)
+
+
+@njit(cache=True, nogil=True)
+def _lsq_spline(x, y, interior, k):  # pragma: no cover - compiled
+    """Knots and coefficients of the least-squares spline, or an empty knot vector when fpchec refuses."""
+    m = x.size
+    ni = interior.size
+    t = np.empty(ni + 2 * (k + 1))
+    t[: k + 1] = x[0]
+    t[k + 1: k + 1 + ni] = interior
+    t[k + 1 + ni:] = x[m - 1]
+    n = t.size
+    for i in range(k + 1, n - k):  # interior knots strictly increasing and inside (scipy's first check)
+        if not t[i] - t[i - 1] > 0.0:
+            return np.empty(0), np.empty(0)
+    if not _fpchec(x, t, k):
+        return np.empty(0), np.empty(0)
+    nc = n - k - 1
+    A = np.zeros((nc, nc))
+    r = np.zeros((nc, 1))
+    N = np.empty(k + 1)
+    for a in range(m):
+        l0 = _interval(t, k, x[a])
+        _bspl(t, k, x[a], l0, N)
+        for p in range(k + 1):
+            ip = l0 - k + p
+            r[ip, 0] += N[p] * y[a]
+            for q in range(k + 1):
+                A[ip, l0 - k + q] += N[p] * N[q]
+    c = _gauss(A, r)
+    return t, c[:, 0]
+
+
+@njit(cache=True, nogil=True)
+def _gauss(A, r):  # pragma: no cover - compiled
+    """``A x = r`` by Gaussian elimination with partial pivoting."""
+    A = A.copy()
+    r = r.copy()
+    n = A.shape[0]
+    D = r.shape[1]
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > abs(A[p, c]):
+                p = i
+        if p != c:
+            for j in range(n):
+                A[c, j], A[p, j] = A[p, j], A[c, j]
+            for d in range(D):
+                r[c, d], r[p, d] = r[p, d], r[c, d]
+        piv = A[c, c]
+        for i in range(c + 1, n):
+            f = A[i, c] / piv
+            if f != 0.0:
+                for j in range(c, n):
+                    A[i, j] -= f * A[c, j]
+                for d in range(D):
+                    r[i, d] -= f * r[c, d]
+    out = np.empty((n, D))
+    for i in range(n - 1, -1, -1):
+        for d in range(D):
+            acc = r[i, d]
+            for j in range(i + 1, n):
+                acc -= A[i, j] * out[j, d]
+            out[i, d] = acc / A[i, i]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _splev(t, c, k, x):  # pragma: no cover - compiled
+    out = np.empty(x.size)
+    N = np.empty(k + 1)
+    for a in range(x.size):
+        l0 = _interval(t, k, x[a])
+        _bspl(t, k, x[a], l0, N)
+        acc = 0.0
+        for p in range(k + 1):
+            acc += c[l0 - k + p] * N[p]
+        out[a] = acc
+    return out
+
+
+@njit(cache=True, nogil=True)
+def robust_smooth(s, d, ok_in, knot_px):  # pragma: no cover - compiled
+    """:func:`mono_core.curve._robust_smooth`: ``(values (M,), ok (M,), found)``: a least-squares cubic spline of
+    ``d(s)`` over the ``ok_in`` samples (interior knots every ~``knot_px``; every other one when those are not
+    admissible), samples farther than ``max(0.4, 3.5 MAD)`` rejected, up to 4 fits; ``found`` False (values
+    undefined) when fewer than 8 samples agree or no knots are admissible."""
+    M = s.size
+    ok = ok_in & np.isfinite(d)
+    t = np.empty(0)
+    c = np.empty(0)
+    for _ in range(4):
+        cnt = 0
+        for a in range(M):
+            cnt += ok[a]
+        if cnt < 8:
+            return np.empty(M), ok, False
+        ss = s[ok]
+        dd = d[ok]
+        n_int = max(1, int((ss[cnt - 1] - ss[0]) / knot_px))
+        knots = np.linspace(ss[0], ss[cnt - 1], n_int + 1)[1:-1]
+        t, c = _lsq_spline(ss, dd, knots, 3)
+        if t.size == 0:
+            t, c = _lsq_spline(ss, dd, knots[::2].copy(), 3)
+            if t.size == 0:
+                return np.empty(M), ok, False
+        res = d - _splev(t, c, 3, s)
+        r = res[ok]
+        med = np.median(r)
+        tol = max(0.4, 3.5 * 1.4826 * np.median(np.abs(r - med)))
+        new = ok & (np.abs(res) <= tol)
+        if new.sum() == cnt:
+            break
+        ok = new
+    return _splev(t, c, 3, s), ok, True

@@ -15,6 +15,36 @@ from .profile import sample_bilinear
 from .spline import NaturalCubicSpline
 
 
+def robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[np.bool_], knot_px: float,
+                  ) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
+    """:func:`mono_core.curve._robust_smooth` with scipy's ``LSQUnivariateSpline``: a least-squares cubic B-spline of
+    ``d(s)`` over the ``ok`` samples with MAD rejection; its values at every ``s``, or None."""
+    from scipy.interpolate import LSQUnivariateSpline  # here: a straight thread's start does not import scipy (0.6 s)
+
+    ok = ok & np.isfinite(d)
+    for _ in range(4):
+        if ok.sum() < 8:
+            return None, ok
+        ss, dd = s[ok], d[ok]
+        n_int = max(1, int((ss[-1] - ss[0]) / knot_px))
+        knots = np.linspace(ss[0], ss[-1], n_int + 1)[1:-1]
+        try:
+            spl = LSQUnivariateSpline(ss, dd, knots, k=3)
+        except ValueError:  # knots without data between them (a long gap): fewer knots
+            try:
+                spl = LSQUnivariateSpline(ss, dd, knots[::2], k=3)
+            except ValueError:
+                return None, ok
+        res = d - spl(s)
+        r = res[ok]
+        tol = max(0.4, 3.5 * 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+        new = ok & (np.abs(res) <= tol)
+        if new.sum() == ok.sum():
+            break
+        ok = new
+    return spl(s), ok
+
+
 class ImageCurveReference:
     """:class:`mono_core.curve.ImageCurve` in array code (a smooth image curve through ``points_px`` (K, 2),
     parametrised by arc length)."""

@@ -167,31 +167,12 @@ def _ridges(image, chan: ChannelChoice, curve: ImageCurve, sigma, search_px: flo
 def _robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[np.bool_], knot_px: float,
                    ) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
     """A least-squares cubic B-spline of ``d(s)`` over the ``ok`` samples with MAD rejection; its values at every
-    ``s``, or None when too few samples agree."""
-    from scipy.interpolate import LSQUnivariateSpline  # here: a straight thread's start does not import scipy (0.6 s)
-
-    ok = ok & np.isfinite(d)
-    for _ in range(4):
-        if ok.sum() < 8:
-            return None, ok
-        ss, dd = s[ok], d[ok]
-        n_int = max(1, int((ss[-1] - ss[0]) / knot_px))
-        knots = np.linspace(ss[0], ss[-1], n_int + 1)[1:-1]
-        try:
-            spl = LSQUnivariateSpline(ss, dd, knots, k=3)
-        except ValueError:  # knots without data between them (a long gap): fewer knots
-            try:
-                spl = LSQUnivariateSpline(ss, dd, knots[::2], k=3)
-            except ValueError:
-                return None, ok
-        res = d - spl(s)
-        r = res[ok]
-        tol = max(0.4, 3.5 * 1.4826 * float(np.median(np.abs(r - np.median(r)))))
-        new = ok & (np.abs(res) <= tol)
-        if new.sum() == ok.sum():
-            break
-        ok = new
-    return spl(s), ok
+    ``s``, or None when too few samples agree (compiled: :func:`mono_core._curve_kernels.robust_smooth`; scipy's
+    ``LSQUnivariateSpline``, the reference: :func:`mono_core._curve_reference.robust_smooth`)."""
+    val, ok, found = _ck.robust_smooth(np.ascontiguousarray(s, dtype=np.float64),
+                                       np.ascontiguousarray(d, dtype=np.float64), np.ascontiguousarray(ok, dtype=bool),
+                                       float(knot_px))
+    return (val if found else None), ok
 
 
 def refine_curve(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, search_px: float,

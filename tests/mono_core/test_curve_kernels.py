@@ -7,6 +7,8 @@ kernels evaluate the same formulas in another order of operations: positions agr
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -30,7 +32,7 @@ def tracked_views():
                 obs = trk.update(img)
                 if i % 5 == 0:
                     assert obs.status == "ok" and len(obs.centreline_px) > 50, (shape, view, i, obs.reason)
-                    out.append((shape, view, i, img, obs, trk._curve))
+                    out.append((shape, view, i, img, obs, copy.copy(trk._curve)))  # this frame's state
     return out
 
 
@@ -85,3 +87,35 @@ def test_trace_matches_the_reference(tracked_views):
             np.testing.assert_allclose(a.points_px, b.points_px, rtol=0, atol=1e-9)
             grew.append(a.length_px > part.length_px + 24.0)
     assert np.mean(grew) > 0.5, grew
+
+
+def _smooth_inputs(tracked_views):
+    """The inputs of refine_curve's smoothing on the tracked frames, and synthetic ones that reach its other
+    branches: a long gap (the knots every other one, or none admissible), outliers (rejections), too few samples."""
+    from mono_core.curve import _ridges
+    rng = np.random.default_rng(9)
+    for *_, img, _obs, ct in tracked_views:
+        c = ct.curve.resampled()
+        centre, height = _ridges(img, ct.line_chan, c, c._s, 3.0, ct.width_px)
+        good = np.isfinite(centre) & (height > 0)
+        yield c._s, centre, good & (height > 0.5 * np.median(height[good])), 24.0
+    s = np.arange(0.0, 300.0, 6.0)
+    for gap in ((60, 90), (60, 130), (30, 250), (24, 270), (0, 260)):  # (30, 250): every other knot; (24, 270): none
+        d = 0.3 * np.sin(s / 40) + rng.normal(0, 0.05, s.size)
+        d[rng.choice(s.size, 4, replace=False)] += 3.0
+        ok = ~((s > gap[0]) & (s < gap[1]))
+        yield s, d, ok, 24.0
+
+
+def test_robust_smooth_matches_lsq_univariate_spline(tracked_views):
+    from mono_core.curve import _robust_smooth
+    branches = set()
+    for s, d, ok, knot in _smooth_inputs(tracked_views):
+        a, ok_a = _robust_smooth(s, d, ok, knot)
+        b, ok_b = ref.robust_smooth(s, d, ok, knot)
+        np.testing.assert_array_equal(ok_a, ok_b)
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        branches.add("none" if a is None else ("rejected" if ok_a.sum() < (ok & np.isfinite(d)).sum() else "all"))
+    assert branches == {"none", "rejected", "all"}, branches
