@@ -28,10 +28,10 @@ from numpy.typing import NDArray
 
 from mono_core.errors import InputError
 
+from .args import DEFAULT_DETECTOR, DETECTORS  # one home, light: the command line reads them
+
 logger = logging.getLogger(__name__)
 
-DETECTORS = ("classic", "sb")
-DEFAULT_DETECTOR = "classic"
 
 
 @dataclass(frozen=True)

@@ -32,9 +32,10 @@ from numpy.typing import NDArray
 
 from mono_core.errors import CalibrationError, InputError
 
+from .args import DEFAULT_LENSMODEL  # one home, light: the command line reads it
+
 logger = logging.getLogger(__name__)
 
-DEFAULT_LENSMODEL = "auto"
 AUTO_LENSMODELS = ("LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8")
 # models that are well posed without mrcal's regularisation (no rational / splined terms)
 _UNREGULARISED_OK = frozenset({"LENSMODEL_PINHOLE", "LENSMODEL_OPENCV4", "LENSMODEL_OPENCV5"})

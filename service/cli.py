@@ -47,18 +47,19 @@ EPILOG = ("Units: lengths in mm (or px where named), time in s; strain is a frac
           "(0.002 = 0.2 %) and percent on screen. Pixels are (x, y), (0, 0) = centre of the top-left pixel; "
           "3D points are in the left camera frame (x right, y down, z forward). See docs/conventions.md.")
 
-# name -> (module, add_arguments, run, one-line help) of the delegated subcommands; a module is imported only
-# when its subcommand is the one on the command line (its arguments and its run function come from it)
+# name -> (arguments module, add_arguments, run module, run, one-line help) of the delegated subcommands: the
+# arguments module (standard library and light project modules only) is imported only when its subcommand is the
+# one on the command line, the run module (numpy, OpenCV, mrcal, Zenoh, ...) only when the subcommand runs
 _DELEGATED = {
-    "calibrate": ("calib.cli", "add_arguments", "run",
+    "calibrate": ("calib.args", "add_arguments", "calib.cli", "run",
                   "calibrate a stereo rig from chessboard captures (writes left/right.cameramodel)"),
-    "serve": ("service.serve", "add_serve_arguments", "run_serve",
+    "serve": ("service.serve_args", "add_serve_arguments", "service.serve", "run_serve",
               "measure a live or recorded source and publish suture_strain/v1 over Zenoh"),
-    "listen": ("service.listen", "add_listen_arguments", "run_listen",
+    "listen": ("service.listen", "add_listen_arguments", "service.listen", "run_listen",
                "subscribe to strain samples over Zenoh and print them"),
-    "view": ("service.view", "add_view_arguments", "run_view",
+    "view": ("service.view", "add_view_arguments", "service.view", "run_view",
              "a live web page of the strain of one rig or all, fed by Zenoh (http://127.0.0.1:8080/)"),
-    "demo": ("service.demo", "add_demo_arguments", "run_demo",
+    "demo": ("service.demo", "add_demo_arguments", "service.demo", "run_demo",
              "offline end-to-end demo on synthetic data (render, calibrate, serve, listen, summary)"),
 }
 
@@ -201,11 +202,17 @@ def _add_render_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _delegated(name: str):
-    """(add_arguments, run) of a delegated subcommand; its module's import errors propagate (a broken install
-    is a traceback naming the missing module, never a usage error)."""
-    module, add, run, _ = _DELEGATED[name]
-    mod = importlib.import_module(module)
-    return getattr(mod, add), getattr(mod, run)
+    """(add_arguments, run) of a delegated subcommand: ``add_arguments`` from its light arguments module, ``run`` a
+    function that imports its run module when called. Import errors propagate (a broken install is a traceback
+    naming the missing module, never a usage error)."""
+    args_module, add, run_module, run, _ = _DELEGATED[name]
+    add_arguments = getattr(importlib.import_module(args_module), add)
+
+    def run_delegated(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(run_module), run)(args)
+
+    run_delegated.__name__ = run_delegated.__qualname__ = f"{run_module}.{run}"
+    return add_arguments, run_delegated
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -223,7 +230,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                                    "strain.", epilog=EPILOG)
     _add_measure_arguments(m)
     m.set_defaults(func=run_measure)
-    for name, (_, _, _, help_) in _DELEGATED.items():
+    for name, (*_, help_) in _DELEGATED.items():
         sp = sub.add_parser(name, help=help_, description=help_, epilog=EPILOG)
         if name == command:
             add_arguments, run = _delegated(name)

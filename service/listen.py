@@ -22,7 +22,6 @@ import threading
 import time
 from typing import IO, Any
 
-from service.client import StrainClient, record_of
 from service.zenoh_config import DEFAULT_CONNECT, endpoint, seconds_or_forever
 
 log = logging.getLogger(__name__)
@@ -83,6 +82,8 @@ def add_listen_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_listen(args: argparse.Namespace, *, out: IO[str] | None = None) -> int:
     """Run ``suture-strain listen``; returns 0, or 130 when interrupted (Ctrl-C)."""
+    from service.client import StrainClient, record_of  # here: the options' help loads neither numpy nor Zenoh
+
     out = out or sys.stdout
     lock = threading.Lock()
 

@@ -15,7 +15,6 @@ neither a recording nor a preview can slow or stop the measurement.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import threading
@@ -25,7 +24,6 @@ from typing import Any
 
 import zenoh
 
-from service.argtypes import positive_float
 from service.mcap_out import LiveRecorder
 from service.preview import PreviewEncoder, encode_meta
 
@@ -33,38 +31,6 @@ log = logging.getLogger(__name__)
 
 #: Seconds :meth:`ServeExtras.close` waits for the ``stopped`` event to reach the recording.
 STATUS_DRAIN_TIMEOUT_S = 2.0
-
-
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a TCP port 0-65535, got {text!r}")
-    return port
-
-
-def _mcap_file(text: str) -> str:
-    if not text.lower().endswith(".mcap"):
-        raise argparse.ArgumentTypeError(f"expected a file name ending in .mcap, got {text!r}")
-    return text
-
-
-def add_live_output_arguments(p: argparse.ArgumentParser) -> None:
-    """``--preview-hz``, ``--mcap``, ``--foxglove-port``, ``--foxglove-host`` of ``serve``."""
-    g = p.add_argument_group("preview, recording and Foxglove")
-    g.add_argument("--preview-hz", type=positive_float, default=None, metavar="R",
-                   help="publish a reduced JPEG of the left view with the line and numbered markers on "
-                        "<prefix>/preview at most R times a second (previews/s; default off; e.g. 5); encoded on "
-                        "its own thread, skipped when busy: it never slows the frame loop")
-    g.add_argument("--mcap", type=_mcap_file, default=None, metavar="FILE.mcap",
-                   help="record every sample, the status events and the previews (with their markers as "
-                        "annotations) in an MCAP file that Foxglove and PlotJuggler open")
-    g.add_argument("--foxglove-port", type=_port, default=None, metavar="P",
-                   help="serve the same channels live to Foxglove (WebSocket, ws://HOST:P; 0 picks a port)")
-    g.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
-                   help="address of the Foxglove server (default 127.0.0.1, loopback only; exposing it is explicit)")
 
 
 class ServeExtras:

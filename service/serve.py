@@ -49,29 +49,18 @@ from typing import Any
 import zenoh
 
 from mono_core.errors import InputError, SutureStrainError
-from service.argtypes import add_max_strain_sigma_argument
-from service.argtypes import non_negative_float as _non_negative_float
-from service.argtypes import positive_float as _positive_float
-from service.argtypes import positive_int as _positive_int
-from service.live_outputs import ServeExtras, add_live_output_arguments
+from service.live_outputs import ServeExtras
 from service.outputs import JsonlWriter, check_output_paths
 from service.publisher import DEFAULT_HISTORY_SAMPLES, StrainPublisher, key_prefix_for
-from service.sources import DECODER_NICE, DECODER_PRIORITIES, lower_thread_priority, put_until_stopped
+from service.serve_args import DEFAULT_STALL_TIMEOUT_S  # the options of serve: service.serve_args (light)
+from service.sources import DECODER_NICE, lower_thread_priority, put_until_stopped
 from service.warmup import warm_up
-from service.zenoh_config import DEFAULT_LISTEN, _get, add_zenoh_arguments, config_from_args, seconds_or_forever
+from service.zenoh_config import DEFAULT_LISTEN, _get, config_from_args
 
 log = logging.getLogger(__name__)
 
-#: Seconds without a frame after which ``source_stalled`` is published.
-DEFAULT_STALL_TIMEOUT_S = 2.0
 #: Seconds a tare request waits for the frame loop.
 TARE_TIMEOUT_S = 3.0
-#: Seconds ``--wait-subscriber`` waits for a subscriber before starting anyway.
-DEFAULT_WAIT_TIMEOUT_S = 30.0
-#: Seconds ``serve --connect`` waits for its router at start (client mode) before giving up.
-DEFAULT_CONNECT_TIMEOUT_S = 10.0
-#: Seconds of strain samples the advanced publisher keeps for late joiners and recovery.
-DEFAULT_HISTORY_S = 10.0
 #: Exit code of a run stopped by SIGINT / SIGTERM (everything measured so far is recorded).
 EXIT_INTERRUPTED = 130
 _DROPPED_REPORT_PERIOD_S = 1.0
@@ -89,66 +78,6 @@ class ServeSummary:
     recorded: int
     end: str  # "source_ended" | "stopped"
     end_reason: str | None
-
-
-def add_serve_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``suture-strain serve`` (see the module docstring)."""
-    p.add_argument("--rig", required=True, metavar="RIGDIR",
-                   help="calibrated rig directory (left.cameramodel, right.cameramodel, calibration.json)")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--sbs", metavar="SRC", help="side-by-side stereo source: video file, image glob or camera index")
-    src.add_argument("--left", metavar="SRC", help="left view source (with --right)")
-    src.add_argument("--camera", type=int, metavar="N", help="camera index of the left (or side-by-side) camera")
-    p.add_argument("--right", metavar="SRC", help="right view source (with --left)")
-    p.add_argument("--camera-right", type=int, metavar="M", help="camera index of the right camera")
-    p.add_argument("--rig-id", required=True, metavar="NAME",
-                   help="rig name in the keys suture_strain/<NAME>/v1/... (letters, digits, _ . -)")
-    p.add_argument("--key-prefix", metavar="P", help="replace the key prefix suture_strain/<NAME>/v1")
-    add_zenoh_arguments(p)
-    p.add_argument("--connect-timeout-s", type=seconds_or_forever, default=DEFAULT_CONNECT_TIMEOUT_S, metavar="S",
-                   help="with --connect (client of a router): how long to wait for the router at start before "
-                        "exiting with 2 (s; -1 waits forever; default %(default)s). Once connected, a restarted "
-                        "router is reconnected to without limit")
-    p.add_argument("--history-s", type=_non_negative_float, default=DEFAULT_HISTORY_S, metavar="S",
-                   help="seconds of strain samples kept for late joiners and for subscribers that missed some "
-                        "(zenoh-ext advanced publisher cache, at the source's frame rate; 0: none; "
-                        "default %(default)s)")
-    p.add_argument("--realtime", action="store_true", help="pace file sources at their frame rate")
-    p.add_argument("--fps", type=_positive_float, default=None,
-                   help="frame rate of image globs / videos without one (frames/s)")
-    from service.cli import _suffix  # the same rule as measure --out
-
-    p.add_argument("--record", metavar="FILE.jsonl", type=_suffix(".jsonl", ".json", ".ndjson", streams=True),
-                   help="also write every record here (flushed per frame; opened, and an existing file replaced, "
-                        "only once the Zenoh session is up)")
-    p.add_argument("--tare-frames", type=_positive_int, default=None,
-                   help="number of ok frames averaged for the reference length")
-    p.add_argument("--reference-length-mm", type=_positive_float, default=None,
-                   help="a known unstrained length between the outermost markers (mm) instead of a tare")
-    add_max_strain_sigma_argument(p)  # as measure's
-    p.add_argument("--auto-retare", action="store_true",
-                   help="re-take the tare reference automatically when marker identities are re-assigned after a "
-                        "loss (default: samples are 'lost' until a tare request on <prefix>/control/tare)")
-    p.add_argument("--stall-timeout-s", type=_positive_float, default=DEFAULT_STALL_TIMEOUT_S,
-                   help="seconds without a frame before the status 'source_stalled' (s)")
-    p.add_argument("--wait-subscriber", action="store_true",
-                   help="hold the first frame until a subscriber matches <prefix>/strain (so that it gets every sample)")
-    p.add_argument("--wait-timeout-s", type=_positive_float, default=DEFAULT_WAIT_TIMEOUT_S,
-                   help="with --wait-subscriber: start anyway after this many seconds (default %(default)s s)")
-    p.add_argument("--measure-in-process", action="store_true",
-                   help="decode and measure in the serve process itself (default: in a worker process of its own "
-                        "session, so that the samples' hand-off to Zenoh does not wait for the CPU the measurement "
-                        "used; see docs/zenoh.md). --preview-hz implies it (the previews need the images)")
-    p.add_argument("--decoder-priority", choices=DECODER_PRIORITIES, default=None,
-                   help="CPU priority of the thread that decodes the frames (Linux): idle (SCHED_IDLE: Zenoh's I/O "
-                        "threads and the subscribers' preempt it at once, but under CPU load it delivered 20-25 "
-                        "instead of 30 frames/s in one of two runs, see docs/zenoh.md), nice (+5) or normal; "
-                        "default: normal in the worker process, nice with --measure-in-process")
-    p.add_argument("--latency-trace", metavar="FILE.json",
-                   help="diagnostics: write the wall-clock times (ns) of each sample's hand-offs (worker sent, pipe "
-                        "read, frame loop, stamp, put returned) here at the end (kept in memory until then, ~0.5 kB "
-                        "per frame: for bench runs; bench/bench_latency.py reads it)")
-    add_live_output_arguments(p)
 
 
 # ------------------------------------------------------------------------------------- helpers

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mono_core.errors import InputError, SourceError
+from service.serve_args import DECODER_PRIORITIES  # CPU priorities of a decoding thread (serve --decoder-priority)
 
 __all__ = ["DECODER_PRIORITIES", "DEFAULT_FPS", "Frame", "Source", "lower_thread_priority", "open_source", "parse_src",
            "put_until_stopped"]
@@ -50,8 +51,6 @@ CAMERA_MAX_FAILURES = 30
 VIDEO_RETRIES = 2
 #: Frames a file source decodes ahead in its reader thread (0: decode in the caller's thread).
 PREFETCH_FRAMES = 2
-#: CPU priorities of a decoding thread (:func:`lower_thread_priority`, ``serve --decoder-priority``).
-DECODER_PRIORITIES = ("idle", "nice", "normal")
 #: Nice increment of the ``nice`` decoder priority.
 DECODER_NICE = 5
 

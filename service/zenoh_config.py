@@ -21,11 +21,12 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
-
-import zenoh
+from typing import TYPE_CHECKING, Any
 
 from mono_core.errors import InputError
+
+if TYPE_CHECKING:  # zenoh is imported where a configuration is built: the options' help does not load it
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -141,6 +142,8 @@ def build_config(
     InputError
         If the file cannot be read or parsed, or ``mode`` / an endpoint is invalid.
     """
+    import zenoh
+
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():

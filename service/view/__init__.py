@@ -27,7 +27,6 @@ import signal
 import threading
 from typing import Any
 
-from service.publisher import _RIG_ID_RE
 from service.zenoh_config import DEFAULT_CONNECT, endpoint
 
 log = logging.getLogger(__name__)
@@ -49,6 +48,8 @@ def http_address(text: str) -> tuple[str, int]:
 
 
 def _rig_id(text: str) -> str:
+    from service.publisher import _RIG_ID_RE  # here: the options' help loads neither numpy nor Zenoh
+
     if text != "*" and not _RIG_ID_RE.match(text):
         raise argparse.ArgumentTypeError(f"expected a rig name (letters, digits, _ . -) or '*', got {text!r}")
     return text

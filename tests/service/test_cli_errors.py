@@ -109,9 +109,16 @@ def test_a_broken_subcommand_module_surfaces_its_import_error(capsys, monkeypatc
     """An import error is a bug or a broken install: it propagates (a traceback naming the module), it never
     becomes a usage error (exit 2) that hides the cause."""
     from service import cli
-    monkeypatch.setitem(cli._DELEGATED, "demo", ("service.no_such_module", "add", "run", "demo"))
+    monkeypatch.setitem(cli._DELEGATED, "demo", ("service.no_such_module", "add", "service.demo", "run", "demo"))
     with pytest.raises(ModuleNotFoundError, match="service.no_such_module"):
         main(["demo", "--whatever"])
+    # its run module is imported when it runs (not for its help): its import error propagates then
+    monkeypatch.setitem(cli._DELEGATED, "listen", ("service.listen", "add_listen_arguments", "service.no_such_run",
+                                                   "run_listen", "listen"))
+    code, out, _ = _run(capsys, "listen", "--help")
+    assert code == 0 and "--rig-id" in out
+    with pytest.raises(ModuleNotFoundError, match="service.no_such_run"):
+        main(["listen", "--rig-id", "a"])
     # the other subcommands do not depend on it
     code, _, err = _run(capsys, "measure", "--left", "nope.avi", "--out", "o.jsonl")
     assert code == 2 and "nope.avi" in err
