@@ -263,14 +263,37 @@ def length_sigma(markers_px: NDArray[np.float64], sigma_px: NDArray[np.float64],
     return float(s[j]) if one_point else float(np.hypot(s[i], s[j]))
 
 
+def retake_on_new_identities(*, given_reference: bool, auto_retare: bool) -> bool:
+    """The rule of mono and stereo when the tracker re-assigns marker identities (a new ``epoch``) and the new
+    markers cannot be matched to the old ones: the reference no longer applies. True: take it again at once (a
+    given length applies again; ``auto_retare`` collects a new tare from the next frames); False: frames are
+    ``lost`` with :func:`identities_changed_reason` until a tare request, because the suture may be loaded by
+    then and a strain relative to that state would be shown as the strain (``docs/conventions.md``)."""
+    return bool(given_reference or auto_retare)
+
+
+def identities_changed_reason(t_s: float | None = None) -> str:
+    """The reason of the frames ``lost`` after new marker identities without a re-tare (see
+    :func:`retake_on_new_identities`); ``t_s``: when it happened, if known."""
+    at = "" if t_s is None else f" at t = {t_s:.3f} s"
+    return (f"marker identities changed{at} (re-acquisition): the tare reference no longer applies; tare again to "
+            "measure")
+
+
 class Tare:
     """The reference length: the mean over the first ``n_frames`` steady usable frames, or a given length.
 
-    Shared by mono (px) and stereo (mm). For one-point tracking an *anchor* (the fixed marker's position,
-    any dimension) is averaged over the same frames. When the frames' sigmas are given (:meth:`add`), the
-    tare must be steady (:func:`check_tare`): one outlying frame is dropped, a drift keeps only the frames
-    before it, and a tare that is not steady is not taken: the oldest frame is dropped and collection goes on
-    (:attr:`note` says why).
+    The reference of the mono meter (:class:`VisibleStrainMeter`, px): one length (and anchor). The stereo estimator
+    does not use it: its reference is one abscissa per marker identity (so that any two matched markers measure),
+    taken robustly per (frame, marker), re-matched in 3D when the identities change, tested for a regular spacing,
+    and a curved thread's arc lengths (``stereo.estimator``, ``stereo.curve.CurveReference``): what a single length
+    cannot hold. What the two share lives here: the steadiness test (:func:`check_tare`), the rule on new marker
+    identities (:func:`retake_on_new_identities`, :func:`identities_changed_reason`), the plausibility of a strain
+    (:func:`plausibility_reason`), and a tare request's meaning (``tare()`` of either: a new reference from the next
+    frames, a given length dropped). For one-point tracking an *anchor* (the fixed marker's position, any dimension)
+    is averaged over the same frames. When the frames' sigmas are given (:meth:`add`), the tare must be steady
+    (:func:`check_tare`): one outlying frame is dropped, a drift keeps only the frames before it, and a tare that is
+    not steady is not taken: the oldest frame is dropped and collection goes on (:attr:`note` says why).
 
     Parameters
     ----------
@@ -299,8 +322,11 @@ class Tare:
         self._given = None if reference_length is None else float(reference_length)
         self.reset()
 
-    def reset(self) -> None:
-        """Re-tare: forget the collected frames (a given reference length is kept)."""
+    def reset(self, *, keep_given: bool = True) -> None:
+        """Forget the collected frames; a given reference length is kept unless ``keep_given`` is false (then the
+        reference is collected from the next frames)."""
+        if not keep_given:
+            self._given = None
         self._lengths: list[float] = []
         self._sigmas: list[float | None] = []
         self._anchors: list[NDArray[np.float64]] = []
@@ -413,10 +439,12 @@ class VisibleStrainMeter:
 
     Notes
     -----
-    When the tracker re-assigns marker identities (``obs.epoch`` changes) a tare reference no longer applies:
-    with ``auto_retare`` it is re-collected (status ``tare``); by default the meter reports ``lost`` with the
-    reason until :meth:`retare` (the suture may be loaded by then: a strain relative to that state would be
-    shown as the strain). A given reference length is kept.
+    When the tracker re-assigns marker identities (``obs.epoch`` changes) a tare reference no longer applies
+    (:func:`retake_on_new_identities`, the stereo estimator's rule too): with ``auto_retare`` it is re-collected
+    (status ``tare``), a given reference length applies again; otherwise the meter reports ``lost`` with the
+    reason until :meth:`tare` (the suture may be loaded by then: a strain relative to that state would be shown
+    as the strain). :meth:`tare` (a tare request) collects a new reference from the next frames, a given length
+    dropped, as ``StereoStrainEstimator.tare``. The reference itself: :attr:`reference` (a :class:`Tare`).
     """
 
     def __init__(self, *, marker_ids: tuple[int, int] | None = None, one_point: bool = False,
@@ -428,7 +456,7 @@ class VisibleStrainMeter:
             raise InputError(f"marker_ids must be two different ids >= 0, got {marker_ids!r}")
         self.one_point = bool(one_point)
         self._ids_given = None if marker_ids is None else (int(marker_ids[0]), int(marker_ids[1]))
-        self.tare = Tare(n_frames=tare_frames, reference_length=reference_length_px, unit="px")
+        self.reference = Tare(n_frames=tare_frames, reference_length=reference_length_px, unit="px")
         self.plausible_strain = None if plausible_strain is None else check_strain_window(plausible_strain)
         self.reference_source = reference_source
         self._ids: tuple[int, int] | None = self._ids_given
@@ -437,9 +465,10 @@ class VisibleStrainMeter:
         self.auto_retare = bool(auto_retare)
         self._retare_needed: str | None = None
 
-    def retare(self) -> None:
-        """Collect a new reference from the next usable frames."""
-        self.tare.reset()
+    def tare(self) -> None:
+        """A tare request: collect a new reference from the next usable frames (a given length is dropped)."""
+        self.reference.reset(keep_given=False)
+        self._given = False
         self._ids = self._ids_given
         self._retare_needed = None
 
@@ -452,14 +481,12 @@ class VisibleStrainMeter:
                                  "strain is a chord between markers, not the thread's strain (stereo measures its "
                                  "arc length)")
         if self._epoch is not None and obs.epoch != self._epoch:
-            if self._given or self.auto_retare:
-                log.info("marker identities re-assigned (epoch %s -> %s): re-tare", self._epoch, obs.epoch)
-                self.retare()
+            self.reference.reset()  # a given length is kept
+            self._ids = self._ids_given
+            if retake_on_new_identities(given_reference=self._given, auto_retare=self.auto_retare):
+                log.info("marker identities re-assigned (epoch %s -> %s): reference restarted", self._epoch, obs.epoch)
             else:
-                self.tare.reset()
-                self._ids = self._ids_given
-                self._retare_needed = ("marker identities changed (re-acquisition): the tare reference no longer "
-                                       "applies; tare again to measure")
+                self._retare_needed = identities_changed_reason()
                 log.warning("epoch %s -> %s: %s", self._epoch, obs.epoch, self._retare_needed)
         self._epoch = obs.epoch
         if self._retare_needed is not None:
@@ -475,16 +502,16 @@ class VisibleStrainMeter:
         i, j = ids.index(a), ids.index(b)
         m = obs.markers_px
         note = ""
-        if not self.tare.ready(need_anchor=self.one_point):
-            ok = self.tare.add(visible_length(m, i=i, j=j), anchor=m[i] if self.one_point else None,
+        if not self.reference.ready(need_anchor=self.one_point):
+            ok = self.reference.add(visible_length(m, i=i, j=j), anchor=m[i] if self.one_point else None,
                                sigma=length_sigma(m, obs.sigma_px, i=i, j=j))
-            note = self.tare.note
+            note = self.reference.note
             if not ok:
-                collecting = f"collecting reference {self.tare.n_collected}/{self.tare.n_frames}"
+                collecting = f"collecting reference {self.reference.n_collected}/{self.reference.n_frames}"
                 return VisibleStrain("tare", f"{collecting}; {note}; collecting again" if note else collecting)
-        anchor = self.tare.anchor if self.one_point else None
+        anchor = self.reference.anchor if self.one_point else None
         L = visible_length(m, i=i, j=j, anchor_px=anchor)
-        L0 = self.tare.reference_length
+        L0 = self.reference.reference_length
         assert L0 is not None
         e = float(strain_from_lengths(L, L0))
         if self._given and self.plausible_strain is not None:

@@ -483,12 +483,12 @@ class _MonoStrain:
         self.reference_px: float | None = reference_length_px
 
     def tare(self) -> None:
-        self._meter.retare()
-        self.reference_px = self._meter.tare.reference_length
+        self._meter.tare()
+        self.reference_px = self._meter.reference.reference_length
 
     def update(self, obs: Any) -> tuple[str, str, float | None, float | None]:
         res = self._meter.update(obs)
-        self.reference_px = self._meter.tare.reference_length
+        self.reference_px = self._meter.reference.reference_length
         return res.status, res.reason or "", _f(res.strain), _f(res.strain_sigma)
 
 

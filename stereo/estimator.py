@@ -102,7 +102,7 @@ import numpy as np
 from numpy.typing import NDArray
 from mono_core.errors import InputError
 from mono_core.strain import (PLAUSIBLE_STRAIN, TARE_N_SIGMA, check_marker_pair, check_strain_window, check_tare,
-                              chi2_limit, plausibility_reason)
+                              chi2_limit, identities_changed_reason, plausibility_reason, retake_on_new_identities)
 
 from stereo import _kernels as _k
 from stereo import adjust as adj
@@ -299,8 +299,6 @@ class StereoStrainEstimator:
         (``adaptive_noise``) scales the whole model where the residuals say it is too small or too large.
     epipolar_n_sigma, epipolar_floor_px : float
         Correspondence gate: ``floor + n_sigma * hypot(sigma_left, sigma_right)`` px.
-    min_line_sin : float
-        Unused (kept for compatibility): the joint line adjustment does not need the planes to intersect.
     max_sigma_strain : float
         Frames whose strain sigma exceeds this (fraction) are ``lost`` ("strain too uncertain"), not ``ok``.
         The library's default (1 %) only rejects nonsense; ``measure`` and ``serve`` pass
@@ -348,7 +346,7 @@ class StereoStrainEstimator:
                  method: str = "auto", perp_sigma_px: float | None = None, sigma_floor_px: float = 0.005,
                  perp_floor_px: float = 0.03, calibration_sigma_px: float = 0.0, model_sigma_px: float = 0.008,
                  strain_estimator: str = "fit", band_correction: bool = True,
-                 epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0, min_line_sin: float = 0.01,
+                 epipolar_n_sigma: float = 4.0, epipolar_floor_px: float = 1.0,
                  max_sigma_strain: float = 0.01, segment_gate_n_sigma: float | None = 3.5,
                  n_iter: int = 3, auto_retare: bool = False, markers: tuple[int, int] | None = None,
                  plausible_strain: tuple[float, float] = PLAUSIBLE_STRAIN, tare_n_sigma: float = TARE_N_SIGMA,
@@ -392,7 +390,6 @@ class StereoStrainEstimator:
         self.calibration_sigma_px = float(calibration_sigma_px)
         self.epipolar_n_sigma = float(epipolar_n_sigma)
         self.epipolar_floor_px = float(epipolar_floor_px)
-        self.min_line_sin = float(min_line_sin)
         self.max_sigma_strain = float(max_sigma_strain)
         self.n_iter = int(n_iter)
         self.segment_gate_n_sigma = None if segment_gate_n_sigma is None else float(segment_gate_n_sigma)
@@ -426,7 +423,8 @@ class StereoStrainEstimator:
 
     # ------------------------------------------------------------------ reference
     def tare(self) -> None:
-        """Re-zero: collect a new reference from the next ``tare_frames`` usable frames."""
+        """Re-zero (a tare request): collect a new reference from the next ``tare_frames`` usable frames, a given
+        ``reference_length_mm`` dropped (as ``mono_core.strain.VisibleStrainMeter.tare``)."""
         self._use_given = False
         self._retare_needed = None
         self._id_rule = None
@@ -844,11 +842,10 @@ class StereoStrainEstimator:
                 # to that state would be shown as the strain) unless auto_retare: the caller must tare again.
                 self._clear_reference()
                 self._id_rule = None
-                if self._use_given or self.auto_retare:
+                if retake_on_new_identities(given_reference=self._use_given, auto_retare=self.auto_retare):
                     note = "left tracker re-acquired the markers: reference restarted"
                 else:
-                    self._retare_needed = (f"marker identities changed at t = {t_s:.3f} s (re-acquisition): the "
-                                           f"tare reference no longer applies; tare again to measure")
+                    self._retare_needed = identities_changed_reason(t_s)
                     note = self._retare_needed
                 log.warning("left tracker epoch %d -> %d: %s", self._epochs[0], epochs[0], note)
         self._epochs = epochs

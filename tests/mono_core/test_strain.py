@@ -2,7 +2,15 @@ import numpy as np
 import pytest
 
 from mono_core.errors import InputError
-from mono_core.strain import (Tare, VisibleStrainMeter, length_sigma, strain_from_lengths, visible_length)
+from mono_core.strain import (
+    Tare,
+    VisibleStrainMeter,
+    identities_changed_reason,
+    length_sigma,
+    retake_on_new_identities,
+    strain_from_lengths,
+    visible_length,
+)
 from mono_core.tracker import MonoObservation, SutureTracker
 from service.synthetic import render_frame
 
@@ -67,11 +75,30 @@ def test_meter_statuses_one_point_and_retare_on_new_epoch():
     r = meter.update(_obs(base * 1.01, epoch=2))
     assert r.status == "lost" and "tare again" in r.reason and r.strain is None
     assert meter.update(_obs(base * 1.01, epoch=2)).status == "lost"
-    meter.retare()
+    meter.tare()
     assert [meter.update(_obs(base * 1.01, epoch=2)).status for _ in range(2)] == ["tare", "ok"]
     auto = VisibleStrainMeter(tare_frames=2, auto_retare=True)
     assert [auto.update(_obs(base)).status for _ in range(2)] == ["tare", "ok"]
     assert auto.update(_obs(base * 1.01, epoch=2)).status == "tare"  # auto_retare: a new reference
+
+
+def test_meter_given_reference_on_new_epoch_and_on_a_tare_request():
+    """The rule shared with the stereo estimator: new identities keep a given reference (it applies again at
+    once); a tare request re-zeros from the next frames, the given length dropped (``StereoStrainEstimator.tare``)."""
+    base = np.array([[0.0, 0.0], [100.0, 0.0]])
+    meter = VisibleStrainMeter(tare_frames=2, reference_length_px=100.0)
+    assert meter.update(_obs(base * 1.002)).strain == pytest.approx(0.002)
+    r = meter.update(_obs(base * 1.003, epoch=2))  # re-acquired: the given 100 px applies again, no tare
+    assert r.status == "ok" and r.strain == pytest.approx(0.003) and r.reference_length_px == 100.0
+    meter.tare()
+    assert meter.reference.reference_length is None
+    assert [meter.update(_obs(base * 1.003, epoch=2)).status for _ in range(2)] == ["tare", "ok"]
+    assert meter.reference.reference_length == pytest.approx(100.3)
+    r = meter.update(_obs(base * 1.004, epoch=3))  # now a tare reference: new identities need a tare
+    assert r.status == "lost" and r.reason == identities_changed_reason()
+    assert [retake_on_new_identities(given_reference=g, auto_retare=a) for g in (False, True) for a in (False, True)
+            ] == [False, True, True, True]
+    assert "at t = 1.250 s" in identities_changed_reason(1.25)
 
 
 def test_meter_two_point_with_ids_and_missing_marker():

@@ -145,4 +145,4 @@ def test_mono_tare_with_a_ramp_and_an_outlier():
         statuses.append(r.status)
     assert statuses == ["tare"] * 5 + ["ok"]
     assert "tare frame 3/6 dropped" in r.reason
-    assert meter.tare.reference_length == pytest.approx(400.0, abs=4 * sig_len)
+    assert meter.reference.reference_length == pytest.approx(400.0, abs=4 * sig_len)
