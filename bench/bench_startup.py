@@ -50,6 +50,16 @@ def time_to_exit(cmd: list[str]) -> float:
     return time.perf_counter() - t0
 
 
+def kernel_cache_use(cmd: list[str]) -> tuple[int, int]:
+    """(loaded, compiled): the kernels ``cmd`` loaded from numba's cache and those it compiled (and saved), read
+    from ``NUMBA_DEBUG_CACHE=1``'s report (on stdout, so in a run of its own, untimed)."""
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True, env=dict(os.environ, NUMBA_DEBUG_CACHE="1"))
+    lines = done.stdout.splitlines()
+    return sum(v.startswith("[cache] data loaded") for v in lines), sum(
+        v.startswith("[cache] data saved") for v in lines
+    )
+
+
 def time_to_first_line(cmd: list[str]) -> float:
     """Wall-clock seconds from the spawn to the first line ``cmd`` writes on stdout (then it runs to its end)."""
     t0 = time.perf_counter()
@@ -67,8 +77,9 @@ def time_to_first_line(cmd: list[str]) -> float:
 def _bytecode_state() -> str:
     """Whether imports read compiled bytecode (``./dev`` compiles it when PYTHONDONTWRITEBYTECODE is set)."""
     spec = importlib.util.find_spec("numpy")
-    cached = spec is not None and spec.origin is not None \
-        and Path(importlib.util.cache_from_source(spec.origin)).exists()
+    cached = (
+        spec is not None and spec.origin is not None and Path(importlib.util.cache_from_source(spec.origin)).exists()
+    )
     writes = "off" if sys.dont_write_bytecode else "on"
     return f"bytecode: numpy's {'cached' if cached else 'NOT cached'}, writing {writes}"
 
@@ -86,24 +97,51 @@ def main() -> int:
     try:
         if not (tmp / "sbs.avi").exists():
             print(f"rendering 4 frames of 'paper' into {tmp} ...", file=sys.stderr, flush=True)
-            subprocess.run(exe + ["-q", "render", "--preset", "paper", "--frames", "4", "--out", str(tmp)],
-                           check=True)
+            subprocess.run(exe + ["-q", "render", "--preset", "paper", "--frames", "4", "--out", str(tmp)], check=True)
         left = tmp / "left.avi"
         if not left.exists():  # the left view alone, for mono
-            subprocess.run(exe + ["-q", "render", "--preset", "paper", "--frames", "4", "--layout", "pair",
-                                  "--mono", "--out", str(tmp / "mono")], check=True)
+            subprocess.run(
+                exe
+                + [
+                    "-q",
+                    "render",
+                    "--preset",
+                    "paper",
+                    "--frames",
+                    "4",
+                    "--layout",
+                    "pair",
+                    "--mono",
+                    "--out",
+                    str(tmp / "mono"),
+                ],
+                check=True,
+            )
             shutil.move(tmp / "mono" / "left.avi", left)
         cases: list[tuple[str, list[str], str, float | None]] = [
             ("python -c pass", [py, "-c", "pass"], "exit", None),
             ("python -c 'import numpy'", [py, "-c", "import numpy"], "exit", None),
-            ("python -c 'import numpy, cv2, mrcal, numba, scipy.special'",
-             [py, "-c", "import numpy, cv2, mrcal, numba, scipy.special"], "exit", None),
+            (
+                "python -c 'import numpy, cv2, mrcal, numba, scipy.special'",
+                [py, "-c", "import numpy, cv2, mrcal, numba, scipy.special"],
+                "exit",
+                None,
+            ),
             # what measure needs since issue 15's second pass: no scipy.special, but numba's CPU target (its
             # implementations, which import scipy.linalg for the BLAS check) before it loads a kernel
-            ("python -c 'import numpy, cv2, mrcal, numba' + numba's CPU target",
-             [py, "-c", "import numpy, cv2, mrcal, numba; from numba.core.registry import cpu_target; "
-                        "cpu_target.target_context.refresh()"], "exit", None),
+            (
+                "python -c 'import numpy, cv2, mrcal, numba' + numba's CPU target",
+                [
+                    py,
+                    "-c",
+                    "import numpy, cv2, mrcal, numba; from numba.core.registry import cpu_target; "
+                    "cpu_target.target_context.refresh()",
+                ],
+                "exit",
+                None,
+            ),
         ]
+        cache: dict[str, tuple[int, int]] = {}
         installs = [("", exe)] + ([(" [compare]", [args.compare])] if args.compare else [])
         out = ["--out", "/dev/stdout", "--max-frames", "2"]
         for tag, x in installs:
@@ -114,15 +152,19 @@ def main() -> int:
                 ("suture-strain measure --help" + tag, x + ["measure", "--help"], "exit", GOAL_HELP_S),
                 ("suture-strain render --help" + tag, x + ["render", "--help"], "exit", GOAL_HELP_S),
                 ("suture-strain demo --help" + tag, x + ["demo", "--help"], "exit", GOAL_HELP_S),
-                ("suture-strain calibrate --help" + tag, x + ["calibrate", "--help"], "exit", None),
-                ("suture-strain serve --help" + tag, x + ["serve", "--help"], "exit", None),
+                ("suture-strain calibrate --help" + tag, x + ["calibrate", "--help"], "exit", GOAL_HELP_S),
+                ("suture-strain serve --help" + tag, x + ["serve", "--help"], "exit", GOAL_HELP_S),
+                ("suture-strain listen --help" + tag, x + ["listen", "--help"], "exit", GOAL_HELP_S),
                 ("measure mono: first record" + tag, measure_mono, "line", GOAL_MEASURE_S),
                 ("measure stereo: first record" + tag, measure_stereo, "line", GOAL_MEASURE_S),
             ]
             print(f"filling the kernel cache of {x[0]} (untimed runs) ...", file=sys.stderr, flush=True)
             time_to_first_line(measure_mono)
             time_to_first_line(measure_stereo)
+            for what, cmd in (("mono", measure_mono), ("stereo", measure_stereo)):
+                cache[f"measure {what}{tag}"] = kernel_cache_use(cmd)
         times: dict[str, list[float]] = {name: [] for name, *_ in cases}
+        load_before = os.getloadavg()
         for _ in range(args.runs):
             for name, cmd, kind, _goal in cases:
                 times[name].append(time_to_exit(cmd) if kind == "exit" else time_to_first_line(cmd))
@@ -131,8 +173,13 @@ def main() -> int:
             shutil.rmtree(tmp, ignore_errors=True)
 
     load = os.getloadavg()
-    print(f"start-up, {args.runs} runs each, {os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} "
-          f"{load[2]:.1f}; {_bytecode_state()}")
+    print(f"load average at the timed runs' start {load_before[0]:.1f} {load_before[1]:.1f} {load_before[2]:.1f}")
+    for name, (loaded, compiled) in cache.items():
+        print(f"{name}: {loaded} kernels loaded from numba's cache, {compiled} compiled (NUMBA_DEBUG_CACHE=1)")
+    print(
+        f"start-up, {args.runs} runs each, {os.cpu_count()} CPUs, load average {load[0]:.1f} {load[1]:.1f} "
+        f"{load[2]:.1f}; {_bytecode_state()}"
+    )
     base = statistics.median(times["python -c pass"])
     print(f"{'command':<62} {'median s':>9} {'min s':>7} {'- pass s':>9} {'goal s':>7}")
     failed = []
