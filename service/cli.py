@@ -14,8 +14,9 @@ Only this module configures logging (``-v`` / ``-q``).
 
 Start-up: this module and what it imports at load time are standard library and light project modules
 (``mono_core.errors``, ``mono_core.types``, ``service.argtypes``), so ``--help`` and a bad option answer at once;
-numpy, OpenCV, mrcal, numba and Zenoh are imported by the command that runs (``run_measure``, a delegated
-subcommand's module). ``bench/bench_startup.py`` measures it.
+a delegated subcommand's options come from its light arguments module (``calib.args``, ``service.serve_args``,
+...: :data:`_DELEGATED`); numpy, OpenCV, mrcal, numba and Zenoh are imported by the command that runs
+(``run_measure``, a delegated subcommand's run module). ``bench/bench_startup.py`` measures it.
 """
 
 from __future__ import annotations
