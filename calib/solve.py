@@ -32,9 +32,10 @@ from numpy.typing import NDArray
 
 from mono_core.errors import CalibrationError, InputError
 
+from .args import DEFAULT_LENSMODEL  # one home, light: the command line reads it
+
 logger = logging.getLogger(__name__)
 
-DEFAULT_LENSMODEL = "auto"
 AUTO_LENSMODELS = ("LENSMODEL_OPENCV5", "LENSMODEL_OPENCV8")
 PIXEL_SHEAR_MODES = ("auto", "on", "off")
 # models that are well posed without mrcal's regularisation (no rational / splined terms)
