@@ -153,3 +153,33 @@ def test_lattice_and_noise_kernels_match_their_references():
     A, B = np.full(200, 0.001), np.full(200, 1.0)
     np.testing.assert_allclose(_kernels.excess_solve(d2, A, B, 12.25, 0.99),
                                _reference.excess_solve(d2, A, B, 12.25, 0.99), rtol=1e-12)
+
+
+def test_profile_line_kernels_match_their_references(make_scene, monkeypatch):
+    """The weighted profile lines (``profile_lines`` / ``profile_weighted``) as the tracking step calls them, on
+    the rendered frames above: the lines' weights are the reference's for the followed width, the profile the
+    reference's (bilinear samples, array operations)."""
+    frames = _frames(make_scene)[:6]
+    calls = []
+    k_fit = _kernels.track_markers_fit
+
+    def wrapped(*a):
+        calls.append(a)
+        return k_fit(*a)
+
+    monkeypatch.setattr(_kernels, "track_markers_fit", wrapped)
+    trk = SutureTracker()
+    assert all(trk.update(f).ok for f in frames)
+    assert len(calls) >= len(frames) - 1
+    from mono_core.profile import EDGE_MARGIN_PX
+    for a in calls:
+        img3, ch, inv, ox, oy, ux, uy, q0, q1, q2, s0, s1, pred, L, search, t, wt = a[:17]
+        half = float(wt[-1] + t[-1] + EDGE_MARGIN_PX)  # the width the weights were made for
+        rt, rw = _reference.profile_lines(2.0 * half, -1, EDGE_MARGIN_PX)
+        np.testing.assert_array_equal(t, rt)
+        np.testing.assert_allclose(wt, rw, atol=1e-12)
+        line = Centreline(np.array([ox, oy]), np.array([ux, uy]), np.array([q0, q1, q2]))
+        s = np.arange(np.floor(s0), np.ceil(s1) + 1.0)
+        got = _kernels.profile_weighted(img3, ch, ox, oy, ux, uy, q0, q1, q2, s, t, wt, inv)
+        ref = _reference.profile_weighted(img3[..., ch], 0, line, s, t, wt, inv)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
