@@ -451,7 +451,9 @@ class SutureTracker:
     def _half_width(self, width_px: float, current: int | None) -> int:
         """``N`` of the profile: the configured one, else the lines that stay 1.6 px (2 blur sigma) inside the
         thread edges, ``floor(width / 2 - 1.6)``; while tracking it changes only once that is 0.2 px past the
-        next integer (hysteresis). :func:`mono_core._kernels.profile_half_width` (the tracking step's too)."""
+        next integer (hysteresis). :func:`mono_core._kernels.profile_half_width` (the tracking step's too). The
+        marker profile itself weighs its lines (:meth:`_lines`); this integer ``N`` serves the marker channel's
+        choice, the glare count, the view margin and the shift search."""
         fixed = -1 if self.config.profile_half_width is None else int(self.config.profile_half_width)
         return int(_kernels.profile_half_width(float(width_px), -1 if current is None else int(current), fixed))
 
