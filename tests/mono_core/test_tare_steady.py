@@ -5,8 +5,14 @@ import numpy as np
 import pytest
 
 from mono_core.errors import InputError
-from mono_core.strain import (PLAUSIBLE_STRAIN, Tare, VisibleStrainMeter, check_strain_window, check_tare,
-                              plausibility_reason)
+from mono_core.strain import (
+    PLAUSIBLE_STRAIN,
+    Tare,
+    VisibleStrainMeter,
+    check_strain_window,
+    check_tare,
+    plausibility_reason,
+)
 from mono_core.tracker import MonoObservation
 
 L0, SIGMA = 40.0, 0.004       # mm: a 40 mm span measured to 4 um (1e-4 strain) per frame
