@@ -192,6 +192,7 @@ def test_charuco_wrong_dictionary_is_named(charuco_captures, tmp_path, caplog):
     assert rc == EXIT_INPUT
     assert "no marker of --dictionary DICT_6X6_250" in caplog.text and "DICT_4X4" in caplog.text
     assert "left0.png" in caplog.text
+    assert not (tmp_path / "rig").exists()  # nothing written
 
 
 def test_partial_chessboards_are_one_view_captures(tmp_path):

@@ -164,6 +164,7 @@ def test_boards_all_at_one_depth_are_refused(tmp_path, caplog):
     assert "need >= 15 %" in caplog.text and "nearer and farther" in caplog.text
     # each capture by index and file, with its solved depth (not the true 60 mm: the scale is what is confounded)
     assert all(f"#{i} cam/left{i:02d}.png " in caplog.text for i in range(8)), caplog.text
+    assert not (tmp_path / "rig").exists()  # nothing written
 
 
 def test_cli_reports_quality_and_cross_validation_and_measure_states_it(tmp_path, capsys, caplog):
