@@ -5,12 +5,13 @@ What runs (separate processes, loopback, scouting off):
 - ``serve``: ``suture-strain serve --realtime --wait-subscriber`` on a rendered 1280x1024-per-eye stereo clip
   (the ``oblique`` preset, side-by-side MJPG, its true rig): the real source, decoder, trackers, stereo stage and
   publisher, at the clip's frame rate (``--fps``, default 30); the measurement in its worker process (default).
-  By default (2 or more CPUs) the worker's threads run on all CPUs but the lowest-numbered one and ``serve``'s own
-  threads (the frame loop, Zenoh's I/O threads) on that one (``--compute-cpus auto --service-cpus auto``).
-- ``serve-all-cpus``: the same with ``--compute-cpus all --service-cpus all`` (every thread on every CPU, as
-  before): the A/B of the CPU split.
-- ``serve-compute-idle``: the default CPU split with every worker thread at ``SCHED_IDLE``
-  (``--compute-priority idle``).
+  By default (2 or more CPUs) the worker's threads run on all CPUs but the lowest-numbered one at ``SCHED_IDLE``
+  and ``serve``'s own threads (the frame loop, Zenoh's I/O threads) on that one (``--compute-cpus auto
+  --service-cpus auto --compute-priority idle``).
+- ``serve-all-cpus``: ``--compute-cpus all --service-cpus all --compute-priority normal`` (every thread on every
+  CPU at its normal priority: the behaviour before the split), the A/B of the whole change.
+- ``serve-compute-normal``: the default CPU split with the worker at its normal priority
+  (``--compute-priority normal``): the A/B of ``SCHED_IDLE``.
 - ``serve-decoder-idle``: ``--decoder-priority idle`` (the worker's decoder thread at ``SCHED_IDLE``):
   the A/B of the decoder's priority (latency and frames/s).
 - ``serve-in-process``: the same with ``--measure-in-process`` (decode and measurement in the serve process,
@@ -306,8 +307,10 @@ def main() -> int:
 
     import tempfile
 
-    serves = [("serve", (), {}), ("serve-all-cpus", ("--compute-cpus", "all", "--service-cpus", "all"), {}),
-              ("serve-compute-idle", ("--compute-priority", "idle"), {}),
+    serves = [("serve", (), {}),
+              ("serve-all-cpus", ("--compute-cpus", "all", "--service-cpus", "all", "--compute-priority", "normal"),
+               {}),
+              ("serve-compute-normal", ("--compute-priority", "normal"), {}),
               ("serve-decoder-idle", ("--decoder-priority", "idle"), {}),
               ("serve-in-process", ("--measure-in-process",), {})] + [_variant(v) for v in a.variant]
     wanted = set(a.only or ["minimal", *(v[0] for v in serves)])

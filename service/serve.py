@@ -11,10 +11,10 @@ and measured in a worker process of its own session (:mod:`service.serve_worker`
 each frame's record through a pipe and only stamps, puts, records and reports. A process that spends 8-13 ms
 of CPU per frame before its put has used up its scheduler slice and its scheduling group's share just then,
 and the put and Zenoh's I/O threads wait for other tasks (p99 5-35 ms measured; a few ms with the worker).
-On 2 or more CPUs the worker runs on all CPUs but the lowest-numbered one and this process (the frame loop,
-Zenoh's I/O threads) on that one (``--compute-cpus``, ``--service-cpus``, ``--compute-priority``;
-:mod:`service.compute_sched`): a Zenoh thread woken by the put then never waits behind the decoding or the
-measurement.
+On 2 or more CPUs the worker runs on all CPUs but the lowest-numbered one, at ``SCHED_IDLE``, and this process
+(the frame loop, Zenoh's I/O threads) on that one (``--compute-cpus``, ``--service-cpus``,
+``--compute-priority``; :mod:`service.compute_sched`): a Zenoh thread woken by the put then never waits behind
+the decoding or the measurement, and a woken subscriber preempts the worker.
 In-process (``--measure-in-process``, ``--preview-hz``, or :func:`serve_frames` called directly), the reader
 decodes the next frame only once the current one is published (or after 50 ms at most), at nice +5.
 
@@ -82,9 +82,10 @@ DEFAULT_HISTORY_S = 10.0
 EXIT_INTERRUPTED = 130
 _DROPPED_REPORT_PERIOD_S = 1.0
 #: ``serve --compute-priority`` / ``--compute-cpus`` (the measurement worker's threads) and ``--service-cpus``
-#: (the serve process's own threads) defaults: on 2 or more CPUs the worker on all but the lowest-numbered one,
-#: the service on that one (publish -> receive p99 0.45-1.45 vs 1.8-4.5 ms at load 13-17, docs/zenoh.md).
-DEFAULT_COMPUTE_PRIORITY = "normal"
+#: (the serve process's own threads) defaults: on 2 or more CPUs the worker on all but the lowest-numbered one at
+#: ``SCHED_IDLE``, the service on that one (publish -> receive p99 median 0.49 ms over 15 repeats at load 9-19,
+#: 1.77 with the worker at normal priority, 4.38 with neither; docs/zenoh.md).
+DEFAULT_COMPUTE_PRIORITY = "idle"
 DEFAULT_COMPUTE_CPUS = "auto"
 DEFAULT_SERVICE_CPUS = "auto"
 

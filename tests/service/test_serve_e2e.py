@@ -257,7 +257,8 @@ def _threads(pid: int) -> dict[int, tuple[str, frozenset[int]]]:
 
 def assert_cpu_split(pid: int) -> None:
     """``serve``'s default on 2+ CPUs: every thread of its process (the frame loop, Zenoh's ``tx-*``/``rx-*``)
-    on the lowest-numbered CPU, every thread of its measurement worker on the others."""
+    on the lowest-numbered CPU at its normal priority, every thread of its measurement worker on the others at
+    ``SCHED_IDLE``."""
     cpus = sorted(available_cpus())
     own = _threads(pid)
     assert any(comm.startswith(("tx-", "rx-")) for comm, _ in own.values()), own  # Zenoh's I/O threads
@@ -267,6 +268,8 @@ def assert_cpu_split(pid: int) -> None:
     assert len(children) == 1, children  # the worker
     worker = _threads(children[0])
     assert len(worker) >= 2 and {c for _, c in worker.values()} == {frozenset(cpus[1:])}, worker
+    assert {os.sched_getscheduler(t) for t in worker} == {os.SCHED_IDLE}, worker
+    assert os.SCHED_IDLE not in {os.sched_getscheduler(t) for t in own}, own
 
 
 def _cmdline(pid: int) -> bytes:
