@@ -24,7 +24,8 @@ from .lattice import assign_lattice, fit_lattice
 from .markers import (SUBPIXEL_METHODS, dark_runs, dip_template, dip_templates, local_maxima, ncc, ncc_at,
                       profile_noise, subpixel_centroid, subpixel_fit, subpixel_quadratic5)
 from .noise import BurstScale, ExcessNoise
-from .profile import Centreline, kernel_line_args, line_profile, s_range_in_image, sample_strip
+from .profile import (Centreline, kernel_line_args, line_profile, profile_lines, s_range_in_image, sample_strip,
+                      weighted_profile)
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +75,11 @@ class TrackerConfig:
     Attributes
     ----------
     profile_half_width : int or None
-        ``N``: the profile averages ``2 N + 1`` lines 1 px apart across the thread. None: the lines that stay
-        1.6 px inside the measured thread edges, ``floor(width / 2 - 1.6)`` (at least 0), following the width
-        while tracking (it changes with the depth; with 0.2 px hysteresis).
+        ``N``: the profile averages ``2 N + 1`` lines 1 px apart across the thread. None: lines 1 px apart
+        weighted by their distance inside the measured thread edges (:func:`mono_core.profile.profile_lines`:
+        a line starts to count 1.6 px inside and counts fully from 2.6 px), following the width while tracking
+        (it changes with the depth); the glare count and the view margin use ``floor(width / 2 - 1.6)`` lines
+        (with 0.2 px hysteresis).
     marker_length_px : float or None
         Marker length along the thread; None: measured at acquisition from the profile's dark runs.
     template_blur_px : float
@@ -452,6 +455,16 @@ class SutureTracker:
         fixed = -1 if self.config.profile_half_width is None else int(self.config.profile_half_width)
         return int(_kernels.profile_half_width(float(width_px), -1 if current is None else int(current), fixed))
 
+    def _lines(self, half_width: int, width_px: float | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Cross offsets and weights of the marker profile's lines: with a configured ``profile_half_width``
+        or without a width, the ``2 N + 1`` lines ``-N..N`` (``N = half_width``) at weight 1; else each line fades
+        in with its distance inside the thread edges (:func:`mono_core.profile.profile_lines`): the lines next
+        to the edges carry the tissue blurred in, which moves the marker centres slowly as the thread slides
+        over it (docs/conditions.md, "The slow drift")."""
+        if self.config.profile_half_width is not None or width_px is None or not math.isfinite(width_px):
+            return profile_lines(0.0, half_width=int(half_width))
+        return profile_lines(float(width_px))
+
     def _required(self, ids: NDArray[np.int64]) -> tuple[bool, str]:
         """Enough markers for an ``ok`` frame: the configured ``marker_indices``, else ``min_track_markers``."""
         mi = self.config.marker_indices
@@ -501,12 +514,14 @@ class SutureTracker:
                          s0: float, s1: float, half_width: int, length_px: float,
                          template: NDArray[np.float64], predicted: NDArray[np.float64] | None,
                          window: float, marker_lengths: NDArray[np.float64] | None = None,
-                         ) -> tuple[NDArray[np.float64], ...] | str:
+                         width_px: float | None = None) -> tuple[NDArray[np.float64], ...] | str:
         """Profile along ``line`` over [s0, s1], NCC, peaks (near ``predicted`` if given), sub-pixel.
 
+        The profile's lines: those of :meth:`_lines` (``width_px`` the thread's width).
         Returns (s_markers, sigma, ncc_peak, depth, marker_lengths) or a reason.
         """
         method = self.config.subpixel
+        t_lines, w_lines = self._lines(half_width, width_px)
         if predicted is not None and method == "fit" and marker_lengths is not None:
             # tracking with the fit estimator, compiled (the same steps as below): the profile, the correlation
             # in each marker's search window with its own (perspective-foreshortened) template, the dip fit,
@@ -515,14 +530,14 @@ class SutureTracker:
             ml = np.ascontiguousarray(marker_lengths, dtype=np.float64)
             code, s_m, sigma, rp, depth, lengths = _kernels.track_markers_fit(
                 img3, ch, bool(chan.invert), ox, oy, ux, uy, q0, q1, q2, float(s0), float(s1), predicted,
-                float(length_px), float(window), int(half_width), self._templates(ml, template.size), ml,
+                float(length_px), float(window), t_lines, w_lines, self._templates(ml, template.size), ml,
                 float(self.config.template_blur_px))
             if code:
                 return {5: "suture profile leaves the image", 6: "a marker is predicted outside the profile",
                         7: "cannot estimate the profile noise (too little thread between the markers)"}[code]
             return s_m, sigma, rp, depth, lengths
         s = np.arange(np.floor(s0), np.ceil(s1) + 1.0)
-        prof = line_profile(img, chan.index, line, s, half_width=half_width, invert=chan.invert)
+        prof = weighted_profile(img, chan.index, line, s, t_lines, w_lines, invert=chan.invert)
         if not np.isfinite(prof).all():
             good = np.isfinite(prof)
             if good.sum() < template.size + 8:
@@ -686,7 +701,8 @@ class SutureTracker:
         chan = choose_marker_channel(img, fit.line, s, half_width=half_width)
         if chan is None:
             return "suture profile leaves the image"
-        prof = line_profile(img, chan.index, fit.line, s, half_width=half_width, invert=chan.invert)
+        t_lines, w_lines = self._lines(half_width, width)
+        prof = weighted_profile(img, chan.index, fit.line, s, t_lines, w_lines, invert=chan.invert)
         if cfg.marker_length_px is not None:
             length = float(cfg.marker_length_px)
         else:
@@ -697,7 +713,7 @@ class SutureTracker:
             length = float(np.median(lens))
         template = dip_template(length, blur_sigma_px=cfg.template_blur_px)
         res = self._measure_markers(img, chan, fit.line, fit.s_lo, fit.s_hi, half_width, length, template,
-                                    None, 0.0)
+                                    None, 0.0, width_px=width)
         if isinstance(res, str):
             return res
         s_m, sigma, rp, depth, mlen = res
@@ -889,7 +905,7 @@ class SutureTracker:
         line = trk.fit.line
         fit = LineFit(Centreline(line.origin_px, line.direction, quad), trk.fit.s_lo, trk.fit.s_hi, float(width),
                       float(height), float(straight), float(sag), float(frac))
-        step = self._measure_step(img, trk, fit.line, pred, in_view, half_width)
+        step = self._measure_step(img, trk, fit.line, pred, in_view, half_width, width_px=fit.width_px)
         n_acc = 0 if isinstance(step, str) else int(step[3].sum())
         moved = 0.0  # how far pred was moved from the constant-velocity prediction
         if n_acc < max(cfg.min_track_markers, (iv.size + 1) // 2):
@@ -905,7 +921,8 @@ class SutureTracker:
                 codes = self._last_codes
                 pred2 = pred + shift
                 in_view2 = self._in_view(trk, fit.line, pred2, half_width, w, h)
-                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, shift)
+                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, shift,
+                                           width_px=fit.width_px)
                          if in_view2.sum() >= 2 else "fewer than 2 markers in the view")
                 if not isinstance(step2, str) and int(step2[3].sum()) > n_acc:
                     log.debug("tracking: the markers slid %+.1f px beyond the prediction", shift)
@@ -922,7 +939,8 @@ class SutureTracker:
                 codes = self._last_codes
                 pred2 = pred + miss
                 in_view2 = self._in_view(trk, fit.line, pred2, half_width, w, h)
-                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, moved + miss)
+                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, moved + miss,
+                                           width_px=fit.width_px)
                          if in_view2.sum() >= 2 else "fewer than 2 markers in the view")
                 if not isinstance(step2, str) and int(step2[3].sum()) >= int(acc1.sum()):
                     pred, step = pred2, step2
@@ -970,17 +988,19 @@ class SutureTracker:
                                         half_width + 2.0, w, h)
 
     def _measure_step(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, pred: NDArray[np.float64],
-                      in_view: NDArray[np.bool_], half_width: int, shift: float = 0.0) -> tuple | str:
+                      in_view: NDArray[np.bool_], half_width: int, shift: float = 0.0,
+                      width_px: float | None = None) -> tuple | str:
         """Measure and gate the markers in view at their predicted abscissae ``pred`` (all identities), which
         the caller moved by ``shift`` from the constant-velocity prediction (the gate's jump test tolerates a
-        part of the markers' common miss of that prediction):
+        part of the markers' common miss of that prediction; ``width_px``: the thread's width, for the profile's
+        lines, :meth:`_lines`):
         ``(iv, rejected, (s_m, sigma, ncc_peak, depth, lengths), accepted)`` or a reason."""
         L, W = trk.length_px, self.config.search_px
         rejected = {} if in_view.all() else {int(k): "out of view" for k in trk.ids[~in_view]}
         iv = np.flatnonzero(in_view)
         pred_iv = pred[iv]
         res = self._measure_markers(img, trk.chan, line, pred_iv[0] - L - W - 8, pred_iv[-1] + L + W + 8,
-                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv])
+                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv], width_px=width_px)
         if isinstance(res, str):
             return res
         acc, why = self._gate(img, trk, line, iv, pred_iv - shift, half_width, *res)
