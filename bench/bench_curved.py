@@ -39,9 +39,10 @@ def _rig(sc) -> Rig:
     return Rig.load(d)
 
 
-def run(sc, rig: Rig, curves: tuple[bool, ...] = (True, False)) -> list[tuple[list, float, float]]:
+def run(sc, rig: Rig, curves: tuple[bool, ...] = (True, False)) -> list[tuple[list, float, float, float, float]]:
     """Render every frame once; for each ``TrackerConfig(curve=...)`` in ``curves``: track both views, estimate.
-    Returns per config ([(measurement, frame)], median tracker time per pair, median stereo time)."""
+    Returns per config ([(measurement, frame)], median tracker time per pair, median stereo time, and the same two
+    as this thread's CPU time: on the loaded shared machine the wall clock counts the waits for a core too)."""
     runs = []
     for curve in curves:
         cfg = TrackerConfig(curve=curve)
@@ -49,21 +50,26 @@ def run(sc, rig: Rig, curves: tuple[bool, ...] = (True, False)) -> list[tuple[li
     for i in range(sc.n_frames):
         fr = render_frame(sc, i)
         for tl, tr, est, rows, t_trk, t_st in runs:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             ol, orr = tl.update(fr.left), tr.update(fr.right)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.thread_time()
             m = est.update(ol, orr, sc.t_s(i))
-            t2 = time.perf_counter()
-            t_trk.append(t1 - t0)
-            t_st.append(t2 - t1)
+            t2, c2 = time.perf_counter(), time.thread_time()
+            t_trk.append((t1 - t0, c1 - c0))
+            t_st.append((t2 - t1, c2 - c1))
             rows.append((m, i))
-    return [(rows, float(np.median(t_trk[1:])), float(np.median(t_st[12:]))) for *_, rows, t_trk, t_st in runs]
+    out = []
+    for *_, rows, t_trk, t_st in runs:
+        a, b = np.array(t_trk[1:]), np.array(t_st[12:])
+        out.append((rows, float(np.median(a[:, 0])), float(np.median(b[:, 0])), float(np.median(a[:, 1])),
+                    float(np.median(b[:, 1]))))
+    return out
 
 
 def curved_report(shape: str, n_frames: int | None) -> dict:
     sc = preset("curved", shape=shape, n_frames=n_frames)
     rig = _rig(sc)
-    (rows, t_trk, t_st), (rows0, _, _) = run(sc, rig)
+    (rows, t_trk, t_st, c_trk, c_st), (rows0, *_) = run(sc, rig)
     statuses: dict[str, int] = {}
     err, seg_err, z, chord_err, sig = [], [], [], [], []
     after_tare = 0
@@ -97,7 +103,7 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
                coverage_prod=float(np.sum(np.asarray(sig) <= MAX_SIGMA_STRAIN)) / max(after_tare, 1),
                sigma_median=float(np.median(sig)) if sig else float("nan"),
                chord_max=float(np.max(np.abs(chord_err))) if chord_err else float("nan"), straight_only=st0,
-               t_trk=t_trk, t_st=t_st)
+               t_trk=t_trk, t_st=t_st, c_trk=c_trk, c_st=c_st)
     print(f"\n== A. curved '{shape}' ({sc.n_frames} frames) ==")
     print(f"  statuses {statuses}; ok frames by 3D model {methods}")
     print(f"  total strain RMSE {100 * out['rmse']:.4f} % (bias {100 * out['bias']:+.4f} %), per-segment RMSE "
@@ -108,7 +114,8 @@ def curved_report(shape: str, n_frames: int | None) -> dict:
     print(f"  straight chord on the same frames: RMSE {100 * out['chord_rmse']:.4f} %, worst "
           f"{100 * out['chord_max']:.4f} %")
     print(f"  straight-only pipeline (curve=False): {st0}")
-    print(f"  time per pair: trackers {1e3 * t_trk:.1f} ms, stereo {1e3 * t_st:.2f} ms")
+    print(f"  time per pair: trackers {1e3 * t_trk:.1f} ms, stereo {1e3 * t_st:.2f} ms (CPU: {1e3 * c_trk:.2f} + "
+          f"{1e3 * c_st:.2f} ms)")
     return out
 
 
@@ -133,13 +140,13 @@ def straight_report(name: str, n_frames: int | None) -> None:
     rig = _rig(sc)
     dec = decode_time(sc)
     print(f"\n== B. '{name}' ({sc.n_frames} frames): curve model allowed vs straight only ==")
-    for label, (rows, t_trk, t_st) in zip(("curve allowed (default)", "straight only"), run(sc, rig)):
+    for label, (rows, t_trk, t_st, c_trk, c_st) in zip(("curve allowed (default)", "straight only"), run(sc, rig)):
         err = [m.strain - sc.strain[i] for m, i in rows if m.status == "ok"]
         n_ok = len(err)
         rmse = float(np.sqrt(np.mean(np.square(err)))) if err else float("nan")
         print(f"  {label:26s} ok {n_ok}/{sc.n_frames}, strain RMSE {100 * rmse:.4f} %, trackers "
               f"{1e3 * t_trk:.2f} ms + stereo {1e3 * t_st:.2f} ms = {(t_trk + t_st) / dec:.3f}x decode "
-              f"(FFV1 sbs {1e3 * dec:.2f} ms)")
+              f"(FFV1 sbs {1e3 * dec:.2f} ms); CPU {1e3 * c_trk:.2f} + {1e3 * c_st:.2f} ms")
 
 
 def main() -> None:

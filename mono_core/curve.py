@@ -44,6 +44,7 @@ _MAX_TURN_PER_STEP = math.radians(12.0)  # tracing: largest tangent change betwe
 _MIN_BEYOND_KNOTS = 3   # knots of ridge beyond a straight fit's end that must leave its line (continues_curved)
 _MIN_CURVE_MARKERS = 3  # a new curved track needs as many markers as a straight acquisition (mono_core.lattice)
 _GAP_RATIO = 1.4        # a new curved track: consecutive marker gaps within this ratio (a split or missed gap: 2)
+_ACROSS_WINDOW_PX = 15.0  # across_sigma: ridge centres within this arc length of a marker (5 knots)
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,10 +177,12 @@ def _robust_smooth(s: NDArray[np.float64], d: NDArray[np.float64], ok: NDArray[n
 
 
 def refine_curve(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, search_px: float,
-                 width_px: float, min_inlier_frac: float = 0.4) -> tuple[ImageCurve, float, float] | str:
+                 width_px: float, min_inlier_frac: float = 0.4,
+                 ) -> tuple[ImageCurve, float, float, NDArray[np.float64]] | str:
     """Move the curve onto the thread's ridge: cross-sections at every knot along the local normal, ridge
     centres within ``search_px``, a robust B-spline of the offsets. Returns ``(curve, inlier fraction, median
-    ridge height)`` or a reason."""
+    ridge height, residuals)`` or a reason; ``residuals`` (K,) are the ridge centres' offsets from the new curve
+    at its K knots (px, across; NaN where no ridge was found), for :func:`across_sigma`."""
     c = curve.resampled()
     s = c._s
     centre, height = _ridges(image, chan, c, s, search_px, width_px)
@@ -198,7 +201,31 @@ def refine_curve(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurv
     if frac < min_inlier_frac:
         return f"suture centre not consistent along the curve (inliers {frac:.0%} < {min_inlier_frac:.0%})"
     new = ImageCurve((c.points_px + off[:, None] * c.normal(s))[a:b])
-    return new, frac, hmed
+    resid = (centre - off)[a:b]
+    if len(new.points_px) != b - a:  # knots merged (within 1e-6 px): the residuals no longer align
+        resid = np.full(len(new.points_px), np.nan)
+    return new, frac, hmed, resid
+
+
+def across_sigma(curve: ImageCurve, resid: NDArray[np.float64], sigma_m: NDArray[np.float64], *,
+                 window_px: float = _ACROSS_WINDOW_PX, clip_px: float = 3.0) -> NDArray[np.float64]:
+    """1-sigma across-thread uncertainty (M,) of the curve at the markers' arc lengths ``sigma_m`` (M,), px: the
+    RMS of the ridge centres' residuals ``resid`` (K,) from the curve at its knots within ``window_px`` of each
+    marker (each clipped to ``clip_px``). Where the ridge is clean it is the centres' noise (0.02-0.05 px on the
+    rendered ``curved`` preset; the smoothed curve is better than one centre); where a vessel crosses or runs
+    along the thread the centres scatter about the curve by 0.2-0.35 px and the curve there is off the thread by
+    as much (0.1-0.45 px measured on the ``edge`` shape's far marker). NaN with fewer than 3 ridge centres in
+    the window (unknown)."""
+    s = curve._s
+    r = np.clip(np.asarray(resid, dtype=np.float64), -clip_px, clip_px)
+    out = np.full(len(sigma_m), np.nan)
+    if r.shape != s.shape:
+        return out
+    for k, sk in enumerate(np.asarray(sigma_m, dtype=np.float64).tolist()):
+        sel = (np.abs(s - sk) <= window_px) & np.isfinite(r)
+        if sel.sum() >= 3:
+            out[k] = math.sqrt(float(np.mean(np.square(r[sel]))))
+    return out
 
 
 def trace(image: NDArray[np.uint8], chan: ChannelChoice, curve: ImageCurve, *, width_px: float, height: float,
@@ -385,6 +412,7 @@ class CurveTracker:
     search_px: float
     max_spacing_change: float
     velocity: NDArray[np.float64] | None = None
+    across_px: NDArray[np.float64] | None = None  # across_sigma at the markers of the last frame
     lost: int = 0  # consecutive frames since the track was lost (re-acquired from the last curve meanwhile)
 
     @classmethod
@@ -397,15 +425,16 @@ class CurveTracker:
         got = refine_curve(image, line_chan, seed, search_px=seed_search_px, width_px=width_px, min_inlier_frac=0.3)
         if isinstance(got, str):
             return got
-        curve, _, height = got
+        curve, _, height, resid = got
         for _ in range(2):
             curve = trace(image, line_chan, curve, width_px=width_px, height=height)
             got = refine_curve(image, line_chan, curve, search_px=3.0, width_px=width_px, min_inlier_frac=0.5)
             if isinstance(got, str):
                 return got
-            curve, _, height = got
+            curve, _, height, resid = got
         if direction is not None and float((curve.points_px[-1] - curve.points_px[0]) @ direction) < 0:
             curve = curve.reversed()
+            resid = -resid[::-1]  # the normal flips with the direction
         mk = measure_markers(image, chan, curve, half_width=half_width, length_px=length_px, blur_px=blur_px,
                              ncc_min=ncc_min)
         if isinstance(mk, str):
@@ -418,6 +447,7 @@ class CurveTracker:
         L = float(np.median(mk.lengths_px))
         trk = cls(curve, line_chan, chan, curve.at(mk.sigma_px), mk.lengths_px, L, width_px, height, half_width,
                   blur_px, ncc_min, search_px, max_spacing_change)
+        trk.across_px = across_sigma(curve, resid, mk.sigma_px)
         return trk, mk
 
     def track(self, image: NDArray[np.uint8]) -> CurveMarkers | str:
@@ -430,7 +460,7 @@ class CurveTracker:
         got = refine_curve(image, self.line_chan, curve, search_px=2.5, width_px=self.width_px)
         if isinstance(got, str):
             return got
-        curve, _, height = got
+        curve, _, height, resid = got
         pred_q = self.q_m if self.velocity is None else self.q_m + self.velocity
         pred = curve.project(pred_q)
         mk = measure_markers(image, self.chan, curve, half_width=self.half_width, length_px=self.length_px,
@@ -451,6 +481,7 @@ class CurveTracker:
         q = curve.at(mk.sigma_px)
         self.velocity = q - self.q_m
         self.q_m, self.curve, self.height = q, curve, height
+        self.across_px = across_sigma(curve, resid, mk.sigma_px)
         self.lengths = np.where(np.isfinite(mk.lengths_px), mk.lengths_px, self.lengths)
         return mk
 
@@ -469,7 +500,8 @@ def _observation(trk: object, ct: CurveTracker, mk: CurveMarkers) -> object:
     ids = np.arange(len(q), dtype=np.int64)
     return MonoObservation("ok", "", q.copy(), ids, np.asarray(mk.sigma_sd_px, dtype=np.float64).copy(), lp, d,
                            float("nan"), trk._epoch, ct.chan.index, np.asarray(ct.lengths, dtype=np.float64).copy(),
-                           float(ct.width_px), centreline_px=ct.curve.points_px.copy())
+                           float(ct.width_px), centreline_px=ct.curve.points_px.copy(),
+                           across_sigma_px=(np.full(len(q), np.nan) if ct.across_px is None else ct.across_px.copy()))
 
 
 def start_curve(trk: object, img: NDArray[np.uint8], obs: object, *, acquired: bool) -> object:

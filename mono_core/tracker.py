@@ -265,6 +265,11 @@ class MonoObservation:
     centreline_px : (K, 2) float64
         A curved thread (:mod:`mono_core.curve`): the knots of its image centreline, in marker order; the markers
         lie on it and ``line_px`` / ``direction_px`` are then their chord's. Empty for a straight thread.
+    across_sigma_px : (N,) float64
+        A curved thread: 1-sigma across-thread uncertainty of each marker's image point, px, from the scatter of
+        the thread's ridge centres about the curve near it (:func:`mono_core.curve.across_sigma`; large where a
+        vessel crosses the thread); NaN where unknown. Empty for a straight thread (its line's across precision
+        is the stereo stage's ``perp_floor_px``).
     """
 
     status: str
@@ -283,6 +288,7 @@ class MonoObservation:
     rejected_reasons: tuple[str, ...] = ()
     excess_sigma_px: float = float("nan")
     centreline_px: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 2)))
+    across_sigma_px: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
 
     @property
     def ok(self) -> bool:

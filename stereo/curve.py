@@ -44,7 +44,8 @@ MAX_CURVATURE_PER_MM = 0.5
 
 #: Across-thread pixel sigma floor of a marker on a CURVED thread (px): the tracker's curve is pinned by ridge
 #: centres smoothed over ~24 px, and at the markers it is off the projected thread by 0.01-0.1 px RMS on the
-#: rendered ``curved`` preset (0.3-0.6 px where a vessel crosses it), against 0.015-0.03 px for a straight line.
+#: rendered ``curved`` preset (0.2-0.6 px where a vessel crosses it: the tracker's ``across_sigma_px`` says so, and
+#: the covariance takes it, :func:`_across_covariance`), against 0.015-0.03 px for a straight line.
 CURVE_PERP_FLOOR_PX = 0.06
 
 _XG, _WG = np.polynomial.legendre.leggauss(8)
@@ -426,11 +427,14 @@ def band_corrections(est: Any, X: NDArray[np.float64], len_l: NDArray[np.float64
 
 def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, pairs, X0, obs_left, obs_right,
                    t_s: float, note: str, corr_reason: str, len_l: NDArray[np.float64] | None = None,
-                   len_r: NDArray[np.float64] | None = None) -> Any:
+                   len_r: NDArray[np.float64] | None = None, across_l: NDArray[np.float64] | None = None,
+                   across_r: NDArray[np.float64] | None = None) -> Any:
     """The curved-suture path of :class:`stereo.estimator.StereoStrainEstimator` (its ``update`` calls it when a
     view's tracker reports a curved centreline): markers triangulated one by one (weighted Gauss-Newton with
     each marker's own along/across-thread pixel sigma, rotated to the curve's local tangent; across, not below
-    :data:`CURVE_PERP_FLOOR_PX`), the band centres' perspective bias removed along the curve's local tangents
+    :data:`CURVE_PERP_FLOOR_PX`; the markers' covariance with the tracker's ``across_sigma_px`` of the matched
+    markers, ``across_l``, ``across_r``, where they are larger: a vessel disturbing one view's ridge,
+    :func:`_across_covariance`), the band centres' perspective bias removed along the curve's local tangents
     (:func:`band_corrections`, from the tracker's band lengths ``len_l``, ``len_r`` of the matched markers), a
     3D spline through them (:func:`fit_curve`), the arc-length strain against the curved reference
     (:class:`CurveReference`, or a straight tare's consecutive-pair lengths, or ``reference_length_mm``),
@@ -444,14 +448,16 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
     extra = math.hypot(est.calibration_sigma_px, est.model_sigma_px)
     perp = -1.0 if est.perp_sigma_px is None else float(est.perp_sigma_px)
 
-    def sigmas(s):
+    def sigmas(s, across):
         sa = np.hypot(np.maximum(s, est.sigma_floor_px), extra)
-        sp = np.hypot(perp if perp > 0 else np.maximum(s, max(est.sigma_floor_px, est.perp_floor_px,
-                                                              CURVE_PERP_FLOOR_PX)), extra)
+        sp = np.maximum(s, max(est.sigma_floor_px, est.perp_floor_px, CURVE_PERP_FLOOR_PX))
+        if across is not None:  # the tracker's across-thread sigma where the ridge is disturbed (NaN: unknown)
+            sp = np.fmax(sp, across)
+        sp = np.hypot(perp if perp > 0 else sp, extra)
         return sa, sp
 
-    def whiten(J, t, s):
-        return _k.whitening(np.ascontiguousarray(J), np.ascontiguousarray(t), *sigmas(s))
+    def whiten(J, t, s, across=None):
+        return _k.whitening(np.ascontiguousarray(J), np.ascontiguousarray(t), *sigmas(s, across))
 
     Sl, Sr = whiten(Jql, tl, sig_l), whiten(Jqr, tr, sig_r)
     sol = est._solve("points", xyl, xyr, Sl, Sr, X0, n_iter=2)
@@ -468,6 +474,11 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
                 return StereoMeasurement("mismatch", "markers do not triangulate in front of both cameras", t_s)
             band_mm = corr[2]
     X, C = sol.X, sol.cov_X
+    if across_l is not None or across_r is not None:
+        Wl = Sl if across_l is None else whiten(Jql, tl, sig_l, across_l)
+        Wr = Sr if across_r is None else whiten(Jqr, tr, sig_r, across_r)
+        if not (np.array_equal(Wl, Sl) and np.array_equal(Wr, Sr)):
+            C = _across_covariance(sol.gain, Wl, Wr)
     residual = est._residual_px(X, xyl, xyr, Jql, Jqr)
     est._prior_pairs = pairs
     i0, i1 = 0, len(ids)
@@ -552,6 +563,20 @@ def measure_curved(est: Any, *, xyl, xyr, Jql, Jqr, ql, qr, sig_l, sig_r, ids, p
                         f"{arc:.2f} mm, largest curvature {kmax:.3g} /mm)"] + reason_parts)
     return StereoMeasurement("ok", reason, strain=st.strain, strain_sigma=st.strain_sigma,
                              segment_strains=tuple(float(v) for v in st.segment_strains), **common)
+
+
+def _across_covariance(G: NDArray[np.float64], Wl: NDArray[np.float64], Wr: NDArray[np.float64],
+                       ) -> NDArray[np.float64]:
+    """The markers' covariance (M, 3, 3) with the tracker's across-thread sigmas: the solution keeps its weights
+    (down-weighting a marker's across direction moves its depth onto its along-thread image position, whose bias
+    of 0.05-0.1 px is worse: tried, the S's RMSE 0.062 -> 0.071 %) and its gain ``G`` (M, 3, 4) propagates the
+    image covariance from the whitening matrices ``Wl``, ``Wr`` (M, 2, 2) with those sigmas:
+    ``G diag(Sigma_l, Sigma_r) G^T``, ``Sigma = (W^T W)^-1``."""
+    M = len(G)
+    Sig = np.zeros((M, 4, 4))
+    Sig[:, :2, :2] = np.linalg.inv(np.einsum("kai,kaj->kij", Wl, Wl))
+    Sig[:, 2:, 2:] = np.linalg.inv(np.einsum("kai,kaj->kij", Wr, Wr))
+    return np.einsum("kia,kab,kjb->kij", G, Sig, G)
 
 
 def _straight_reference(est: Any, ids) -> dict | None:

@@ -223,7 +223,7 @@ class _Reversed:
 
     def __getattr__(self, name: str) -> Any:
         v = getattr(self._obs, name)
-        if name in ("markers_px", "marker_ids", "sigma_px", "marker_lengths_px"):
+        if name in ("markers_px", "marker_ids", "sigma_px", "marker_lengths_px", "across_sigma_px"):
             return np.asarray(v)[::-1].copy()
         if name == "direction_px":
             return -np.asarray(v, dtype=np.float64)
@@ -982,11 +982,15 @@ class StereoStrainEstimator:
             return StereoMeasurement("mismatch", _BEHIND, t_s)
         len_l = np.asarray(getattr(obs_left, "marker_lengths_px", ()), dtype=np.float64)
         len_r = np.asarray(getattr(obs_right, "marker_lengths_px", ()), dtype=np.float64)
+        acr_l = np.asarray(getattr(obs_left, "across_sigma_px", ()), dtype=np.float64)
+        acr_r = np.asarray(getattr(obs_right, "across_sigma_px", ()), dtype=np.float64)
         return measure_curved(self, xyl=xyl, xyr=xyr, Jql=Jql_all[il], Jqr=Jqr_all[ir], ql=ql_all[il], qr=qr_all[ir],
                               sig_l=sig_l[il], sig_r=sig_r[ir], ids=ids_l[il], pairs=self._prior_pairs, X0=X0,
                               obs_left=obs_left, obs_right=obs_right, t_s=t_s, note=note, corr_reason=corr.reason,
                               len_l=len_l[il] if len_l.shape == (len(ql_all),) else None,
-                              len_r=len_r[ir] if len_r.shape == (len(qr_all),) else None)
+                              len_r=len_r[ir] if len_r.shape == (len(qr_all),) else None,
+                              across_l=acr_l[il] if acr_l.shape == (len(ql_all),) else None,
+                              across_r=acr_r[ir] if acr_r.shape == (len(qr_all),) else None)
 
     def _geometry(self, fr: _FrameInput, sel) -> _Geometry | str:
         """The 3D markers of the matched pairs ``sel`` (indices into the correspondence): whitening, the joint line

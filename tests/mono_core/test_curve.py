@@ -73,6 +73,31 @@ def test_curved_thread_is_tracked(tracked, shape):
     assert (rms < limit).all(), rms
 
 
+@pytest.mark.parametrize("shape", SHAPES)
+def test_across_sigma_covers_the_across_error(tracked, shape):
+    """``across_sigma_px`` (the ridge centres' scatter about the curve near each marker) is honest across the
+    thread: >= 90 % of the markers within 2 sigma (not below the stereo stage's floor of 0.06 px), and on the edge,
+    where a vessel crosses the thread near its far marker in frames 0-46, that marker's sigma is several times the
+    others' (it was chosen on the edge's left view; the bow and the S check it)."""
+    from stereo.curve import CURVE_PERP_FLOOR_PX
+    sc, rows = tracked[shape]
+    z, far, rest = [], [], []
+    for i, obs in rows:
+        q = sc.rig.project(sc.markers_mm(i))[0]
+        _, across = _along_across(ImageCurve(obs.centreline_px), obs.markers_px, q)
+        sd = obs.across_sigma_px
+        assert sd.shape == (len(q),) and np.isfinite(sd).all() and (sd > 0).all()
+        z.extend(np.abs(across) / np.maximum(sd, CURVE_PERP_FLOOR_PX))
+        if 4 <= i <= 46:
+            far.append(sd[-1])
+            rest.extend(sd[:-1])
+    assert np.mean(np.array(z) < 2.0) >= 0.9, np.percentile(z, [50, 90, 100])
+    if shape == "edge":
+        assert np.median(far) > 4 * np.median(rest), (np.median(far), np.median(rest))
+    else:
+        assert np.median(far) < 3 * np.median(rest) and np.median(rest) < 0.06
+
+
 def test_straight_thread_stays_straight():
     """The oblique (straight) preset never enters the curve model: no centreline, the same observations as with
     the curve model disabled."""
