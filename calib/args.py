@@ -130,6 +130,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     b.add_argument("--no-outlier-rejection", action="store_true", help="keep every corner")
     b.add_argument("--no-board-warp", action="store_true", help="assume a perfectly flat board")
+    b.add_argument(
+        "--pixel-shear",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="a shear of the right camera's pixels (x += k (y - (H-1)/2)), written to calibration.json and "
+        "applied by measure/serve: auto (default) fits it and keeps it when |k| > 3 sigma (the "
+        "larger of the plain and the capture-robust one); on: always kept; off: none (see "
+        "docs/calibration.md)",
+    )
     q = parser.add_argument_group("quality in strain units")
     q.add_argument(
         "--working-distance-mm",

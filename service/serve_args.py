@@ -12,10 +12,14 @@ from service.argtypes import add_max_strain_sigma_argument
 from service.argtypes import non_negative_float as _non_negative_float
 from service.argtypes import positive_float as _positive_float
 from service.argtypes import positive_int as _positive_int
+from service.compute_sched import COMPUTE_NICE, COMPUTE_PRIORITIES
 from service.zenoh_config import add_zenoh_arguments, seconds_or_forever
 
 __all__ = [
     "DECODER_PRIORITIES",
+    "DEFAULT_COMPUTE_CPUS",
+    "DEFAULT_COMPUTE_PRIORITY",
+    "DEFAULT_SERVICE_CPUS",
     "DEFAULT_CONNECT_TIMEOUT_S",
     "DEFAULT_HISTORY_S",
     "DEFAULT_STALL_TIMEOUT_S",
@@ -32,6 +36,12 @@ DEFAULT_WAIT_TIMEOUT_S = 30.0
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
 #: Seconds of strain samples the advanced publisher keeps for late joiners and recovery.
 DEFAULT_HISTORY_S = 10.0
+#: ``serve --compute-priority`` / ``--compute-cpus`` (the measurement worker's threads) and ``--service-cpus``
+#: (the serve process's own threads) defaults: on 2 or more CPUs the worker on all but the lowest-numbered one,
+#: the service on that one (publish -> receive p99 0.45-1.45 vs 1.8-4.5 ms at load 13-17, docs/zenoh.md).
+DEFAULT_COMPUTE_PRIORITY = "normal"
+DEFAULT_COMPUTE_CPUS = "auto"
+DEFAULT_SERVICE_CPUS = "auto"
 #: CPU priorities of the thread that decodes the frames (:func:`service.sources.lower_thread_priority`).
 DECODER_PRIORITIES = ("idle", "nice", "normal")
 
@@ -137,6 +147,30 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         "threads and the subscribers' preempt it at once, but under CPU load it delivered 20-25 "
         "instead of 30 frames/s in one of two runs, see docs/zenoh.md), nice (+5) or normal; "
         "default: normal in the worker process, nice with --measure-in-process",
+    )
+    p.add_argument(
+        "--compute-priority",
+        choices=COMPUTE_PRIORITIES,
+        default=None,
+        help="CPU priority of every thread of the measurement worker (decoder, measurement, library "
+        f"thread pools; Linux): normal, nice (+{COMPUTE_NICE}), batch (SCHED_BATCH) or idle "
+        f"(SCHED_IDLE); default {DEFAULT_COMPUTE_PRIORITY} (see docs/zenoh.md)",
+    )
+    p.add_argument(
+        "--compute-cpus",
+        metavar="LIST",
+        default=None,
+        help="CPUs the measurement worker's threads may run on: a list such as 1, 1-3 or 0,2-3, 'auto' "
+        "(with 2 or more CPUs all but the lowest-numbered one) or 'all'; default "
+        f"{DEFAULT_COMPUTE_CPUS} (see docs/zenoh.md)",
+    )
+    p.add_argument(
+        "--service-cpus",
+        metavar="LIST",
+        default=None,
+        help="CPUs the serve process's own threads (the frame loop that puts the samples, Zenoh's I/O "
+        "threads) may run on: a list, 'auto' (the CPUs the worker does not use; all when it uses "
+        f"them all) or 'all'; default {DEFAULT_SERVICE_CPUS} (see docs/zenoh.md)",
     )
     p.add_argument(
         "--latency-trace",
