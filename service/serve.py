@@ -620,11 +620,6 @@ def run_serve(args: argparse.Namespace) -> int:
     stop = threading.Event()
     restore = install_signal_handlers(stop)
     history_samples = math.ceil(args.history_s * float(source.fps)) if args.history_s > 0 else 0
-    if service_cpus is not None:  # before the worker and the Zenoh session start: their threads inherit it
-        problems = apply_to_process(ComputeSched(cpus=service_cpus))
-        if problems:
-            log.warning("service threads: could not restrict them to CPUs %s: %s", format_cpu_list(service_cpus),
-                        "; ".join(problems))
     log.info("serving %s as %s (history %d samples; measuring %s)", source.describe(), key_prefix,
              history_samples, "in this process" if in_process else
              f"in a worker process, {compute.describe()}; the service on "
@@ -641,6 +636,13 @@ def run_serve(args: argparse.Namespace) -> int:
              "decoder_priority": args.decoder_priority or "normal"},
             {k: v for k, v in vars(args).items() if not callable(v)}, args.rig,  # what pipeline_from_args reads
             stereo=bool(source.stereo), live=bool(source.live), fps=float(source.fps), compute=compute)
+        # after the worker started (it warms up on every CPU, then takes its own), before the Zenoh session opens
+        # (its threads inherit it); every thread of this process that exists already is restricted too
+        if service_cpus is not None:
+            problems = apply_to_process(ComputeSched(cpus=service_cpus))
+            if problems:
+                log.warning("service threads: could not restrict them to CPUs %s: %s",
+                            format_cpu_list(service_cpus), "; ".join(problems))
     trace: list[dict[str, int]] | None = [] if getattr(args, "latency_trace", None) else None
     try:
         with frames:

@@ -88,10 +88,6 @@ def _worker_main(conn: Any, source_kwargs: Mapping[str, Any], pipeline_args: Map
     logging.getLogger().addHandler(handler)
     logging.getLogger().setLevel(log_level)
     compute = compute or ComputeSched()
-    # the CPUs at once (the start-up's threads inherit them); the priority once warmed up, so that the start-up
-    # (imports, kernels) does not give way to every other program under CPU load, and before the source's
-    # decoder thread starts: it inherits it
-    _apply(ComputeSched(cpus=compute.cpus), quiet=True)
     try:
         from service.pipeline import pipeline_from_args
         from service.sources import open_source
@@ -104,6 +100,9 @@ def _worker_main(conn: Any, source_kwargs: Mapping[str, Any], pipeline_args: Map
     except BaseException as exc:  # noqa: BLE001 - reported to the service
         conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
+    # once warmed up, so that the start-up (imports, kernel compilation) runs on every CPU at the normal priority
+    # (several serve starting together, a cold kernel cache), and before the source's decoder thread starts: it
+    # inherits it
     _apply(compute)
     conn.send(("ready",))
     try:
@@ -115,12 +114,12 @@ def _worker_main(conn: Any, source_kwargs: Mapping[str, Any], pipeline_args: Map
         return
 
 
-def _apply(compute: ComputeSched, *, quiet: bool = False) -> None:  # pragma: no cover - worker process
+def _apply(compute: ComputeSched) -> None:  # pragma: no cover - worker process
     """Apply ``compute`` to every thread of the worker; a thread it cannot be applied to is logged."""
     problems = apply_to_process(compute)
     if problems:
         log.warning("compute threads: could not apply %s to %s", compute.describe(), "; ".join(problems))
-    elif not quiet:
+    else:
         log.info("compute threads: %s", compute.describe())
 
 
@@ -178,8 +177,8 @@ class MeasurementProcess:
         Of the source (as the caller's copy reported them).
     compute : ComputeSched, optional
         The CPU priority and CPUs of every thread of the worker (``serve --compute-priority/--compute-cpus``,
-        :mod:`service.compute_sched`): the CPUs when it starts, the priority once it has warmed up (before it
-        reports ready); later threads inherit them. Default: unchanged.
+        :mod:`service.compute_sched`), applied once it has warmed up (before it reports ready); later threads
+        inherit them. Default: unchanged.
     """
 
     def __init__(self, source_kwargs: Mapping[str, Any], pipeline_args: Mapping[str, Any], rig_dir: str, *,
