@@ -911,7 +911,7 @@ class SutureTracker:
         line = trk.fit.line
         fit = LineFit(Centreline(line.origin_px, line.direction, quad), trk.fit.s_lo, trk.fit.s_hi, float(width),
                       float(height), float(straight), float(sag), float(frac))
-        step = self._measure_step(img, trk, fit.line, pred, in_view, half_width, width_px=fit.width_px)
+        step = self._measure_step(img, trk, fit.line, pred, in_view, half_width)
         n_acc = 0 if isinstance(step, str) else int(step[3].sum())
         moved = 0.0  # how far pred was moved from the constant-velocity prediction
         if n_acc < max(cfg.min_track_markers, (iv.size + 1) // 2):
@@ -927,8 +927,7 @@ class SutureTracker:
                 codes = self._last_codes
                 pred2 = pred + shift
                 in_view2 = self._in_view(trk, fit.line, pred2, half_width, w, h)
-                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, shift,
-                                           width_px=fit.width_px)
+                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, shift)
                          if in_view2.sum() >= 2 else "fewer than 2 markers in the view")
                 if not isinstance(step2, str) and int(step2[3].sum()) > n_acc:
                     log.debug("tracking: the markers slid %+.1f px beyond the prediction", shift)
@@ -945,8 +944,7 @@ class SutureTracker:
                 codes = self._last_codes
                 pred2 = pred + miss
                 in_view2 = self._in_view(trk, fit.line, pred2, half_width, w, h)
-                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, moved + miss,
-                                           width_px=fit.width_px)
+                step2 = (self._measure_step(img, trk, fit.line, pred2, in_view2, half_width, moved + miss)
                          if in_view2.sum() >= 2 else "fewer than 2 markers in the view")
                 if not isinstance(step2, str) and int(step2[3].sum()) >= int(acc1.sum()):
                     pred, step = pred2, step2
@@ -994,19 +992,18 @@ class SutureTracker:
                                         half_width + 2.0, w, h)
 
     def _measure_step(self, img: NDArray[np.uint8], trk: _Track, line: Centreline, pred: NDArray[np.float64],
-                      in_view: NDArray[np.bool_], half_width: int, shift: float = 0.0,
-                      width_px: float | None = None) -> tuple | str:
+                      in_view: NDArray[np.bool_], half_width: int, shift: float = 0.0) -> tuple | str:
         """Measure and gate the markers in view at their predicted abscissae ``pred`` (all identities), which
         the caller moved by ``shift`` from the constant-velocity prediction (the gate's jump test tolerates a
-        part of the markers' common miss of that prediction; ``width_px``: the thread's width, for the profile's
-        lines, :meth:`_lines`):
+        part of the markers' common miss of that prediction):
         ``(iv, rejected, (s_m, sigma, ncc_peak, depth, lengths), accepted)`` or a reason."""
         L, W = trk.length_px, self.config.search_px
         rejected = {} if in_view.all() else {int(k): "out of view" for k in trk.ids[~in_view]}
         iv = np.flatnonzero(in_view)
         pred_iv = pred[iv]
         res = self._measure_markers(img, trk.chan, line, pred_iv[0] - L - W - 8, pred_iv[-1] + L + W + 8,
-                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv], width_px=width_px)
+                                    half_width, L, trk.template, pred_iv, W, trk.lengths[iv],
+                                    width_px=trk.fit.width_px)  # the followed width (smoothed over ~4 frames)
         if isinstance(res, str):
             return res
         acc, why = self._gate(img, trk, line, iv, pred_iv - shift, half_width, *res)

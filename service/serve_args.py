@@ -37,9 +37,10 @@ DEFAULT_CONNECT_TIMEOUT_S = 10.0
 #: Seconds of strain samples the advanced publisher keeps for late joiners and recovery.
 DEFAULT_HISTORY_S = 10.0
 #: ``serve --compute-priority`` / ``--compute-cpus`` (the measurement worker's threads) and ``--service-cpus``
-#: (the serve process's own threads) defaults: on 2 or more CPUs the worker on all but the lowest-numbered one,
-#: the service on that one (publish -> receive p99 0.45-1.45 vs 1.8-4.5 ms at load 13-17, docs/zenoh.md).
-DEFAULT_COMPUTE_PRIORITY = "normal"
+#: (the serve process's own threads) defaults: on 2 or more CPUs the worker on all but the lowest-numbered one at
+#: ``SCHED_IDLE``, the service on that one (publish -> receive p99 median 0.49 ms over 15 repeats at load 9-19,
+#: 1.77 with the worker at normal priority, 4.38 with neither; docs/zenoh.md).
+DEFAULT_COMPUTE_PRIORITY = "idle"
 DEFAULT_COMPUTE_CPUS = "auto"
 DEFAULT_SERVICE_CPUS = "auto"
 #: CPU priorities of the thread that decodes the frames (:func:`service.sources.lower_thread_priority`).
