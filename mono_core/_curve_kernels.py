@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._kernels import column_mean, ridge_centres
+from ._kernels import ridge_centres
 from ._linalg import solve_dense
 
 
@@ -106,7 +106,15 @@ def curve_strip(img, channel, invert, x, y, m, sigma, t):  # pragma: no cover - 
 @njit(cache=True, nogil=True)
 def curve_profile(img, channel, invert, x, y, m, sigma, t):  # pragma: no cover - compiled
     """The mean over the rows of :func:`curve_strip` (M,): NaN where a line leaves the image."""
-    return column_mean(curve_strip(img, channel, invert, x, y, m, sigma, t))
+    strip = curve_strip(img, channel, invert, x, y, m, sigma, t)
+    K, M = strip.shape
+    out = np.empty(M)
+    for j in range(M):
+        acc = 0.0
+        for k in range(K):
+            acc += strip[k, j]
+        out[j] = acc / K
+    return out
 
 
 @njit(cache=True, nogil=True)

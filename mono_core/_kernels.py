@@ -584,12 +584,7 @@ def refine_fast(img, channel, invert, ox, oy, ux, uy, q0, q1, q2, s, R, width_px
 def profile_mean(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert):  # pragma: no cover - compiled
     """Mean over the rows ``t`` of :func:`strip_samples` (the multi-line profile), (M,); NaN where a line
     leaves the image."""
-    return column_mean(strip_samples(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert))
-
-
-@njit(cache=True, nogil=True)
-def column_mean(strip):  # pragma: no cover - compiled
-    """The mean over the rows of ``strip`` (K, M): (M,) (NaN where a row is NaN)."""
+    strip = strip_samples(img, channel, ox, oy, ux, uy, q0, q1, q2, s, t, invert)
     K, M = strip.shape
     out = np.empty(M)
     for j in range(M):
