@@ -23,7 +23,6 @@ import numpy as np
 from numba import njit
 
 from ._kernels import ridge_centres
-from ._linalg import solve_dense
 
 
 @njit(cache=True, nogil=True)
@@ -325,8 +324,43 @@ def _lsq_spline(x, y, interior, k):  # pragma: no cover - compiled
             r[ip, 0] += N[p] * y[a]
             for q in range(k + 1):
                 A[ip, l0 - k + q] += N[p] * N[q]
-    c = solve_dense(A, r)
+    c = _gauss(A, r)
     return t, c[:, 0]
+
+
+@njit(cache=True, nogil=True)
+def _gauss(A, r):  # pragma: no cover - compiled
+    """``A x = r`` by Gaussian elimination with partial pivoting."""
+    A = A.copy()
+    r = r.copy()
+    n = A.shape[0]
+    D = r.shape[1]
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > abs(A[p, c]):
+                p = i
+        if p != c:
+            for j in range(n):
+                A[c, j], A[p, j] = A[p, j], A[c, j]
+            for d in range(D):
+                r[c, d], r[p, d] = r[p, d], r[c, d]
+        piv = A[c, c]
+        for i in range(c + 1, n):
+            f = A[i, c] / piv
+            if f != 0.0:
+                for j in range(c, n):
+                    A[i, j] -= f * A[c, j]
+                for d in range(D):
+                    r[i, d] -= f * r[c, d]
+    out = np.empty((n, D))
+    for i in range(n - 1, -1, -1):
+        for d in range(D):
+            acc = r[i, d]
+            for j in range(i + 1, n):
+                acc -= A[i, j] * out[j, d]
+            out[i, d] = acc / A[i, i]
+    return out
 
 
 @njit(cache=True, nogil=True)

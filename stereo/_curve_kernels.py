@@ -18,7 +18,40 @@ import math
 import numpy as np
 from numba import njit
 
-from mono_core._linalg import solve_dense
+
+@njit(cache=True, nogil=True)
+def _solve(A, r):  # pragma: no cover - compiled
+    """``A x = r`` (n, n), (n, D) by Gaussian elimination with partial pivoting (n <= ~20: the markers)."""
+    A = A.copy()
+    r = r.copy()
+    n = A.shape[0]
+    D = r.shape[1]
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > abs(A[p, c]):
+                p = i
+        if p != c:
+            for j in range(n):
+                A[c, j], A[p, j] = A[p, j], A[c, j]
+            for d in range(D):
+                r[c, d], r[p, d] = r[p, d], r[c, d]
+        piv = A[c, c]
+        for i in range(c + 1, n):
+            f = A[i, c] / piv
+            if f != 0.0:
+                for j in range(c, n):
+                    A[i, j] -= f * A[c, j]
+                for d in range(D):
+                    r[i, d] -= f * r[c, d]
+    x = np.empty((n, D))
+    for i in range(n - 1, -1, -1):
+        for d in range(D):
+            acc = r[i, d]
+            for j in range(i + 1, n):
+                acc -= A[i, j] * x[j, d]
+            x[i, d] = acc / A[i, i]
+    return x
 
 
 @njit(cache=True, nogil=True)
@@ -44,7 +77,7 @@ def second_derivatives(tk, Y):  # pragma: no cover - compiled
         A[0, 0], A[0, 1], A[0, 2] = h1, -(h0 + h1), h0
         g0, g1 = tk[M - 2] - tk[M - 3], tk[M - 1] - tk[M - 2]
         A[M - 1, M - 3], A[M - 1, M - 2], A[M - 1, M - 1] = g1, -(g0 + g1), g0
-    return solve_dense(A, r)
+    return _solve(A, r)
 
 
 @njit(cache=True, nogil=True)

@@ -119,17 +119,3 @@ def test_robust_smooth_matches_lsq_univariate_spline(tracked_views):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
         branches.add("none" if a is None else ("rejected" if ok_a.sum() < (ok & np.isfinite(d)).sum() else "all"))
     assert branches == {"none", "rejected", "all"}, branches
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_solve_dense_is_numpys_solve(seed):
-    """The elimination both curve kernels use, against ``np.linalg.solve`` on well and badly scaled systems (the
-    normal equations of a spline fit have entries over several decades)."""
-    from mono_core._linalg import solve_dense
-
-    rng = np.random.default_rng(seed)
-    for n, d in [(1, 1), (4, 2), (9, 3), (20, 1)]:
-        A = rng.normal(size=(n, n)) * np.logspace(0, seed, n)[None, :] + n * np.eye(n)
-        r = rng.normal(size=(n, d))
-        ref = np.linalg.solve(A, r)
-        np.testing.assert_allclose(solve_dense(A, r), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
